@@ -1,0 +1,227 @@
+"""The ``colmap-multimatch`` command: argparse -> options -> library call.
+
+Flags mirror COLMAP's: ``--database_path``, ``--image_path``, ``--output_path``,
+``--workspace_path``, option sections as ``--Section.name value`` (``--QuickMatch.rho_edge``,
+``--Neighbors.num_neighbors``, ``--TwoViewGeometry.min_num_inliers``), booleans as a bare
+flag or ``1``/``0``. Exit status 0 on success; otherwise 1 (2 for bad usage) with a one-line
+reason on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import enum
+import logging
+import sys
+from pathlib import Path
+
+from .options import Method, MultiMatchOptions
+
+logger = logging.getLogger("colmap_multimatch")
+
+#: Option sections: CLI name -> field of MultiMatchOptions.
+_SECTIONS = {"Neighbors": "neighbors", "QuickMatch": "quickmatch"}
+#: COLMAP's names for the top-level options, accepted beside ours.
+_ALIASES = {"skip_geometric_verification": ["--FeatureMatching.skip_geometric_verification"],
+            "num_threads": ["--FeatureMatching.num_threads"]}
+#: TwoViewGeometryOptions fields taken from the command line (ransac ones flattened, as COLMAP).
+_TWO_VIEW_FIELDS = ["min_num_inliers", "min_E_F_inlier_ratio", "max_H_inlier_ratio",
+                    "detect_watermark", "multiple_models", "force_H_use", "compute_relative_pose"]
+_RANSAC_FIELDS = ["max_error", "confidence", "min_num_trials", "max_num_trials"]
+
+
+def _parse_bool(text: str) -> bool:
+    lowered = str(text).strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected 1/0 or true/false, got {text!r}")
+
+
+def _add_field(parser, flag: str, dest: str, default, help_text: str = "", aliases=()) -> None:
+    metavar = flag.rsplit(".", 1)[-1].lstrip("-").upper()
+    if isinstance(default, bool):
+        parser.add_argument(flag, *aliases, dest=dest, type=_parse_bool, nargs="?", const=True,
+                            default=None, metavar="0|1", help=f"{help_text} (default {int(default)})")
+    elif isinstance(default, enum.Enum):
+        parser.add_argument(flag, *aliases, dest=dest, choices=[m.value for m in type(default)],
+                            default=None, help=f"{help_text} (default {default.value})")
+    else:
+        parser.add_argument(flag, *aliases, dest=dest, type=type(default), default=None,
+                            metavar=metavar, help=f"{help_text} (default {default})")
+
+
+def _add_matcher_options(parser: argparse.ArgumentParser) -> None:
+    defaults = MultiMatchOptions()
+    group = parser.add_argument_group("matcher options")
+    for f in dataclasses.fields(defaults):
+        value = getattr(defaults, f.name)
+        if dataclasses.is_dataclass(value):
+            continue
+        _add_field(group, f"--{f.name}", f"opt:{f.name}", value,
+                   aliases=_ALIASES.get(f.name, ()))
+    for section, attribute in _SECTIONS.items():
+        sub = getattr(defaults, attribute)
+        group = parser.add_argument_group(f"{section} options")
+        for f in dataclasses.fields(sub):
+            _add_field(group, f"--{section}.{f.name}", f"opt:{attribute}.{f.name}",
+                       getattr(sub, f.name))
+    import pycolmap
+
+    two_view = pycolmap.TwoViewGeometryOptions()
+    group = parser.add_argument_group("TwoViewGeometry options (COLMAP's geometric verification)")
+    for name in _TWO_VIEW_FIELDS:
+        _add_field(group, f"--TwoViewGeometry.{name}", f"tvg:{name}", getattr(two_view, name))
+    for name in _RANSAC_FIELDS:
+        _add_field(group, f"--TwoViewGeometry.{name}", f"tvg:ransac.{name}",
+                   getattr(two_view.ransac, name))
+
+
+def _coerce(current, value):
+    if isinstance(current, bool):
+        return value if isinstance(value, bool) else _parse_bool(value)
+    if isinstance(current, enum.Enum):
+        return type(current)(value)
+    return type(current)(value)
+
+
+def options_from_dict(method: str, values: dict) -> MultiMatchOptions:
+    """MultiMatchOptions from ``{"Section.name" or "name": value}`` (strings allowed)."""
+    options = MultiMatchOptions(method=Method(method))
+    for key, value in values.items():
+        section, _, name = key.rpartition(".")
+        target = getattr(options, _SECTIONS[section]) if section else options
+        if section and section not in _SECTIONS or not hasattr(target, name):
+            raise ValueError(f"unknown matcher option {key!r}")
+        setattr(target, name, _coerce(getattr(target, name), value))
+    options.check()
+    return options
+
+
+def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
+    import pycolmap
+
+    options = MultiMatchOptions()
+    two_view = pycolmap.TwoViewGeometryOptions()
+    for dest, value in vars(args).items():
+        if value is None or ":" not in dest:
+            continue
+        kind, path = dest.split(":", 1)
+        target = options if kind == "opt" else two_view
+        *parents, name = path.split(".")
+        for parent in parents:
+            target = getattr(target, parent)
+        setattr(target, name, _coerce(getattr(target, name), value))
+    if args.no_progress:
+        options.progress = False
+    options.check()
+    return options, two_view
+
+
+def _cmd_matcher(args) -> int:
+    from .matcher import match_database
+
+    options, two_view = _options_from_args(args)
+    summary = match_database(args.database_path, options, verification_options=two_view)
+    print(summary.summary())
+    return 0
+
+
+def _cmd_mapper(args) -> int:
+    from .mapping import incremental_mapping
+
+    _, models, seconds = incremental_mapping(args.database_path, args.image_path,
+                                             args.output_path, progress=not args.no_progress)
+    if not models:
+        print("no model could be reconstructed", file=sys.stderr)
+        return 1
+    for model in models:
+        print(model.summary())
+    print(f"mapping time: {seconds:.2f} s; models written to {args.output_path}")
+    return 0
+
+
+def _cmd_reconstruct(args) -> int:
+    from .reconstruct import reconstruct
+
+    options, two_view = _options_from_args(args)
+    report = reconstruct(args.image_path, args.workspace_path, options=options,
+                         verification_options=two_view, ground_truth=args.ground_truth,
+                         camera_model=args.camera_model, single_camera=args.single_camera,
+                         max_image_size=args.max_image_size, max_num_features=args.max_num_features,
+                         redo=args.redo)
+    print(report.summary())
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="colmap-multimatch",
+        description="Multi-image feature matching for COLMAP databases (QuickMatch): "
+                    "a drop-in for `colmap exhaustive_matcher`.")
+    parser.add_argument("--log_level", default="warning",
+                        choices=["debug", "info", "warning", "error"])
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    matcher = commands.add_parser(
+        "matcher", help="match all images of a database and write matches + two-view geometries",
+        description="Match all images of a COLMAP database at once; the drop-in for "
+                    "`colmap exhaustive_matcher --database_path DB`.")
+    matcher.add_argument("--database_path", required=True, type=Path)
+    matcher.add_argument("--no_progress", action="store_true", help="no progress bars")
+    _add_matcher_options(matcher)
+    matcher.set_defaults(run=_cmd_matcher)
+
+    mapper = commands.add_parser("mapper", help="pycolmap incremental mapping of a matched database")
+    mapper.add_argument("--database_path", required=True, type=Path)
+    mapper.add_argument("--image_path", required=True, type=Path)
+    mapper.add_argument("--output_path", required=True, type=Path)
+    mapper.add_argument("--no_progress", action="store_true", help="no progress bars")
+    mapper.set_defaults(run=_cmd_mapper)
+
+    rec = commands.add_parser(
+        "reconstruct", help="image folder -> features -> our matcher -> mapping -> report",
+        description="Feature extraction (pycolmap SIFT), our matcher, COLMAP verification and "
+                    "incremental mapping; the workspace holds database.db, sparse/N/ and "
+                    "report.json. Work already done in the workspace is reused.")
+    rec.add_argument("--image_path", required=True, type=Path)
+    rec.add_argument("--workspace_path", required=True, type=Path)
+    rec.add_argument("--ground_truth", type=Path, default=None,
+                     help="COLMAP model with the same image names: adds relative-pose AUC")
+    rec.add_argument("--ImageReader.camera_model", dest="camera_model", default="SIMPLE_RADIAL")
+    rec.add_argument("--ImageReader.single_camera", dest="single_camera", type=_parse_bool,
+                     nargs="?", const=True, default=True)
+    rec.add_argument("--FeatureExtraction.max_image_size", dest="max_image_size", type=int,
+                     default=3200)
+    rec.add_argument("--SiftExtraction.max_num_features", dest="max_num_features", type=int,
+                     default=8192)
+    rec.add_argument("--redo", action="store_true",
+                     help="extract and match again even if the workspace has it")
+    rec.add_argument("--no_progress", action="store_true", help="no progress bars")
+    _add_matcher_options(rec)
+    rec.set_defaults(run=_cmd_reconstruct)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    try:
+        import pycolmap
+
+        pycolmap.logging.minloglevel = 2  # COLMAP's INFO chatter off; warnings and errors stay
+        return args.run(args)
+    except KeyboardInterrupt:
+        print("colmap-multimatch: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    except (FileNotFoundError, ValueError, PermissionError, RuntimeError) as error:
+        message = " ".join(str(error).split())
+        print(f"colmap-multimatch {args.command}: error: {message}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,325 @@
+"""Everything that touches a COLMAP database: reading features, writing matches.
+
+The user's database is never left half-written. All writing happens on a staged copy beside
+it (written in a transaction, then verified by COLMAP's own geometric verification); only
+when everything has succeeded does the copy atomically replace the original
+(``os.replace``). An exception or Ctrl-C at any point before that leaves the original
+byte-for-byte as it was and removes the copy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from .features import FeatureSet, keypoints_from_colmap
+from .tracks import PairMatches
+
+logger = logging.getLogger(__name__)
+
+
+class DatabaseNotEmptyError(ValueError):
+    """The database already holds matches or two-view geometries."""
+
+
+def check_database_path(database_path: str | os.PathLike) -> Path:
+    """The path as a Path; FileNotFoundError naming it if there is no such file.
+
+    ``pycolmap.Database.open`` would silently create an empty database: check first.
+    """
+    path = Path(database_path)
+    if not path.is_file():
+        what = "is a directory, not a database file" if path.is_dir() else "does not exist"
+        raise FileNotFoundError(f"COLMAP database {str(path)!r} {what}")
+    with open(path, "rb") as f:
+        header = f.read(16)
+    if header != b"SQLite format 3\x00":
+        raise ValueError(f"{str(path)!r} is not a COLMAP database (not an SQLite file)")
+    return path
+
+
+@contextlib.contextmanager
+def open_database(database_path: str | os.PathLike):
+    """Open an existing COLMAP database (never creates one) and close it afterwards."""
+    path = check_database_path(database_path)
+    try:
+        database = pycolmap.Database.open(str(path))
+    except Exception as error:  # pycolmap raises RuntimeError/ValueError on bad files
+        raise ValueError(f"cannot open COLMAP database {str(path)!r}: {error}") from error
+    try:
+        yield database
+    finally:
+        database.close()
+
+
+def read_feature_set(database_path: str | os.PathLike) -> FeatureSet:
+    """All keypoints and descriptors of a COLMAP database.
+
+    Images without keypoints or descriptors (or with differing counts) are skipped with a
+    warning and listed in ``FeatureSet.skipped_images``.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such database file.
+    ValueError
+        No images, no descriptors anywhere, or descriptors of mixed dimensions.
+    """
+    with open_database(database_path) as database:
+        images = sorted(database.read_all_images(), key=lambda image: image.image_id)
+        if not images:
+            raise ValueError(f"the database {str(database_path)!r} holds no images: "
+                             "run feature extraction first (colmap feature_extractor)")
+        kept, descriptors, keypoints, skipped = [], [], [], []
+        for image in images:
+            reason = None
+            if not database.exists_descriptors(image.image_id):
+                reason = "no descriptors"
+            elif not database.exists_keypoints(image.image_id):
+                reason = "no keypoints"
+            if reason is None:
+                image_descriptors = np.asarray(database.read_descriptors(image.image_id).data)
+                image_keypoints = np.asarray(database.read_keypoints(image.image_id))
+                if image_descriptors.shape[0] == 0:
+                    reason = "no descriptors"
+                elif image_keypoints.shape[0] != image_descriptors.shape[0]:
+                    reason = (f"{image_keypoints.shape[0]} keypoints but "
+                              f"{image_descriptors.shape[0]} descriptors")
+            if reason is not None:
+                logger.warning("skipping image %r: %s", image.name, reason)
+                skipped.append(image.name)
+                continue
+            kept.append(image)
+            descriptors.append(image_descriptors)
+            keypoints.append(keypoints_from_colmap(image_keypoints))
+    if not kept:
+        raise ValueError(f"none of the {len(images)} images in {str(database_path)!r} has "
+                         "descriptors: run feature extraction first (colmap feature_extractor)")
+    dims: dict[int, list[str]] = {}
+    for image, d in zip(kept, descriptors):
+        dims.setdefault(int(d.shape[1]), []).append(image.name)
+    if len(dims) > 1:
+        found = "; ".join(f"{dim}-D in {len(names)} images (e.g. {names[0]!r})"
+                          for dim, names in sorted(dims.items()))
+        raise ValueError(f"descriptors of mixed dimensions in {str(database_path)!r}: {found}")
+    return FeatureSet.from_arrays(
+        descriptors, keypoints,
+        image_ids=[image.image_id for image in kept],
+        camera_ids=[image.camera_id for image in kept],
+        image_names=[image.name for image in kept],
+        skipped_images=skipped,
+    )
+
+
+def existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
+    """(matched image pairs, two-view geometries) already in the database."""
+    with open_database(database_path) as database:
+        return database.num_matched_image_pairs(), database.num_verified_image_pairs()
+
+
+def check_writable(database_path: str | os.PathLike, *, overwrite: bool) -> None:
+    """Refuse a database that already holds matches unless ``overwrite``; checked before work."""
+    path = check_database_path(database_path)
+    if not os.access(path.parent, os.W_OK) or not os.access(path, os.W_OK):
+        raise PermissionError(f"cannot write {str(path)!r} or its folder")
+    for suffix in ("-wal", "-journal"):
+        sidecar = path.with_name(path.name + suffix)
+        if sidecar.exists() and sidecar.stat().st_size > 0:
+            raise RuntimeError(f"{str(sidecar)!r} exists: another program has the database "
+                               "open, or crashed while writing it; close it (or open and close "
+                               "the database once with colmap) and try again")
+    pairs, geometries = existing_matches(path)
+    if (pairs or geometries) and not overwrite:
+        raise DatabaseNotEmptyError(
+            f"{str(path)!r} already holds matches for {pairs} image pairs and {geometries} "
+            "two-view geometries; pass --overwrite (options.overwrite=True) to replace them")
+
+
+@contextlib.contextmanager
+def staged_copy(database_path: Path):
+    """A private copy of the database that replaces the original only on success."""
+    staged = database_path.with_name(f".{database_path.name}.multimatch-{os.getpid()}.tmp")
+    _remove_database_files(staged)
+    source = sqlite3.connect(f"file:{database_path}?mode=ro", uri=True)
+    target = sqlite3.connect(str(staged))
+    try:
+        source.backup(target)
+    finally:
+        source.close()
+        target.close()
+    try:
+        yield staged
+        # Fold any write-ahead log into the file so the rename carries everything.
+        connection = sqlite3.connect(str(staged))
+        try:
+            connection.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        finally:
+            connection.close()
+        try:
+            os.chmod(staged, database_path.stat().st_mode & 0o7777)
+        except OSError:
+            pass
+        os.replace(staged, database_path)
+        _remove_database_files(staged)
+    except BaseException:
+        _remove_database_files(staged)
+        raise
+
+
+def _remove_database_files(path: Path) -> None:
+    for suffix in ("", "-wal", "-shm", "-journal"):
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(path.with_name(path.name + suffix))
+
+
+def _write_pair(database, image_id1: int, image_id2: int, matches: np.ndarray,
+                geometry: "pycolmap.TwoViewGeometry | None") -> None:
+    """One image pair's rows; the unit a failure test can interrupt."""
+    database.write_matches(image_id1, image_id2, matches)
+    if geometry is not None:
+        database.write_two_view_geometry(image_id1, image_id2, geometry)
+
+
+@dataclass
+class WriteResult:
+    num_pairs_written: int
+    num_matches_written: int
+    num_verified_pairs: int
+    num_inlier_matches: int
+    seconds_write: float
+    seconds_verification: float
+
+
+def write_matches(database_path: str | os.PathLike, features: FeatureSet, pair_matches: PairMatches,
+                  *, overwrite: bool = False, skip_geometric_verification: bool = False,
+                  verification_options: "pycolmap.TwoViewGeometryOptions | None" = None,
+                  num_threads: int = -1, progress: bool = True) -> WriteResult:
+    """Write pairwise matches and make two-view geometries, as the exhaustive matcher would.
+
+    Matches go into the ``matches`` table, one row per image pair in COLMAP's orientation
+    (smaller image id first). Then COLMAP's geometric verification
+    (``pycolmap.geometric_verification``) writes the ``two_view_geometries`` table; with
+    ``skip_geometric_verification`` the matches themselves are written as two-view
+    geometries, CALIBRATED where both cameras have a prior focal length, else UNCALIBRATED.
+    """
+    from tqdm.auto import tqdm
+
+    path = check_database_path(database_path)
+    check_writable(path, overwrite=overwrite)
+    with staged_copy(path) as staged:
+        start = time.perf_counter()
+        database = pycolmap.Database.open(str(staged))
+        try:
+            cameras = {camera.camera_id: camera for camera in database.read_all_cameras()}
+            with pycolmap.DatabaseTransaction(database):
+                if overwrite:
+                    database.clear_matches()
+                    database.clear_two_view_geometries()
+                bar = tqdm(total=pair_matches.num_pairs, desc="writing matches", unit="pair",
+                           disable=not progress, leave=False)
+                for i1, i2, matches in pair_matches:
+                    id1, id2 = int(features.image_ids[i1]), int(features.image_ids[i2])
+                    if id1 > id2:  # COLMAP keys pairs with the smaller id first
+                        id1, id2, matches = id2, id1, matches[:, ::-1]
+                    matches = np.ascontiguousarray(matches, dtype=np.uint32)
+                    geometry = None
+                    if skip_geometric_verification:
+                        calibrated = (cameras[int(features.camera_ids[i1])].has_prior_focal_length
+                                      and cameras[int(features.camera_ids[i2])]
+                                      .has_prior_focal_length)
+                        geometry = pycolmap.TwoViewGeometry()
+                        geometry.config = (pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+                                           if calibrated else
+                                           pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED)
+                        geometry.inlier_matches = matches
+                    _write_pair(database, id1, id2, matches, geometry)
+                    bar.update(1)
+                bar.close()
+        finally:
+            database.close()
+        seconds_write = time.perf_counter() - start
+        start = time.perf_counter()
+        if not skip_geometric_verification:
+            verify(staged, verification_options, num_threads=num_threads, progress=progress,
+                   num_pairs=pair_matches.num_pairs)
+        seconds_verification = time.perf_counter() - start
+        with contextlib.closing(pycolmap.Database.open(str(staged))) as database:
+            verified, inliers = database.num_verified_image_pairs(), database.num_inlier_matches()
+    return WriteResult(pair_matches.num_pairs, pair_matches.num_matches, verified, inliers,
+                       seconds_write, seconds_verification)
+
+
+def run_with_progress(function, database_path: Path, *, table: str, total: int, desc: str,
+                      progress: bool = True) -> None:
+    """Run a pycolmap pipeline call with a progress bar that counts rows of ``table``.
+
+    COLMAP's pipelines take no callback, but they write their results in batches as they
+    go: a read-only connection counts them while the call runs in a worker thread.
+    """
+    from tqdm.auto import tqdm
+
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            function()
+        except BaseException as error:  # re-raised in the caller's thread
+            errors.append(error)
+
+    worker = threading.Thread(target=run, daemon=True)
+    bar = tqdm(total=total, desc=desc, unit="row", disable=not progress, leave=False)
+    worker.start()
+    while worker.is_alive():
+        worker.join(timeout=0.5)
+        if progress and database_path.exists():
+            with contextlib.suppress(sqlite3.Error):
+                connection = sqlite3.connect(f"file:{database_path}?mode=ro", uri=True,
+                                             timeout=0.1)
+                try:
+                    done = connection.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+                finally:
+                    connection.close()
+                bar.update(max(0, min(done, total) - bar.n))
+    bar.update(max(0, total - bar.n))
+    bar.close()
+    if errors:
+        raise errors[0]
+
+
+def verify(database_path: Path, verification_options=None, *, num_threads: int = -1,
+           progress: bool = True, num_pairs: int = 0) -> None:
+    """COLMAP's geometric verification of every matched pair, with a progress bar."""
+    verifier_options = pycolmap.GeometricVerifierOptions()
+    verifier_options.num_threads = num_threads
+    two_view_options = verification_options or pycolmap.TwoViewGeometryOptions()
+    run_with_progress(
+        lambda: pycolmap.geometric_verification(
+            str(database_path), verifier_options=verifier_options,
+            pairing_options=pycolmap.ExistingMatchedPairingOptions(),
+            two_view_geometry_options=two_view_options),
+        database_path, table="two_view_geometries", total=num_pairs,
+        desc="geometric verification", progress=progress)
+
+
+def read_verified_matches(database_path: str | os.PathLike
+                          ) -> tuple[dict[int, int], dict[tuple[int, int], np.ndarray]]:
+    """Keypoint counts per image id, and the inlier matches of every verified pair."""
+    with open_database(database_path) as database:
+        num_keypoints = {image.image_id: database.num_keypoints_for_image(image.image_id)
+                         for image in database.read_all_images()}
+        pair_ids, geometries = database.read_two_view_geometries()
+        inliers = {}
+        for pair_id, geometry in zip(pair_ids, geometries):
+            matches = np.asarray(geometry.inlier_matches)
+            if matches.size:
+                inliers[tuple(int(i) for i in pycolmap.pair_id_to_image_pair(pair_id))] = matches
+    return num_keypoints, inliers

@@ -1,0 +1,168 @@
+"""Metrics (definitions in the project's DESIGN notes), against ground-truth COLMAP models.
+
+- Relative-pose AUC@T: over all image pairs of the ground truth, the error of a pair is
+  max(relative rotation error, relative translation-direction error) in degrees, infinite
+  where either image is unregistered; area under the recall curve up to T, in percent.
+- Match precision: share of pairwise matches whose symmetric epipolar distance (the mean of
+  the two point-to-epipolar-line distances) under the ground-truth fundamental matrix is
+  below 3 px; correct matches: their number.
+- Track consistency: a track is conflicted if it holds two features of one image; tracks of
+  a pairwise matcher are the connected components of its verified match graph.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+
+
+def _poses_by_name(reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    poses = {}
+    for image in reconstruction.images.values():
+        if image.has_pose:
+            pose = image.cam_from_world()
+            poses[image.name] = (np.asarray(pose.rotation.matrix()), np.asarray(pose.translation))
+    return poses
+
+
+def _angle_deg(cos: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def relative_pose_errors(reconstruction, ground_truth) -> np.ndarray:
+    """Errors (degrees) of all image pairs of ``ground_truth``; inf where unregistered.
+
+    Parameters
+    ----------
+    reconstruction, ground_truth : pycolmap.Reconstruction
+        Images are matched by name. ``reconstruction`` may be None (nothing registered).
+
+    Returns
+    -------
+    (P,) float64, P = n (n - 1) / 2 for the n posed ground-truth images.
+    """
+    truth = _poses_by_name(ground_truth)
+    estimate = _poses_by_name(reconstruction) if reconstruction is not None else {}
+    names = sorted(truth)
+    errors = []
+    for a, b in itertools.combinations(names, 2):
+        if a not in estimate or b not in estimate:
+            errors.append(np.inf)
+            continue
+        rel = []
+        for poses in (truth, estimate):
+            (r1, t1), (r2, t2) = poses[a], poses[b]
+            rotation = r2 @ r1.T
+            translation = t2 - rotation @ t1
+            rel.append((rotation, translation))
+        (rg, tg), (re, te) = rel
+        rotation_error = _angle_deg((np.trace(rg.T @ re) - 1.0) / 2.0)
+        norm = np.linalg.norm(tg) * np.linalg.norm(te)
+        translation_error = _angle_deg(np.dot(tg, te) / norm) if norm > 0 else 180.0
+        errors.append(max(float(rotation_error), float(translation_error)))
+    return np.asarray(errors, dtype=np.float64)
+
+
+def pose_auc(errors: np.ndarray, thresholds=(1, 3, 5, 10)) -> dict[int, float]:
+    """Area under the recall-vs-error curve up to each threshold, in percent."""
+    errors = np.sort(np.asarray(errors, dtype=np.float64))
+    out = {}
+    if errors.size == 0:
+        return {int(t): 0.0 for t in thresholds}
+    recall = np.arange(1, errors.size + 1) / errors.size
+    errors_c = np.r_[0.0, errors]
+    recall_c = np.r_[0.0, recall]
+    for t in thresholds:
+        last = np.searchsorted(errors_c, t)
+        x = np.r_[errors_c[:last], t]
+        y = np.r_[recall_c[:last], recall_c[last - 1]]
+        out[int(t)] = float(np.trapezoid(y, x) / t * 100.0)
+    return out
+
+
+def best_model_auc(reconstructions, ground_truth, thresholds=(1, 3, 5, 10)) -> dict[int, float]:
+    """AUC of the model with the most registered images (None if there is none)."""
+    best = max(reconstructions, key=lambda r: r.num_reg_images(), default=None)
+    return pose_auc(relative_pose_errors(best, ground_truth), thresholds)
+
+
+@dataclass
+class TrackConsistency:
+    num_tracks: int
+    num_conflicted_tracks: int
+    mean_track_length: float
+
+    @property
+    def conflicted_share(self) -> float:
+        return self.num_conflicted_tracks / self.num_tracks if self.num_tracks else 0.0
+
+
+def track_consistency(num_keypoints: dict[int, int],
+                      pair_matches: dict[tuple[int, int], np.ndarray]) -> TrackConsistency:
+    """Tracks as connected components of a match graph, and how many are conflicted.
+
+    Parameters
+    ----------
+    num_keypoints : {image_id: number of keypoints}
+    pair_matches : {(image_id1, image_id2): (M, 2) keypoint indices}
+    """
+    image_ids = sorted(num_keypoints)
+    offset, start = {}, 0
+    for image_id in image_ids:
+        offset[image_id] = start
+        start += int(num_keypoints[image_id])
+    total = start
+    rows, cols = [], []
+    for (id1, id2), matches in pair_matches.items():
+        matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
+        rows.append(matches[:, 0] + offset[id1])
+        cols.append(matches[:, 1] + offset[id2])
+    if total == 0 or not rows:
+        return TrackConsistency(0, 0, 0.0)
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(total, total))
+    _, component = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    image_of = np.repeat(np.arange(len(image_ids)), [num_keypoints[i] for i in image_ids])
+    sizes = np.bincount(component)
+    in_track = sizes[component] >= 2
+    comp, img = component[in_track], image_of[in_track]
+    pairs = np.unique(np.stack([comp, img], axis=1), axis=0)
+    images_per_track = np.bincount(pairs[:, 0], minlength=sizes.size)
+    track_ids = np.flatnonzero(sizes >= 2)
+    conflicted = int((sizes[track_ids] > images_per_track[track_ids]).sum())
+    return TrackConsistency(int(track_ids.size), conflicted,
+                            float(sizes[track_ids].mean()) if track_ids.size else 0.0)
+
+
+def fundamental_from_ground_truth(ground_truth, name1: str, name2: str) -> np.ndarray:
+    """F with x2^T F x1 = 0 for pixel coordinates, from two posed ground-truth images."""
+    image1 = ground_truth.find_image_with_name(name1)
+    image2 = ground_truth.find_image_with_name(name2)
+    k1 = np.asarray(ground_truth.cameras[image1.camera_id].calibration_matrix())
+    k2 = np.asarray(ground_truth.cameras[image2.camera_id].calibration_matrix())
+    p1, p2 = image1.cam_from_world(), image2.cam_from_world()
+    r1, t1 = np.asarray(p1.rotation.matrix()), np.asarray(p1.translation)
+    r2, t2 = np.asarray(p2.rotation.matrix()), np.asarray(p2.translation)
+    rotation = r2 @ r1.T
+    translation = t2 - rotation @ t1
+    skew = np.array([[0, -translation[2], translation[1]],
+                     [translation[2], 0, -translation[0]],
+                     [-translation[1], translation[0], 0]])
+    return np.linalg.inv(k2).T @ skew @ rotation @ np.linalg.inv(k1)
+
+
+def symmetric_epipolar_distance(fundamental: np.ndarray, points1: np.ndarray,
+                                points2: np.ndarray) -> np.ndarray:
+    """(M,) mean of the distances of x2 to F x1 and of x1 to F^T x2, in pixels."""
+    h1 = np.c_[points1, np.ones(len(points1))]
+    h2 = np.c_[points2, np.ones(len(points2))]
+    line2 = h1 @ fundamental.T
+    line1 = h2 @ fundamental
+    residual = np.abs(np.sum(h2 * line2, axis=1))
+    d2 = residual / np.maximum(np.hypot(line2[:, 0], line2[:, 1]), 1e-12)
+    d1 = residual / np.maximum(np.hypot(line1[:, 0], line1[:, 1]), 1e-12)
+    return 0.5 * (d1 + d2)

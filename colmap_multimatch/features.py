@@ -1,0 +1,134 @@
+"""FeatureSet: every descriptor of a collection, stacked, with where it came from.
+
+The database module fills it from a COLMAP database; the matchers only see its arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FeatureSet:
+    """All features of a collection of images.
+
+    Attributes
+    ----------
+    descriptors : (N, D) float32
+        Descriptors, rows L2-normalised (SIFT uint8 rows have norm ~512; after
+        normalisation descriptor distances lie in [0, sqrt(2)]).
+    image_index : (N,) int32
+        Index into ``image_ids`` of the image each feature belongs to.
+    keypoint_index : (N,) int32
+        Row of the feature in its image's keypoint table (the index COLMAP matches use).
+    keypoints : (N, 4) float32
+        x, y (pixels, COLMAP convention: origin at the top-left corner of the image),
+        scale (pixels) and orientation (radians).
+    offsets : (I + 1,) int64
+        Features of image ``i`` are rows ``offsets[i]:offsets[i + 1]``.
+    image_ids, camera_ids : (I,) int64
+        COLMAP ids, sorted by image id (so image index order is COLMAP's pair order).
+    image_names : list of str
+    skipped_images : list of str
+        Names of database images without keypoints or descriptors.
+    """
+
+    descriptors: np.ndarray
+    image_index: np.ndarray
+    keypoint_index: np.ndarray
+    keypoints: np.ndarray
+    offsets: np.ndarray
+    image_ids: np.ndarray
+    camera_ids: np.ndarray
+    image_names: list[str]
+    skipped_images: list[str] = field(default_factory=list)
+
+    @property
+    def num_features(self) -> int:
+        return int(self.descriptors.shape[0])
+
+    @property
+    def num_images(self) -> int:
+        return int(self.image_ids.shape[0])
+
+    @classmethod
+    def from_arrays(cls, descriptors_per_image, keypoints_per_image=None, *, image_ids=None,
+                    camera_ids=None, image_names=None, skipped_images=()) -> "FeatureSet":
+        """Stack per-image arrays into a FeatureSet.
+
+        Parameters
+        ----------
+        descriptors_per_image : sequence of (K_i, D) arrays
+            Any real dtype; rows are L2-normalised here (all-zero rows stay zero).
+        keypoints_per_image : sequence of (K_i, C) arrays, optional
+            COLMAP keypoint rows: C = 2 (x, y), 4 (x, y, scale, orientation) or
+            6 (x, y, a11, a12, a21, a22). Missing: zeros.
+        """
+        num_images = len(descriptors_per_image)
+        dims = {np.asarray(d).shape[1] for d in descriptors_per_image if np.asarray(d).ndim == 2}
+        if len(dims) > 1:
+            raise ValueError(f"descriptors of mixed dimensions: {sorted(dims)}")
+        dim = dims.pop() if dims else 128
+        counts = np.array([len(d) for d in descriptors_per_image], dtype=np.int64)
+        offsets = np.zeros(num_images + 1, dtype=np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        if num_images and offsets[-1]:
+            descriptors = np.concatenate(
+                [np.asarray(d, dtype=np.float32).reshape(-1, dim) for d in descriptors_per_image])
+        else:
+            descriptors = np.zeros((0, dim), dtype=np.float32)
+        norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
+        descriptors = descriptors / np.where(norms > 0, norms, 1.0)
+        if keypoints_per_image is None:
+            keypoints = np.zeros((int(offsets[-1]), 4), dtype=np.float32)
+        else:
+            keypoints = np.concatenate(
+                [keypoints_from_colmap(k) for k in keypoints_per_image]
+                + [np.zeros((0, 4), np.float32)])
+            if len(keypoints) != offsets[-1]:
+                raise ValueError("keypoints and descriptors differ in count")
+        image_index = np.repeat(np.arange(num_images, dtype=np.int32), counts)
+        keypoint_index = (np.arange(int(offsets[-1]), dtype=np.int64)
+                          - np.repeat(offsets[:-1], counts)).astype(np.int32)
+        ids = np.arange(1, num_images + 1) if image_ids is None else np.asarray(image_ids)
+        return cls(
+            descriptors=np.ascontiguousarray(descriptors, dtype=np.float32),
+            image_index=image_index,
+            keypoint_index=keypoint_index,
+            keypoints=keypoints,
+            offsets=offsets,
+            image_ids=ids.astype(np.int64),
+            camera_ids=(np.ones(num_images) if camera_ids is None
+                        else np.asarray(camera_ids)).astype(np.int64),
+            image_names=(list(image_names) if image_names is not None
+                         else [f"image{i}" for i in range(num_images)]),
+            skipped_images=list(skipped_images),
+        )
+
+
+def keypoints_from_colmap(rows: np.ndarray) -> np.ndarray:
+    """COLMAP keypoint rows to (K, 4) float32 x, y, scale, orientation.
+
+    Follows COLMAP's FeatureKeypoint: for the affine shape A = [[a11, a12], [a21, a22]],
+    scale = (|A e1| + |A e2|) / 2 and orientation = atan2(a21, a11).
+
+    Parameters
+    ----------
+    rows : (K, 2), (K, 4) or (K, 6) array
+    """
+    rows = np.asarray(rows, dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[1] not in (2, 4, 6):
+        raise ValueError(f"keypoints must have 2, 4 or 6 columns, got shape {rows.shape}")
+    out = np.zeros((rows.shape[0], 4), dtype=np.float32)
+    out[:, :2] = rows[:, :2]
+    if rows.shape[1] == 4:
+        out[:, 2:] = rows[:, 2:]
+    elif rows.shape[1] == 6:
+        a11, a12, a21, a22 = rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5]
+        out[:, 2] = 0.5 * (np.hypot(a11, a21) + np.hypot(a12, a22))
+        out[:, 3] = np.arctan2(a21, a11)
+    else:
+        out[:, 2] = 1.0
+    return out

@@ -1,0 +1,175 @@
+"""match_database(): the drop-in for ``pycolmap.match_exhaustive``.
+
+database -> FeatureSet -> k-NN graph -> multi-image matcher -> tracks -> pairwise matches
+-> database write + COLMAP geometric verification.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import database as db
+from .features import FeatureSet
+from .neighbors import knn_graph, set_num_threads
+from .options import Method, MultiMatchOptions
+from .quickmatch import quickmatch
+from .tracks import (check_tracks, drop_short_tracks, length_histogram,
+                     tracks_to_pair_matches)
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class MatchSummary:
+    """What :func:`match_database` did."""
+
+    num_images: int = 0
+    num_images_without_features: int = 0
+    images_without_features: list[str] = field(default_factory=list)
+    num_features: int = 0
+    num_tracks: int = 0
+    num_features_in_tracks: int = 0
+    track_length_histogram: dict[int, int] = field(default_factory=dict)
+    num_pairs_written: int = 0
+    num_matches_written: int = 0
+    num_verified_pairs: int = 0
+    num_inlier_matches: int = 0
+    geometric_verification: bool = True
+    #: Seconds per stage: read, neighbors, matching, write, verification, total.
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def mean_track_length(self) -> float:
+        return self.num_features_in_tracks / self.num_tracks if self.num_tracks else 0.0
+
+    def todict(self) -> dict:
+        out = asdict(self)
+        out["mean_track_length"] = self.mean_track_length
+        return out
+
+    def summary(self) -> str:
+        hist = ", ".join(f"{k}: {v}" for k, v in sorted(self.track_length_histogram.items()))
+        lines = [
+            f"images: {self.num_images} ({self.num_images_without_features} without features)",
+            f"features: {self.num_features}",
+            f"tracks: {self.num_tracks} (mean length {self.mean_track_length:.2f}; "
+            f"length histogram {{{hist}}})",
+            f"pairs written: {self.num_pairs_written}, matches written: {self.num_matches_written}",
+            (f"verified pairs: {self.num_verified_pairs}, inlier matches: {self.num_inlier_matches}"
+             if self.geometric_verification else
+             f"two-view geometries written without verification: {self.num_verified_pairs}"),
+            "time: " + ", ".join(f"{k} {v:.2f} s" for k, v in self.timings.items()),
+        ]
+        return "\n".join(lines)
+
+
+def match_features(features: FeatureSet, options: MultiMatchOptions | None = None,
+                   *, progress_bar=None) -> np.ndarray:
+    """Tracks of a FeatureSet: (N,) int64 label per feature, -1 for none. No I/O.
+
+    ``timings`` of the stages are not measured here; see :func:`match_database`.
+    """
+    options = options or MultiMatchOptions()
+    options.check()
+    graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
+                      seed=options.random_seed, progress=progress_bar)
+    return _cluster(features, graph, options)
+
+
+def _cluster(features: FeatureSet, graph, options: MultiMatchOptions) -> np.ndarray:
+    if options.method == Method.QUICKMATCH:
+        labels = quickmatch(graph, features.image_index, num_images=features.num_images,
+                            rho_den=options.quickmatch.rho_den,
+                            rho_edge=options.quickmatch.rho_edge)
+    else:  # pragma: no cover - check() rejects other values
+        raise ValueError(f"unknown method {options.method!r}")
+    labels = drop_short_tracks(labels, options.min_track_length)
+    check_tracks(labels, features.image_index)
+    return labels
+
+
+def match_database(database_path: str | os.PathLike, options: MultiMatchOptions | None = None,
+                   verification_options=None) -> MatchSummary:
+    """Match all images of a COLMAP database at once and write the tracks back.
+
+    The drop-in for ``pycolmap.match_exhaustive(database_path, ...)``: afterwards the
+    database holds matches and two-view geometries for every image pair that shares a
+    track, ready for ``pycolmap.incremental_mapping``.
+
+    Parameters
+    ----------
+    database_path : path
+        An existing COLMAP database with keypoints and descriptors.
+    options : MultiMatchOptions
+    verification_options : pycolmap.TwoViewGeometryOptions, optional
+        COLMAP's geometric verification options (its defaults if None).
+
+    Returns
+    -------
+    MatchSummary
+
+    Raises
+    ------
+    FileNotFoundError
+        The database does not exist (nothing is created).
+    ValueError
+        Bad options; no images or descriptors; mixed descriptor dimensions;
+        :class:`~colmap_multimatch.database.DatabaseNotEmptyError` if it already holds
+        matches and ``options.overwrite`` is False.
+    """
+    from tqdm.auto import tqdm
+
+    options = options or MultiMatchOptions()
+    options.check()
+    total_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    db.check_writable(database_path, overwrite=options.overwrite)
+    set_num_threads(options.num_threads)
+
+    start = time.perf_counter()
+    features = db.read_feature_set(database_path)
+    timings["read"] = time.perf_counter() - start
+    logger.info("read %d features from %d images", features.num_features, features.num_images)
+
+    start = time.perf_counter()
+    with tqdm(total=features.num_images + 1, desc="nearest neighbours", unit="image",
+              disable=not options.progress, leave=False) as bar:
+        graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
+                          seed=options.random_seed, progress=bar.update)
+    timings["neighbors"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    labels = _cluster(features, graph, options)
+    pair_matches = tracks_to_pair_matches(labels, features.image_index, features.keypoint_index)
+    timings["matching"] = time.perf_counter() - start
+
+    result = db.write_matches(
+        database_path, features, pair_matches, overwrite=options.overwrite,
+        skip_geometric_verification=options.skip_geometric_verification,
+        verification_options=verification_options, num_threads=options.num_threads,
+        progress=options.progress)
+    timings["write"] = result.seconds_write
+    timings["verification"] = result.seconds_verification
+    timings["total"] = time.perf_counter() - total_start
+
+    histogram = length_histogram(labels)
+    return MatchSummary(
+        num_images=features.num_images + len(features.skipped_images),
+        num_images_without_features=len(features.skipped_images),
+        images_without_features=list(features.skipped_images),
+        num_features=features.num_features,
+        num_tracks=sum(histogram.values()),
+        num_features_in_tracks=int((labels >= 0).sum()),
+        track_length_histogram=histogram,
+        num_pairs_written=result.num_pairs_written,
+        num_matches_written=result.num_matches_written,
+        num_verified_pairs=result.num_verified_pairs,
+        num_inlier_matches=result.num_inlier_matches,
+        geometric_verification=not options.skip_geometric_verification,
+        timings=timings,
+    )

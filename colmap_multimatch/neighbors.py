@@ -1,0 +1,214 @@
+"""The nearest-neighbour graph over all descriptors (faiss underneath).
+
+QuickMatch needs two things from the descriptor space (Tron et al. 2017, section 4.4, point 5):
+the k nearest neighbours of every descriptor across the whole collection, and every
+descriptor's distance to its nearest neighbour in its own image (the distinctiveness d_ik of
+Eq. 1 and 3).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import faiss
+import numpy as np
+
+from .options import NeighborBackend, NeighborOptions
+
+logger = logging.getLogger(__name__)
+
+#: Distinctiveness of a feature alone in its image: the largest distance two unit vectors
+#: with non-negative entries (SIFT) can have.
+MAX_DISTINCTIVENESS = math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class NeighborGraph:
+    """k-NN graph of N descriptors.
+
+    Attributes
+    ----------
+    indices : (N, k) int64
+        Neighbours of each descriptor, nearest first, itself excluded; -1 where fewer exist.
+    distances : (N, k) float32
+        Euclidean distances to them (inf where the index is -1).
+    distinctiveness : (N,) float32
+        Distance to the nearest other descriptor of the same image
+        (MAX_DISTINCTIVENESS where the image has a single feature).
+    """
+
+    indices: np.ndarray
+    distances: np.ndarray
+    distinctiveness: np.ndarray
+
+
+def set_num_threads(num_threads: int) -> None:
+    if num_threads and num_threads > 0:
+        faiss.omp_set_num_threads(int(num_threads))
+
+
+def _search(index, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    squared, indices = index.search(descriptors, k)
+    distances = np.sqrt(np.maximum(squared, 0.0), dtype=np.float32)
+    distances[indices < 0] = np.inf
+    return distances, indices.astype(np.int64)
+
+
+def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions | None = None,
+              *, seed: int = 0, progress=None) -> NeighborGraph:
+    """Build the k-NN graph and the distinctiveness of every descriptor.
+
+    Parameters
+    ----------
+    descriptors : (N, D) float32
+        Rows L2-normalised.
+    offsets : (I + 1,) int64
+        Image boundaries: image ``i`` owns rows ``offsets[i]:offsets[i + 1]``.
+    options : NeighborOptions
+    seed : int
+        Seed of the IVF quantiser's k-means (the exact backend needs none).
+    progress : callable(int), optional
+        Called with the number of images processed, for a progress bar.
+
+    Returns
+    -------
+    NeighborGraph
+    """
+    options = options or NeighborOptions()
+    options.check()
+    descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
+    num_points, dim = descriptors.shape
+    k = options.num_neighbors
+    if num_points == 0:
+        return NeighborGraph(np.zeros((0, k), np.int64), np.zeros((0, k), np.float32),
+                             np.zeros(0, np.float32))
+
+    backend = options.backend
+    if backend == NeighborBackend.AUTO:
+        backend = (NeighborBackend.EXACT if num_points <= options.exact_max_features
+                   else NeighborBackend.IVF)
+    if backend == NeighborBackend.IVF:
+        return _ivf_graph(descriptors, offsets, options, seed=seed, progress=progress)
+
+    # Exact: distinctiveness image by image (each search is 1/I of the global one).
+    distinctiveness = np.full(num_points, MAX_DISTINCTIVENESS, dtype=np.float32)
+    for start, stop in zip(offsets[:-1], offsets[1:]):
+        if stop - start >= 2:
+            own = faiss.IndexFlatL2(dim)
+            own.add(descriptors[start:stop])
+            dist, idx = _search(own, descriptors[start:stop], 2)
+            # Column 0 is the query itself unless it has an exact twin; either way the
+            # nearest *other* descriptor is at distance min over the two non-self columns.
+            self_col = idx == np.arange(stop - start)[:, None]
+            dist = np.where(self_col, np.inf, dist)
+            distinctiveness[start:stop] = np.minimum(dist.min(axis=1), MAX_DISTINCTIVENESS)
+    if progress:
+        progress(1)
+    index = faiss.IndexFlatL2(dim)
+    index.add(descriptors)
+    k_search = min(k + 1, num_points)
+    distances = np.empty((num_points, k_search), np.float32)
+    indices = np.empty((num_points, k_search), np.int64)
+    # Search in image-sized chunks so the progress bar moves and memory stays bounded.
+    for start, stop in zip(offsets[:-1], offsets[1:]):
+        if stop > start:
+            distances[start:stop], indices[start:stop] = _search(index, descriptors[start:stop],
+                                                                 k_search)
+        if progress:
+            progress(1)
+
+    # Drop the query itself (usually column 0; anywhere among exact duplicates).
+    is_self = indices == np.arange(num_points)[:, None]
+    keep_last = ~is_self.any(axis=1)
+    drop = is_self.copy()
+    drop[keep_last, -1] = True
+    kept_idx = indices[~drop].reshape(num_points, k_search - 1)
+    kept_dist = distances[~drop].reshape(num_points, k_search - 1)
+    if kept_idx.shape[1] < k:
+        pad = k - kept_idx.shape[1]
+        kept_idx = np.pad(kept_idx, ((0, 0), (0, pad)), constant_values=-1)
+        kept_dist = np.pad(kept_dist, ((0, 0), (0, pad)), constant_values=np.inf)
+    return NeighborGraph(kept_idx, kept_dist, distinctiveness)
+
+
+def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
+               seed: int, progress=None) -> NeighborGraph:
+    """Approximate k-NN graph by an inverted-file self-join.
+
+    A k-means quantiser (faiss) splits the space into cells; every descriptor is listed in
+    its ``ivf_assignments`` nearest cells and looks for neighbours among the descriptors
+    listed in its own nearest cell, with one dense distance matrix (BLAS) per cell. This
+    is the all-pairs form of an IVF search with nprobe = ivf_assignments, several times
+    faster than querying an IVF index point by point. Distinctiveness comes from the
+    same distance matrices (nearest listed descriptor of the same image); where none is
+    listed, it is searched exactly in the image.
+    """
+    num_points, dim = descriptors.shape
+    k = options.num_neighbors
+    num_lists = int(max(1, min(num_points // 8, round(options.ivf_lists_per_sqrt
+                                                        * math.sqrt(num_points)))))
+    rng = np.random.default_rng(seed)
+    sample = descriptors[rng.choice(num_points, size=min(num_points, 16 * num_lists),
+                                    replace=False)]
+    kmeans = faiss.Kmeans(dim, num_lists, niter=5, seed=int(seed) + 1,
+                          max_points_per_centroid=16, min_points_per_centroid=1)
+    kmeans.train(sample)
+    assignments = min(options.ivf_assignments, num_lists)
+    _, cells = kmeans.index.search(descriptors, assignments)  # (N, m) nearest cells
+    if progress:
+        progress(1)
+    listed_cells = cells.ravel()
+    listed_points = np.repeat(np.arange(num_points), assignments)
+    order = np.argsort(listed_cells, kind="stable")
+    listed_cells, listed_points = listed_cells[order], listed_points[order]
+    list_start = np.searchsorted(listed_cells, np.arange(num_lists + 1))
+    home = cells[:, 0]
+    query_order = np.argsort(home, kind="stable")
+    query_start = np.searchsorted(home[query_order], np.arange(num_lists + 1))
+    image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    squared_norms = np.einsum("ij,ij->i", descriptors, descriptors)
+
+    indices = np.full((num_points, k), -1, np.int64)
+    distances = np.full((num_points, k), np.inf, np.float32)
+    distinctiveness = np.full(num_points, np.inf, np.float32)
+    step = max(1, num_lists // max(1, len(offsets) - 1))
+    for cell in range(num_lists):
+        queries = query_order[query_start[cell]:query_start[cell + 1]]
+        listed = listed_points[list_start[cell]:list_start[cell + 1]]
+        if queries.size and listed.size:
+            squared = (squared_norms[queries, None] + squared_norms[None, listed]
+                       - 2.0 * (descriptors[queries] @ descriptors[listed].T))
+            np.maximum(squared, 0.0, out=squared)
+            squared[queries[:, None] == listed[None, :]] = np.inf
+            same_image = image_of[queries][:, None] == image_of[listed][None, :]
+            distinctiveness[queries] = np.sqrt(np.where(same_image, squared, np.inf).min(axis=1))
+            kk = min(k, listed.size)
+            if kk < listed.size:
+                part = np.argpartition(squared, kk - 1, axis=1)[:, :kk]
+            else:
+                part = np.broadcast_to(np.arange(listed.size), (queries.size, listed.size))
+            part_squared = np.take_along_axis(squared, part, axis=1)
+            rank = np.argsort(part_squared, axis=1, kind="stable")
+            best = np.take_along_axis(part, rank, axis=1)
+            indices[queries, :kk] = listed[best]
+            distances[queries, :kk] = np.sqrt(np.take_along_axis(part_squared, rank, axis=1))
+        if progress and (cell + 1) % step == 0:
+            progress(1)
+    indices[~np.isfinite(distances)] = -1
+    # Descriptors whose own image had no listed neighbour: exact search within the image.
+    missing = np.flatnonzero(~np.isfinite(distinctiveness))
+    for image in np.unique(image_of[missing]):
+        start, stop = offsets[image], offsets[image + 1]
+        rows = missing[image_of[missing] == image]
+        if stop - start < 2:
+            distinctiveness[rows] = MAX_DISTINCTIVENESS
+            continue
+        own = faiss.IndexFlatL2(dim)
+        own.add(descriptors[start:stop])
+        dist, idx = _search(own, descriptors[rows], 2)
+        dist = np.where(idx == (rows - start)[:, None], np.inf, dist)
+        distinctiveness[rows] = dist.min(axis=1)
+    np.minimum(distinctiveness, MAX_DISTINCTIVENESS, out=distinctiveness)
+    return NeighborGraph(indices, distances, distinctiveness)

@@ -1,0 +1,148 @@
+"""Tracks: one label per feature, and the pairwise matches they induce.
+
+A track is a multi-image match (a cluster C_c of QuickMatch, a multi-feature of the
+game-theoretic matcher). By construction a track holds at most one feature per image and
+tracks are disjoint; :func:`check_tracks` verifies it, and every track's features match
+each other pairwise (condition C3 of Tron et al.).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """Pairwise matches grouped by image pair.
+
+    Attributes
+    ----------
+    image_pairs : (P, 2) int64
+        Image indices (i1 < i2) of every pair with at least one match.
+    offsets : (P + 1,) int64
+        Matches of pair p are rows ``offsets[p]:offsets[p + 1]`` of ``matches``.
+    matches : (M, 2) uint32
+        Keypoint indices in image i1 and image i2.
+    """
+
+    image_pairs: np.ndarray
+    offsets: np.ndarray
+    matches: np.ndarray
+
+    @property
+    def num_pairs(self) -> int:
+        return int(self.image_pairs.shape[0])
+
+    @property
+    def num_matches(self) -> int:
+        return int(self.matches.shape[0])
+
+    def __iter__(self):
+        for p in range(self.num_pairs):
+            yield (int(self.image_pairs[p, 0]), int(self.image_pairs[p, 1]),
+                   self.matches[self.offsets[p]:self.offsets[p + 1]])
+
+
+def check_tracks(labels: np.ndarray, image_index: np.ndarray) -> None:
+    """Raise ValueError unless every track holds at most one feature per image.
+
+    Parameters
+    ----------
+    labels : (N,) int
+        Track of every feature, -1 for none; labels in 0..T-1.
+    image_index : (N,) int
+    """
+    labels = np.asarray(labels)
+    image_index = np.asarray(image_index)
+    if labels.shape != image_index.shape:
+        raise ValueError(f"labels {labels.shape} and image_index {image_index.shape} differ")
+    if labels.size == 0:
+        return
+    if labels.min() < -1:
+        raise ValueError(f"labels must be >= -1, got {labels.min()}")
+    in_track = labels >= 0
+    key = np.stack([labels[in_track], image_index[in_track]], axis=1)
+    if np.unique(key, axis=0).shape[0] != key.shape[0]:
+        raise ValueError("a track holds two features of one image")
+
+
+def track_lengths(labels: np.ndarray) -> np.ndarray:
+    """(T,) int64: number of features in each track 0..T-1."""
+    labels = np.asarray(labels)
+    if labels.size == 0 or labels.max() < 0:
+        return np.zeros(0, np.int64)
+    return np.bincount(labels[labels >= 0], minlength=int(labels.max()) + 1).astype(np.int64)
+
+
+def length_histogram(labels: np.ndarray) -> dict[int, int]:
+    """{track length: number of tracks}, for lengths >= 2."""
+    lengths = track_lengths(labels)
+    values, counts = np.unique(lengths[lengths >= 2], return_counts=True)
+    return {int(v): int(c) for v, c in zip(values, counts)}
+
+
+def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
+    """Labels with tracks shorter than ``min_length`` removed and the rest renumbered."""
+    labels = np.asarray(labels)
+    lengths = track_lengths(labels)
+    keep = lengths >= max(min_length, 2)
+    new_label = np.full(lengths.shape[0], -1, np.int64)
+    new_label[keep] = np.arange(int(keep.sum()))
+    out = np.full(labels.shape[0], -1, np.int64)
+    in_track = labels >= 0
+    out[in_track] = new_label[labels[in_track]]
+    return out
+
+
+def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
+                           keypoint_index: np.ndarray) -> PairMatches:
+    """Every pair of features inside a track, grouped by image pair (i1 < i2).
+
+    Parameters
+    ----------
+    labels, image_index, keypoint_index : (N,) int
+        Track, image and keypoint row of every feature.
+
+    Returns
+    -------
+    PairMatches
+        One entry per image pair; within a pair, matches ordered by keypoint in i1.
+    """
+    labels = np.asarray(labels)
+    image_index = np.asarray(image_index, dtype=np.int64)
+    keypoint_index = np.asarray(keypoint_index, dtype=np.int64)
+    check_tracks(labels, image_index)
+    members = np.flatnonzero(labels >= 0)
+    # Sort members by (track, image): each track is a contiguous, image-ordered run.
+    members = members[np.lexsort((image_index[members], labels[members]))]
+    run_labels = labels[members]
+    starts = np.flatnonzero(np.r_[True, run_labels[1:] != run_labels[:-1]]) if members.size else \
+        np.zeros(0, np.int64)
+    lengths = np.diff(np.r_[starts, members.size])
+    firsts, seconds = [], []
+    for length in np.unique(lengths):
+        if length < 2:
+            continue
+        # (T, L) feature indices of all tracks of this length, images increasing along rows.
+        block = members[starts[lengths == length][:, None] + np.arange(length)]
+        a, b = np.triu_indices(int(length), k=1)
+        firsts.append(block[:, a].ravel())
+        seconds.append(block[:, b].ravel())
+    if not firsts:
+        return PairMatches(np.zeros((0, 2), np.int64), np.zeros(1, np.int64),
+                           np.zeros((0, 2), np.uint32))
+    first = np.concatenate(firsts)
+    second = np.concatenate(seconds)
+    img1, img2 = image_index[first], image_index[second]
+    kp1, kp2 = keypoint_index[first], keypoint_index[second]
+    order = np.lexsort((kp2, kp1, img2, img1))
+    img1, img2, kp1, kp2 = img1[order], img2[order], kp1[order], kp2[order]
+    new_pair = np.r_[True, (img1[1:] != img1[:-1]) | (img2[1:] != img2[:-1])]
+    pair_starts = np.flatnonzero(new_pair)
+    return PairMatches(
+        image_pairs=np.stack([img1[pair_starts], img2[pair_starts]], axis=1),
+        offsets=np.r_[pair_starts, img1.size].astype(np.int64),
+        matches=np.stack([kp1, kp2], axis=1).astype(np.uint32),
+    )

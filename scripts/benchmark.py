@@ -1,0 +1,144 @@
+#!/usr/bin/env python
+"""Benchmark colmap_multimatch against pycolmap.match_exhaustive on real scenes, in one run.
+
+For every scene: SIFT features once (cached), then for each method its own copy of that
+features database: matching + verification wall time and peak memory (each in a child
+process), verified pairs, inlier matches, conflicted tracks of the verified match graph; then
+pycolmap.incremental_mapping and, against the scene's gt_colmap, relative-pose AUC.
+
+    python scripts/benchmark.py --datasets ../shared/datasets --scenes fountain-P11 Herz-Jesus-P8
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pycolmap
+
+from colmap_multimatch import database as cmdb
+from colmap_multimatch.evaluate import best_model_auc, track_consistency
+from colmap_multimatch.mapping import incremental_mapping
+
+SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing"]
+
+_CHILD = textwrap.dedent("""
+    import json, resource, sys, time
+    method, database, options = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+    import pycolmap
+    start = time.perf_counter()
+    if method == "exhaustive":
+        pycolmap.match_exhaustive(database)
+    else:
+        from colmap_multimatch.cli import options_from_dict
+        from colmap_multimatch import match_database
+        match_database(database, options_from_dict(method, options))
+    seconds = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print("RESULT " + json.dumps({"seconds": seconds, "peak_mib": peak}))
+""")
+
+
+def extract(scene_dir: Path, cache: Path) -> Path:
+    features = cache / scene_dir.name / "features.db"
+    if not features.exists():
+        features.parent.mkdir(parents=True, exist_ok=True)
+        staged = features.with_suffix(".tmp")
+        staged.unlink(missing_ok=True)
+        pycolmap.extract_features(str(staged), str(scene_dir / "images"),
+                                  camera_mode=pycolmap.CameraMode.SINGLE)
+        staged.rename(features)
+    return features
+
+
+def run_method(method: str, features: Path, work: Path, image_path: Path, ground_truth,
+               options: dict) -> dict:
+    run_dir = work / method
+    shutil.rmtree(run_dir, ignore_errors=True)
+    run_dir.mkdir(parents=True)
+    database = run_dir / "database.db"
+    shutil.copyfile(features, database)
+    child = subprocess.run([sys.executable, "-c", _CHILD, method, str(database), json.dumps(options)],
+                           capture_output=True, text=True)
+    if child.returncode != 0:
+        raise RuntimeError(f"{method} failed:\n{child.stderr[-3000:]}")
+    timing = json.loads(next(line[7:] for line in child.stdout.splitlines()
+                             if line.startswith("RESULT ")))
+    num_keypoints, inliers = cmdb.read_verified_matches(database)
+    consistency = track_consistency(num_keypoints, inliers)
+    reconstructions, models, mapping_seconds = incremental_mapping(
+        database, image_path, run_dir / "sparse", progress=False)
+    auc = best_model_auc(list(reconstructions.values()), ground_truth)
+    best = models[0] if models else None
+    return {
+        "method": method,
+        "seconds_matching_verification": timing["seconds"],
+        "peak_memory_mib": timing["peak_mib"],
+        "verified_pairs": len(inliers),
+        "inlier_matches": int(sum(len(m) for m in inliers.values())),
+        "tracks": consistency.num_tracks,
+        "conflicted_tracks": consistency.num_conflicted_tracks,
+        "models": len(models),
+        "registered": best.num_registered_images if best else 0,
+        "images": best.num_images if best else len(num_keypoints),
+        "points3D": best.num_points3D if best else 0,
+        "mean_track_length": best.mean_track_length if best else 0.0,
+        "reprojection_error": best.mean_reprojection_error if best else 0.0,
+        "mapping_seconds": mapping_seconds,
+        "auc": auc,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    parser.add_argument("--datasets", type=Path, default=Path(__file__).resolve().parents[2]
+                        / "shared" / "datasets")
+    parser.add_argument("--scenes", nargs="+", default=SCENES)
+    parser.add_argument("--methods", nargs="+", default=["exhaustive", "quickmatch"])
+    parser.add_argument("--work_dir", type=Path, default=Path("benchmark_work"))
+    parser.add_argument("--cache_dir", type=Path, default=None,
+                        help="where features databases are kept between runs (default: work_dir)")
+    parser.add_argument("--option", action="append", default=[],
+                        help="matcher option as Section.name=value, e.g. QuickMatch.rho_edge=0.8")
+    parser.add_argument("--output", type=Path, default=None, help="write results as JSON here")
+    args = parser.parse_args(argv)
+    if not args.datasets.is_dir():
+        print(f"datasets folder {args.datasets} not found: nothing to benchmark", file=sys.stderr)
+        return 0
+    pycolmap.logging.minloglevel = 2
+    options = dict(item.split("=", 1) for item in args.option)
+    results = []
+    header = (f"{'scene':18s} {'method':11s} {'match+verif s':>13s} {'ratio':>6s} {'peak MiB':>8s} "
+              f"{'pairs':>6s} {'inliers':>8s} {'tracks':>7s} {'conflicted':>10s} {'reg':>6s} "
+              f"{'points':>7s} {'trk len':>7s} {'reproj':>6s} {'AUC@5':>6s}")
+    print(header)
+    for scene in args.scenes:
+        scene_dir = args.datasets / scene
+        features = extract(scene_dir, args.cache_dir or args.work_dir)
+        ground_truth = pycolmap.Reconstruction(str(scene_dir / "gt_colmap"))
+        reference = None
+        for method in args.methods:
+            row = run_method(method, features, args.work_dir / scene, scene_dir / "images",
+                             ground_truth, options)
+            row["scene"] = scene
+            reference = reference or row["seconds_matching_verification"]
+            row["time_ratio_to_first"] = row["seconds_matching_verification"] / reference
+            results.append(row)
+            print(f"{scene:18s} {method:11s} {row['seconds_matching_verification']:13.2f} "
+                  f"{row['time_ratio_to_first']:6.2f} {row['peak_memory_mib']:8.0f} "
+                  f"{row['verified_pairs']:6d} {row['inlier_matches']:8d} {row['tracks']:7d} "
+                  f"{row['conflicted_tracks']:10d} {row['registered']:>2d}/{row['images']:<3d} "
+                  f"{row['points3D']:7d} {row['mean_track_length']:7.2f} "
+                  f"{row['reprojection_error']:6.3f} {row['auc'][5]:6.1f}", flush=True)
+    if args.output:
+        args.output.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -60,14 +60,14 @@ def _add_matcher_options(parser: argparse.ArgumentParser) -> None:
         value = getattr(defaults, f.name)
         if dataclasses.is_dataclass(value):
             continue
-        _add_field(group, f"--{f.name}", f"opt:{f.name}", value,
+        _add_field(group, f"--{f.name}", f"opt:{f.name}", value, f.metadata.get("help", ""),
                    aliases=_ALIASES.get(f.name, ()))
     for section, attribute in _SECTIONS.items():
         sub = getattr(defaults, attribute)
         group = parser.add_argument_group(f"{section} options")
         for f in dataclasses.fields(sub):
             _add_field(group, f"--{section}.{f.name}", f"opt:{attribute}.{f.name}",
-                       getattr(sub, f.name))
+                       getattr(sub, f.name), f.metadata.get("help", ""))
     import pycolmap
 
     two_view = pycolmap.TwoViewGeometryOptions()

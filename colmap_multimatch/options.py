@@ -55,6 +55,11 @@ class _Options:
         raise NotImplementedError
 
 
+def _opt(default, help: str):
+    """A dataclass field with its help text (shown by ``colmap-multimatch ... --help``)."""
+    return field(default=default, metadata={"help": help})
+
+
 def _require(condition: bool, name: str, value: Any, allowed: str) -> None:
     if not condition:
         raise ValueError(f"{name}={value!r} is invalid: it must be {allowed}")
@@ -64,15 +69,17 @@ def _require(condition: bool, name: str, value: Any, allowed: str) -> None:
 class NeighborOptions(_Options):
     """The k-nearest-neighbour graph over all descriptors of the collection."""
 
-    #: Neighbours per descriptor, across all images (QuickMatch section 4.4, point 5).
-    num_neighbors: int = 30
-    backend: NeighborBackend = NeighborBackend.AUTO
-    #: With backend=auto, collections up to this many features are searched exactly.
-    exact_max_features: int = 30_000
-    #: IVF: k-means cells per sqrt(number of features), and cells each descriptor is
-    #: listed in (the nprobe of the self-join).
-    ivf_lists_per_sqrt: float = 3.0
-    ivf_assignments: int = 4
+    num_neighbors: int = _opt(30,
+        "Neighbours per descriptor, across all images (QuickMatch section 4.4, point 5).")
+    backend: NeighborBackend = _opt(NeighborBackend.AUTO,
+        "exact: faiss brute force; ivf: approximate inverted-file self-join; auto: exact up to "
+        "exact_max_features")
+    exact_max_features: int = _opt(30_000,
+        "With backend=auto, collections up to this many features are searched exactly.")
+    ivf_lists_per_sqrt: float = _opt(3.0,
+        "IVF: k-means cells per sqrt(number of features).")
+    ivf_assignments: int = _opt(4, "IVF: cells each descriptor is listed in (the nprobe of "
+                                "the self-join).")
 
     def check(self) -> None:
         _require(isinstance(self.num_neighbors, int) and self.num_neighbors >= 1,
@@ -88,11 +95,10 @@ class NeighborOptions(_Options):
 class QuickMatchOptions(_Options):
     """QuickMatch (Tron et al., ICCV 2017), section 4."""
 
-    #: Kernel bandwidth ratio: sigma = rho_den * d_ik (Eq. 3-4). Paper: 0.25.
-    rho_den: float = 0.25
-    #: Edge test EC1: d(x, x') <= rho_edge * min(mDist(C), mDist(C')). Chosen by measurement
-    #: (README): the paper's 0.7 (Graffiti) loses the wide-baseline pairs of SfM scenes.
-    rho_edge: float = 0.9
+    rho_den: float = _opt(0.25,
+        "Kernel bandwidth ratio: sigma = rho_den * d_ik (Eq. 3-4). Paper: 0.25.")
+    rho_edge: float = _opt(0.9,
+        "Edge test EC1: d(x, x') <= rho_edge * min(mDist(C), mDist(C')). Chosen by measurement (README): the paper's 0.7 (Graffiti) loses the wide-baseline pairs of SfM scenes.")
 
     def check(self) -> None:
         _require(0 < self.rho_den < 1, "rho_den", self.rho_den, "in (0, 1)")
@@ -103,20 +109,20 @@ class QuickMatchOptions(_Options):
 class MultiMatchOptions(_Options):
     """Options of :func:`colmap_multimatch.match_database`."""
 
-    method: Method = Method.QUICKMATCH
+    method: Method = _opt(Method.QUICKMATCH, "Multi-image matching method")
     neighbors: NeighborOptions = field(default_factory=NeighborOptions)
     quickmatch: QuickMatchOptions = field(default_factory=QuickMatchOptions)
-    #: Tracks shorter than this are dropped (2 keeps every pairwise match).
-    min_track_length: int = 2
-    #: Write the track matches as two-view geometries directly, without COLMAP's RANSAC.
-    skip_geometric_verification: bool = False
-    #: Replace matches and two-view geometries already in the database.
-    overwrite: bool = False
-    #: Threads for nearest-neighbour search and verification; -1 = all cores.
-    num_threads: int = -1
-    random_seed: int = 0
-    #: Progress bars on the stages that take time.
-    progress: bool = True
+    min_track_length: int = _opt(2,
+        "Tracks shorter than this are dropped (2 keeps every pairwise match).")
+    skip_geometric_verification: bool = _opt(False,
+        "Write the track matches as two-view geometries directly, without COLMAP's RANSAC.")
+    overwrite: bool = _opt(False,
+        "Replace matches and two-view geometries already in the database.")
+    num_threads: int = _opt(-1,
+        "Threads for nearest-neighbour search and verification; -1 = all cores.")
+    random_seed: int = _opt(0, "Seed of every random choice (IVF k-means); same seed, same tracks")
+    progress: bool = _opt(True,
+        "Progress bars on the stages that take time.")
 
     def check(self) -> None:
         _require(isinstance(self.method, Method), "method", self.method,

@@ -92,8 +92,10 @@ def options_from_dict(method: str, values: dict) -> MultiMatchOptions:
     options = MultiMatchOptions(method=Method(method))
     for key, value in values.items():
         section, _, name = key.rpartition(".")
+        if section and section not in _SECTIONS:
+            raise ValueError(f"unknown matcher option {key!r}: sections are {sorted(_SECTIONS)}")
         target = getattr(options, _SECTIONS[section]) if section else options
-        if section and section not in _SECTIONS or not hasattr(target, name):
+        if not hasattr(target, name) or dataclasses.is_dataclass(getattr(target, name)):
             raise ValueError(f"unknown matcher option {key!r}")
         setattr(target, name, _coerce(getattr(target, name), value))
     options.check()

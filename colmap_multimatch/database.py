@@ -1,10 +1,12 @@
 """Everything that touches a COLMAP database: reading features, writing matches.
 
-The user's database is never left half-written. All writing happens on a staged copy beside
-it (written in a transaction, then verified by COLMAP's own geometric verification); only
-when everything has succeeded does the copy atomically replace the original
-(``os.replace``). An exception or Ctrl-C at any point before that leaves the original
-byte-for-byte as it was and removes the copy.
+The user's database is never left half-written. The original is only ever read through an
+immutable SQLite connection (which writes nothing, not even the header's change counter);
+everything else, pycolmap's reading included, happens on a staged copy beside it (matches
+written in one transaction, then COLMAP's own geometric verification). Only when all has
+succeeded does the copy atomically replace the original (``os.replace``). An exception or
+Ctrl-C at any point before that leaves the original byte-for-byte as it was and removes
+the copy.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import shutil
 import sqlite3
 import threading
 import time
@@ -61,8 +64,11 @@ def open_database(database_path: str | os.PathLike):
         database.close()
 
 
-def read_feature_set(database_path: str | os.PathLike) -> FeatureSet:
+def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLike | None = None
+                     ) -> FeatureSet:
     """All keypoints and descriptors of a COLMAP database.
+
+    ``label`` names the database in messages (the user's path when reading a staged copy).
 
     Images without keypoints or descriptors (or with differing counts) are skipped with a
     warning and listed in ``FeatureSet.skipped_images``.
@@ -74,10 +80,11 @@ def read_feature_set(database_path: str | os.PathLike) -> FeatureSet:
     ValueError
         No images, no descriptors anywhere, or descriptors of mixed dimensions.
     """
+    name = str(label if label is not None else database_path)
     with open_database(database_path) as database:
         images = sorted(database.read_all_images(), key=lambda image: image.image_id)
         if not images:
-            raise ValueError(f"the database {str(database_path)!r} holds no images: "
+            raise ValueError(f"the database {name!r} holds no images: "
                              "run feature extraction first (colmap feature_extractor)")
         kept, descriptors, keypoints, skipped = [], [], [], []
         for image in images:
@@ -102,7 +109,7 @@ def read_feature_set(database_path: str | os.PathLike) -> FeatureSet:
             descriptors.append(image_descriptors)
             keypoints.append(keypoints_from_colmap(image_keypoints))
     if not kept:
-        raise ValueError(f"none of the {len(images)} images in {str(database_path)!r} has "
+        raise ValueError(f"none of the {len(images)} images in {name!r} has "
                          "descriptors: run feature extraction first (colmap feature_extractor)")
     dims: dict[int, list[str]] = {}
     for image, d in zip(kept, descriptors):
@@ -110,7 +117,7 @@ def read_feature_set(database_path: str | os.PathLike) -> FeatureSet:
     if len(dims) > 1:
         found = "; ".join(f"{dim}-D in {len(names)} images (e.g. {names[0]!r})"
                           for dim, names in sorted(dims.items()))
-        raise ValueError(f"descriptors of mixed dimensions in {str(database_path)!r}: {found}")
+        raise ValueError(f"descriptors of mixed dimensions in {name!r}: {found}")
     return FeatureSet.from_arrays(
         descriptors, keypoints,
         image_ids=[image.image_id for image in kept],
@@ -121,13 +128,30 @@ def read_feature_set(database_path: str | os.PathLike) -> FeatureSet:
 
 
 def existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
-    """(matched image pairs, two-view geometries) already in the database."""
-    with open_database(database_path) as database:
-        return database.num_matched_image_pairs(), database.num_verified_image_pairs()
+    """(rows in the matches table, rows in two_view_geometries), read without writing.
+
+    Every row counts, empty ones too: COLMAP keys both tables by image pair, so a pair that
+    has any row cannot be written again without replacing it.
+    """
+    path = check_database_path(database_path)
+    uri = f"file:{path.resolve()}?mode=ro&immutable=1"
+    try:
+        connection = sqlite3.connect(uri, uri=True)
+        try:
+            counts = tuple(connection.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+                           for table in ("matches", "two_view_geometries"))
+        finally:
+            connection.close()
+    except sqlite3.Error as error:
+        raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
+    return counts  # type: ignore[return-value]
 
 
-def check_writable(database_path: str | os.PathLike, *, overwrite: bool) -> None:
-    """Refuse a database that already holds matches unless ``overwrite``; checked before work."""
+def check_writable(database_path: str | os.PathLike, *, overwrite: bool) -> Path:
+    """Refuse a database that already holds matches unless ``overwrite``; checked before work.
+
+    Returns the database path. Reads the database without writing to it.
+    """
     path = check_database_path(database_path)
     if not os.access(path.parent, os.W_OK) or not os.access(path, os.W_OK):
         raise PermissionError(f"cannot write {str(path)!r} or its folder")
@@ -142,21 +166,19 @@ def check_writable(database_path: str | os.PathLike, *, overwrite: bool) -> None
         raise DatabaseNotEmptyError(
             f"{str(path)!r} already holds matches for {pairs} image pairs and {geometries} "
             "two-view geometries; pass --overwrite (options.overwrite=True) to replace them")
+    return path
 
 
 @contextlib.contextmanager
 def staged_copy(database_path: Path):
     """A private copy of the database that replaces the original only on success."""
+    database_path = Path(database_path)
     staged = database_path.with_name(f".{database_path.name}.multimatch-{os.getpid()}.tmp")
     _remove_database_files(staged)
-    source = sqlite3.connect(f"file:{database_path}?mode=ro", uri=True)
-    target = sqlite3.connect(str(staged))
     try:
-        source.backup(target)
-    finally:
-        source.close()
-        target.close()
-    try:
+        # A plain file copy: check_writable made sure no write-ahead log is pending, and an
+        # SQLite connection to the original would leave -shm/-wal files beside it.
+        shutil.copyfile(database_path, staged)
         yield staged
         # Fold any write-ahead log into the file so the rename carries everything.
         connection = sqlite3.connect(str(staged))
@@ -202,58 +224,59 @@ class WriteResult:
 def write_matches(database_path: str | os.PathLike, features: FeatureSet, pair_matches: PairMatches,
                   *, overwrite: bool = False, skip_geometric_verification: bool = False,
                   verification_options: "pycolmap.TwoViewGeometryOptions | None" = None,
-                  num_threads: int = -1, progress: bool = True) -> WriteResult:
+                  num_threads: int = -1, random_seed: int = -1,
+                  progress: bool = True) -> WriteResult:
     """Write pairwise matches and make two-view geometries, as the exhaustive matcher would.
 
+    Writes into ``database_path`` itself: call it on a :func:`staged_copy` (as
+    :func:`colmap_multimatch.match_database` does) for the all-or-nothing guarantee.
+
     Matches go into the ``matches`` table, one row per image pair in COLMAP's orientation
-    (smaller image id first). Then COLMAP's geometric verification
+    (smaller image id first), in one transaction. Then COLMAP's geometric verification
     (``pycolmap.geometric_verification``) writes the ``two_view_geometries`` table; with
     ``skip_geometric_verification`` the matches themselves are written as two-view
     geometries, CALIBRATED where both cameras have a prior focal length, else UNCALIBRATED.
     """
     from tqdm.auto import tqdm
 
-    path = check_database_path(database_path)
-    check_writable(path, overwrite=overwrite)
-    with staged_copy(path) as staged:
-        start = time.perf_counter()
-        database = pycolmap.Database.open(str(staged))
-        try:
-            cameras = {camera.camera_id: camera for camera in database.read_all_cameras()}
-            with pycolmap.DatabaseTransaction(database):
-                if overwrite:
-                    database.clear_matches()
-                    database.clear_two_view_geometries()
-                bar = tqdm(total=pair_matches.num_pairs, desc="writing matches", unit="pair",
-                           disable=not progress, leave=False)
-                for i1, i2, matches in pair_matches:
-                    id1, id2 = int(features.image_ids[i1]), int(features.image_ids[i2])
-                    if id1 > id2:  # COLMAP keys pairs with the smaller id first
-                        id1, id2, matches = id2, id1, matches[:, ::-1]
-                    matches = np.ascontiguousarray(matches, dtype=np.uint32)
-                    geometry = None
-                    if skip_geometric_verification:
-                        calibrated = (cameras[int(features.camera_ids[i1])].has_prior_focal_length
-                                      and cameras[int(features.camera_ids[i2])]
-                                      .has_prior_focal_length)
-                        geometry = pycolmap.TwoViewGeometry()
-                        geometry.config = (pycolmap.TwoViewGeometryConfiguration.CALIBRATED
-                                           if calibrated else
-                                           pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED)
-                        geometry.inlier_matches = matches
-                    _write_pair(database, id1, id2, matches, geometry)
-                    bar.update(1)
-                bar.close()
-        finally:
-            database.close()
-        seconds_write = time.perf_counter() - start
-        start = time.perf_counter()
-        if not skip_geometric_verification:
-            verify(staged, verification_options, num_threads=num_threads, progress=progress,
-                   num_pairs=pair_matches.num_pairs)
-        seconds_verification = time.perf_counter() - start
-        with contextlib.closing(pycolmap.Database.open(str(staged))) as database:
-            verified, inliers = database.num_verified_image_pairs(), database.num_inlier_matches()
+    staged = check_database_path(database_path)
+    start = time.perf_counter()
+    database = pycolmap.Database.open(str(staged))
+    try:
+        cameras = {camera.camera_id: camera for camera in database.read_all_cameras()}
+        with pycolmap.DatabaseTransaction(database):
+            if overwrite:
+                database.clear_matches()
+                database.clear_two_view_geometries()
+            bar = tqdm(total=pair_matches.num_pairs, desc="writing matches", unit="pair",
+                       disable=not progress, leave=False)
+            for i1, i2, matches in pair_matches:
+                id1, id2 = int(features.image_ids[i1]), int(features.image_ids[i2])
+                if id1 > id2:  # COLMAP keys pairs with the smaller id first
+                    id1, id2, matches = id2, id1, matches[:, ::-1]
+                matches = np.ascontiguousarray(matches, dtype=np.uint32)
+                geometry = None
+                if skip_geometric_verification:
+                    calibrated = (cameras[int(features.camera_ids[i1])].has_prior_focal_length
+                                  and cameras[int(features.camera_ids[i2])].has_prior_focal_length)
+                    geometry = pycolmap.TwoViewGeometry()
+                    geometry.config = (pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+                                       if calibrated else
+                                       pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED)
+                    geometry.inlier_matches = matches
+                _write_pair(database, id1, id2, matches, geometry)
+                bar.update(1)
+            bar.close()
+    finally:
+        database.close()
+    seconds_write = time.perf_counter() - start
+    start = time.perf_counter()
+    if not skip_geometric_verification:
+        verify(staged, verification_options, num_threads=num_threads, progress=progress,
+               num_pairs=pair_matches.num_pairs, random_seed=random_seed)
+    seconds_verification = time.perf_counter() - start
+    with contextlib.closing(pycolmap.Database.open(str(staged))) as database:
+        verified, inliers = database.num_verified_image_pairs(), database.num_inlier_matches()
     return WriteResult(pair_matches.num_pairs, pair_matches.num_matches, verified, inliers,
                        seconds_write, seconds_verification)
 
@@ -296,11 +319,18 @@ def run_with_progress(function, database_path: Path, *, table: str, total: int, 
 
 
 def verify(database_path: Path, verification_options=None, *, num_threads: int = -1,
-           progress: bool = True, num_pairs: int = 0) -> None:
-    """COLMAP's geometric verification of every matched pair, with a progress bar."""
+           progress: bool = True, num_pairs: int = 0, random_seed: int = -1) -> None:
+    """COLMAP's geometric verification of every matched pair, with a progress bar.
+
+    Where the verification options leave RANSAC unseeded (-1), ``random_seed`` seeds it,
+    so that the same input and seed give the same two-view geometries.
+    """
     verifier_options = pycolmap.GeometricVerifierOptions()
     verifier_options.num_threads = num_threads
-    two_view_options = verification_options or pycolmap.TwoViewGeometryOptions()
+    two_view_options = pycolmap.TwoViewGeometryOptions(
+        (verification_options or pycolmap.TwoViewGeometryOptions()).todict())
+    if two_view_options.ransac.random_seed == -1:
+        two_view_options.ransac.random_seed = random_seed
     run_with_progress(
         lambda: pycolmap.geometric_verification(
             str(database_path), verifier_options=verifier_options,

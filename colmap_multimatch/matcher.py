@@ -128,31 +128,36 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     options.check()
     total_start = time.perf_counter()
     timings: dict[str, float] = {}
-    db.check_writable(database_path, overwrite=options.overwrite)
+    path = db.check_writable(database_path, overwrite=options.overwrite)
     set_num_threads(options.num_threads)
 
-    start = time.perf_counter()
-    features = db.read_feature_set(database_path)
-    timings["read"] = time.perf_counter() - start
-    logger.info("read %d features from %d images", features.num_features, features.num_images)
+    # Everything from here on works on a staged copy that replaces the database only at
+    # the end: an error or Ctrl-C anywhere leaves the user's file untouched.
+    with db.staged_copy(path) as staged:
+        start = time.perf_counter()
+        features = db.read_feature_set(staged, label=path)
+        timings["read"] = time.perf_counter() - start
+        logger.info("read %d features from %d images", features.num_features,
+                    features.num_images)
 
-    start = time.perf_counter()
-    with tqdm(total=features.num_images + 1, desc="nearest neighbours", unit="image",
-              disable=not options.progress, leave=False) as bar:
-        graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
-                          seed=options.random_seed, progress=bar.update)
-    timings["neighbors"] = time.perf_counter() - start
+        start = time.perf_counter()
+        with tqdm(total=features.num_images + 1, desc="nearest neighbours", unit="image",
+                  disable=not options.progress, leave=False) as bar:
+            graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
+                              seed=options.random_seed, progress=bar.update)
+        timings["neighbors"] = time.perf_counter() - start
 
-    start = time.perf_counter()
-    labels = _cluster(features, graph, options)
-    pair_matches = tracks_to_pair_matches(labels, features.image_index, features.keypoint_index)
-    timings["matching"] = time.perf_counter() - start
+        start = time.perf_counter()
+        labels = _cluster(features, graph, options)
+        pair_matches = tracks_to_pair_matches(labels, features.image_index,
+                                              features.keypoint_index)
+        timings["matching"] = time.perf_counter() - start
 
-    result = db.write_matches(
-        database_path, features, pair_matches, overwrite=options.overwrite,
-        skip_geometric_verification=options.skip_geometric_verification,
-        verification_options=verification_options, num_threads=options.num_threads,
-        progress=options.progress)
+        result = db.write_matches(
+            staged, features, pair_matches, overwrite=options.overwrite,
+            skip_geometric_verification=options.skip_geometric_verification,
+            verification_options=verification_options, num_threads=options.num_threads,
+            random_seed=options.random_seed, progress=options.progress)
     timings["write"] = result.seconds_write
     timings["verification"] = result.seconds_verification
     timings["total"] = time.perf_counter() - total_start

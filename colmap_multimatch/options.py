@@ -120,7 +120,8 @@ class MultiMatchOptions(_Options):
         "Replace matches and two-view geometries already in the database.")
     num_threads: int = _opt(-1,
         "Threads for nearest-neighbour search and verification; -1 = all cores.")
-    random_seed: int = _opt(0, "Seed of every random choice (IVF k-means); same seed, same tracks")
+    random_seed: int = _opt(0, "Seed of every random choice: IVF k-means, and COLMAP's RANSAC "
+                            "unless the verification options seed it; same seed, same result")
     progress: bool = _opt(True,
         "Progress bars on the stages that take time.")
 

@@ -1,0 +1,45 @@
+"""Fixtures shared by the test modules.
+
+The heavy ones (SIFT extraction of the bundled sample scene) are session-scoped so that they
+run once per test session; tests copy what they modify into their own ``tmp_path``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pycolmap
+import pytest
+
+from _helpers import SAMPLE_SCENE, copy_database, make_synthetic_database
+
+pycolmap.logging.minloglevel = 2  # COLMAP's INFO chatter off
+
+
+@pytest.fixture(scope="session")
+def box_scene() -> Path:
+    if not (SAMPLE_SCENE / "images").is_dir():
+        pytest.fail(f"the bundled sample scene is missing: {SAMPLE_SCENE}")
+    return SAMPLE_SCENE
+
+
+@pytest.fixture(scope="session")
+def box_features_db(box_scene, tmp_path_factory) -> Path:
+    """SIFT features of the sample scene (extracted once per session), no matches."""
+    from colmap_multimatch.reconstruct import extract_features
+
+    path = tmp_path_factory.mktemp("box_features") / "database.db"
+    extract_features(box_scene / "images", path, progress=False, num_threads=2)
+    return path
+
+
+@pytest.fixture
+def box_db(box_features_db, tmp_path) -> Path:
+    """A private copy of the sample scene's feature database."""
+    return copy_database(box_features_db, tmp_path / "database.db")
+
+
+@pytest.fixture
+def synthetic(tmp_path):
+    """A small synthetic database with exact ground truth and no matches."""
+    return make_synthetic_database(tmp_path / "synthetic.db")

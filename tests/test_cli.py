@@ -1,0 +1,252 @@
+"""The colmap-multimatch command line: colmap_multimatch.cli.main(argv) -> exit status."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pycolmap
+import pytest
+
+from colmap_multimatch import (Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
+                               QuickMatchOptions)
+from colmap_multimatch.cli import main, options_from_dict
+
+from _helpers import (SAMPLE_SCENE, as_sets, assert_written_matches_valid, read_raw_pairs,
+                      read_two_view_configs, staged_leftovers)
+
+
+def executable() -> list[str]:
+    script = Path(sys.executable).parent / "colmap-multimatch"
+    return [str(script)] if script.exists() else [sys.executable, "-m", "colmap_multimatch.cli"]
+
+
+def one_line(text: str) -> str:
+    lines = text.strip().splitlines()
+    assert len(lines) == 1, text
+    return lines[0]
+
+
+# --------------------------------------------------------------------------- real processes
+
+
+def test_help_in_a_subprocess():
+    result = subprocess.run(executable() + ["--help"], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    for command in ("matcher", "mapper", "reconstruct"):
+        assert command in result.stdout
+
+
+def test_error_exit_status_in_a_subprocess(tmp_path):
+    missing = tmp_path / "absent.db"
+    result = subprocess.run(executable() + ["matcher", "--database_path", str(missing),
+                                            "--no_progress"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    assert str(missing) in one_line(result.stderr)
+    assert not missing.exists()
+
+
+# --------------------------------------------------------------------------- help and usage
+
+
+@pytest.mark.parametrize("command", ["matcher", "mapper", "reconstruct"])
+def test_command_help_exits_zero(command, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([command, "--help"])
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert "--database_path" in out or "--image_path" in out
+    if command == "matcher":
+        for flag in ("--QuickMatch.rho_edge", "--QuickMatch.rho_den", "--Neighbors.backend",
+                     "--overwrite", "--skip_geometric_verification",
+                     "--TwoViewGeometry.min_num_inliers"):
+            assert flag in out
+        # Every option field has its flag.
+        for section, cls in (("Neighbors", NeighborOptions), ("QuickMatch", QuickMatchOptions)):
+            for f in dataclasses.fields(cls):
+                assert f"--{section}.{f.name}" in out
+        for f in dataclasses.fields(MultiMatchOptions):
+            if f.name not in ("neighbors", "quickmatch"):
+                assert f"--{f.name}" in out
+
+
+def test_bad_usage_exits_two(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["matcher"])  # --database_path is required
+    assert info.value.code == 2
+    with pytest.raises(SystemExit) as info:
+        main(["matcher", "--database_path", "x.db", "--Neighbors.backend", "nope"])
+    assert info.value.code == 2
+    assert "backend" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- matcher + mapper
+
+
+def test_matcher_then_mapper_on_the_sample_scene(box_db, tmp_path, capsys):
+    code = main(["matcher", "--database_path", str(box_db), "--no_progress",
+                 "--num_threads", "2"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert_written_matches_valid(box_db)
+    database = pycolmap.Database.open(str(box_db))
+    try:
+        verified = database.num_verified_image_pairs()
+        inliers = database.num_inlier_matches()
+        pairs = database.num_matched_image_pairs()
+        matches = database.num_matches()
+        features = database.num_descriptors()
+    finally:
+        database.close()
+    out = captured.out
+    assert "images: 10 (0 without features)" in out
+    assert f"features: {features}" in out
+    assert f"pairs written: {pairs}, matches written: {matches}" in out
+    assert f"verified pairs: {verified}, inlier matches: {inliers}" in out
+    assert verified > 0
+
+    output = tmp_path / "sparse"
+    code = main(["mapper", "--database_path", str(box_db), "--image_path",
+                 str(SAMPLE_SCENE / "images"), "--output_path", str(output), "--no_progress"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    models = [pycolmap.Reconstruction(str(p)) for p in output.iterdir() if p.is_dir()]
+    best = max(m.num_reg_images() for m in models)
+    assert best == 10
+    assert f"{best}/10 images registered" in captured.out
+
+    # reconstruct on a workspace holding this matched database: everything is reused.
+    workspace = tmp_path / "workspace"
+    workspace.mkdir()
+    shutil.copy(box_db, workspace / "database.db")
+    code = main(["reconstruct", "--image_path", str(SAMPLE_SCENE / "images"),
+                 "--workspace_path", str(workspace), "--ground_truth",
+                 str(SAMPLE_SCENE / "gt_colmap"), "--no_progress"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "reused from the workspace: features, matches" in captured.out
+    assert "relative-pose AUC" in captured.out
+    report = json.loads((workspace / "report.json").read_text())
+    assert report["reused"] == ["features", "matches"]
+    assert report["models"][0]["num_registered_images"] == 10
+    assert set(report["auc"]) == {"1", "3", "5", "10"}
+
+
+def test_matcher_refuses_a_matched_database_unless_overwrite(synthetic, capsys):
+    path = synthetic.database_path
+    argv = ["matcher", "--database_path", str(path), "--no_progress",
+            "--skip_geometric_verification"]
+    assert main(argv) == 0
+    first = read_raw_pairs(path)
+    assert first
+    capsys.readouterr()
+
+    assert main(argv) == 1
+    err = one_line(capsys.readouterr().err)
+    assert "--overwrite" in err and str(path) in err
+    assert as_sets(read_raw_pairs(path)) == as_sets(first)  # untouched
+
+    # With --overwrite and different options the rows are replaced by the new ones.
+    assert main(argv + ["--overwrite", "--min_track_length", "5"]) == 0
+    out = capsys.readouterr().out
+    second = assert_written_matches_valid(path)
+    total = sum(len(m) for m in second.values())
+    assert total < sum(len(m) for m in first.values())
+    assert f"matches written: {total}" in out
+    assert staged_leftovers(path.parent) == []
+
+
+def test_skip_geometric_verification_flag_and_colmap_alias(tmp_path, capsys):
+    from _helpers import make_synthetic_database
+
+    for i, flag in enumerate([["--skip_geometric_verification"],
+                              ["--FeatureMatching.skip_geometric_verification", "1"]]):
+        scene = make_synthetic_database(tmp_path / f"s{i}.db")
+        assert main(["matcher", "--database_path", str(scene.database_path),
+                     "--no_progress"] + flag) == 0
+        assert "without verification" in capsys.readouterr().out
+        configs = read_two_view_configs(scene.database_path)
+        assert configs and set(configs.values()) == {
+            int(pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED)}
+
+
+def test_missing_database(tmp_path, capsys):
+    missing = tmp_path / "sub" / "missing.db"
+    assert main(["matcher", "--database_path", str(missing), "--no_progress"]) == 1
+    err = one_line(capsys.readouterr().err)
+    assert str(missing) in err
+    assert not missing.exists() and not missing.parent.exists()
+
+
+@pytest.mark.parametrize("flag, value, name", [
+    ("--QuickMatch.rho_den", "2", "rho_den"),
+    ("--QuickMatch.rho_edge", "-1", "rho_edge"),
+    ("--Neighbors.num_neighbors", "0", "num_neighbors"),
+    ("--min_track_length", "1", "min_track_length"),
+])
+def test_bad_option_value(synthetic, capsys, flag, value, name):
+    code = main(["matcher", "--database_path", str(synthetic.database_path), "--no_progress",
+                 flag, value])
+    assert code == 1
+    err = one_line(capsys.readouterr().err)
+    assert name in err
+    assert read_raw_pairs(synthetic.database_path) == {}
+
+
+def test_interrupt_exits_130_and_writes_nothing(synthetic, monkeypatch, capsys):
+    import colmap_multimatch.database as cdb
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cdb, "_write_pair", interrupted)
+    code = main(["matcher", "--database_path", str(synthetic.database_path), "--no_progress"])
+    assert code == 130
+    assert "interrupted" in one_line(capsys.readouterr().err)
+    assert read_raw_pairs(synthetic.database_path) == {}
+    assert staged_leftovers(synthetic.database_path.parent) == []
+
+
+def test_matcher_with_progress_bars(synthetic, capsys):
+    """The default (progress bars on) runs too; bars go to stderr, the summary to stdout."""
+    code = main(["matcher", "--database_path", str(synthetic.database_path)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "verified pairs:" in captured.out
+    assert read_raw_pairs(synthetic.database_path)
+
+
+def test_mapper_without_matches_fails_cleanly(synthetic, tmp_path, capsys):
+    code = main(["mapper", "--database_path", str(synthetic.database_path), "--image_path",
+                 str(tmp_path), "--output_path", str(tmp_path / "out"), "--no_progress"])
+    assert code == 1
+    assert "two-view geometries" in one_line(capsys.readouterr().err)
+
+
+# --------------------------------------------------------------------------- options_from_dict
+
+
+def test_options_from_dict():
+    options = options_from_dict("quickmatch", {"QuickMatch.rho_edge": "0.5",
+                                               "Neighbors.backend": "exact",
+                                               "Neighbors.num_neighbors": "12",
+                                               "overwrite": "true", "min_track_length": 3})
+    assert options.method == Method.QUICKMATCH
+    assert options.quickmatch.rho_edge == 0.5
+    assert options.neighbors.backend == NeighborBackend.EXACT
+    assert options.neighbors.num_neighbors == 12
+    assert options.overwrite is True and options.min_track_length == 3
+    with pytest.raises(ValueError, match="rho_den"):
+        options_from_dict("quickmatch", {"QuickMatch.rho_den": 1.5})
+
+
+@pytest.mark.parametrize("key", ["QuickMatch.nope", "no_such_option", "NoSuchSection.rho_edge"])
+def test_options_from_dict_unknown_option(key):
+    with pytest.raises(ValueError, match="unknown matcher option"):
+        options_from_dict("quickmatch", {key: 1})

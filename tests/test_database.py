@@ -1,0 +1,401 @@
+"""Database safety: bad input, refusal to overwrite, atomic writes, pair orientation,
+two-view geometries written without verification. Real pycolmap databases throughout."""
+
+from __future__ import annotations
+
+import re
+import sqlite3
+
+import numpy as np
+import pycolmap
+import pytest
+
+import colmap_multimatch
+import colmap_multimatch.database as cdb
+from colmap_multimatch import DatabaseNotEmptyError, FeatureSet, match_database, match_features
+from colmap_multimatch.database import read_feature_set, write_matches
+from colmap_multimatch.tracks import tracks_to_pair_matches
+
+from _helpers import (as_sets, assert_track_invariants, assert_written_matches_valid,
+                      exact_options, expected_pair_matches, make_synthetic_database, options,
+                      read_raw_pairs, read_table_dump, read_two_view_configs, sha256,
+                      staged_leftovers, synthesize)
+
+Config = pycolmap.TwoViewGeometryConfiguration
+
+
+def message_without(error: BaseException, path) -> str:
+    """The error message with the database path removed (so numbers in it don't count)."""
+    return str(error).replace(str(path), "<db>")
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def test_read_feature_set_matches_the_database(synthetic):
+    fs = read_feature_set(synthetic.database_path)
+    database = pycolmap.Database.open(str(synthetic.database_path))
+    try:
+        images = sorted(database.read_all_images(), key=lambda im: im.image_id)
+        assert fs.image_ids.tolist() == [im.image_id for im in images]
+        assert fs.image_names == [im.name for im in images]
+        assert fs.camera_ids.tolist() == [im.camera_id for im in images]
+        assert fs.num_features == database.num_descriptors()
+        for k, im in enumerate(images):
+            rows = slice(fs.offsets[k], fs.offsets[k + 1])
+            keypoints = np.asarray(database.read_keypoints(im.image_id))
+            descriptors = np.asarray(database.read_descriptors(im.image_id).data, np.float64)
+            assert fs.offsets[k + 1] - fs.offsets[k] == len(keypoints)
+            np.testing.assert_allclose(fs.keypoints[rows, :2], keypoints[:, :2], atol=1e-4)
+            expected = descriptors / np.linalg.norm(descriptors, axis=1, keepdims=True)
+            np.testing.assert_allclose(fs.descriptors[rows], expected, atol=1e-5)
+            assert fs.keypoint_index[rows].tolist() == list(range(len(keypoints)))
+            assert (fs.image_index[rows] == k).all()
+    finally:
+        database.close()
+    assert fs.skipped_images == []
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("call", [
+    lambda p: match_database(p, options()),
+    lambda p: read_feature_set(p),
+    lambda p: cdb.check_writable(p, overwrite=True),
+])
+def test_missing_database_is_not_created(tmp_path, call):
+    path = tmp_path / "missing" / "nothing.db"
+    with pytest.raises(FileNotFoundError) as info:
+        call(path)
+    assert str(path) in str(info.value)
+    assert not path.exists() and not path.parent.exists()
+    path = tmp_path / "nothing.db"
+    with pytest.raises(FileNotFoundError) as info:
+        call(path)
+    assert str(path) in str(info.value)
+    assert list(tmp_path.iterdir()) == []  # nothing created
+
+
+def test_directory_instead_of_database(tmp_path):
+    with pytest.raises(FileNotFoundError) as info:
+        match_database(tmp_path, options())
+    assert str(tmp_path) in str(info.value)
+
+
+def test_not_a_database_file(tmp_path):
+    path = tmp_path / "notes.db"
+    path.write_text("hello, I am not SQLite\n")
+    with pytest.raises(ValueError) as info:
+        match_database(path, options())
+    assert str(path) in str(info.value)
+    assert path.read_text() == "hello, I am not SQLite\n"
+
+
+def test_database_without_images(tmp_path):
+    path = tmp_path / "empty.db"
+    pycolmap.Database.open(str(path)).close()
+    with pytest.raises(ValueError) as info:
+        match_database(path, options())
+    assert "no images" in message_without(info.value, path)
+    assert not isinstance(info.value, DatabaseNotEmptyError)
+
+
+def test_database_without_descriptors(tmp_path):
+    path = tmp_path / "nodesc.db"
+    reconstruction = synthesize(path, num_frames=4)
+    database = pycolmap.Database.open(str(path))
+    database.clear_matches()
+    database.clear_two_view_geometries()
+    database.clear_descriptors()
+    database.close()
+    with pytest.raises(ValueError) as info:
+        match_database(path, options())
+    message = message_without(info.value, path)
+    assert "descriptors" in message
+    assert re.search(rf"\b{reconstruction.num_images()}\b", message), message  # what was found
+    assert read_raw_pairs(path) == {}
+
+
+def test_database_with_mixed_descriptor_dimensions(tmp_path):
+    path = tmp_path / "mixed.db"
+    synthesize(path, num_frames=3)
+    database = pycolmap.Database.open(str(path))
+    database.clear_matches()
+    database.clear_two_view_geometries()
+    database.clear_descriptors()
+    rng = np.random.default_rng(0)
+    for image in database.read_all_images():
+        n = database.num_keypoints_for_image(image.image_id)
+        dim = 64 if image.image_id == 2 else 128
+        database.write_descriptors(image.image_id, pycolmap.FeatureDescriptors(
+            pycolmap.FeatureExtractorType.SIFT, rng.integers(0, 256, (n, dim)).astype(np.uint8)))
+    database.close()
+    for call in (lambda: match_database(path, options()), lambda: read_feature_set(path)):
+        with pytest.raises(ValueError) as info:
+            call()
+        message = message_without(info.value, path)
+        assert re.search(r"\b64\b", message) and re.search(r"\b128\b", message), message
+    assert read_raw_pairs(path) == {}
+
+
+@pytest.mark.parametrize("defect", ["no descriptors", "count mismatch"])
+def test_images_without_usable_descriptors_are_skipped(tmp_path, defect):
+    scene = make_synthetic_database(tmp_path / "skip.db")
+    path = scene.database_path
+    database = pycolmap.Database.open(str(path))
+    kept = {im.image_id: np.asarray(database.read_descriptors(im.image_id).data)
+            for im in database.read_all_images()}
+    skipped = database.read_image(2)
+    database.clear_descriptors()
+    for image_id, descriptors in kept.items():
+        if image_id == 2:
+            if defect == "no descriptors":
+                continue
+            descriptors = descriptors[:-5]  # 5 fewer descriptors than keypoints
+        database.write_descriptors(image_id, pycolmap.FeatureDescriptors(
+            pycolmap.FeatureExtractorType.SIFT, np.ascontiguousarray(descriptors)))
+    database.close()
+
+    fs = read_feature_set(path)
+    assert fs.skipped_images == [skipped.name] and 2 not in fs.image_ids.tolist()
+    summary = match_database(path, exact_options(skip_geometric_verification=True))
+    assert summary.num_images == len(kept)
+    assert summary.num_images_without_features == 1
+    assert summary.images_without_features == [skipped.name]
+    raw = assert_written_matches_valid(path)
+    assert raw and all(2 not in pair for pair in raw)
+
+
+def test_one_image_database_makes_no_matches(tmp_path):
+    scene = make_synthetic_database(tmp_path / "one.db", num_frames=1)
+    summary = match_database(str(scene.database_path), exact_options())  # a str path works
+    assert summary.num_images == 1 and summary.num_features > 0
+    assert summary.num_tracks == summary.num_pairs_written == summary.num_verified_pairs == 0
+    assert read_raw_pairs(scene.database_path) == {}
+    assert read_raw_pairs(scene.database_path, "two_view_geometries") == {}
+    from colmap_multimatch.mapping import incremental_mapping
+    with pytest.raises(ValueError, match="two-view geometries"):
+        incremental_mapping(scene.database_path, tmp_path, tmp_path / "sparse", progress=False)
+
+
+# --------------------------------------------------------------------------- refusal / overwrite
+
+
+def test_database_with_matches_is_refused(tmp_path):
+    path = tmp_path / "synth.db"
+    synthesize(path)  # the synthesis writes matches and two-view geometries
+    before = read_table_dump(path)
+    assert before["matches"] and before["two_view_geometries"]
+    with pytest.raises(DatabaseNotEmptyError) as info:
+        match_database(path, options())
+    assert isinstance(info.value, ValueError)
+    assert "--overwrite" in str(info.value)
+    assert read_table_dump(path) == before
+    assert staged_leftovers(tmp_path) == []
+    # Also refused on the library level below match_database.
+    with pytest.raises(DatabaseNotEmptyError):
+        cdb.check_writable(path, overwrite=False)
+    cdb.check_writable(path, overwrite=True)
+
+
+def test_only_two_view_geometries_also_refused(synthetic):
+    path = synthetic.database_path
+    database = pycolmap.Database.open(str(path))
+    geometry = pycolmap.TwoViewGeometry()
+    geometry.config = Config.UNCALIBRATED
+    geometry.inlier_matches = np.array([[0, 0]], np.uint32)
+    database.write_two_view_geometry(1, 2, geometry)
+    database.close()
+    with pytest.raises(DatabaseNotEmptyError):
+        match_database(path, options())
+
+
+def test_overwrite_replaces_old_rows(synthetic):
+    path = synthetic.database_path
+    # Junk: keypoint i of image 1 with keypoint i of image 2, for every i (not real matches).
+    counts = {}
+    database = pycolmap.Database.open(str(path))
+    for image in database.read_all_images():
+        counts[image.image_id] = database.num_keypoints_for_image(image.image_id)
+    n = min(counts[1], counts[2])
+    junk = np.stack([np.arange(n), np.arange(n)], axis=1).astype(np.uint32)
+    database.write_matches(1, 2, junk)
+    geometry = pycolmap.TwoViewGeometry()
+    geometry.config = Config.UNCALIBRATED
+    geometry.inlier_matches = junk
+    database.write_two_view_geometry(1, 2, geometry)
+    # And a junk pair between images that will be matched anyway.
+    database.write_matches(3, 5, junk[:3])
+    database.close()
+    assert len(read_raw_pairs(path)) == 2
+
+    fs = read_feature_set(path)
+    labels = match_features(fs, exact_options())
+    expected = expected_pair_matches(labels, fs)
+    summary = match_database(path, exact_options(overwrite=True,
+                                                 skip_geometric_verification=True))
+    raw = assert_written_matches_valid(path)
+    assert as_sets(raw) == expected
+    assert as_sets(read_raw_pairs(path, "two_view_geometries")) == expected
+    database = pycolmap.Database.open(str(path))
+    try:
+        assert database.num_matches() == summary.num_matches_written
+        assert database.num_matched_image_pairs() == summary.num_pairs_written == len(expected)
+        assert database.num_verified_image_pairs() == summary.num_verified_pairs
+    finally:
+        database.close()
+    assert not {(i, i) for i in range(n)} <= as_sets(raw).get((1, 2), set())
+
+
+# --------------------------------------------------------------------------- atomicity
+
+
+@pytest.mark.parametrize("prefilled", [False, True], ids=["empty", "overwrite"])
+@pytest.mark.parametrize("where, error", [
+    ("write_pair", RuntimeError), ("write_pair", KeyboardInterrupt), ("verify", RuntimeError),
+    ("verify", KeyboardInterrupt)])
+def test_failure_midway_leaves_database_as_it_was(synthetic, monkeypatch, where, error,
+                                                  prefilled):
+    path = synthetic.database_path
+    if prefilled:
+        match_database(path, exact_options(skip_geometric_verification=True, min_track_length=3))
+        assert read_raw_pairs(path)
+    before_dump = read_table_dump(path)
+    before_sha = sha256(path)
+    calls = []
+    if where == "write_pair":
+        original = cdb._write_pair
+
+        def failing(*args, **kwargs):
+            calls.append(args[1:3])
+            if len(calls) > 3:
+                raise error("stop after three pairs")
+            original(*args, **kwargs)
+
+        monkeypatch.setattr(cdb, "_write_pair", failing)
+    else:
+        def failing(*args, **kwargs):
+            calls.append(args)
+            raise error("verification fails")
+
+        monkeypatch.setattr(cdb, "verify", failing)
+
+    with pytest.raises(error):
+        match_database(path, exact_options(overwrite=prefilled))
+    assert len(calls) == (4 if where == "write_pair" else 1)  # it really failed midway
+    assert staged_leftovers(path.parent) == []
+    assert read_table_dump(path) == before_dump  # content unchanged
+    assert sha256(path) == before_sha  # and byte for byte
+
+
+def test_failure_then_success(synthetic, monkeypatch):
+    """After an interrupted run the database is usable and a second run succeeds."""
+    path = synthetic.database_path
+
+    def failing(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(cdb, "_write_pair", failing)
+        with pytest.raises(KeyboardInterrupt):
+            match_database(path, exact_options(skip_geometric_verification=True))
+    summary = match_database(path, exact_options(skip_geometric_verification=True))
+    assert summary.num_pairs_written > 0
+    assert len(assert_written_matches_valid(path)) == summary.num_pairs_written
+    assert staged_leftovers(path.parent) == []
+
+
+# --------------------------------------------------------------------------- writing
+
+
+@pytest.mark.parametrize("prior_focal_length", [False, True])
+def test_skip_geometric_verification_writes_tracks_as_geometries(tmp_path, prior_focal_length):
+    scene = make_synthetic_database(tmp_path / "s.db", prior_focal_length=prior_focal_length)
+    path = scene.database_path
+    database = pycolmap.Database.open(str(path))
+    assert all(c.has_prior_focal_length == prior_focal_length
+               for c in database.read_all_cameras())
+    database.close()
+
+    summary = match_database(path, exact_options(skip_geometric_verification=True))
+    assert summary.geometric_verification is False
+    raw = assert_written_matches_valid(path)
+    geometries = read_raw_pairs(path, "two_view_geometries")
+    assert raw and set(geometries) == set(raw)
+    for pair, matches in raw.items():
+        assert np.array_equal(geometries[pair], matches)
+    expected = Config.CALIBRATED if prior_focal_length else Config.UNCALIBRATED
+    configs = read_two_view_configs(path)
+    assert set(configs.values()) == {int(expected)}
+    assert int(Config.UNDEFINED) not in configs.values()
+    database = pycolmap.Database.open(str(path))
+    try:
+        for (id1, id2), matches in raw.items():
+            geometry = database.read_two_view_geometry(id1, id2)
+            assert geometry.config == expected
+            assert np.array_equal(np.asarray(geometry.inlier_matches), matches)
+        assert summary.num_verified_pairs == database.num_verified_image_pairs() == len(raw)
+        assert summary.num_inlier_matches == database.num_inlier_matches()
+    finally:
+        database.close()
+
+
+def test_skip_verification_calibrated_only_when_both_cameras_have_a_prior(tmp_path):
+    scene = make_synthetic_database(tmp_path / "s.db", prior_focal_length=True)
+    path = scene.database_path
+    database = pycolmap.Database.open(str(path))
+    camera = database.read_all_cameras()[0]
+    camera.has_prior_focal_length = False
+    new_camera = database.write_camera(camera)
+    database.close()
+    connection = sqlite3.connect(str(path))
+    connection.execute("UPDATE images SET camera_id = ? WHERE image_id = 3", (new_camera,))
+    connection.commit()
+    connection.close()
+
+    match_database(path, exact_options(skip_geometric_verification=True))
+    configs = read_two_view_configs(path)
+    assert len(configs) == len(read_raw_pairs(path)) > 0
+    for pair, config in configs.items():
+        expected = Config.UNCALIBRATED if 3 in pair else Config.CALIBRATED
+        assert config == int(expected), pair
+    assert any(3 in pair for pair in configs) and any(3 not in pair for pair in configs)
+
+
+def test_write_matches_uses_colmap_pair_orientation(synthetic):
+    """A FeatureSet whose image order is the reverse of the ids: every track pair (i1 < i2)
+    has id1 > id2, and must be stored as (id2, id1) with the columns swapped."""
+    path = synthetic.database_path
+    fs = read_feature_set(path)
+    order = list(range(fs.num_images))[::-1]
+    rows = [slice(fs.offsets[i], fs.offsets[i + 1]) for i in order]
+    reverse = FeatureSet.from_arrays(
+        [fs.descriptors[r] for r in rows], [fs.keypoints[r] for r in rows],
+        image_ids=fs.image_ids[order], camera_ids=fs.camera_ids[order],
+        image_names=[fs.image_names[i] for i in order])
+    labels = match_features(reverse, exact_options())
+    assert_track_invariants(labels, reverse.image_index)
+    pm = tracks_to_pair_matches(labels, reverse.image_index, reverse.keypoint_index)
+    assert pm.num_pairs > 0
+    assert all(reverse.image_ids[i1] > reverse.image_ids[i2] for i1, i2, _ in pm)
+
+    result = write_matches(path, reverse, pm, skip_geometric_verification=True, progress=False)
+    assert result.num_pairs_written == pm.num_pairs
+    raw = assert_written_matches_valid(path)
+    assert as_sets(raw) == expected_pair_matches(labels, reverse)
+    assert as_sets(read_raw_pairs(path, "two_view_geometries")) == as_sets(raw)
+    # Ground truth: the stored columns really are keypoints of (id1, id2) of one 3D point.
+    correct = total = 0
+    for (id1, id2), matches in raw.items():
+        p1 = synthetic.point_ids[id1][matches[:, 0]]
+        p2 = synthetic.point_ids[id2][matches[:, 1]]
+        correct += int(((p1 == p2) & (p1 >= 0)).sum())
+        total += len(matches)
+    assert correct >= 0.95 * total
+
+
+def test_package_exports():
+    assert issubclass(colmap_multimatch.DatabaseNotEmptyError, ValueError)
+    for name in colmap_multimatch.__all__:
+        assert hasattr(colmap_multimatch, name)

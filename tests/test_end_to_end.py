@@ -1,0 +1,175 @@
+"""End to end on the bundled sample scene (real SIFT on rendered images, known cameras):
+reconstruct() from the image folder, its report against a direct recomputation, reuse of the
+workspace; match_database on the extracted database against the database contents."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_multimatch import QuickMatchOptions, match_database
+from colmap_multimatch.database import read_verified_matches
+from colmap_multimatch.evaluate import pose_auc, relative_pose_errors, track_consistency
+from colmap_multimatch.reconstruct import list_images, load_ground_truth, reconstruct
+
+from _helpers import (assert_written_matches_valid, keypoint_counts, options, read_raw_pairs,
+                      read_two_view_configs, staged_leftovers)
+
+
+@pytest.fixture(scope="module")
+def reconstructed(box_scene, tmp_path_factory):
+    """One full run: extraction, matcher, verification, mapping, report (once per module)."""
+    workspace = tmp_path_factory.mktemp("box_e2e") / "workspace"
+    report = reconstruct(box_scene / "images", workspace, options=options(),
+                         ground_truth=box_scene / "gt_colmap")
+    return workspace, report, json.loads((workspace / "report.json").read_text())
+
+
+def load_models(workspace):
+    return {int(p.name): pycolmap.Reconstruction(str(p))
+            for p in sorted((workspace / "sparse").iterdir()) if p.is_dir()}
+
+
+def test_every_image_is_registered(reconstructed, box_scene):
+    workspace, report, saved = reconstructed
+    names = list_images(box_scene / "images")
+    assert len(names) == 10 and report.num_images == 10 and saved["num_images"] == 10
+    models = load_models(workspace)
+    assert models, "no model written"
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    assert best.num_reg_images() == 10
+    assert {im.name for im in best.images.values() if im.has_pose} == set(names)
+    assert report.models[0]["num_registered_images"] == 10
+
+
+def test_report_agrees_with_the_written_model_and_database(reconstructed, box_scene):
+    workspace, report, saved = reconstructed
+    models = load_models(workspace)
+    assert len(saved["models"]) == len(models)
+    for entry in saved["models"]:
+        model = models[entry["index"]]
+        assert entry["num_registered_images"] == model.num_reg_images()
+        assert entry["num_points3D"] == model.num_points3D()
+        assert entry["mean_track_length"] == pytest.approx(model.compute_mean_track_length())
+        assert entry["mean_reprojection_error"] == pytest.approx(
+            model.compute_mean_reprojection_error(), rel=1e-6)
+    # Largest model first.
+    sizes = [m["num_registered_images"] for m in saved["models"]]
+    assert sizes == sorted(sizes, reverse=True)
+
+    database_path = workspace / "database.db"
+    database = pycolmap.Database.open(str(database_path))
+    try:
+        match = saved["match"]
+        assert match["num_images"] == database.num_images() == 10
+        assert match["num_features"] == database.num_descriptors()
+        assert match["num_pairs_written"] == database.num_matched_image_pairs()
+        assert match["num_matches_written"] == database.num_matches()
+        assert match["num_verified_pairs"] == database.num_verified_image_pairs()
+        assert match["num_inlier_matches"] == database.num_inlier_matches()
+    finally:
+        database.close()
+    assert saved["reused"] == [] and report.reused == []
+    assert set(saved["timings"]) >= {"extraction", "matching", "mapping"}
+    assert saved["versions"]["pycolmap"] == pycolmap.__version__
+    assert_written_matches_valid(database_path)
+    assert staged_leftovers(workspace) == []
+    assert not [p.name for p in workspace.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_report_auc_agrees_with_a_recomputation(reconstructed, box_scene):
+    workspace, report, saved = reconstructed
+    truth = pycolmap.Reconstruction(str(box_scene / "gt_colmap"))
+    models = load_models(workspace)
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    errors = relative_pose_errors(best, truth)
+    assert errors.shape == (45,) and np.isfinite(errors).all()
+    recomputed = pose_auc(errors)
+    assert saved["auc"] is not None and report.auc is not None
+    assert {int(k): v for k, v in saved["auc"].items()} == pytest.approx(recomputed, abs=1e-6)
+    assert report.auc == pytest.approx(recomputed, abs=1e-6)
+    # A good reconstruction of an easy scene: most pairs within a few degrees.
+    assert np.median(errors) < 2.0
+    assert recomputed[10] >= 80.0
+
+
+def test_rerun_reuses_features_and_matches(reconstructed, box_scene, tmp_path):
+    workspace, _, saved = reconstructed
+    copy = shutil.copytree(workspace, tmp_path / "workspace")
+    before = {t: read_raw_pairs(copy / "database.db", t) for t in ("matches",
+                                                                   "two_view_geometries")}
+    report = reconstruct(box_scene / "images", copy, options=options())
+    assert report.reused == ["features", "matches"]
+    rewritten = json.loads((copy / "report.json").read_text())
+    assert rewritten["reused"] == ["features", "matches"]
+    for table, rows in before.items():
+        after = read_raw_pairs(copy / "database.db", table)
+        assert after.keys() == rows.keys()
+        assert all(np.array_equal(after[p], rows[p]) for p in rows)
+    assert report.models[0]["num_registered_images"] == 10
+    assert report.auc is None  # no ground truth asked for this time
+    models = load_models(copy)
+    assert max(m.num_reg_images() for m in models.values()) == 10
+
+
+def test_ground_truth_must_describe_the_same_images(box_scene, tmp_path):
+    with pytest.raises(FileNotFoundError):
+        load_ground_truth(tmp_path / "nope", ["a.png"])
+    with pytest.raises(ValueError):
+        load_ground_truth(box_scene / "gt_colmap", ["a.png", "b.png"])
+    with pytest.raises(FileNotFoundError):
+        list_images(tmp_path / "nope")
+    with pytest.raises(ValueError):
+        list_images(tmp_path)  # a folder without images
+
+
+def test_reconstruct_checks_the_ground_truth_before_any_work(box_scene, tmp_path):
+    other = tmp_path / "other_gt"
+    other.mkdir()
+    (other / "cameras.txt").write_text("1 PINHOLE 640 480 560 560 320 240\n")
+    (other / "images.txt").write_text("1 1 0 0 0 0 0 0 1 a.png\n\n2 1 0 0 0 1 0 0 1 b.png\n\n")
+    (other / "points3D.txt").write_text("")
+    workspace = tmp_path / "workspace"
+    with pytest.raises(ValueError) as info:
+        reconstruct(box_scene / "images", workspace, options=options(), ground_truth=other)
+    assert str(other) in str(info.value) and "a.png" in str(info.value)
+    assert not workspace.exists()
+    with pytest.raises(ValueError, match="rho_edge"):
+        reconstruct(box_scene / "images", workspace,
+                    options=options(quickmatch=QuickMatchOptions(rho_edge=-1.0)))
+    assert not workspace.exists()
+
+
+def test_match_database_on_extracted_features(box_db):
+    summary = match_database(box_db, options())
+    raw = assert_written_matches_valid(box_db)
+    database = pycolmap.Database.open(str(box_db))
+    try:
+        assert summary.num_images == database.num_images() == 10
+        assert summary.num_features == database.num_descriptors()
+        assert summary.num_pairs_written == database.num_matched_image_pairs() == len(raw)
+        assert summary.num_matches_written == database.num_matches()
+        assert summary.num_verified_pairs == database.num_verified_image_pairs()
+        assert summary.num_inlier_matches == database.num_inlier_matches()
+    finally:
+        database.close()
+    hist = summary.track_length_histogram
+    assert summary.num_tracks == sum(hist.values()) > 0
+    assert summary.num_matches_written == sum(v * k * (k - 1) // 2 for k, v in hist.items())
+    # All 45 pairs of this small ring see each other; most survive verification.
+    assert summary.num_verified_pairs >= 30
+    assert summary.num_inlier_matches > 1000
+    counts = keypoint_counts(box_db)
+    consistency = track_consistency(counts, raw)
+    assert consistency.num_tracks == summary.num_tracks
+    assert consistency.num_conflicted_tracks == 0
+    _, verified = read_verified_matches(box_db)
+    assert track_consistency(counts, verified).num_conflicted_tracks == 0
+    assert sum(len(m) for m in verified.values()) == summary.num_inlier_matches
+    configs = read_two_view_configs(box_db)
+    assert set(configs) <= set(raw)
+    assert staged_leftovers(box_db.parent) == []

@@ -1,0 +1,159 @@
+"""Exact ground truth from pycolmap.synthesize_dataset: track precision and recall of the
+matcher, and match_database's written rows against match_features and its summary."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_multimatch import MatchSummary, match_database, match_features
+from colmap_multimatch.database import read_feature_set, read_verified_matches
+from colmap_multimatch.evaluate import track_consistency
+
+from _helpers import (as_sets, assert_track_invariants, assert_written_matches_valid,
+                      exact_options, expected_pair_matches, keypoint_counts,
+                      make_synthetic_database, options, point3D_ids, read_raw_pairs,
+                      synthesize, track_precision_recall)
+
+
+def test_synthesized_views_of_a_point_have_identical_descriptors(tmp_path):
+    """The premise of the ground-truth tests: pycolmap's synthetic features of one 3D point
+    share one descriptor, and the keypoint rows are the reconstruction's points2D."""
+    path = tmp_path / "raw.db"
+    reconstruction = synthesize(path, num_frames=4, num_points3D=60)
+    database = pycolmap.Database.open(str(path))
+    try:
+        descriptors = {i: np.asarray(database.read_descriptors(i).data)
+                       for i in reconstruction.images}
+        keypoints = {i: np.asarray(database.read_keypoints(i)) for i in reconstruction.images}
+    finally:
+        database.close()
+    assert reconstruction.num_points3D() == 60
+    for image_id, image in reconstruction.images.items():
+        xy = np.array([p.xy for p in image.points2D])
+        np.testing.assert_allclose(keypoints[image_id][:, :2], xy, atol=1e-3)
+    for point in reconstruction.points3D.values():
+        views = [descriptors[e.image_id][e.point2D_idx] for e in point.track.elements]
+        assert len(views) == 4
+        assert all(np.array_equal(v, views[0]) for v in views)
+    # Distinct points have distinct descriptors.
+    first = {pid: descriptors[p.track.elements[0].image_id][p.track.elements[0].point2D_idx]
+             for pid, p in reconstruction.points3D.items()}
+    assert len({v.tobytes() for v in first.values()}) == len(first)
+
+
+@pytest.mark.parametrize("noise, backend", [(20.0, "exact"), (60.0, "exact"), (35.0, "ivf")])
+def test_ground_truth_precision_and_recall(tmp_path, noise, backend):
+    from colmap_multimatch import NeighborBackend, NeighborOptions
+
+    scene = make_synthetic_database(tmp_path / "gt.db", num_frames=8, num_points3D=200,
+                                    noise=noise, keep_fraction=0.7, extra_outliers=25, seed=1)
+    fs = read_feature_set(scene.database_path)
+    truth = scene.labels_of(fs)
+    assert (truth >= 0).sum() > 0 and (truth < 0).sum() > 0  # inliers and outliers
+    # Sanity of the ground truth: per image, a 3D point appears at most once.
+    for k in range(fs.num_images):
+        ids = truth[fs.image_index == k]
+        ids = ids[ids >= 0]
+        assert np.unique(ids).size == ids.size
+
+    opts = options(neighbors=NeighborOptions(backend=NeighborBackend(backend)))
+    labels = match_features(fs, opts)
+    assert_track_invariants(labels, fs.image_index)
+    precision, recall = track_precision_recall(labels, truth)
+    assert precision >= 0.9, precision
+    assert recall >= 0.8, recall
+    # The metric discriminates: labels of a matcher that ignored the descriptors fail it.
+    rng = np.random.default_rng(0)
+    random_labels = rng.permutation(labels)
+    p_random, r_random = track_precision_recall(random_labels, truth)
+    assert p_random < 0.5 and r_random < 0.5
+
+
+def test_match_database_writes_what_match_features_finds(tmp_path):
+    scene = make_synthetic_database(tmp_path / "db.db", num_frames=7, num_points3D=150, seed=2)
+    path = scene.database_path
+    fs = read_feature_set(path)
+    labels = match_features(fs, exact_options())
+    summary = match_database(path, exact_options())
+    assert isinstance(summary, MatchSummary)
+
+    raw = assert_written_matches_valid(path)
+    assert as_sets(raw) == expected_pair_matches(labels, fs)
+
+    database = pycolmap.Database.open(str(path))
+    try:
+        assert summary.num_images == database.num_images() == fs.num_images
+        assert summary.num_features == database.num_descriptors() == fs.num_features
+        assert summary.num_pairs_written == database.num_matched_image_pairs() == len(raw)
+        assert summary.num_matches_written == database.num_matches()
+        assert summary.num_verified_pairs == database.num_verified_image_pairs()
+        assert summary.num_inlier_matches == database.num_inlier_matches()
+    finally:
+        database.close()
+    assert summary.geometric_verification is True
+    hist = summary.track_length_histogram
+    assert summary.num_tracks == sum(hist.values()) == labels.max() + 1
+    assert summary.num_features_in_tracks == sum(k * v for k, v in hist.items())
+    assert summary.num_features_in_tracks == int((labels >= 0).sum())
+    assert summary.num_matches_written == sum(v * k * (k - 1) // 2 for k, v in hist.items())
+    assert summary.mean_track_length == pytest.approx(
+        summary.num_features_in_tracks / summary.num_tracks)
+    assert set(summary.timings) >= {"read", "neighbors", "matching", "write", "verification",
+                                    "total"}
+    text = summary.summary()
+    assert f"tracks: {summary.num_tracks}" in text
+    assert summary.todict()["mean_track_length"] == pytest.approx(summary.mean_track_length)
+
+    # Verified inliers are a subset of the written matches; on exact synthetic geometry
+    # COLMAP keeps nearly all of them.
+    inliers = read_raw_pairs(path, "two_view_geometries")
+    raw_sets = as_sets(raw)
+    for pair, rows in as_sets(inliers).items():
+        assert rows <= raw_sets[pair]
+    assert summary.num_inlier_matches >= 0.9 * summary.num_matches_written
+
+    # The written match graph's connected components are exactly the tracks: none
+    # conflicted. The same holds for the verified graph (a subgraph).
+    counts = keypoint_counts(path)
+    consistency = track_consistency(counts, raw)
+    assert consistency.num_tracks == summary.num_tracks
+    assert consistency.num_conflicted_tracks == 0
+    assert consistency.mean_track_length == pytest.approx(summary.mean_track_length)
+    num_keypoints, verified = read_verified_matches(path)
+    assert num_keypoints == counts
+    assert track_consistency(num_keypoints, verified).num_conflicted_tracks == 0
+
+    # Against ground truth: written matches connect views of one 3D point.
+    correct = sum(int(((scene.point_ids[a][m[:, 0]] == scene.point_ids[b][m[:, 1]])
+                       & (scene.point_ids[a][m[:, 0]] >= 0)).sum()) for (a, b), m in raw.items())
+    assert correct >= 0.95 * summary.num_matches_written
+
+
+def test_match_database_min_track_length(synthetic):
+    summary = match_database(synthetic.database_path,
+                             exact_options(min_track_length=4, skip_geometric_verification=True))
+    assert summary.num_tracks > 0
+    assert min(summary.track_length_histogram) >= 4
+    consistency = track_consistency(keypoint_counts(synthetic.database_path),
+                                    read_raw_pairs(synthetic.database_path))
+    assert consistency.num_tracks == summary.num_tracks
+
+
+def test_points_of_synthetic_images_are_distinct(synthetic):
+    """Helper sanity: truth ids per image are unique and match the reconstruction."""
+    for image_id, image in synthetic.reconstruction.images.items():
+        ids = synthetic.point_ids[image_id]
+        truth = point3D_ids(image)
+        assert set(ids[ids >= 0]) <= set(truth[truth >= 0])
+
+
+@pytest.mark.parametrize("bad", [
+    dict(min_track_length=1), dict(num_threads=0), dict(random_seed=-1)])
+def test_bad_options_are_rejected_before_touching_the_database(synthetic, bad):
+    before = read_raw_pairs(synthetic.database_path)
+    with pytest.raises(ValueError) as info:
+        match_database(synthetic.database_path, options(**bad))
+    assert next(iter(bad)) in str(info.value)
+    assert read_raw_pairs(synthetic.database_path) == before

@@ -1,0 +1,196 @@
+"""colmap_multimatch.neighbors (k-NN graph, distinctiveness) and colmap_multimatch.features."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
+from colmap_multimatch.features import keypoints_from_colmap
+from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, knn_graph
+
+
+def random_unit(rng, n, dim=32):
+    x = rng.random((n, dim)).astype(np.float32)  # non-negative, like SIFT
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def clustered(rng, num_images=6, num_clusters=60, dim=32, noise=0.02):
+    """Per image one noisy copy of every cluster centre (shuffled), as unit rows."""
+    centres = random_unit(rng, num_clusters, dim)
+    per_image = []
+    for _ in range(num_images):
+        x = centres[rng.permutation(num_clusters)] + rng.normal(0, noise, (num_clusters, dim))
+        per_image.append(x.astype(np.float32))
+    return FeatureSet.from_arrays(per_image)
+
+
+def brute_force(descriptors, offsets):
+    x = descriptors.astype(np.float64)
+    squared = (x * x).sum(1)[:, None] + (x * x).sum(1)[None, :] - 2.0 * x @ x.T
+    d = np.sqrt(np.maximum(squared, 0.0))
+    np.fill_diagonal(d, np.inf)
+    image = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    own = np.where(image[:, None] == image[None, :], d, np.inf).min(axis=1)
+    own = np.minimum(own, MAX_DISTINCTIVENESS)
+    return d, own
+
+
+def test_max_distinctiveness_is_sqrt2():
+    assert MAX_DISTINCTIVENESS == pytest.approx(math.sqrt(2.0))
+
+
+def test_exact_graph_equals_brute_force():
+    rng = np.random.default_rng(0)
+    counts = [40, 25, 1, 33, 0, 30]  # includes a one-feature image and an empty one
+    per_image = [random_unit(rng, n) for n in counts]
+    fs = FeatureSet.from_arrays(per_image)
+    k = 12
+    graph = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(num_neighbors=k,
+                                                                  backend=NeighborBackend.EXACT))
+    d, own = brute_force(fs.descriptors, fs.offsets)
+    n = fs.num_features
+    assert graph.indices.shape == (n, k) and graph.distances.shape == (n, k)
+    assert not (graph.indices == np.arange(n)[:, None]).any(), "a point is its own neighbour"
+    expected_idx = np.argsort(d, axis=1, kind="stable")[:, :k]
+    expected_dist = np.take_along_axis(d, expected_idx, axis=1)
+    np.testing.assert_allclose(graph.distances, expected_dist, atol=1e-5)
+    # Reported distances are the true distances of the reported indices.
+    np.testing.assert_allclose(np.take_along_axis(d, graph.indices, axis=1), graph.distances,
+                               atol=1e-5)
+    np.testing.assert_allclose(graph.distinctiveness, own, atol=1e-5)
+    # The single feature of image 2 has the maximum distinctiveness.
+    assert graph.distinctiveness[fs.offsets[2]] == pytest.approx(MAX_DISTINCTIVENESS)
+
+
+def test_exact_graph_pads_when_fewer_points_than_neighbours():
+    rng = np.random.default_rng(1)
+    fs = FeatureSet.from_arrays([random_unit(rng, 2), random_unit(rng, 3)])
+    graph = knn_graph(fs.descriptors, fs.offsets,
+                      NeighborOptions(num_neighbors=10, backend=NeighborBackend.EXACT))
+    assert graph.indices.shape == (5, 10)
+    assert (graph.indices[:, :4] >= 0).all() and (graph.indices[:, 4:] == -1).all()
+    assert np.isfinite(graph.distances[:, :4]).all() and np.isinf(graph.distances[:, 4:]).all()
+    for row in range(5):
+        assert sorted(graph.indices[row, :4].tolist()) == [j for j in range(5) if j != row]
+
+
+def test_exact_graph_with_duplicates():
+    u = np.ones((1, 8), np.float32)
+    rng = np.random.default_rng(2)
+    # Image 0: u three times and one other descriptor; image 1: u once.
+    fs = FeatureSet.from_arrays([np.vstack([u, u, u, random_unit(rng, 1, 8)]), u])
+    graph = knn_graph(fs.descriptors, fs.offsets,
+                      NeighborOptions(num_neighbors=3, backend=NeighborBackend.EXACT))
+    assert not (graph.indices == np.arange(5)[:, None]).any()
+    np.testing.assert_allclose(graph.distinctiveness[:3], 0.0, atol=1e-6)  # identical twins
+    assert graph.distinctiveness[4] == pytest.approx(MAX_DISTINCTIVENESS)  # alone in image 1
+    for row in (0, 1, 2, 4):  # the three other copies of u are the nearest, at distance 0
+        assert set(graph.indices[row].tolist()) == {0, 1, 2, 4} - {row}
+        np.testing.assert_allclose(graph.distances[row], 0.0, atol=1e-6)
+
+
+def test_exact_graph_with_more_duplicates_than_neighbours():
+    """12 identical descriptors (one per image), k = 5: the query itself is never among its
+    neighbours, even where the search returned 6 other copies and not the query."""
+    fs = FeatureSet.from_arrays([np.ones((1, 8))] * 12)
+    graph = knn_graph(fs.descriptors, fs.offsets,
+                      NeighborOptions(num_neighbors=5, backend=NeighborBackend.EXACT))
+    assert graph.indices.shape == (12, 5)
+    assert not (graph.indices == np.arange(12)[:, None]).any()
+    assert (graph.indices >= 0).all()
+    assert all(np.unique(row).size == 5 for row in graph.indices)
+    np.testing.assert_allclose(graph.distances, 0.0, atol=1e-6)
+
+
+def test_empty_graph():
+    graph = knn_graph(np.zeros((0, 128), np.float32), np.zeros(1, np.int64),
+                      NeighborOptions(num_neighbors=5))
+    assert graph.indices.shape == (0, 5) and graph.distinctiveness.shape == (0,)
+
+
+def test_ivf_graph_is_a_valid_approximation_and_deterministic():
+    rng = np.random.default_rng(3)
+    fs = clustered(rng, num_images=6, num_clusters=400)
+    n, k = fs.num_features, 8
+    ivf = NeighborOptions(num_neighbors=k, backend=NeighborBackend.IVF)
+    graph = knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
+    again = knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
+    assert np.array_equal(graph.indices, again.indices)
+    assert np.array_equal(graph.distances, again.distances)
+    assert np.array_equal(graph.distinctiveness, again.distinctiveness)
+
+    assert graph.indices.shape == (n, k)
+    valid = graph.indices >= 0
+    assert not (graph.indices == np.arange(n)[:, None]).any()
+    assert np.isinf(graph.distances[~valid]).all()
+    true = np.linalg.norm(fs.descriptors[:, None, :]
+                          - fs.descriptors[np.where(valid, graph.indices, 0)], axis=2)
+    np.testing.assert_allclose(graph.distances[valid], true[valid], atol=1e-4)
+    for row in range(n):  # nearest first, the -1 padding (if any) last
+        dist = graph.distances[row][valid[row]]
+        assert (np.diff(dist) >= -1e-6).all(), "not sorted nearest first"
+        assert valid[row][:dist.size].all()
+    # Distinctiveness: an upper bound of the exact one (a subset of the image is searched),
+    # at most MAX_DISTINCTIVENESS.
+    _, own = brute_force(fs.descriptors, fs.offsets)
+    assert (graph.distinctiveness >= own - 1e-5).all()
+    assert (graph.distinctiveness <= MAX_DISTINCTIVENESS + 1e-6).all()
+    # On well separated clusters, the nearest neighbour (a copy of the same centre in
+    # another image) is found for most points.
+    exact = knn_graph(fs.descriptors, fs.offsets,
+                      NeighborOptions(num_neighbors=k, backend=NeighborBackend.EXACT))
+    recall = np.mean(graph.indices[:, 0] == exact.indices[:, 0])
+    assert recall >= 0.8, recall
+
+
+# --------------------------------------------------------------------------- FeatureSet
+
+
+def test_feature_set_from_arrays():
+    rng = np.random.default_rng(4)
+    per_image = [rng.random((3, 16)) * 500, np.zeros((0, 16)), rng.random((2, 16)) * 3]
+    per_image[0][1] = 0.0  # an all-zero row stays zero
+    fs = FeatureSet.from_arrays(per_image, image_ids=[4, 7, 9], camera_ids=[1, 1, 2],
+                                image_names=["a", "b", "c"])
+    assert fs.num_features == 5 and fs.num_images == 3
+    assert fs.descriptors.dtype == np.float32 and fs.descriptors.shape == (5, 16)
+    norms = np.linalg.norm(fs.descriptors, axis=1)
+    np.testing.assert_allclose(norms[[0, 2, 3, 4]], 1.0, rtol=1e-5)
+    assert norms[1] == 0.0
+    np.testing.assert_allclose(fs.descriptors[0], per_image[0][0] / np.linalg.norm(per_image[0][0]),
+                               rtol=1e-5)
+    assert fs.offsets.tolist() == [0, 3, 3, 5]
+    assert fs.image_index.tolist() == [0, 0, 0, 2, 2]
+    assert fs.keypoint_index.tolist() == [0, 1, 2, 0, 1]
+    assert fs.image_ids.tolist() == [4, 7, 9] and fs.camera_ids.tolist() == [1, 1, 2]
+    assert fs.image_names == ["a", "b", "c"]
+    assert fs.keypoints.shape == (5, 4)
+
+
+def test_feature_set_rejects_bad_input():
+    with pytest.raises(ValueError, match="mixed"):
+        FeatureSet.from_arrays([np.ones((2, 64)), np.ones((2, 128))])
+    with pytest.raises(ValueError):
+        FeatureSet.from_arrays([np.ones((2, 8))], [np.zeros((3, 2))])  # counts differ
+
+
+def test_feature_set_empty():
+    fs = FeatureSet.from_arrays([])
+    assert fs.num_features == 0 and fs.num_images == 0 and fs.offsets.tolist() == [0]
+
+
+def test_keypoints_from_colmap():
+    scale, angle = 3.0, 0.4
+    a11, a12 = scale * np.cos(angle), -scale * np.sin(angle)
+    a21, a22 = scale * np.sin(angle), scale * np.cos(angle)
+    rows = np.array([[10.0, 20.0, a11, a12, a21, a22]])
+    np.testing.assert_allclose(keypoints_from_colmap(rows), [[10, 20, scale, angle]], rtol=1e-6)
+    np.testing.assert_allclose(keypoints_from_colmap(np.array([[1.0, 2.0, 5.0, -1.0]])),
+                               [[1, 2, 5, -1]])
+    out = keypoints_from_colmap(np.array([[1.0, 2.0]]))
+    assert out.shape == (1, 4) and out[0, :2].tolist() == [1.0, 2.0]
+    with pytest.raises(ValueError):
+        keypoints_from_colmap(np.zeros((2, 3)))

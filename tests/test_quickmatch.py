@@ -1,0 +1,349 @@
+"""QuickMatch: known answers on hand-built descriptor sets, EC1/EC2, degenerate inputs,
+determinism; the pieces (density, tree, tree breaking) against hand computations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from colmap_multimatch import (FeatureSet, NeighborBackend, NeighborOptions,
+                               QuickMatchOptions, match_features)
+from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, NeighborGraph, knn_graph
+from colmap_multimatch.quickmatch import (break_tree, build_tree, density, density_rank,
+                                          quickmatch)
+
+from _helpers import assert_track_invariants, exact_options, options, track_precision_recall
+
+EXACT = NeighborOptions(backend=NeighborBackend.EXACT)
+
+
+def on_circle(angle: float, dim: int = 3) -> np.ndarray:
+    """A unit vector at ``angle`` radians on a great circle (chord length = 2 sin(da / 2))."""
+    v = np.zeros(dim, np.float32)
+    v[0], v[1] = math.cos(angle), math.sin(angle)
+    return v
+
+
+def chord(angle: float) -> float:
+    return 2.0 * math.sin(abs(angle) / 2.0)
+
+
+def partition(labels, features):
+    """Tracks as a set of frozensets of (image index, keypoint index)."""
+    labels = np.asarray(labels)
+    return {frozenset((int(features.image_index[f]), int(features.keypoint_index[f]))
+                      for f in np.flatnonzero(labels == t))
+            for t in np.unique(labels[labels >= 0])}
+
+
+def run_graph_quickmatch(fs, **kwargs):
+    graph = knn_graph(fs.descriptors, fs.offsets, EXACT)
+    labels = quickmatch(graph, fs.image_index, num_images=fs.num_images, **kwargs)
+    assert_track_invariants(labels, fs.image_index)
+    return labels
+
+
+# --------------------------------------------------------------------------- known answers
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_paper_figure1_toy_recovers_the_three_clusters(seed):
+    """4 images x 3 descriptors, 3 well separated clusters with one descriptor per image."""
+    rng = np.random.default_rng(seed)
+    dim = 16
+    centres = np.eye(dim, dtype=np.float32)[:3] + 0.2  # non-negative, pairwise far apart
+    per_image, truth = [], []
+    for _ in range(4):
+        order = rng.permutation(3)  # clusters in a different order in every image
+        per_image.append(centres[order] + rng.normal(0, 0.01, (3, dim)).astype(np.float32))
+        truth.append(order)
+    fs = FeatureSet.from_arrays(per_image)
+    truth = np.concatenate(truth)
+    expected = {frozenset((i, k) for i in range(4) for k in range(3) if truth[i * 3 + k] == c)
+                for c in range(3)}
+
+    labels = run_graph_quickmatch(fs)
+    assert partition(labels, fs) == expected
+    labels = match_features(fs, exact_options())
+    assert_track_invariants(labels, fs.image_index)
+    assert partition(labels, fs) == expected
+    assert labels.max() == 2  # exactly 3 tracks
+
+
+@pytest.mark.parametrize("angle_y, rho_edge", [
+    (0.20, 0.8), (0.26, 0.8), (0.20, 0.7), (0.20, 0.6), (0.10, 0.5), (0.29, 0.99)])
+def test_ec1_rejects_edges_long_relative_to_distinctiveness(angle_y, rho_edge):
+    """Image 0 holds x and x' (0.3 rad apart: distinctiveness chord(0.3)); image 1 holds only
+    y, at angle_y from x on the other side. x-y is a tree edge; EC1 accepts it iff
+    chord(angle_y) <= rho_edge * chord(0.3) (a ratio test). x' never matches."""
+    x, x2, y = on_circle(0.0), on_circle(0.3), on_circle(-angle_y)
+    fs = FeatureSet.from_arrays([np.stack([x, x2]), y[None]])
+    accept = chord(angle_y) <= rho_edge * chord(0.3)
+    assert abs(chord(angle_y) - rho_edge * chord(0.3)) > 1e-3  # not a borderline case
+
+    for labels in (run_graph_quickmatch(fs, rho_edge=rho_edge),
+                   match_features(fs, exact_options(quickmatch=QuickMatchOptions(
+                       rho_edge=rho_edge)))):
+        assert_track_invariants(labels, fs.image_index)
+        assert labels[1] == -1  # x' (0.3 + angle_y from y) fails EC1 for every rho_edge < 1
+        if accept:
+            assert labels[0] == labels[2] == 0
+        else:
+            assert labels.tolist() == [-1, -1, -1]
+
+
+def test_ec2_splits_a_cluster_that_would_hold_two_features_of_one_image():
+    """On a line: A (image 0) at 0, B (image 1) at 0.039, C (image 2) at 0.060, D (image 0)
+    at 0.100 rad. Tree edges, shortest first: B-C, A-B, C-D; all pass EC1 (bound rho_edge *
+    chord(0.1)), so only EC2 keeps D out of the track {A, B, C}."""
+    a, b, c, d = (on_circle(t) for t in (0.0, 0.039, 0.060, 0.100))
+    fs = FeatureSet.from_arrays([np.stack([a, d]), b[None], c[None]])
+    assert chord(0.04) <= 0.8 * chord(0.1)  # C-D would pass EC1
+    # Features: 0 = A, 1 = D (image 0), 2 = B, 3 = C.
+    for labels in (run_graph_quickmatch(fs), match_features(fs, exact_options())):
+        assert_track_invariants(labels, fs.image_index)
+        assert labels[0] == labels[2] == labels[3] == 0
+        assert labels[1] == -1
+
+
+def test_break_tree_ec2_on_a_hand_made_tree():
+    # A (image 0) -> B (image 1) <- D (image 0); every edge short, EC1 always passes.
+    parent = np.array([1, -1, 1])
+    distance = np.array([0.1, np.inf, 0.2], np.float32)
+    image_index = np.array([0, 1, 0])
+    labels = break_tree(parent, distance, image_index, np.ones(3, np.float32),
+                        rho_edge=0.8, num_images=2)
+    assert labels.tolist() == [0, 0, -1]  # the shorter edge A-B wins, D is refused
+    # With D in its own image, all three form one track.
+    labels = break_tree(parent, distance, np.array([0, 1, 2]), np.ones(3, np.float32),
+                        rho_edge=0.8, num_images=3)
+    assert labels.tolist() == [0, 0, 0]
+
+
+def test_break_tree_ec2_between_clusters():
+    """Two clusters {0 (img0), 1 (img1)} and {2 (img2), 3 (img0)} joined by the longest edge
+    1-2: refused, since both hold a feature of image 0."""
+    parent = np.array([1, 2, -1, 2])
+    distance = np.array([0.1, 0.3, np.inf, 0.2], np.float32)
+    labels = break_tree(parent, distance, np.array([0, 1, 2, 0]), np.ones(4, np.float32),
+                        rho_edge=0.8, num_images=3)
+    assert labels.tolist() == [0, 0, 1, 1]
+    labels = break_tree(parent, distance, np.array([0, 1, 2, 3]), np.ones(4, np.float32),
+                        rho_edge=0.8, num_images=4)
+    assert labels.tolist() == [0, 0, 0, 0]
+
+
+@pytest.mark.parametrize("distinctiveness_a, accepted", [(0.6, False), (0.7, True)])
+def test_break_tree_ec1_bound(distinctiveness_a, accepted):
+    """Edge of length 0.5, rho_edge 0.8: accepted iff 0.8 * min(d_A, d_B) >= 0.5."""
+    labels = break_tree(np.array([1, -1]), np.array([0.5, np.inf], np.float32),
+                        np.array([0, 1]), np.array([distinctiveness_a, 1.0], np.float32),
+                        rho_edge=0.8, num_images=2)
+    assert labels.tolist() == ([0, 0] if accepted else [-1, -1])
+
+
+def test_break_tree_ec1_uses_the_cluster_minimum():
+    """A (d 0.6) - B (d 1.0) merge by a short edge; then C (d 1.0) -> B at 0.5: the bound is
+    0.8 * min(mDist({A, B}), mDist({C})) = 0.48 < 0.5, although both endpoints have d = 1."""
+    parent = np.array([1, -1, 1])
+    distance = np.array([0.1, np.inf, 0.5], np.float32)
+    distinctiveness = np.array([0.6, 1.0, 1.0], np.float32)
+    labels = break_tree(parent, distance, np.array([0, 1, 2]), distinctiveness,
+                        rho_edge=0.8, num_images=3)
+    assert labels.tolist() == [0, 0, -1]
+    distinctiveness[0] = 0.7  # bound 0.56: now C joins
+    labels = break_tree(parent, distance, np.array([0, 1, 2]), distinctiveness,
+                        rho_edge=0.8, num_images=3)
+    assert labels.tolist() == [0, 0, 0]
+
+
+def test_break_tree_numbers_tracks_by_first_feature():
+    # Tracks {3, 4} and {0, 2}; feature 1 alone.
+    parent = np.array([2, -1, -1, 4, -1])
+    distance = np.array([0.1, np.inf, np.inf, 0.05, np.inf], np.float32)
+    labels = break_tree(parent, distance, np.array([0, 0, 1, 0, 1]), np.ones(5, np.float32),
+                        rho_edge=0.8, num_images=2)
+    assert labels.tolist() == [0, -1, 0, 1, 1]
+
+
+# --------------------------------------------------------------------------- the pieces
+
+
+def test_density_matches_hand_computation():
+    # Two points 0.2 apart, distinctiveness 1.0 and 0.5; k = 2 with one padded entry.
+    graph = NeighborGraph(indices=np.array([[1, -1], [0, -1]]),
+                          distances=np.array([[0.2, np.inf], [0.2, np.inf]], np.float32),
+                          distinctiveness=np.array([1.0, 0.5], np.float32))
+    rho = 0.25
+    d0, d1 = 1.0, 0.5
+    expected0 = math.log1p(d0) + math.log1p(d1) * math.exp(-0.2 ** 2 / (2 * (rho * d1) ** 2))
+    expected1 = math.log1p(d1) + math.log1p(d0) * math.exp(-0.2 ** 2 / (2 * (rho * d0) ** 2))
+    np.testing.assert_allclose(density(graph, rho_den=rho), [expected0, expected1], rtol=1e-6)
+
+
+def test_density_rank_breaks_ties_by_index():
+    assert density_rank(np.array([1.0, 1.0, 0.0, 2.0])).tolist() == [1, 2, 0, 3]
+
+
+def test_build_tree_parent_is_nearest_higher_density_point_of_another_image():
+    graph = NeighborGraph(
+        indices=np.array([[1, 2, 3], [2, 0, 3], [1, 0, 3], [2, 1, -1]]),
+        distances=np.array([[0.1, 0.2, 0.3], [0.05, 0.1, 0.4], [0.05, 0.2, 0.5],
+                            [0.5, 0.4, np.inf]], np.float32),
+        distinctiveness=np.ones(4, np.float32))
+    image_index = np.array([0, 1, 1, 2])
+    rank = np.array([0, 1, 2, 3])
+    parent, parent_distance = build_tree(graph, image_index, rank)
+    # 0 -> 1 (nearest, other image, higher); 1: 2 is same image, 0 lower, 3 higher -> 3;
+    # 2: 1 same image, 0 lower, 3 higher -> 3; 3 is the densest: root.
+    assert parent.tolist() == [1, 3, 3, -1]
+    np.testing.assert_allclose(parent_distance[:3], [0.1, 0.4, 0.5])
+    assert np.isinf(parent_distance[3])
+
+
+# --------------------------------------------------------------------------- degenerate inputs
+
+
+@pytest.mark.parametrize("per_image", [
+    [],  # no images at all
+    [np.zeros((0, 128), np.float32)] * 3,  # images without features
+])
+def test_no_features(per_image):
+    fs = FeatureSet.from_arrays(per_image)
+    labels = match_features(fs, exact_options())
+    assert labels.shape == (0,)
+    labels = run_graph_quickmatch(fs)
+    assert labels.shape == (0,)
+
+
+def test_one_image_makes_no_tracks():
+    rng = np.random.default_rng(0)
+    fs = FeatureSet.from_arrays([rng.random((20, 32))])
+    assert (match_features(fs, exact_options()) == -1).all()
+    assert (match_features(fs, options()) == -1).all()
+
+
+def test_single_feature():
+    fs = FeatureSet.from_arrays([np.ones((1, 8))])
+    assert match_features(fs, exact_options()).tolist() == [-1]
+
+
+def test_identical_twins_within_an_image_match_nothing():
+    u = np.ones(8, np.float32)
+    e = np.eye(8, dtype=np.float32)
+    # Image 0: u, u and e1; image 1: u and e2. The twins have distinctiveness 0.
+    fs = FeatureSet.from_arrays([np.stack([u, u, e[1]]), np.stack([u, e[2]])])
+    labels = match_features(fs, exact_options())
+    assert labels.tolist() == [-1] * 5
+    # Only twins in one image: still nothing.
+    fs = FeatureSet.from_arrays([np.stack([u, u])])
+    assert match_features(fs, exact_options()).tolist() == [-1, -1]
+
+
+@pytest.mark.parametrize("with_others", [False, True])
+def test_one_identical_descriptor_per_image_makes_one_track(with_others):
+    u = np.ones(8, np.float32)
+    e = np.eye(8, dtype=np.float32)
+    # Every image holds u; optionally also a descriptor orthogonal to everything else.
+    per_image = [np.stack([u, e[i]]) if with_others else u[None] for i in range(4)]
+    fs = FeatureSet.from_arrays(per_image)
+    labels = match_features(fs, exact_options())
+    assert_track_invariants(labels, fs.image_index)
+    u_rows = fs.offsets[:-1]
+    assert (labels[u_rows] == 0).all()
+    other = np.setdiff1d(np.arange(fs.num_features), u_rows)
+    assert (labels[other] == -1).all()
+
+
+# --------------------------------------------------------------------------- randomised
+
+
+def noisy_collection(seed, num_images=6, num_points=80, dim=32, noise=0.03, visible=0.8,
+                     outliers=10):
+    """Points seen by random subsets of images, plus outliers; returns (FeatureSet, truth)."""
+    rng = np.random.default_rng(seed)
+    centres = rng.random((num_points, dim))
+    per_image, truth = [], []
+    for _ in range(num_images):
+        seen = np.flatnonzero(rng.random(num_points) < visible)
+        ids = np.r_[seen, np.full(outliers, -1)]
+        x = np.vstack([centres[seen], rng.random((outliers, dim))])
+        x = x + rng.normal(0, noise, x.shape)
+        order = rng.permutation(len(ids))
+        per_image.append(x[order])
+        truth.append(ids[order])
+    return FeatureSet.from_arrays(per_image), np.concatenate(truth)
+
+
+@pytest.mark.parametrize("backend", [NeighborBackend.EXACT, NeighborBackend.IVF])
+def test_deterministic_for_a_seed(backend):
+    fs, _ = noisy_collection(0)
+    opts = dict(neighbors=NeighborOptions(backend=backend, num_neighbors=10), random_seed=3)
+    first = match_features(fs, options(**opts))
+    second = match_features(fs, options(**opts))
+    assert_track_invariants(first, fs.image_index)
+    assert np.array_equal(first, second)
+    assert (first >= 0).sum() > fs.num_features // 2  # it did match things
+
+
+def test_exact_backend_ignores_the_seed():
+    fs, _ = noisy_collection(1)
+    a = match_features(fs, exact_options(random_seed=0))
+    b = match_features(fs, exact_options(random_seed=7))
+    assert np.array_equal(a, b)
+
+
+def test_partition_does_not_depend_on_feature_order_within_images():
+    fs, _ = noisy_collection(2)
+    labels = match_features(fs, exact_options())
+    rng = np.random.default_rng(0)
+    perms = [rng.permutation(int(n)) for n in np.diff(fs.offsets)]
+    shuffled = FeatureSet.from_arrays(
+        [fs.descriptors[fs.offsets[i]:fs.offsets[i + 1]][p] for i, p in enumerate(perms)])
+    labels2 = match_features(shuffled, exact_options())
+    # Map the shuffled features back to their original (image, keypoint).
+    back = np.concatenate([fs.offsets[i] + p for i, p in enumerate(perms)])
+    original = FeatureSet.from_arrays(
+        [fs.descriptors[fs.offsets[i]:fs.offsets[i + 1]] for i in range(fs.num_images)])
+    remapped = np.full(fs.num_features, -1, np.int64)
+    remapped[back] = labels2
+    assert partition(remapped, original) == partition(labels, fs)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_random_collections_are_matched_correctly(seed):
+    fs, truth = noisy_collection(seed)
+    labels = match_features(fs, exact_options())
+    assert_track_invariants(labels, fs.image_index)
+    tracks = partition(labels, fs)
+    assert len(tracks) >= 60  # most of the 80 points
+    # Nearly every track holds features of a single point and no outlier (an outlier can
+    # legitimately join a track in an image where the point is not seen).
+    precision, recall = track_precision_recall(labels, truth)
+    assert precision >= 0.9, precision
+    assert recall >= 0.8, recall
+    # A matcher that ignored the descriptors would not pass these thresholds.
+    shuffled = np.random.default_rng(seed).permutation(labels)
+    assert track_precision_recall(shuffled, truth)[0] < 0.5
+
+
+def test_min_track_length_drops_short_tracks():
+    from colmap_multimatch.tracks import drop_short_tracks
+
+    fs, _ = noisy_collection(5, visible=0.5)
+    base = match_features(fs, exact_options())
+    long = match_features(fs, exact_options(min_track_length=4))
+    assert_track_invariants(long, fs.image_index, min_length=4)
+    assert np.array_equal(long, drop_short_tracks(base, 4))
+    assert (long >= 0).sum() < (base >= 0).sum()
+
+
+def test_quickmatch_on_graph_with_all_distinctiveness_maximal():
+    """All features alone in their images: no EC1 limit below rho_edge * sqrt(2)."""
+    fs = FeatureSet.from_arrays([on_circle(0.01 * i)[None] for i in range(5)])
+    graph = knn_graph(fs.descriptors, fs.offsets, EXACT)
+    assert np.allclose(graph.distinctiveness, MAX_DISTINCTIVENESS)
+    labels = quickmatch(graph, fs.image_index, num_images=5)
+    assert labels.tolist() == [0] * 5

@@ -90,7 +90,7 @@ def run_method(method: str, features: Path, work: Path, image_path: Path, ground
         "mean_track_length": best.mean_track_length if best else 0.0,
         "reprojection_error": best.mean_reprojection_error if best else 0.0,
         "mapping_seconds": mapping_seconds,
-        "auc": auc,
+        "auc": {str(t): value for t, value in auc.items()},
     }
 
 
@@ -106,6 +106,8 @@ def main(argv=None) -> int:
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value, e.g. QuickMatch.rho_edge=0.8")
     parser.add_argument("--output", type=Path, default=None, help="write results as JSON here")
+    parser.add_argument("--markdown", type=Path, default=None,
+                        help="write the results table as Markdown here (for the README)")
     args = parser.parse_args(argv)
     if not args.datasets.is_dir():
         print(f"datasets folder {args.datasets} not found: nothing to benchmark", file=sys.stderr)
@@ -134,10 +136,27 @@ def main(argv=None) -> int:
                   f"{row['verified_pairs']:6d} {row['inlier_matches']:8d} {row['tracks']:7d} "
                   f"{row['conflicted_tracks']:10d} {row['registered']:>2d}/{row['images']:<3d} "
                   f"{row['points3D']:7d} {row['mean_track_length']:7.2f} "
-                  f"{row['reprojection_error']:6.3f} {row['auc'][5]:6.1f}", flush=True)
+                  f"{row['reprojection_error']:6.3f} {row['auc']['5']:6.1f}", flush=True)
     if args.output:
         args.output.write_text(json.dumps(results, indent=2))
+    if args.markdown:
+        args.markdown.write_text(markdown_table(results))
     return 0
+
+
+def markdown_table(results: list[dict]) -> str:
+    lines = ["| scene | method | match + verification s | time ratio | peak MiB | verified pairs | "
+             "inlier matches | tracks | conflicted tracks | registered | 3D points | "
+             "mean track length | reprojection error px | AUC@5 |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        lines.append(
+            f"| {r['scene']} | {r['method']} | {r['seconds_matching_verification']:.2f} | "
+            f"{r['time_ratio_to_first']:.2f} | {r['peak_memory_mib']:.0f} | {r['verified_pairs']} | "
+            f"{r['inlier_matches']} | {r['tracks']} | {r['conflicted_tracks']} | "
+            f"{r['registered']}/{r['images']} | {r['points3D']} | {r['mean_track_length']:.2f} | "
+            f"{r['reprojection_error']:.3f} | {r['auc']['5']:.1f} |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

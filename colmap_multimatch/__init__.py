@@ -7,13 +7,15 @@ one feature per image, and writes them back as COLMAP matches and two-view geome
 from .database import DatabaseNotEmptyError
 from .features import FeatureSet
 from .matcher import MatchSummary, match_database, match_features
-from .options import Method, MultiMatchOptions, NeighborBackend, NeighborOptions, QuickMatchOptions
+from .options import (GameOptions, Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
+                      QuickMatchOptions)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "DatabaseNotEmptyError",
     "FeatureSet",
+    "GameOptions",
     "MatchSummary",
     "Method",
     "MultiMatchOptions",

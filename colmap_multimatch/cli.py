@@ -21,7 +21,7 @@ from .options import Method, MultiMatchOptions
 logger = logging.getLogger("colmap_multimatch")
 
 #: Option sections: CLI name -> field of MultiMatchOptions.
-_SECTIONS = {"Neighbors": "neighbors", "QuickMatch": "quickmatch"}
+_SECTIONS = {"Neighbors": "neighbors", "QuickMatch": "quickmatch", "Game": "game"}
 #: COLMAP's names for the top-level options, accepted beside ours.
 _ALIASES = {"skip_geometric_verification": ["--FeatureMatching.skip_geometric_verification"],
             "num_threads": ["--FeatureMatching.num_threads"]}
@@ -42,6 +42,7 @@ def _parse_bool(text: str) -> bool:
 
 def _add_field(parser, flag: str, dest: str, default, help_text: str = "", aliases=()) -> None:
     metavar = flag.rsplit(".", 1)[-1].lstrip("-").upper()
+    help_text = help_text.replace("%", "%%")  # argparse formats help with %
     if isinstance(default, bool):
         parser.add_argument(flag, *aliases, dest=dest, type=_parse_bool, nargs="?", const=True,
                             default=None, metavar="0|1", help=f"{help_text} (default {int(default)})")

@@ -86,6 +86,7 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
         if not images:
             raise ValueError(f"the database {name!r} holds no images: "
                              "run feature extraction first (colmap feature_extractor)")
+        cameras = {camera.camera_id: camera for camera in database.read_all_cameras()}
         kept, descriptors, keypoints, skipped = [], [], [], []
         for image in images:
             reason = None
@@ -118,12 +119,24 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
         found = "; ".join(f"{dim}-D in {len(names)} images (e.g. {names[0]!r})"
                           for dim, names in sorted(dims.items()))
         raise ValueError(f"descriptors of mixed dimensions in {name!r}: {found}")
+    normalized, focal_lengths = [], []
+    for image, image_keypoints in zip(kept, keypoints):
+        camera = cameras.get(image.camera_id)
+        if camera is None:
+            normalized.append(image_keypoints[:, :2].astype(np.float64))
+            focal_lengths.append(1.0)
+        else:
+            normalized.append(np.asarray(camera.cam_from_img(
+                image_keypoints[:, :2].astype(np.float64)), dtype=np.float64))
+            focal_lengths.append(float(camera.mean_focal_length()))
     return FeatureSet.from_arrays(
         descriptors, keypoints,
         image_ids=[image.image_id for image in kept],
         camera_ids=[image.camera_id for image in kept],
         image_names=[image.name for image in kept],
         skipped_images=skipped,
+        normalized_coords_per_image=normalized,
+        focal_lengths=focal_lengths,
     )
 
 
@@ -338,6 +351,14 @@ def verify(database_path: Path, verification_options=None, *, num_threads: int =
             two_view_geometry_options=two_view_options),
         database_path, table="two_view_geometries", total=num_pairs,
         desc="geometric verification", progress=progress)
+
+
+def read_raw_matches(database_path: str | os.PathLike) -> dict[tuple[int, int], np.ndarray]:
+    """The matches table: {(image_id1, image_id2): (M, 2) keypoint indices}."""
+    with open_database(database_path) as database:
+        pair_ids, matches = database.read_all_matches()
+        return {tuple(int(i) for i in pycolmap.pair_id_to_image_pair(pair_id)): np.asarray(m)
+                for pair_id, m in zip(pair_ids, matches) if len(m)}
 
 
 def read_verified_matches(database_path: str | os.PathLike

@@ -166,3 +166,110 @@ def symmetric_epipolar_distance(fundamental: np.ndarray, points1: np.ndarray,
     d2 = residual / np.maximum(np.hypot(line2[:, 0], line2[:, 1]), 1e-12)
     d1 = residual / np.maximum(np.hypot(line1[:, 0], line1[:, 1]), 1e-12)
     return 0.5 * (d1 + d2)
+
+
+def track_epipolar_errors(labels: np.ndarray, image_index: np.ndarray, points: np.ndarray,
+                          image_names: list[str], ground_truth) -> tuple[np.ndarray, np.ndarray]:
+    """Mean epipolar distance of every track (Eq. 9 of the game-theoretic paper).
+
+    The error of a track is the mean, over all ordered pairs of its features in different
+    images, of the distance of one feature to the epipolar line of the other under the
+    ground-truth cameras (the mean of the symmetric distance over unordered pairs).
+
+    Parameters
+    ----------
+    labels : (N,) int
+        Track of every feature (-1 none).
+    image_index : (N,) int
+    points : (N, 2) float
+        Pixel coordinates.
+    image_names : list of str
+        Name of each image index, matched to the ground truth by name.
+
+    Returns
+    -------
+    errors : (T,) float64
+        Per track, nan where no pair of its images is in the ground truth.
+    pair_errors : (M,) float64
+        Symmetric epipolar distance of every pairwise match the tracks induce.
+    """
+    from .tracks import tracks_to_pair_matches
+
+    labels = np.asarray(labels)
+    num_tracks = int(labels.max()) + 1 if labels.size and labels.max() >= 0 else 0
+    feature = np.arange(labels.size)
+    pairs = tracks_to_pair_matches(labels, image_index, feature, check=False)
+    truth = {image.name for image in ground_truth.images.values() if image.has_pose}
+    sums = np.zeros(num_tracks)
+    counts = np.zeros(num_tracks)
+    pair_errors = np.full(pairs.num_matches, np.nan)
+    for p, (i1, i2, matches) in enumerate(pairs):
+        if image_names[i1] not in truth or image_names[i2] not in truth:
+            continue
+        fundamental = fundamental_from_ground_truth(ground_truth, image_names[i1], image_names[i2])
+        f1, f2 = matches[:, 0].astype(np.int64), matches[:, 1].astype(np.int64)
+        distance = symmetric_epipolar_distance(fundamental, points[f1], points[f2])
+        pair_errors[pairs.offsets[p]:pairs.offsets[p + 1]] = distance
+        np.add.at(sums, labels[f1], distance)
+        np.add.at(counts, labels[f1], 1)
+    with np.errstate(invalid="ignore"):
+        errors = sums / counts
+    return errors, pair_errors
+
+
+@dataclass
+class TrackAccuracy:
+    num_tracks: int
+    num_correct_tracks: int
+    num_matches: int
+    num_correct_matches: int
+    threshold: float
+
+    @property
+    def correct_track_ratio(self) -> float:
+        return self.num_correct_tracks / self.num_tracks if self.num_tracks else 0.0
+
+    @property
+    def match_precision(self) -> float:
+        return self.num_correct_matches / self.num_matches if self.num_matches else 0.0
+
+
+def track_accuracy(labels, image_index, points, image_names, ground_truth,
+                   threshold: float = 3.0) -> TrackAccuracy:
+    """Correct-track ratio (Eq. 9 below ``threshold`` px) and match precision of tracks."""
+    errors, pair_errors = track_epipolar_errors(labels, image_index, points, image_names,
+                                                ground_truth)
+    known = np.isfinite(errors)
+    known_pairs = np.isfinite(pair_errors)
+    return TrackAccuracy(int(known.sum()), int((errors[known] < threshold).sum()),
+                         int(known_pairs.sum()), int((pair_errors[known_pairs] < threshold).sum()),
+                         threshold)
+
+
+def component_labels(num_keypoints: dict[int, int],
+                     pair_matches: dict[tuple[int, int], np.ndarray]) -> np.ndarray:
+    """Tracks of a pairwise matcher: connected components of its match graph.
+
+    Returns (N,) labels over the features of all images in image-id order (-1 for features
+    in no match), the order of :class:`~colmap_multimatch.features.FeatureSet` rows.
+    """
+    image_ids = sorted(num_keypoints)
+    offset, start = {}, 0
+    for image_id in image_ids:
+        offset[image_id] = start
+        start += int(num_keypoints[image_id])
+    labels = np.full(start, -1, np.int64)
+    rows, cols = [], []
+    for (id1, id2), matches in pair_matches.items():
+        matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
+        rows.append(matches[:, 0] + offset[id1])
+        cols.append(matches[:, 1] + offset[id2])
+    if not rows or start == 0:
+        return labels
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(start, start))
+    _, component = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    sizes = np.bincount(component)
+    in_track = sizes[component] >= 2
+    _, labels[in_track] = np.unique(component[in_track], return_inverse=True)
+    return labels

@@ -33,6 +33,11 @@ class FeatureSet:
     image_names : list of str
     skipped_images : list of str
         Names of database images without keypoints or descriptors.
+    normalized_coords : (N, 2) float64
+        Keypoints in normalised camera coordinates (the camera model undone); the pixel
+        coordinates where the cameras are unknown.
+    focal_lengths : (I,) float64
+        Mean focal length of each image's camera in pixels (1 where unknown).
     """
 
     descriptors: np.ndarray
@@ -44,6 +49,21 @@ class FeatureSet:
     camera_ids: np.ndarray
     image_names: list[str]
     skipped_images: list[str] = field(default_factory=list)
+    normalized_coords: np.ndarray | None = None
+    focal_lengths: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.normalized_coords is None:
+            object.__setattr__(self, "normalized_coords",
+                               self.keypoints[:, :2].astype(np.float64))
+        if self.focal_lengths is None:
+            object.__setattr__(self, "focal_lengths", np.ones(self.image_ids.shape[0]))
+
+    @property
+    def scales_normalized(self) -> np.ndarray:
+        """(N,) keypoint scale in units of its camera's focal length."""
+        return (self.keypoints[:, 2].astype(np.float64)
+                / self.focal_lengths[self.image_index]).clip(min=1e-12)
 
     @property
     def num_features(self) -> int:
@@ -55,7 +75,8 @@ class FeatureSet:
 
     @classmethod
     def from_arrays(cls, descriptors_per_image, keypoints_per_image=None, *, image_ids=None,
-                    camera_ids=None, image_names=None, skipped_images=()) -> "FeatureSet":
+                    camera_ids=None, image_names=None, skipped_images=(),
+                    normalized_coords_per_image=None, focal_lengths=None) -> "FeatureSet":
         """Stack per-image arrays into a FeatureSet.
 
         Parameters
@@ -105,6 +126,10 @@ class FeatureSet:
             image_names=(list(image_names) if image_names is not None
                          else [f"image{i}" for i in range(num_images)]),
             skipped_images=list(skipped_images),
+            normalized_coords=(None if normalized_coords_per_image is None else np.concatenate(
+                [np.asarray(c, np.float64).reshape(-1, 2) for c in normalized_coords_per_image]
+                + [np.zeros((0, 2))])),
+            focal_lengths=None if focal_lengths is None else np.asarray(focal_lengths, np.float64),
         )
 
 

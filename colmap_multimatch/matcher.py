@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from . import database as db
+from . import game
 from .features import FeatureSet
 from .neighbors import knn_graph, set_num_threads
 from .options import Method, MultiMatchOptions
@@ -81,13 +82,30 @@ def match_features(features: FeatureSet, options: MultiMatchOptions | None = Non
     return _cluster(features, graph, options)
 
 
-def _cluster(features: FeatureSet, graph, options: MultiMatchOptions) -> np.ndarray:
-    if options.method == Method.QUICKMATCH:
+def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
+             progress: bool = False) -> np.ndarray:
+    from tqdm.auto import tqdm
+
+    if options.method in (Method.QUICKMATCH, Method.HYBRID):
         labels = quickmatch(graph, features.image_index, num_images=features.num_images,
                             rho_den=options.quickmatch.rho_den,
                             rho_edge=options.quickmatch.rho_edge)
+        members = game.labels_to_members(labels)
+    elif options.method == Method.GAME:
+        counts = np.diff(features.offsets)
+        with tqdm(total=features.num_features, desc="selection games", unit="feature",
+                  disable=not progress, leave=False) as bar:
+            members, strength = game.select_multi_features(
+                features.descriptors, features.image_index, counts, graph.indices,
+                graph.distances, options.game, progress=bar.update)
     else:  # pragma: no cover - check() rejects other values
         raise ValueError(f"unknown method {options.method!r}")
+    if options.method in (Method.GAME, Method.HYBRID):
+        survives, strength = game.validate_multi_features(
+            members, features.image_index, features.num_images, features.normalized_coords,
+            features.scales_normalized, options.game)
+        labels = game.disjoint_labels(members[survives], strength[survives],
+                                      features.num_features, min_length=2)
     labels = drop_short_tracks(labels, options.min_track_length)
     check_tracks(labels, features.image_index)
     return labels
@@ -148,7 +166,7 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         timings["neighbors"] = time.perf_counter() - start
 
         start = time.perf_counter()
-        labels = _cluster(features, graph, options)
+        labels = _cluster(features, graph, options, progress=options.progress)
         pair_matches = tracks_to_pair_matches(labels, features.image_index,
                                               features.keypoint_index)
         timings["matching"] = time.perf_counter() - start

@@ -18,6 +18,8 @@ class Method(str, enum.Enum):
     """Multi-image matching method."""
 
     QUICKMATCH = "quickmatch"
+    GAME = "game"  # multi-feature selection games, then the validation game
+    HYBRID = "hybrid"  # QuickMatch tracks as the hypotheses of the validation game
 
     def __str__(self) -> str:
         return self.value
@@ -106,12 +108,65 @@ class QuickMatchOptions(_Options):
 
 
 @dataclass(kw_only=True)
+class GameOptions(_Options):
+    """The game-theoretic matcher (Cosmo et al.), sections III-A and III-B.
+
+    Descriptor distances are between L2-normalised descriptors (in [0, sqrt 2]); the paper's
+    setting is num_queries=2000, play_until_exhausted=0, max_hypotheses_per_image large,
+    validation_neighbors=0 (one global validation game), sigma_a=1, sigma_b=0.7.
+    """
+
+    density_neighbors: int = _opt(10, "k of the k-NN density d_k(x) = k / |B_k(x)| (paper: 10).")
+    num_queries: int = _opt(2000, "Selection games played on the N least dense descriptors "
+                            "(paper: 2000); ignored with play_until_exhausted.")
+    play_until_exhausted: bool = _opt(True, "Keep playing selection games, least dense first, "
+                                      "until every feature is in a multi-feature or has been a "
+                                      "query (2000 tracks are too few for SfM).")
+    hypothesis_ratio: float = _opt(0.2, "Share p of each image's features closest to the query "
+                                   "that enter its game (paper: 20%), among the k-NN graph's "
+                                   "neighbours of the query.")
+    max_hypotheses_per_image: int = _opt(3, "Cap on the hypotheses of one image per game.")
+    sigma_a: float = _opt(0.15, "Descriptor payoff width (Eq. 2), in units of normalised "
+                          "descriptor distance (paper: 1 in its units).")
+    sigma_b: float = _opt(0.1, "Geometric payoff width (Eq. 5), on the relative "
+                          "multi-feature variance (paper: 0.7 in its units).")
+    validation_neighbors: int = _opt(16, "Each multi-feature plays its validation game against "
+                                     "this many multi-features nearest to it in the images; 0 "
+                                     "plays one global game (the paper).")
+    min_shared_images: int = _opt(3, "Images two multi-features must share for a geometric "
+                                  "payoff (with two, every pair fits exactly).")
+    relative_variance: bool = _opt(True, "Eq. 8 variance divided by the squared mean distance "
+                                   "(scale-free); 0 = the raw variance.")
+    keep_short_tracks: bool = _opt(True, "Keep multi-features too short to be validated "
+                                   "(fewer than min_shared_images features); COLMAP's "
+                                   "verification still checks them.")
+    max_iterations: int = _opt(200, "Replicator dynamics iteration cap.")
+    batch_size: int = _opt(4096, "Games played at once.")
+
+    def check(self) -> None:
+        _require(self.density_neighbors >= 1, "density_neighbors", self.density_neighbors, ">= 1")
+        _require(self.num_queries >= 1, "num_queries", self.num_queries, ">= 1")
+        _require(0 < self.hypothesis_ratio <= 1, "hypothesis_ratio", self.hypothesis_ratio,
+                 "in (0, 1]")
+        _require(self.max_hypotheses_per_image >= 1, "max_hypotheses_per_image",
+                 self.max_hypotheses_per_image, ">= 1")
+        _require(self.sigma_a > 0, "sigma_a", self.sigma_a, "> 0")
+        _require(self.sigma_b > 0, "sigma_b", self.sigma_b, "> 0")
+        _require(self.validation_neighbors >= 0, "validation_neighbors",
+                 self.validation_neighbors, ">= 0")
+        _require(self.min_shared_images >= 2, "min_shared_images", self.min_shared_images, ">= 2")
+        _require(self.max_iterations >= 1, "max_iterations", self.max_iterations, ">= 1")
+        _require(self.batch_size >= 1, "batch_size", self.batch_size, ">= 1")
+
+
+@dataclass(kw_only=True)
 class MultiMatchOptions(_Options):
     """Options of :func:`colmap_multimatch.match_database`."""
 
     method: Method = _opt(Method.QUICKMATCH, "Multi-image matching method")
     neighbors: NeighborOptions = field(default_factory=NeighborOptions)
     quickmatch: QuickMatchOptions = field(default_factory=QuickMatchOptions)
+    game: GameOptions = field(default_factory=GameOptions)
     min_track_length: int = _opt(2,
         "Tracks shorter than this are dropped (2 keeps every pairwise match).")
     skip_geometric_verification: bool = _opt(False,
@@ -134,3 +189,4 @@ class MultiMatchOptions(_Options):
         _require(self.random_seed >= 0, "random_seed", self.random_seed, ">= 0")
         self.neighbors.check()
         self.quickmatch.check()
+        self.game.check()

@@ -97,8 +97,11 @@ def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
 
 
 def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
-                           keypoint_index: np.ndarray) -> PairMatches:
+                           keypoint_index: np.ndarray, *, check: bool = True) -> PairMatches:
     """Every pair of features inside a track, grouped by image pair (i1 < i2).
+
+    With ``check=False`` tracks may hold several features of one image (a pairwise
+    matcher's components, for evaluation): pairs within one image are left out.
 
     Parameters
     ----------
@@ -113,7 +116,8 @@ def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
     labels = np.asarray(labels)
     image_index = np.asarray(image_index, dtype=np.int64)
     keypoint_index = np.asarray(keypoint_index, dtype=np.int64)
-    check_tracks(labels, image_index)
+    if check:
+        check_tracks(labels, image_index)
     members = np.flatnonzero(labels >= 0)
     # Sort members by (track, image): each track is a contiguous, image-ordered run.
     members = members[np.lexsort((image_index[members], labels[members]))]
@@ -135,6 +139,8 @@ def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
                            np.zeros((0, 2), np.uint32))
     first = np.concatenate(firsts)
     second = np.concatenate(seconds)
+    different = image_index[first] != image_index[second]
+    first, second = first[different], second[different]
     img1, img2 = image_index[first], image_index[second]
     kp1, kp2 = keypoint_index[first], keypoint_index[second]
     order = np.lexsort((kp2, kp1, img2, img1))

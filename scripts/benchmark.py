@@ -22,7 +22,8 @@ from pathlib import Path
 import pycolmap
 
 from colmap_multimatch import database as cmdb
-from colmap_multimatch.evaluate import best_model_auc, track_consistency
+from colmap_multimatch.evaluate import (best_model_auc, component_labels, track_accuracy,
+                                       track_consistency)
 from colmap_multimatch.mapping import incremental_mapping
 
 SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing"]
@@ -56,6 +57,14 @@ def extract(scene_dir: Path, cache: Path) -> Path:
     return features
 
 
+def accuracy(labels, feature_set, ground_truth) -> dict:
+    result = track_accuracy(labels, feature_set.image_index, feature_set.keypoints[:, :2],
+                            feature_set.image_names, ground_truth)
+    return {"tracks": result.num_tracks, "correct_track_ratio": result.correct_track_ratio,
+            "matches": result.num_matches, "correct_matches": result.num_correct_matches,
+            "match_precision": result.match_precision}
+
+
 def run_method(method: str, features: Path, work: Path, image_path: Path, ground_truth,
                options: dict) -> dict:
     run_dir = work / method
@@ -71,6 +80,12 @@ def run_method(method: str, features: Path, work: Path, image_path: Path, ground
                              if line.startswith("RESULT ")))
     num_keypoints, inliers = cmdb.read_verified_matches(database)
     consistency = track_consistency(num_keypoints, inliers)
+    feature_set = cmdb.read_feature_set(database)
+    # Tracks as written (for a pairwise matcher: components of its raw matches) and as left
+    # by COLMAP's verification (components of the inlier matches), against the ground truth.
+    raw = accuracy(component_labels(num_keypoints, cmdb.read_raw_matches(database)),
+                   feature_set, ground_truth)
+    verified = accuracy(component_labels(num_keypoints, inliers), feature_set, ground_truth)
     reconstructions, models, mapping_seconds = incremental_mapping(
         database, image_path, run_dir / "sparse", progress=False)
     auc = best_model_auc(list(reconstructions.values()), ground_truth)
@@ -91,6 +106,8 @@ def run_method(method: str, features: Path, work: Path, image_path: Path, ground
         "reprojection_error": best.mean_reprojection_error if best else 0.0,
         "mapping_seconds": mapping_seconds,
         "auc": {str(t): value for t, value in auc.items()},
+        "raw_tracks": raw,
+        "verified_tracks": verified,
     }
 
 
@@ -99,7 +116,8 @@ def main(argv=None) -> int:
     parser.add_argument("--datasets", type=Path, default=Path(__file__).resolve().parents[2]
                         / "shared" / "datasets")
     parser.add_argument("--scenes", nargs="+", default=SCENES)
-    parser.add_argument("--methods", nargs="+", default=["exhaustive", "quickmatch"])
+    parser.add_argument("--methods", nargs="+",
+                        default=["exhaustive", "quickmatch", "game", "hybrid"])
     parser.add_argument("--work_dir", type=Path, default=Path("benchmark_work"))
     parser.add_argument("--cache_dir", type=Path, default=None,
                         help="where features databases are kept between runs (default: work_dir)")
@@ -117,7 +135,8 @@ def main(argv=None) -> int:
     results = []
     header = (f"{'scene':18s} {'method':11s} {'match+verif s':>13s} {'ratio':>6s} {'peak MiB':>8s} "
               f"{'pairs':>6s} {'inliers':>8s} {'tracks':>7s} {'conflicted':>10s} {'reg':>6s} "
-              f"{'points':>7s} {'trk len':>7s} {'reproj':>6s} {'AUC@5':>6s}")
+              f"{'points':>7s} {'trk len':>7s} {'reproj':>6s} {'AUC@5':>6s} {'raw ctr':>7s} "
+              f"{'raw ok':>7s} {'ver ctr':>7s} {'ver ok':>7s}")
     print(header)
     for scene in args.scenes:
         scene_dir = args.datasets / scene
@@ -136,7 +155,11 @@ def main(argv=None) -> int:
                   f"{row['verified_pairs']:6d} {row['inlier_matches']:8d} {row['tracks']:7d} "
                   f"{row['conflicted_tracks']:10d} {row['registered']:>2d}/{row['images']:<3d} "
                   f"{row['points3D']:7d} {row['mean_track_length']:7.2f} "
-                  f"{row['reprojection_error']:6.3f} {row['auc']['5']:6.1f}", flush=True)
+                  f"{row['reprojection_error']:6.3f} {row['auc']['5']:6.1f} "
+                  f"{row['raw_tracks']['correct_track_ratio']:7.3f} "
+                  f"{row['raw_tracks']['correct_matches']:7d} "
+                  f"{row['verified_tracks']['correct_track_ratio']:7.3f} "
+                  f"{row['verified_tracks']['correct_matches']:7d}", flush=True)
     if args.output:
         args.output.write_text(json.dumps(results, indent=2))
     if args.markdown:
@@ -147,15 +170,19 @@ def main(argv=None) -> int:
 def markdown_table(results: list[dict]) -> str:
     lines = ["| scene | method | match + verification s | time ratio | peak MiB | verified pairs | "
              "inlier matches | tracks | conflicted tracks | registered | 3D points | "
-             "mean track length | reprojection error px | AUC@5 |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "mean track length | reprojection error px | AUC@5 | correct-track ratio (written / "
+             "verified) | correct matches (written / verified) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         lines.append(
             f"| {r['scene']} | {r['method']} | {r['seconds_matching_verification']:.2f} | "
             f"{r['time_ratio_to_first']:.2f} | {r['peak_memory_mib']:.0f} | {r['verified_pairs']} | "
             f"{r['inlier_matches']} | {r['tracks']} | {r['conflicted_tracks']} | "
             f"{r['registered']}/{r['images']} | {r['points3D']} | {r['mean_track_length']:.2f} | "
-            f"{r['reprojection_error']:.3f} | {r['auc']['5']:.1f} |")
+            f"{r['reprojection_error']:.3f} | {r['auc']['5']:.1f} | "
+            f"{r['raw_tracks']['correct_track_ratio']:.3f} / "
+            f"{r['verified_tracks']['correct_track_ratio']:.3f} | "
+            f"{r['raw_tracks']['correct_matches']} / {r['verified_tracks']['correct_matches']} |")
     return "\n".join(lines) + "\n"
 
 

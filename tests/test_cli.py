@@ -12,7 +12,7 @@ from pathlib import Path
 import pycolmap
 import pytest
 
-from colmap_multimatch import (Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
+from colmap_multimatch import (GameOptions, Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
                                QuickMatchOptions)
 from colmap_multimatch.cli import main, options_from_dict
 
@@ -68,11 +68,12 @@ def test_command_help_exits_zero(command, capsys):
                      "--TwoViewGeometry.min_num_inliers"):
             assert flag in out
         # Every option field has its flag.
-        for section, cls in (("Neighbors", NeighborOptions), ("QuickMatch", QuickMatchOptions)):
+        for section, cls in (("Neighbors", NeighborOptions), ("QuickMatch", QuickMatchOptions),
+                             ("Game", GameOptions)):
             for f in dataclasses.fields(cls):
                 assert f"--{section}.{f.name}" in out
         for f in dataclasses.fields(MultiMatchOptions):
-            if f.name not in ("neighbors", "quickmatch"):
+            if f.name not in ("neighbors", "quickmatch", "game"):
                 assert f"--{f.name}" in out
 
 

@@ -1,0 +1,256 @@
+"""The game-theoretic matcher: replicator dynamics, selection game, validation payoff, and the
+game / hybrid methods end to end on synthetic ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from colmap_multimatch import GameOptions, Method, MultiMatchOptions, match_features
+from colmap_multimatch.database import read_feature_set
+from colmap_multimatch.game import (disjoint_labels, labels_to_members, members_to_table,
+                                    multi_feature_variance, one_per_image, play_selection_games,
+                                    replicator_dynamics, selection_hypotheses)
+from colmap_multimatch.quickmatch import quickmatch
+from colmap_multimatch.neighbors import knn_graph
+
+from _helpers import assert_track_invariants, make_synthetic_database, track_precision_recall
+
+
+# ----------------------------------------------------------------- replicator dynamics
+
+
+def test_pairwise_game_of_figure1_keeps_the_coherent_pair():
+    """Fig. 1 (top): hypotheses A1, A2, B3, C4; A1 and A2 break one-to-one (payoff 0); A2 and
+    B3 support each other more than anything else: the ESS is {A2, B3}."""
+    payoff = np.array([[0.0, 0.0, 0.2, 0.3],
+                       [0.0, 0.0, 0.9, 0.2],
+                       [0.2, 0.9, 0.0, 0.3],
+                       [0.3, 0.2, 0.3, 0.0]])
+    result = replicator_dynamics(payoff)
+    assert result.support.tolist() == [False, True, True, False]
+    np.testing.assert_allclose(result.population, [0, 0.5, 0.5, 0], atol=1e-6)
+    # An ESS: no strategy outside the support earns more than the population's mean payoff.
+    fitness = payoff @ result.population
+    mean = result.population @ fitness
+    assert np.all(fitness[~result.support] < mean)
+
+
+def test_multi_way_game_of_figure1_selects_one_feature_per_image():
+    """Fig. 1 (middle): 10 features in three images (3 + 4 + 3); A, 1 and alpha are mutually
+    similar, the rest are clutter. The evolved support is {A, 1, alpha}."""
+    rng = np.random.default_rng(3)
+    images = np.array([0, 0, 0, 1, 1, 1, 1, 2, 2, 2])
+    planted = [0, 3, 7]
+    similarity = rng.uniform(0.05, 0.3, (10, 10))
+    similarity = (similarity + similarity.T) / 2
+    for a in planted:
+        for b in planted:
+            similarity[a, b] = 0.95
+    payoff = np.where(images[:, None] == images[None, :], 0.0, similarity)
+    result = replicator_dynamics(payoff)
+    assert np.flatnonzero(result.support).tolist() == planted
+
+
+def test_batched_games_equal_games_played_one_by_one():
+    rng = np.random.default_rng(0)
+    games = rng.uniform(0, 1, (5, 6, 6))
+    games = (games + games.transpose(0, 2, 1)) / 2
+    valid = np.ones((5, 6), bool)
+    valid[2, 4:] = False  # a smaller game, padded
+    games[2, 4:, :] = games[2, :, 4:] = 0
+    batch = replicator_dynamics(games, valid)
+    for b in range(5):
+        alone = replicator_dynamics(games[b][valid[b]][:, valid[b]])
+        np.testing.assert_allclose(batch.population[b][valid[b]], alone.population, atol=1e-12)
+    assert np.all(batch.population[2, 4:] == 0)
+    np.testing.assert_allclose(batch.population.sum(axis=1), 1.0)
+
+
+def test_degenerate_games():
+    # All-zero payoff: nothing to select, the population stays at the barycentre.
+    result = replicator_dynamics(np.zeros((3, 3)))
+    np.testing.assert_allclose(result.population, 1 / 3)
+    # One strategy.
+    assert replicator_dynamics(np.zeros((1, 1))).population.tolist() == [1.0]
+    with pytest.raises(ValueError, match="non-negative"):
+        replicator_dynamics(-np.ones((2, 2)))
+    with pytest.raises(ValueError, match="payoff must be"):
+        replicator_dynamics(np.ones((2, 3)))
+
+
+def test_seeded_perturbation_is_deterministic():
+    payoff = np.random.default_rng(1).uniform(0, 1, (7, 7))
+    payoff = (payoff + payoff.T) / 2
+    a = replicator_dynamics(payoff, perturbation=0.1, seed=5)
+    b = replicator_dynamics(payoff, perturbation=0.1, seed=5)
+    np.testing.assert_array_equal(a.population, b.population)
+
+
+# ------------------------------------------------------------------ selection game
+
+
+def _unit(vectors):
+    vectors = np.asarray(vectors, np.float32)
+    return vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
+
+
+def test_selection_game_theorem1_holds_with_ties():
+    """Two identical features in image 1 tie exactly (the dynamics keep their ratio): the
+    multi-feature still holds one feature per image."""
+    base = np.eye(8, dtype=np.float32)[0] + 0.05
+    descriptors = _unit([base, base + 0.01, base + 0.01, base - 0.01, np.eye(8)[5] + 0.05])
+    images = np.array([0, 1, 1, 2, 2])
+    hypotheses = np.array([[0, 1, 2, 3, 4]])
+    members, cohesion = play_selection_games(hypotheses, descriptors, images, sigma_a=0.2)
+    chosen = members[0][members[0] >= 0]
+    assert np.unique(images[chosen]).size == chosen.size  # Theorem 1
+    assert set(images[chosen]) == {0, 1, 2}
+    assert 4 not in chosen and cohesion[0] > 0
+
+
+def test_one_per_image_keeps_the_strongest():
+    population = np.array([[0.4, 0.35, 0.25]])
+    support = np.array([[True, True, True]])
+    images = np.array([[0, 0, 1]])
+    assert one_per_image(population, support, images).tolist() == [[True, False, True]]
+
+
+def test_selection_hypotheses_respect_the_cap_and_availability():
+    rng = np.random.default_rng(0)
+    per_image = [rng.normal(size=(20, 16)) for _ in range(4)]
+    from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
+
+    fs = FeatureSet.from_arrays(per_image)
+    graph = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(num_neighbors=30,
+                                                                  backend=NeighborBackend.EXACT))
+    queries = np.array([0, 25, 70])
+    counts = np.diff(fs.offsets)
+    hyp = selection_hypotheses(queries, graph.indices, fs.image_index, counts, ratio=1.0, cap=2)
+    assert hyp[:, 0].tolist() == queries.tolist()  # every query plays its own game
+    for row in hyp:
+        images = fs.image_index[row[row >= 0]]
+        assert np.bincount(images).max() <= 2 + 1  # the query's own image: itself + cap
+    available = np.ones(fs.num_features, bool)
+    available[graph.indices[0, :5]] = False
+    hyp = selection_hypotheses(queries[:1], graph.indices, fs.image_index, counts, ratio=1.0,
+                               cap=2, available=available)
+    assert not np.isin(hyp[0][1:], graph.indices[0, :5]).any()
+
+
+# ------------------------------------------------------------------ validation payoff
+
+
+def _rigid_scene(rng, num_points=6, num_images=5):
+    from scipy.spatial.transform import Rotation
+
+    points = rng.uniform(-1, 1, (num_points, 3)) + [0, 0, 6]
+    sizes = rng.uniform(0.5, 2.0, num_points)
+    coords, scales = [], []
+    table = np.zeros((num_points, num_images), np.int64)
+    feature = 0
+    for i in range(num_images):
+        rotation = Rotation.from_rotvec(rng.uniform(-0.3, 0.3, 3)).as_matrix()
+        in_camera = points @ rotation.T + rng.uniform(-0.5, 0.5, 3)
+        for m in range(num_points):
+            coords.append(in_camera[m, :2] / in_camera[m, 2])
+            scales.append(sizes[m] / in_camera[m, 2])  # apparent size ~ 1 / depth
+            table[m, i] = feature
+            feature += 1
+    return table, np.array(coords), np.array(scales)
+
+
+def test_validation_variance_is_zero_for_exact_tracks_and_large_for_a_wrong_feature():
+    rng = np.random.default_rng(0)
+    table, coords, scales = _rigid_scene(rng)
+    pairs = np.array([(a, b) for a in range(6) for b in range(a + 1, 6)])
+    exact = multi_feature_variance(table, coords, scales, pairs)
+    assert np.all(exact < 1e-10)
+    # The paper's raw variance (not relative) is zero too on exact data.
+    assert np.all(multi_feature_variance(table, coords, scales, pairs, relative=False) < 1e-8)
+    # Track 0 takes a wrong feature in image 2: another point's observation.
+    wrong = table.copy()
+    wrong[0, 2] = table[5, 2]
+    with_wrong = multi_feature_variance(wrong, coords, scales, pairs)
+    involves_0 = pairs[:, 0] == 0
+    assert np.all(with_wrong[involves_0 & (pairs[:, 1] != 5)] > 1e-4)
+    np.testing.assert_allclose(with_wrong[~involves_0], exact[~involves_0], atol=1e-10)
+
+
+def test_validation_variance_needs_three_shared_images():
+    rng = np.random.default_rng(1)
+    table, coords, scales = _rigid_scene(rng, num_images=4)
+    table[1, 2:] = -1  # track 1 seen in two images only
+    out = multi_feature_variance(table, coords, scales, np.array([[0, 1], [0, 2]]))
+    assert math.isinf(out[0]) and out[1] < 1e-10
+
+
+def test_disjoint_labels_give_a_shared_feature_to_the_stronger_track():
+    members = np.array([[0, 1, 2], [2, 3, 4], [5, 6, -1]])
+    labels = disjoint_labels(members, np.array([0.2, 0.9, 0.5]), 7)
+    assert labels[2] == labels[3] == labels[4]  # strongest keeps feature 2
+    assert labels[0] == labels[1] != labels[2]
+    assert labels[5] == labels[6]
+    table = members_to_table(members, np.array([0, 1, 2, 0, 1, 0, 1]), 3)
+    assert table[0].tolist() == [0, 1, 2] and table[2].tolist() == [5, 6, -1]
+
+
+def test_labels_to_members_round_trip():
+    labels = np.array([1, -1, 0, 1, 0, 2, 2, -1])
+    members = labels_to_members(labels)
+    for t in range(3):
+        assert sorted(members[t][members[t] >= 0]) == sorted(np.flatnonzero(labels == t))
+
+
+# ------------------------------------------------------------------ the methods
+
+
+@pytest.fixture(scope="module")
+def synthetic_features(tmp_path_factory):
+    scene = make_synthetic_database(tmp_path_factory.mktemp("game") / "gt.db", num_frames=8,
+                                    num_points3D=200, noise=20.0, keep_fraction=0.8,
+                                    extra_outliers=25, seed=4)
+    features = read_feature_set(scene.database_path)
+    return features, scene.labels_of(features)
+
+
+@pytest.mark.parametrize("method", [Method.GAME, Method.HYBRID])
+def test_game_and_hybrid_tracks_are_valid_and_correct(synthetic_features, method):
+    features, truth = synthetic_features
+    options = MultiMatchOptions(method=method, progress=False)
+    labels = match_features(features, options)
+    assert_track_invariants(labels, features.image_index)
+    precision, recall = track_precision_recall(labels, truth)
+    assert precision >= 0.9, precision
+    assert recall >= 0.3, recall
+    # Determinism under a seed.
+    np.testing.assert_array_equal(labels, match_features(features, options))
+
+
+def test_paper_setting_plays_a_fixed_number_of_games(synthetic_features):
+    features, truth = synthetic_features
+    options = MultiMatchOptions(method=Method.GAME, progress=False, game=GameOptions(
+        play_until_exhausted=False, num_queries=50, validation_neighbors=0,
+        keep_short_tracks=False))
+    labels = match_features(features, options)
+    assert_track_invariants(labels, features.image_index)
+    num_tracks = labels.max() + 1
+    assert 0 < num_tracks <= 50
+    lengths = np.bincount(labels[labels >= 0])
+    assert lengths.min() >= 3  # only validated multi-features survive
+    precision, _ = track_precision_recall(labels, truth)
+    assert precision >= 0.9
+
+
+def test_hybrid_tracks_are_subsets_of_quickmatch_tracks(synthetic_features):
+    features, _ = synthetic_features
+    options = MultiMatchOptions(method=Method.HYBRID, progress=False)
+    hybrid = match_features(features, options)
+    graph = knn_graph(features.descriptors, features.offsets, options.neighbors)
+    qm = quickmatch(graph, features.image_index, num_images=features.num_images,
+                    rho_den=options.quickmatch.rho_den, rho_edge=options.quickmatch.rho_edge)
+    for t in range(hybrid.max() + 1):
+        parents = np.unique(qm[hybrid == t])
+        assert parents.size == 1 and parents[0] >= 0

@@ -175,8 +175,15 @@ def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_i
 
 def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_index: np.ndarray,
                          *, sigma_a: float, max_iterations: int = 1000,
-                         support_threshold: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+                         support_threshold: float = 1e-4,
+                         distinctiveness: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Selection games (Eq. 2) on padded hypothesis sets.
+
+    With ``distinctiveness`` (N,), the Gaussian of each pair has sigma = sigma_a times the
+    smaller distinctiveness of the two (their distance to the nearest descriptor of their
+    own image), without the normalising constant: descriptor distance read relative to
+    ambiguity, as in Lowe's ratio test and QuickMatch's EC1.
 
     Returns
     -------
@@ -191,7 +198,12 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
     gram = np.einsum("qid,qjd->qij", vectors, vectors)
     squared = np.maximum(2.0 - 2.0 * gram, 0.0)  # unit vectors
     images = np.where(valid, image_index[safe], -1)
-    payoff = gaussian_payoff(np.sqrt(squared), sigma_a)
+    if distinctiveness is None:
+        payoff = gaussian_payoff(np.sqrt(squared), sigma_a)
+    else:
+        local = np.where(valid, distinctiveness[safe], 1.0).astype(np.float64)
+        sigma = sigma_a * np.maximum(np.minimum(local[:, :, None], local[:, None, :]), 1e-6)
+        payoff = np.exp(-squared / (2.0 * sigma * sigma))
     payoff[images[:, :, None] == images[:, None, :]] = 0.0  # same image, diagonal included
     payoff *= valid[:, :, None] & valid[:, None, :]
     result = replicator_dynamics(payoff, valid, max_iterations=max_iterations,
@@ -431,7 +443,8 @@ def disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int
 
 def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, counts: np.ndarray,
                           graph_indices: np.ndarray, graph_distances: np.ndarray, options,
-                          *, progress=None) -> tuple[np.ndarray, np.ndarray]:
+                          *, distinctiveness: np.ndarray | None = None,
+                          progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Multi-feature selection games (section III-A) for the least dense queries.
 
     With ``options.play_until_exhausted`` games are played in batches until every feature is
@@ -453,9 +466,10 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
             hypotheses = selection_hypotheses(queries, graph_indices, image_index, counts,
                                               ratio=options.hypothesis_ratio,
                                               cap=options.max_hypotheses_per_image)
-            members, cohesion = play_selection_games(hypotheses, descriptors, image_index,
-                                                     sigma_a=options.sigma_a,
-                                                     max_iterations=options.max_iterations)
+            members, cohesion = play_selection_games(
+                hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
+                max_iterations=options.max_iterations,
+                distinctiveness=distinctiveness if options.distinctiveness_sigma else None)
             all_members.append(members)
             all_cohesion.append(cohesion)
             if progress:
@@ -473,9 +487,10 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
                                               ratio=options.hypothesis_ratio,
                                               cap=options.max_hypotheses_per_image,
                                               available=available)
-            members, cohesion = play_selection_games(hypotheses, descriptors, image_index,
-                                                     sigma_a=options.sigma_a,
-                                                     max_iterations=options.max_iterations)
+            members, cohesion = play_selection_games(
+                hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
+                max_iterations=options.max_iterations,
+                distinctiveness=distinctiveness if options.distinctiveness_sigma else None)
             sizes = (members >= 0).sum(axis=1)
             keep = sizes >= 2
             members, cohesion = members[keep], cohesion[keep]

@@ -97,7 +97,8 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
                   disable=not progress, leave=False) as bar:
             members, strength = game.select_multi_features(
                 features.descriptors, features.image_index, counts, graph.indices,
-                graph.distances, options.game, progress=bar.update)
+                graph.distances, options.game, distinctiveness=graph.distinctiveness,
+                progress=bar.update)
     else:  # pragma: no cover - check() rejects other values
         raise ValueError(f"unknown method {options.method!r}")
     if options.method in (Method.GAME, Method.HYBRID):

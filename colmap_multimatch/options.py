@@ -128,6 +128,10 @@ class GameOptions(_Options):
     max_hypotheses_per_image: int = _opt(3, "Cap on the hypotheses of one image per game.")
     sigma_a: float = _opt(0.15, "Descriptor payoff width (Eq. 2), in units of normalised "
                           "descriptor distance (paper: 1 in its units).")
+    distinctiveness_sigma: bool = _opt(False, "Scale sigma_a of each pair by the smaller "
+                                       "distinctiveness of the two (distance to the nearest "
+                                       "descriptor of the same image): distance read relative "
+                                       "to ambiguity, as in Lowe's ratio test.")
     sigma_b: float = _opt(0.1, "Geometric payoff width (Eq. 5), on the relative "
                           "multi-feature variance (paper: 0.7 in its units).")
     validation_neighbors: int = _opt(16, "Each multi-feature plays its validation game against "

@@ -110,32 +110,17 @@ def track_consistency(num_keypoints: dict[int, int],
     num_keypoints : {image_id: number of keypoints}
     pair_matches : {(image_id1, image_id2): (M, 2) keypoint indices}
     """
-    image_ids = sorted(num_keypoints)
-    offset, start = {}, 0
-    for image_id in image_ids:
-        offset[image_id] = start
-        start += int(num_keypoints[image_id])
-    total = start
-    rows, cols = [], []
-    for (id1, id2), matches in pair_matches.items():
-        matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
-        rows.append(matches[:, 0] + offset[id1])
-        cols.append(matches[:, 1] + offset[id2])
-    if total == 0 or not rows:
+    labels = component_labels(num_keypoints, pair_matches)
+    in_track = labels >= 0
+    if not in_track.any():
         return TrackConsistency(0, 0, 0.0)
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(total, total))
-    _, component = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    image_ids = sorted(num_keypoints)
     image_of = np.repeat(np.arange(len(image_ids)), [num_keypoints[i] for i in image_ids])
-    sizes = np.bincount(component)
-    in_track = sizes[component] >= 2
-    comp, img = component[in_track], image_of[in_track]
-    pairs = np.unique(np.stack([comp, img], axis=1), axis=0)
-    images_per_track = np.bincount(pairs[:, 0], minlength=sizes.size)
-    track_ids = np.flatnonzero(sizes >= 2)
-    conflicted = int((sizes[track_ids] > images_per_track[track_ids]).sum())
-    return TrackConsistency(int(track_ids.size), conflicted,
-                            float(sizes[track_ids].mean()) if track_ids.size else 0.0)
+    sizes = np.bincount(labels[in_track])
+    distinct = np.unique(np.stack([labels[in_track], image_of[in_track]], axis=1), axis=0)
+    images_per_track = np.bincount(distinct[:, 0], minlength=sizes.size)
+    return TrackConsistency(int(sizes.size), int((sizes > images_per_track).sum()),
+                            float(sizes.mean()))
 
 
 def fundamental_from_ground_truth(ground_truth, name1: str, name2: str) -> np.ndarray:

@@ -159,6 +159,38 @@ def _cmd_reconstruct(args) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from .compare import compare
+
+    options, two_view = _options_from_args(args)
+    report = compare(args.image_path, args.workspace_path,
+                     methods=[m.strip() for m in args.methods.split(",") if m.strip()],
+                     ground_truth=args.ground_truth, options=options,
+                     verification_options=two_view, camera_model=args.camera_model,
+                     single_camera=args.single_camera, max_image_size=args.max_image_size,
+                     max_num_features=args.max_num_features, redo=args.redo)
+    print(report.summary())
+    print(f"report: {Path(args.workspace_path) / 'report.md'}")
+    return 0
+
+
+def _add_extraction_flags(parser) -> None:
+    parser.add_argument("--image_path", required=True, type=Path)
+    parser.add_argument("--workspace_path", required=True, type=Path)
+    parser.add_argument("--ground_truth", type=Path, default=None,
+                        help="COLMAP model with the same image names: adds relative-pose AUC")
+    parser.add_argument("--ImageReader.camera_model", dest="camera_model", default="SIMPLE_RADIAL")
+    parser.add_argument("--ImageReader.single_camera", dest="single_camera", type=_parse_bool,
+                        nargs="?", const=True, default=True)
+    parser.add_argument("--FeatureExtraction.max_image_size", dest="max_image_size", type=int,
+                        default=3200)
+    parser.add_argument("--SiftExtraction.max_num_features", dest="max_num_features", type=int,
+                        default=8192)
+    parser.add_argument("--redo", action="store_true",
+                        help="extract and match again even if the workspace has it")
+    parser.add_argument("--no_progress", action="store_true", help="no progress bars")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="colmap-multimatch",
@@ -189,22 +221,20 @@ def build_parser() -> argparse.ArgumentParser:
         description="Feature extraction (pycolmap SIFT), our matcher, COLMAP verification and "
                     "incremental mapping; the workspace holds database.db, sparse/N/ and "
                     "report.json. Work already done in the workspace is reused.")
-    rec.add_argument("--image_path", required=True, type=Path)
-    rec.add_argument("--workspace_path", required=True, type=Path)
-    rec.add_argument("--ground_truth", type=Path, default=None,
-                     help="COLMAP model with the same image names: adds relative-pose AUC")
-    rec.add_argument("--ImageReader.camera_model", dest="camera_model", default="SIMPLE_RADIAL")
-    rec.add_argument("--ImageReader.single_camera", dest="single_camera", type=_parse_bool,
-                     nargs="?", const=True, default=True)
-    rec.add_argument("--FeatureExtraction.max_image_size", dest="max_image_size", type=int,
-                     default=3200)
-    rec.add_argument("--SiftExtraction.max_num_features", dest="max_num_features", type=int,
-                     default=8192)
-    rec.add_argument("--redo", action="store_true",
-                     help="extract and match again even if the workspace has it")
-    rec.add_argument("--no_progress", action="store_true", help="no progress bars")
+    _add_extraction_flags(rec)
     _add_matcher_options(rec)
     rec.set_defaults(run=_cmd_reconstruct)
+
+    cmp_parser = commands.add_parser(
+        "compare", help="the same features through several matchers, mapped and compared",
+        description="Extract features once; for each method, its own copy of the database: "
+                    "match, verify, map; report side by side (report.md, report.json, PNG plots, "
+                    "PLY point clouds), with ground-truth metrics when --ground_truth is given.")
+    _add_extraction_flags(cmp_parser)
+    cmp_parser.add_argument("--methods", default="exhaustive,quickmatch,game,hybrid",
+                            help="comma-separated: exhaustive, quickmatch, game, hybrid")
+    _add_matcher_options(cmp_parser)
+    cmp_parser.set_defaults(run=_cmd_compare)
     return parser
 
 

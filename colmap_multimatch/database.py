@@ -289,9 +289,19 @@ def write_matches(database_path: str | os.PathLike, features: FeatureSet, pair_m
                num_pairs=pair_matches.num_pairs, random_seed=random_seed)
     seconds_verification = time.perf_counter() - start
     with contextlib.closing(pycolmap.Database.open(str(staged))) as database:
-        verified, inliers = database.num_verified_image_pairs(), database.num_inlier_matches()
+        verified, inliers = count_verified_pairs(database), database.num_inlier_matches()
     return WriteResult(pair_matches.num_pairs, pair_matches.num_matches, verified, inliers,
                        seconds_write, seconds_verification)
+
+
+def count_verified_pairs(database: "pycolmap.Database") -> int:
+    """Image pairs whose two-view geometry has inlier matches.
+
+    (``Database.num_verified_image_pairs`` counts every row, also the pairs that failed
+    verification and hold none.)
+    """
+    return sum(1 for geometry in database.read_two_view_geometries()[1]
+               if len(geometry.inlier_matches))
 
 
 def run_with_progress(function, database_path: Path, *, table: str, total: int, desc: str,

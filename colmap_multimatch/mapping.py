@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pycolmap
 
-from .database import open_database
+from .database import count_verified_pairs, open_database
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
 
     with open_database(database_path) as database:
         num_images = database.num_images()
-        num_verified = database.num_verified_image_pairs()
+        num_verified = count_verified_pairs(database)
     if num_verified == 0:
         raise ValueError(f"{str(database_path)!r} has no two-view geometries: run the matcher "
                          "first (colmap-multimatch matcher --database_path ...)")

@@ -296,3 +296,8 @@ def track_precision_recall(labels: np.ndarray, truth: np.ndarray) -> tuple[float
     recall = recovered / total if total else 0.0
     return precision, recall
 
+
+
+def verified_pairs(database: "pycolmap.Database") -> int:
+    """Image pairs whose two-view geometry holds inlier matches."""
+    return sum(1 for g in database.read_two_view_geometries()[1] if len(g.inlier_matches))

@@ -16,7 +16,7 @@ from colmap_multimatch import (GameOptions, Method, MultiMatchOptions, NeighborB
                                QuickMatchOptions)
 from colmap_multimatch.cli import main, options_from_dict
 
-from _helpers import (SAMPLE_SCENE, as_sets, assert_written_matches_valid, read_raw_pairs,
+from _helpers import (verified_pairs, SAMPLE_SCENE, as_sets, assert_written_matches_valid, read_raw_pairs,
                       read_two_view_configs, staged_leftovers)
 
 
@@ -98,7 +98,7 @@ def test_matcher_then_mapper_on_the_sample_scene(box_db, tmp_path, capsys):
     assert_written_matches_valid(box_db)
     database = pycolmap.Database.open(str(box_db))
     try:
-        verified = database.num_verified_image_pairs()
+        verified = verified_pairs(database)
         inliers = database.num_inlier_matches()
         pairs = database.num_matched_image_pairs()
         matches = database.num_matches()

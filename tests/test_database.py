@@ -16,7 +16,7 @@ from colmap_multimatch import DatabaseNotEmptyError, FeatureSet, match_database,
 from colmap_multimatch.database import read_feature_set, write_matches
 from colmap_multimatch.tracks import tracks_to_pair_matches
 
-from _helpers import (as_sets, assert_track_invariants, assert_written_matches_valid,
+from _helpers import (verified_pairs, as_sets, assert_track_invariants, assert_written_matches_valid,
                       exact_options, expected_pair_matches, make_synthetic_database, options,
                       read_raw_pairs, read_table_dump, read_two_view_configs, sha256,
                       staged_leftovers, synthesize)
@@ -242,7 +242,7 @@ def test_overwrite_replaces_old_rows(synthetic):
     try:
         assert database.num_matches() == summary.num_matches_written
         assert database.num_matched_image_pairs() == summary.num_pairs_written == len(expected)
-        assert database.num_verified_image_pairs() == summary.num_verified_pairs
+        assert verified_pairs(database) == summary.num_verified_pairs
     finally:
         database.close()
     assert not {(i, i) for i in range(n)} <= as_sets(raw).get((1, 2), set())
@@ -335,7 +335,7 @@ def test_skip_geometric_verification_writes_tracks_as_geometries(tmp_path, prior
             geometry = database.read_two_view_geometry(id1, id2)
             assert geometry.config == expected
             assert np.array_equal(np.asarray(geometry.inlier_matches), matches)
-        assert summary.num_verified_pairs == database.num_verified_image_pairs() == len(raw)
+        assert summary.num_verified_pairs == verified_pairs(database) == len(raw)
         assert summary.num_inlier_matches == database.num_inlier_matches()
     finally:
         database.close()

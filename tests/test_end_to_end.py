@@ -16,7 +16,7 @@ from colmap_multimatch.database import read_verified_matches
 from colmap_multimatch.evaluate import pose_auc, relative_pose_errors, track_consistency
 from colmap_multimatch.reconstruct import list_images, load_ground_truth, reconstruct
 
-from _helpers import (assert_written_matches_valid, keypoint_counts, options, read_raw_pairs,
+from _helpers import (verified_pairs, assert_written_matches_valid, keypoint_counts, options, read_raw_pairs,
                       read_two_view_configs, staged_leftovers)
 
 
@@ -69,7 +69,7 @@ def test_report_agrees_with_the_written_model_and_database(reconstructed, box_sc
         assert match["num_features"] == database.num_descriptors()
         assert match["num_pairs_written"] == database.num_matched_image_pairs()
         assert match["num_matches_written"] == database.num_matches()
-        assert match["num_verified_pairs"] == database.num_verified_image_pairs()
+        assert match["num_verified_pairs"] == verified_pairs(database)
         assert match["num_inlier_matches"] == database.num_inlier_matches()
     finally:
         database.close()
@@ -153,7 +153,7 @@ def test_match_database_on_extracted_features(box_db):
         assert summary.num_features == database.num_descriptors()
         assert summary.num_pairs_written == database.num_matched_image_pairs() == len(raw)
         assert summary.num_matches_written == database.num_matches()
-        assert summary.num_verified_pairs == database.num_verified_image_pairs()
+        assert summary.num_verified_pairs == verified_pairs(database)
         assert summary.num_inlier_matches == database.num_inlier_matches()
     finally:
         database.close()

@@ -11,7 +11,7 @@ from colmap_multimatch import MatchSummary, match_database, match_features
 from colmap_multimatch.database import read_feature_set, read_verified_matches
 from colmap_multimatch.evaluate import track_consistency
 
-from _helpers import (as_sets, assert_track_invariants, assert_written_matches_valid,
+from _helpers import (verified_pairs, as_sets, assert_track_invariants, assert_written_matches_valid,
                       exact_options, expected_pair_matches, keypoint_counts,
                       make_synthetic_database, options, point3D_ids, read_raw_pairs,
                       synthesize, track_precision_recall)
@@ -88,7 +88,7 @@ def test_match_database_writes_what_match_features_finds(tmp_path):
         assert summary.num_features == database.num_descriptors() == fs.num_features
         assert summary.num_pairs_written == database.num_matched_image_pairs() == len(raw)
         assert summary.num_matches_written == database.num_matches()
-        assert summary.num_verified_pairs == database.num_verified_image_pairs()
+        assert summary.num_verified_pairs == verified_pairs(database)
         assert summary.num_inlier_matches == database.num_inlier_matches()
     finally:
         database.close()

@@ -1,0 +1,312 @@
+"""Reconstruction-quality comparison of matchers on the same features.
+
+Features are extracted once; every method works on its own copy of that database (so all see
+the same keypoints), matches, verifies and maps; the report puts the figures side by side,
+with ground-truth metrics when a ground-truth model is given. Outputs in the workspace:
+report.json, report.md, auc.png, track_lengths.png and <method>/points.ply.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import platform
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from . import database as db
+from .evaluate import (best_model_auc, component_labels, pose_auc, relative_pose_errors,
+                       track_accuracy, track_consistency)
+from .mapping import incremental_mapping
+from .matcher import match_database
+from .options import Method, MultiMatchOptions
+from .reconstruct import extract_features, list_images, load_ground_truth
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("exhaustive", "quickmatch", "game", "hybrid")
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence C++ writes to stdout (pycolmap.compare_reconstructions prints its summary)."""
+    try:
+        saved = os.dup(1)
+    except OSError:
+        yield
+        return
+    with open(os.devnull, "w") as devnull:
+        os.dup2(devnull.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+@dataclass
+class CompareReport:
+    workspace_path: str
+    methods: list[str]
+    results: dict[str, dict] = field(default_factory=dict)
+    cloud_distances: dict[str, float] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    versions: dict[str, str] = field(default_factory=dict)
+    options: dict = field(default_factory=dict)
+
+    def table(self) -> str:
+        keys = [("match+verif s", "seconds_matching"), ("mapping s", "seconds_mapping"),
+                ("pairs", "verified_pairs"), ("inliers", "inlier_matches"),
+                ("tracks", "tracks"), ("mean track", "mean_track_length"),
+                ("conflicted", "conflicted_share"), ("registered", "registered"),
+                ("points", "points3D"), ("reproj px", "reprojection_error"),
+                ("obs/image", "observations_per_image"), ("AUC@5", "auc5"),
+                ("rot err deg", "rotation_error_deg"), ("center err", "center_error"),
+                ("precision", "match_precision"), ("correct", "correct_matches"),
+                ("track ratio", "correct_track_ratio")]
+        header = "| method | " + " | ".join(k for k, _ in keys) + " |"
+        lines = [header, "|" + "---|" * (len(keys) + 1)]
+        for method in self.methods:
+            row = self.results[method]
+            cells = []
+            for _, key in keys:
+                value = row.get(key)
+                if value is None:
+                    cells.append("–")
+                elif isinstance(value, float):
+                    cells.append(f"{value:.3f}" if abs(value) < 10 else f"{value:.1f}")
+                else:
+                    cells.append(str(value))
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+    def summary(self) -> str:
+        out = [self.table()]
+        if self.cloud_distances:
+            out.append("cloud-to-cloud mean distance (aligned, ground-truth units): " + ", ".join(
+                f"{k} {v:.4f}" for k, v in self.cloud_distances.items()))
+        out.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.timings.items()))
+        return "\n".join(out)
+
+
+def _match(method: str, database_path: Path, options: MultiMatchOptions, verification_options):
+    if method == "exhaustive":
+        pycolmap.match_exhaustive(str(database_path), verification_options=verification_options)
+    else:
+        match_options = MultiMatchOptions(**{**vars(options), "method": Method(method),
+                                             "overwrite": True})
+        match_database(database_path, match_options, verification_options=verification_options)
+
+
+def _aligned_points(reconstruction, ground_truth) -> np.ndarray | None:
+    points = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
+    if ground_truth is None:
+        return points
+    with _quiet_stdout():
+        sim = pycolmap.align_reconstructions_via_proj_centers(reconstruction, ground_truth, 0.1)
+    if sim is None:
+        return None
+    matrix = np.asarray(sim.matrix())
+    return points @ matrix[:, :3].T + matrix[:, 3]
+
+
+def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
+            methods=METHODS, ground_truth: str | os.PathLike | None = None,
+            options: MultiMatchOptions | None = None, verification_options=None,
+            camera_model: str = "SIMPLE_RADIAL", single_camera: bool = True,
+            max_image_size: int = 3200, max_num_features: int = 8192,
+            redo: bool = False) -> CompareReport:
+    """Extract once, then match, verify and map with every method; report side by side."""
+    from . import __version__
+
+    total_start = time.perf_counter()
+    options = options or MultiMatchOptions()
+    options.check()
+    methods = list(methods)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise ValueError(f"methods={methods!r} is invalid: choose from {list(METHODS)}")
+    image_path, workspace = Path(image_path), Path(workspace_path)
+    names = list_images(image_path)
+    truth = load_ground_truth(ground_truth, names) if ground_truth is not None else None
+    workspace.mkdir(parents=True, exist_ok=True)
+    verification_options = verification_options or pycolmap.TwoViewGeometryOptions()
+    if verification_options.ransac.random_seed == -1:
+        verification_options = pycolmap.TwoViewGeometryOptions(verification_options.todict())
+        verification_options.ransac.random_seed = options.random_seed
+    report = CompareReport(
+        workspace_path=str(workspace), methods=methods,
+        versions={"colmap_multimatch": __version__, "pycolmap": pycolmap.__version__,
+                  "python": platform.python_version()},
+        options={"matcher": options.todict(), "verification": verification_options.todict(),
+                 "camera_model": camera_model, "single_camera": single_camera,
+                 "max_image_size": max_image_size, "max_num_features": max_num_features,
+                 "random_seed": options.random_seed,
+                 "ground_truth": str(ground_truth) if ground_truth else None})
+
+    features_path = workspace / "features.db"
+    start = time.perf_counter()
+    if redo or not features_path.exists():
+        extract_features(image_path, features_path, camera_model=camera_model,
+                         single_camera=single_camera, max_image_size=max_image_size,
+                         max_num_features=max_num_features, num_threads=options.num_threads,
+                         progress=options.progress)
+    report.timings["extraction"] = time.perf_counter() - start
+    feature_set = None
+
+    clouds = {}
+    for method in methods:
+        folder = workspace / method
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        database_path = folder / "database.db"
+        shutil.copyfile(features_path, database_path)
+        if feature_set is None:  # from a copy: opening a database with pycolmap writes to it
+            feature_set = db.read_feature_set(database_path)
+        start = time.perf_counter()
+        _match(method, database_path, options, verification_options)
+        seconds_matching = time.perf_counter() - start
+        num_keypoints, inliers = db.read_verified_matches(database_path)
+        consistency = track_consistency(num_keypoints, inliers)
+        reconstructions, models, seconds_mapping = incremental_mapping(
+            database_path, image_path, folder / "sparse", progress=options.progress)
+        row = {"seconds_matching": seconds_matching, "seconds_mapping": seconds_mapping,
+               "verified_pairs": len(inliers),
+               "inlier_matches": int(sum(len(m) for m in inliers.values())),
+               "tracks": consistency.num_tracks,
+               "mean_track_length": consistency.mean_track_length,
+               "conflicted_share": consistency.conflicted_share,
+               "models": [m.todict() for m in models],
+               "track_length_histogram": {}}
+        labels = component_labels(num_keypoints, inliers)
+        lengths = np.bincount(labels[labels >= 0]) if (labels >= 0).any() else np.zeros(0, int)
+        values, counts = np.unique(lengths, return_counts=True)
+        row["track_length_histogram"] = {int(v): int(c) for v, c in zip(values, counts)}
+        best = max(reconstructions.values(), key=lambda r: r.num_reg_images(), default=None)
+        if models:
+            row.update(registered=models[0].num_registered_images, points3D=models[0].num_points3D,
+                       reprojection_error=models[0].mean_reprojection_error,
+                       observations_per_image=models[0].mean_observations_per_image)
+        else:
+            row.update(registered=0, points3D=0)
+        if truth is not None:
+            errors = relative_pose_errors(best, truth)
+            row["auc"] = {str(t): v for t, v in pose_auc(errors).items()}
+            row["auc5"] = row["auc"]["5"]
+            row["pose_errors_deg"] = [float(e) for e in errors]
+            if best is not None:
+                with _quiet_stdout():
+                    comparison = pycolmap.compare_reconstructions(
+                        best, truth, alignment_error="proj_center")
+                if comparison:
+                    row["rotation_error_deg"] = float(np.mean(
+                        [e.rotation_error_deg for e in comparison["errors"]]))
+                    row["center_error"] = float(np.mean(
+                        [e.proj_center_error for e in comparison["errors"]]))
+            accuracy = track_accuracy(labels, feature_set.image_index,
+                                      feature_set.keypoints[:, :2], feature_set.image_names, truth)
+            row.update(match_precision=accuracy.match_precision,
+                       correct_matches=accuracy.num_correct_matches,
+                       correct_track_ratio=accuracy.correct_track_ratio)
+        if best is not None:
+            points = _aligned_points(best, truth)
+            if points is not None and len(points):
+                clouds[method] = points
+                _write_ply(folder / "points.ply", points)
+        report.results[method] = row
+    report.cloud_distances = _cloud_distances(clouds)
+    _plots(report, workspace, truth is not None)
+    report.timings["total"] = time.perf_counter() - total_start
+    parts = report.timings["extraction"] + sum(
+        r["seconds_matching"] + r["seconds_mapping"] for r in report.results.values())
+    report.timings["overhead"] = report.timings["total"] - parts
+    (workspace / "report.json").write_text(json.dumps(vars(report), indent=2, default=str))
+    (workspace / "report.md").write_text(
+        f"# Matcher comparison\n\nImages: `{image_path}` ({len(names)}); ground truth: "
+        f"`{ground_truth}`\n\n{report.summary()}\n\n"
+        + ("![AUC](auc.png)\n\n" if truth is not None else "")
+        + "![track lengths](track_lengths.png)\n")
+    return report
+
+
+def _open3d():
+    """open3d, or None with a warning where it cannot load (it needs libusb-1.0 from the OS)."""
+    try:
+        import open3d
+    except (ImportError, OSError) as error:
+        logger.warning("open3d cannot be loaded (%s): PLY files are written without it and "
+                       "cloud-to-cloud distances are skipped; on Debian/Ubuntu: "
+                       "apt-get install libusb-1.0-0", error)
+        return None
+    return open3d
+
+
+def _write_ply(path: Path, points: np.ndarray) -> None:
+    o3d = _open3d()
+    if o3d is not None:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+        o3d.io.write_point_cloud(str(path), cloud)
+        return
+    with open(path, "w") as f:
+        f.write(f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty double x\n"
+                "property double y\nproperty double z\nend_header\n")
+        np.savetxt(f, points, fmt="%.9g")
+
+
+def _cloud_distances(clouds: dict[str, np.ndarray]) -> dict[str, float]:
+    """Mean open3d cloud-to-cloud distance of every method's cloud to every other's."""
+    o3d = _open3d() if len(clouds) > 1 else None
+    if o3d is None:
+        return {}
+    names = list(clouds)
+    o3d_clouds = {n: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(clouds[n]))
+                  for n in names}
+    out = {}
+    for a in names:
+        for b in names:
+            if a != b:
+                distance = np.asarray(o3d_clouds[a].compute_point_cloud_distance(o3d_clouds[b]))
+                out[f"{a}->{b}"] = float(distance.mean()) if distance.size else float("nan")
+    return out
+
+
+def _plots(report: CompareReport, workspace: Path, with_truth: bool) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if with_truth:
+        figure, axes = plt.subplots(figsize=(6, 4))
+        thresholds = np.linspace(0, 10, 101)
+        for method in report.methods:
+            errors = np.asarray(report.results[method].get("pose_errors_deg", []), float)
+            recall = [(errors <= t).mean() * 100 if errors.size else 0 for t in thresholds]
+            auc5 = report.results[method].get("auc5", 0.0)
+            axes.plot(thresholds, recall, label=f"{method} (AUC@5 {auc5:.1f})")
+        axes.set_xlabel("relative pose error (deg)")
+        axes.set_ylabel("image pairs below (%)")
+        axes.legend()
+        figure.tight_layout()
+        figure.savefig(workspace / "auc.png", dpi=100)
+        plt.close(figure)
+    figure, axes = plt.subplots(figsize=(6, 4))
+    for method in report.methods:
+        histogram = report.results[method]["track_length_histogram"]
+        if histogram:
+            lengths = sorted(histogram)
+            axes.plot(lengths, [histogram[k] for k in lengths], marker="o", label=method)
+    axes.set_xlabel("track length (verified matches)")
+    axes.set_ylabel("tracks")
+    axes.set_yscale("log")
+    axes.legend()
+    figure.tight_layout()
+    figure.savefig(workspace / "track_lengths.png", dpi=100)
+    plt.close(figure)

@@ -1,0 +1,83 @@
+"""`compare`: the same features through several matchers, reported side by side."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_multimatch.cli import main
+
+from _helpers import verified_pairs
+from colmap_multimatch.compare import compare
+from colmap_multimatch.evaluate import pose_auc, relative_pose_errors
+
+
+@pytest.fixture(scope="module")
+def compared(box_scene, tmp_path_factory):
+    workspace = tmp_path_factory.mktemp("compare")
+    report = compare(box_scene / "images", workspace, methods=["exhaustive", "quickmatch"],
+                     ground_truth=box_scene / "gt_colmap")
+    return workspace, report
+
+
+def test_report_files_hold_the_figures(compared, box_scene):
+    workspace, report = compared
+    for name in ("report.json", "report.md", "auc.png", "track_lengths.png",
+                 "exhaustive/points.ply", "quickmatch/points.ply"):
+        assert (workspace / name).is_file(), name
+    data = json.loads((workspace / "report.json").read_text())
+    assert data["methods"] == ["exhaustive", "quickmatch"]
+    assert data["versions"]["pycolmap"] == pycolmap.__version__
+    assert data["options"]["random_seed"] == 0
+    truth = pycolmap.Reconstruction(str(box_scene / "gt_colmap"))
+    for method in data["methods"]:
+        row = data["results"][method]
+        # Against a direct computation from what the method left in the workspace.
+        model = pycolmap.Reconstruction(str(workspace / method / "sparse" / "0"))
+        assert row["registered"] == model.num_reg_images() == 10
+        assert row["points3D"] == model.num_points3D()
+        auc = pose_auc(relative_pose_errors(model, truth))
+        assert row["auc5"] == pytest.approx(auc[5])
+        database = pycolmap.Database.open(str(workspace / method / "database.db"))
+        try:
+            assert row["verified_pairs"] == verified_pairs(database)
+            assert row["inlier_matches"] == database.num_inlier_matches()
+        finally:
+            database.close()
+        assert 0.9 <= row["correct_track_ratio"] <= 1.0
+        assert row["correct_matches"] > 0
+    # Our tracks are consistent by construction; every method saw the same features.
+    assert data["results"]["quickmatch"]["conflicted_share"] == 0.0
+    assert set(data["cloud_distances"]) == {"exhaustive->quickmatch", "quickmatch->exhaustive"}
+    assert all(np.isfinite(v) and v >= 0 for v in data["cloud_distances"].values())
+    assert "| quickmatch |" in (workspace / "report.md").read_text()
+
+
+def test_compare_reuses_the_features(compared, box_scene):
+    workspace, _ = compared
+    features = workspace / "features.db"
+    before = features.stat().st_mtime_ns  # extraction would write a new file
+    report = compare(box_scene / "images", workspace, methods=["quickmatch"])
+    assert features.stat().st_mtime_ns == before
+    assert report.results["quickmatch"]["registered"] == 10
+    assert "auc5" not in report.results["quickmatch"]  # no ground truth this time
+
+
+def test_bad_ground_truth_and_methods_leave_the_workspace_usable(compared, box_scene, tmp_path):
+    workspace, _ = compared
+    wrong = tmp_path / "gt"
+    shutil.copytree(box_scene / "gt_colmap", wrong)
+    text = (wrong / "images.txt").read_text().replace(".png", ".jpg")
+    (wrong / "images.txt").write_text(text)
+    with pytest.raises(ValueError, match="image names"):
+        compare(box_scene / "images", workspace, methods=["quickmatch"], ground_truth=wrong)
+    with pytest.raises(ValueError, match="methods"):
+        compare(box_scene / "images", workspace, methods=["pairwise"])
+    assert (workspace / "report.json").is_file()  # still the earlier, complete report
+    assert main(["compare", "--image_path", str(box_scene / "images"), "--workspace_path",
+                 str(workspace), "--methods", "quickmatch", "--ground_truth", str(wrong),
+                 "--no_progress"]) == 1

@@ -153,7 +153,8 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
 
     features_path = workspace / "features.db"
     start = time.perf_counter()
-    if redo or not features_path.exists():
+    stale = features_path.exists() and set(db.image_names(features_path)) != set(names)
+    if redo or stale or not features_path.exists():
         extract_features(image_path, features_path, camera_model=camera_model,
                          single_camera=single_camera, max_image_size=max_image_size,
                          max_num_features=max_num_features, num_threads=options.num_threads,

@@ -160,6 +160,18 @@ def existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
     return counts  # type: ignore[return-value]
 
 
+def image_names(database_path: str | os.PathLike) -> list[str]:
+    """Names of the images of a database, read without writing to it."""
+    path = check_database_path(database_path)
+    connection = sqlite3.connect(f"file:{path.resolve()}?mode=ro&immutable=1", uri=True)
+    try:
+        return [row[0] for row in connection.execute("SELECT name FROM images")]
+    except sqlite3.Error as error:
+        raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
+    finally:
+        connection.close()
+
+
 def check_writable(database_path: str | os.PathLike, *, overwrite: bool) -> Path:
     """Refuse a database that already holds matches unless ``overwrite``; checked before work.
 

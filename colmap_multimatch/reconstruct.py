@@ -60,7 +60,10 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
                      single_camera: bool = True, max_image_size: int = 3200,
                      max_num_features: int = 8192, num_threads: int = -1,
                      progress: bool = True) -> None:
-    """pycolmap SIFT extraction (CPU) into a new database, staged then renamed into place."""
+    """pycolmap SIFT extraction (CPU) into a new database, staged then renamed into place.
+
+    Raises ValueError, leaving ``database_path`` as it was, if some image cannot be read.
+    """
     names = list_images(image_path)
     staged = database_path.with_name(f".{database_path.name}.extracting.tmp")
     for suffix in ("", "-wal", "-shm"):
@@ -81,6 +84,11 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
                                               device=pycolmap.Device.cpu),
             staged, table="descriptors", total=len(names), desc="feature extraction",
             progress=progress)
+        unreadable = sorted(set(names) - set(db.image_names(staged)))
+        if unreadable:
+            shown = ", ".join(unreadable[:5]) + (" ..." if len(unreadable) > 5 else "")
+            raise ValueError(f"{len(unreadable)} of {len(names)} images in {str(image_path)!r} "
+                             f"could not be read: {shown}; fix or remove them and run again")
         os.replace(staged, database_path)
     finally:
         for suffix in ("", "-wal", "-shm"):
@@ -148,7 +156,11 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
                  "max_num_features": max_num_features, "random_seed": options.random_seed})
 
     start = time.perf_counter()
-    if redo or not database_path.exists():
+    stale = database_path.exists() and set(db.image_names(database_path)) != set(names)
+    if stale:
+        logger.warning("the images in %s changed since %s was made: extracting again",
+                       image_path, database_path)
+    if redo or stale or not database_path.exists():
         extract_features(image_path, database_path, camera_model=camera_model,
                          single_camera=single_camera, max_image_size=max_image_size,
                          max_num_features=max_num_features, num_threads=options.num_threads,

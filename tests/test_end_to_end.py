@@ -173,3 +173,19 @@ def test_match_database_on_extracted_features(box_db):
     configs = read_two_view_configs(box_db)
     assert set(configs) <= set(raw)
     assert staged_leftovers(box_db.parent) == []
+
+
+def test_an_unreadable_image_is_a_clear_error_and_leaves_the_workspace_usable(box_scene, tmp_path):
+    images = shutil.copytree(box_scene / "images", tmp_path / "images")
+    workspace = tmp_path / "workspace"
+    report = reconstruct(images, workspace, options=options())
+    assert report.models[0]["num_registered_images"] == 10
+    before = (workspace / "database.db").read_bytes()
+    (images / "broken.png").write_bytes(b"this is not a PNG file")
+    with pytest.raises(ValueError, match="broken.png"):
+        reconstruct(images, workspace, options=options(), redo=True)
+    # The workspace keeps its complete database, and no staged file is left behind.
+    assert (workspace / "database.db").read_bytes() == before
+    assert not [p.name for p in workspace.iterdir() if p.name.startswith(".")]
+    (images / "broken.png").unlink()
+    assert reconstruct(images, workspace, options=options()).reused == ["features", "matches"]

@@ -61,31 +61,37 @@ class CompareReport:
     versions: dict[str, str] = field(default_factory=dict)
     options: dict = field(default_factory=dict)
 
+    #: (column header, result key, format) of the comparison table.
+    COLUMNS = [("match+verif s", "seconds_matching", ".2f"), ("mapping s", "seconds_mapping", ".2f"),
+               ("verified pairs", "verified_pairs", "d"), ("inliers", "inlier_matches", "d"),
+               ("tracks", "tracks", "d"), ("mean track", "mean_track_length", ".2f"),
+               ("conflicted", "conflicted_share", ".3f"), ("registered", "registered", "d"),
+               ("points", "points3D", "d"), ("reproj px", "reprojection_error", ".3f"),
+               ("obs/image", "observations_per_image", ".0f"), ("AUC@1", "auc1", ".1f"),
+               ("AUC@3", "auc3", ".1f"), ("AUC@5", "auc5", ".1f"), ("AUC@10", "auc10", ".1f"),
+               ("rot err deg", "rotation_error_deg", ".3f"), ("center err", "center_error", ".4f"),
+               ("precision", "match_precision", ".3f"), ("correct", "correct_matches", "d"),
+               ("track ratio", "correct_track_ratio", ".3f")]
+
+    @classmethod
+    def table_rows(cls, results: dict[str, dict], methods, prefix: str = "") -> list[str]:
+        rows = []
+        for method in methods:
+            row = dict(results[method])
+            for threshold, value in row.get("auc", {}).items():
+                row.setdefault(f"auc{threshold}", value)
+            cells = [("–" if row.get(key) is None else format(row[key], spec))
+                     for _, key, spec in cls.COLUMNS]
+            rows.append(f"| {prefix}{method} | " + " | ".join(cells) + " |")
+        return rows
+
+    @classmethod
+    def table_header(cls, first: str = "method") -> list[str]:
+        return [f"| {first} | " + " | ".join(c for c, _, _ in cls.COLUMNS) + " |",
+                "|" + "---|" * (len(cls.COLUMNS) + 1)]
+
     def table(self) -> str:
-        keys = [("match+verif s", "seconds_matching"), ("mapping s", "seconds_mapping"),
-                ("pairs", "verified_pairs"), ("inliers", "inlier_matches"),
-                ("tracks", "tracks"), ("mean track", "mean_track_length"),
-                ("conflicted", "conflicted_share"), ("registered", "registered"),
-                ("points", "points3D"), ("reproj px", "reprojection_error"),
-                ("obs/image", "observations_per_image"), ("AUC@5", "auc5"),
-                ("rot err deg", "rotation_error_deg"), ("center err", "center_error"),
-                ("precision", "match_precision"), ("correct", "correct_matches"),
-                ("track ratio", "correct_track_ratio")]
-        header = "| method | " + " | ".join(k for k, _ in keys) + " |"
-        lines = [header, "|" + "---|" * (len(keys) + 1)]
-        for method in self.methods:
-            row = self.results[method]
-            cells = []
-            for _, key in keys:
-                value = row.get(key)
-                if value is None:
-                    cells.append("–")
-                elif isinstance(value, float):
-                    cells.append(f"{value:.3f}" if abs(value) < 10 else f"{value:.1f}")
-                else:
-                    cells.append(str(value))
-            lines.append(f"| {method} | " + " | ".join(cells) + " |")
-        return "\n".join(lines)
+        return "\n".join(self.table_header() + self.table_rows(self.results, self.methods))
 
     def summary(self) -> str:
         out = [self.table()]
@@ -200,7 +206,8 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
         if truth is not None:
             errors = relative_pose_errors(best, truth)
             row["auc"] = {str(t): v for t, v in pose_auc(errors).items()}
-            row["auc5"] = row["auc"]["5"]
+            for threshold in ("1", "3", "5", "10"):
+                row[f"auc{threshold}"] = row["auc"][threshold]
             row["pose_errors_deg"] = [float(e) for e in errors]
             if best is not None:
                 with _quiet_stdout():

@@ -22,8 +22,8 @@ import numpy as np
 import pycolmap
 
 from . import database as db
-from .evaluate import (best_model_auc, component_labels, pose_auc, relative_pose_errors,
-                       track_accuracy, track_consistency)
+from .evaluate import (component_labels, pairwise_match_accuracy, pose_auc,
+                       relative_pose_errors, track_accuracy, track_consistency)
 from .mapping import incremental_mapping
 from .matcher import match_database
 from .options import Method, MultiMatchOptions
@@ -220,8 +220,11 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
                         [e.proj_center_error for e in comparison["errors"]]))
             accuracy = track_accuracy(labels, feature_set.image_index,
                                       feature_set.keypoints[:, :2], feature_set.image_names, truth)
-            row.update(match_precision=accuracy.match_precision,
-                       correct_matches=accuracy.num_correct_matches,
+            # Precision of the verified pairwise matches themselves; the correct-track ratio
+            # of the tracks they form (connected components).
+            total, correct = pairwise_match_accuracy(feature_set, inliers, truth)
+            row.update(match_precision=correct / total if total else 0.0,
+                       correct_matches=correct,
                        correct_track_ratio=accuracy.correct_track_ratio)
         if best is not None:
             points = _aligned_points(best, truth)

@@ -258,3 +258,33 @@ def component_labels(num_keypoints: dict[int, int],
     in_track = sizes[component] >= 2
     _, labels[in_track] = np.unique(component[in_track], return_inverse=True)
     return labels
+
+
+def pairwise_match_accuracy(features, pair_matches: dict[tuple[int, int], np.ndarray],
+                            ground_truth, threshold: float = 3.0) -> tuple[int, int]:
+    """(matches, correct matches) of pairwise matches under the ground-truth epipolar geometry.
+
+    Parameters
+    ----------
+    features : FeatureSet
+        Keypoints of the database the matches index into.
+    pair_matches : {(image_id1, image_id2): (M, 2) keypoint indices}
+    """
+    index_of = {int(image_id): i for i, image_id in enumerate(features.image_ids)}
+    truth = {image.name for image in ground_truth.images.values() if image.has_pose}
+    total = correct = 0
+    for (id1, id2), matches in pair_matches.items():
+        i1, i2 = index_of.get(int(id1)), index_of.get(int(id2))
+        if i1 is None or i2 is None:
+            continue
+        name1, name2 = features.image_names[i1], features.image_names[i2]
+        if name1 not in truth or name2 not in truth:
+            continue
+        matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
+        points1 = features.keypoints[features.offsets[i1] + matches[:, 0], :2]
+        points2 = features.keypoints[features.offsets[i2] + matches[:, 1], :2]
+        distance = symmetric_epipolar_distance(
+            fundamental_from_ground_truth(ground_truth, name1, name2), points1, points2)
+        total += len(matches)
+        correct += int((distance < threshold).sum())
+    return total, correct

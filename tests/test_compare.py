@@ -49,7 +49,8 @@ def test_report_files_hold_the_figures(compared, box_scene):
         finally:
             database.close()
         assert 0.9 <= row["correct_track_ratio"] <= 1.0
-        assert row["correct_matches"] > 0
+        assert 0.9 <= row["match_precision"] <= 1.0
+        assert 0 < row["correct_matches"] <= row["inlier_matches"]
     # Our tracks are consistent by construction; every method saw the same features.
     assert data["results"]["quickmatch"]["conflicted_share"] == 0.0
     assert set(data["cloud_distances"]) == {"exhaustive->quickmatch", "quickmatch->exhaustive"}

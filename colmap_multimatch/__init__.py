@@ -4,6 +4,19 @@ Matches all images of a COLMAP database at once (QuickMatch) into tracks that ho
 one feature per image, and writes them back as COLMAP matches and two-view geometries.
 """
 
+# open3d and Pillow must be loaded before pycolmap: loaded after it, writing PNG or PLY
+# files later corrupts the heap (measured: "free(): invalid pointer" in zlib's deflateEnd,
+# "corrupted size vs. prev_size" in Pillow's ImagingZipEncode). Neither is needed by the
+# matcher itself, so a failure to load them is not an error here.
+try:  # noqa: SIM105
+    import open3d  # noqa: F401
+except (ImportError, OSError):  # e.g. the system's libusb-1.0 is missing
+    pass
+try:
+    import PIL.Image  # noqa: F401
+except ImportError:
+    pass
+
 from .database import DatabaseNotEmptyError
 from .features import FeatureSet
 from .matcher import MatchSummary, match_database, match_features

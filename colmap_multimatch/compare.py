@@ -288,6 +288,31 @@ def _cloud_distances(clouds: dict[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
+def _save_png(figure, path: Path) -> None:
+    """Write a matplotlib figure as PNG without Pillow.
+
+    Pillow's PNG encoder corrupts the heap when pycolmap was loaded before it (its bundled
+    zlib resolves to pycolmap's symbols; measured: "corrupted size vs. prev_size" aborts in
+    ImagingZipEncode). The Agg canvas and the standard library's zlib do not meet that.
+    """
+    import struct
+    import zlib
+
+    figure.canvas.draw()
+    rgba = np.asarray(figure.canvas.buffer_rgba())
+    height, width = rgba.shape[:2]
+    raw = np.concatenate([np.zeros((height, 1), np.uint8), rgba.reshape(height, -1)], axis=1)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 6, 0, 0, 0)  # 8-bit RGBA
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
+                + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
+
+
 def _plots(report: CompareReport, workspace: Path, with_truth: bool) -> None:
     import matplotlib
 
@@ -306,7 +331,7 @@ def _plots(report: CompareReport, workspace: Path, with_truth: bool) -> None:
         axes.set_ylabel("image pairs below (%)")
         axes.legend()
         figure.tight_layout()
-        figure.savefig(workspace / "auc.png", dpi=100)
+        _save_png(figure, workspace / "auc.png")
         plt.close(figure)
     figure, axes = plt.subplots(figsize=(6, 4))
     for method in report.methods:
@@ -319,5 +344,5 @@ def _plots(report: CompareReport, workspace: Path, with_truth: bool) -> None:
     axes.set_yscale("log")
     axes.legend()
     figure.tight_layout()
-    figure.savefig(workspace / "track_lengths.png", dpi=100)
+    _save_png(figure, workspace / "track_lengths.png")
     plt.close(figure)

@@ -441,6 +441,21 @@ def disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int
     return labels
 
 
+def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
+    """Games whose evolved population agrees closely enough to be kept.
+
+    For m members at mutual descriptor distance d, x^T Pi x = (1 - 1/m) payoff(d); the test
+    inverts that into an effective distance and compares it with
+    ``options.max_effective_distance`` (0: keep all).
+    """
+    if options.max_effective_distance <= 0 or options.distinctiveness_sigma:
+        return np.ones(cohesion.shape, bool)
+    m = np.maximum(sizes, 2).astype(np.float64)
+    bound = (1.0 - 1.0 / m) * gaussian_payoff(np.float64(options.max_effective_distance),
+                                              options.sigma_a)
+    return cohesion >= bound
+
+
 def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, counts: np.ndarray,
                           graph_indices: np.ndarray, graph_distances: np.ndarray, options,
                           *, distinctiveness: np.ndarray | None = None,
@@ -492,7 +507,7 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
                 max_iterations=options.max_iterations,
                 distinctiveness=distinctiveness if options.distinctiveness_sigma else None)
             sizes = (members >= 0).sum(axis=1)
-            keep = sizes >= 2
+            keep = (sizes >= 2) & _cohesive(cohesion, sizes, options)
             members, cohesion = members[keep], cohesion[keep]
             taken = members[members >= 0]
             available[taken] = False

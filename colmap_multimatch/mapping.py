@@ -80,10 +80,10 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
               disable=not progress, leave=False) as bar:
         def next_image() -> None:
             bar.update(1)
+        callbacks = ({"initial_image_pair_callback": lambda: bar.update(2),
+                      "next_image_callback": next_image} if progress else {})
         reconstructions = pycolmap.incremental_mapping(
-            str(database_path), str(image_path), str(output), options=options,
-            initial_image_pair_callback=lambda: bar.update(2),
-            next_image_callback=next_image)
+            str(database_path), str(image_path), str(output), options=options, **callbacks)
     seconds = time.perf_counter() - start
     summaries = [summarize_model(index, rec, num_images) for index, rec in reconstructions.items()]
     summaries.sort(key=lambda s: (-s.num_registered_images, -s.num_points3D))

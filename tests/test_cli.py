@@ -251,3 +251,16 @@ def test_options_from_dict():
 def test_options_from_dict_unknown_option(key):
     with pytest.raises(ValueError, match="unknown matcher option"):
         options_from_dict("quickmatch", {key: 1})
+
+
+@pytest.mark.parametrize("script, command", [("reconstruct.py", "reconstruct"),
+                                             ("compare.py", "compare")])
+def test_script_wrappers_are_the_cli(script, command):
+    path = Path(__file__).resolve().parents[1] / "scripts" / script
+    result = subprocess.run([sys.executable, str(path), "--help"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert f"colmap-multimatch {command}" in result.stdout
+    result = subprocess.run([sys.executable, str(path), "--image_path", "/nonexistent/images",
+                             "--workspace_path", "/tmp/never-made"], capture_output=True, text=True)
+    assert result.returncode == 1
+    assert "/nonexistent/images" in result.stderr

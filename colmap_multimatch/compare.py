@@ -314,13 +314,18 @@ def _save_png(figure, path: Path) -> None:
 
 
 def _plots(report: CompareReport, workspace: Path, with_truth: bool) -> None:
-    import matplotlib
+    # The object-oriented API on an Agg canvas: no pyplot state machine, no GUI backend.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def new_figure():
+        figure = Figure(figsize=(6, 4), dpi=100)
+        FigureCanvasAgg(figure)
+        figure.subplots_adjust(left=0.12, right=0.97, bottom=0.13, top=0.96)
+        return figure, figure.add_subplot()
 
     if with_truth:
-        figure, axes = plt.subplots(figsize=(6, 4))
+        figure, axes = new_figure()
         thresholds = np.linspace(0, 10, 101)
         for method in report.methods:
             errors = np.asarray(report.results[method].get("pose_errors_deg", []), float)
@@ -330,10 +335,8 @@ def _plots(report: CompareReport, workspace: Path, with_truth: bool) -> None:
         axes.set_xlabel("relative pose error (deg)")
         axes.set_ylabel("image pairs below (%)")
         axes.legend()
-        figure.tight_layout()
         _save_png(figure, workspace / "auc.png")
-        plt.close(figure)
-    figure, axes = plt.subplots(figsize=(6, 4))
+    figure, axes = new_figure()
     for method in report.methods:
         histogram = report.results[method]["track_length_histogram"]
         if histogram:
@@ -343,6 +346,4 @@ def _plots(report: CompareReport, workspace: Path, with_truth: bool) -> None:
     axes.set_ylabel("tracks")
     axes.set_yscale("log")
     axes.legend()
-    figure.tight_layout()
     _save_png(figure, workspace / "track_lengths.png")
-    plt.close(figure)

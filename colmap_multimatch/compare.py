@@ -14,6 +14,7 @@ import logging
 import os
 import platform
 import shutil
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,6 +134,8 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
     from . import __version__
 
     total_start = time.perf_counter()
+    # matplotlib takes ~0.4 s to import: load it while the methods run, not after them.
+    threading.Thread(target=_import_plotting, daemon=True).start()
     options = options or MultiMatchOptions()
     options.check()
     methods = list(methods)
@@ -311,6 +314,12 @@ def _save_png(figure, path: Path) -> None:
     with open(path, "wb") as f:
         f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
                 + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
+
+
+def _import_plotting() -> None:
+    with contextlib.suppress(Exception):
+        import matplotlib.backends.backend_agg  # noqa: F401
+        import matplotlib.figure  # noqa: F401
 
 
 def _plots(report: CompareReport, workspace: Path, with_truth: bool) -> None:

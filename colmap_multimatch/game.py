@@ -34,10 +34,17 @@ import logging
 import math
 from dataclasses import dataclass
 
+import os
+
 import numba
 import numpy as np
 
 logger = logging.getLogger(__name__)
+
+# numba's default choice of threading layer finds the older TBB that open3d ships, warns and
+# falls back; its own work queue is always there and enough for one caller thread.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 
 # ----------------------------------------------------------------------- replicator dynamics
@@ -103,24 +110,40 @@ def replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
         x *= 1.0 + perturbation * rng.uniform(-1.0, 1.0, x.shape)
     total = x.sum(axis=1, keepdims=True)
     x = np.divide(x, total, out=np.zeros_like(x), where=total > 0)
-    iterations = np.zeros(batch, np.int64)
-    active = np.flatnonzero(total[:, 0] > 0)
-    for _ in range(max_iterations):
-        if active.size == 0:
-            break
-        xa = x[active]
-        fitness = np.einsum("bij,bj->bi", payoff[active], xa)
-        mean = np.einsum("bi,bi->b", xa, fitness)
-        moving = mean > 0  # an all-zero game stays where it is
-        new = np.where(moving[:, None], xa * fitness / np.where(moving, mean, 1.0)[:, None], xa)
-        change = np.abs(new - xa).max(axis=1)
-        x[active] = new
-        iterations[active] += 1
-        active = active[(change > tolerance) & moving]
+    iterations = _replicator_batch(np.ascontiguousarray(payoff), x, int(max_iterations),
+                                   float(tolerance))
     support = (x > support_threshold) & valid
     if single:
         return GameResult(x[0], support[0], iterations[:1])
     return GameResult(x, support, iterations)
+
+
+@numba.njit(cache=True, parallel=True)
+def _replicator_batch(payoff, x, max_iterations, tolerance):
+    """Eq. 1 on every game of the batch, in place on x; each game stops on its own."""
+    batch, n = x.shape
+    iterations = np.zeros(batch, np.int64)
+    for b in numba.prange(batch):
+        fitness = np.empty(n)
+        for it in range(max_iterations):
+            mean = 0.0
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += payoff[b, i, j] * x[b, j]
+                fitness[i] = acc
+                mean += x[b, i] * acc
+            if mean <= 0.0:
+                break  # an all-zero game stays where it is
+            change = 0.0
+            for i in range(n):
+                new = x[b, i] * fitness[i] / mean
+                change = max(change, abs(new - x[b, i]))
+                x[b, i] = new
+            iterations[b] = it + 1
+            if change <= tolerance:
+                break
+    return iterations
 
 
 # ------------------------------------------------------------------ multi-feature selection

@@ -132,7 +132,7 @@ class GameOptions(_Options):
                                        "distinctiveness of the two (distance to the nearest "
                                        "descriptor of the same image): distance read relative "
                                        "to ambiguity, as in Lowe's ratio test.")
-    max_effective_distance: float = _opt(0.0, "Keep a selection game's multi-feature only if "
+    max_effective_distance: float = _opt(0.25, "Keep a selection game's multi-feature only if "
                                          "its members agree as if at most this descriptor "
                                          "distance apart (from x^T Pi x); 0 keeps all.")
     sigma_b: float = _opt(0.1, "Geometric payoff width (Eq. 5), on the relative "

@@ -251,7 +251,15 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
 
 
 def _open3d():
-    """open3d, or None with a warning where it cannot load (it needs libusb-1.0 from the OS)."""
+    """open3d, or None with a warning where it cannot load (it needs libusb-1.0 from the OS)
+    or cannot load safely (pycolmap was imported before colmap_multimatch)."""
+    from . import OPEN3D_SAFE
+
+    if not OPEN3D_SAFE:
+        logger.warning("pycolmap was imported before colmap_multimatch, so open3d is not loaded "
+                       "(it would corrupt the heap): PLY files are written without it and "
+                       "cloud distances use scipy; import colmap_multimatch first to use open3d")
+        return None
     try:
         import open3d
     except (ImportError, OSError) as error:
@@ -276,10 +284,16 @@ def _write_ply(path: Path, points: np.ndarray) -> None:
 
 def _cloud_distances(clouds: dict[str, np.ndarray]) -> dict[str, float]:
     """Mean open3d cloud-to-cloud distance of every method's cloud to every other's."""
-    o3d = _open3d() if len(clouds) > 1 else None
-    if o3d is None:
+    if len(clouds) < 2:
         return {}
     names = list(clouds)
+    o3d = _open3d()
+    if o3d is None:  # the same nearest-neighbour distance, from scipy
+        from scipy.spatial import cKDTree
+
+        trees = {n: cKDTree(clouds[n]) for n in names}
+        return {f"{a}->{b}": float(trees[b].query(clouds[a])[0].mean())
+                for a in names for b in names if a != b}
     o3d_clouds = {n: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(clouds[n]))
                   for n in names}
     out = {}

@@ -469,14 +469,18 @@ def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
 
     For m members at mutual descriptor distance d, x^T Pi x = (1 - 1/m) payoff(d); the test
     inverts that into an effective distance and compares it with
-    ``options.max_effective_distance`` (0: keep all).
+    ``options.max_effective_distance`` (0: keep all); with ``distinctiveness_sigma`` the
+    distance is relative to the members' distinctiveness (a ratio, as in Lowe's test).
     """
-    if options.max_effective_distance <= 0 or options.distinctiveness_sigma:
+    if options.max_effective_distance <= 0:
         return np.ones(cohesion.shape, bool)
     m = np.maximum(sizes, 2).astype(np.float64)
-    bound = (1.0 - 1.0 / m) * gaussian_payoff(np.float64(options.max_effective_distance),
-                                              options.sigma_a)
-    return cohesion >= bound
+    if options.distinctiveness_sigma:
+        # Unnormalised Gaussian of distance / distinctiveness: the bound is a distance ratio.
+        pair = np.exp(-options.max_effective_distance ** 2 / (2.0 * options.sigma_a ** 2))
+    else:
+        pair = gaussian_payoff(np.float64(options.max_effective_distance), options.sigma_a)
+    return cohesion >= (1.0 - 1.0 / m) * pair
 
 
 def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, counts: np.ndarray,

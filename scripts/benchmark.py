@@ -19,9 +19,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+from colmap_multimatch import database as cmdb  # noqa: I001  (before pycolmap: README)
 import pycolmap
-
-from colmap_multimatch import database as cmdb
 from colmap_multimatch.evaluate import (best_model_auc, component_labels, track_accuracy,
                                        track_consistency)
 from colmap_multimatch.mapping import incremental_mapping
@@ -31,6 +30,7 @@ SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing"]
 _CHILD = textwrap.dedent("""
     import json, resource, sys, time
     method, database, options = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+    import colmap_multimatch  # before pycolmap (see the README's Python API)
     import pycolmap
     start = time.perf_counter()
     if method == "exhaustive":

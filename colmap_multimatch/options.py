@@ -100,7 +100,9 @@ class QuickMatchOptions(_Options):
     rho_den: float = _opt(0.25,
         "Kernel bandwidth ratio: sigma = rho_den * d_ik (Eq. 3-4). Paper: 0.25.")
     rho_edge: float = _opt(0.9,
-        "Edge test EC1: d(x, x') <= rho_edge * min(mDist(C), mDist(C')). Chosen by measurement (README): the paper's 0.7 (Graffiti) loses the wide-baseline pairs of SfM scenes.")
+        "Edge test EC1: d(x, x') <= rho_edge * min(mDist(C), mDist(C')). Chosen by "
+        "measurement (README): the paper's 0.7 (Graffiti) loses the wide-baseline pairs of "
+        "SfM scenes.")
 
     def check(self) -> None:
         _require(0 < self.rho_den < 1, "rho_den", self.rho_den, "in (0, 1)")

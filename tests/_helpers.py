@@ -301,3 +301,18 @@ def track_precision_recall(labels: np.ndarray, truth: np.ndarray) -> tuple[float
 def verified_pairs(database: "pycolmap.Database") -> int:
     """Image pairs whose two-view geometry holds inlier matches."""
     return sum(1 for g in database.read_two_view_geometries()[1] if len(g.inlier_matches))
+
+
+def assert_summary_agrees_with_database(summary, database_path: Path, raw: dict,
+                                        num_images: int, num_features: int) -> None:
+    """A MatchSummary's counts against what the database holds afterwards."""
+    database = pycolmap.Database.open(str(database_path))
+    try:
+        assert summary.num_images == database.num_images() == num_images
+        assert summary.num_features == database.num_descriptors() == num_features
+        assert summary.num_pairs_written == database.num_matched_image_pairs() == len(raw)
+        assert summary.num_matches_written == database.num_matches()
+        assert summary.num_verified_pairs == verified_pairs(database)
+        assert summary.num_inlier_matches == database.num_inlier_matches()
+    finally:
+        database.close()

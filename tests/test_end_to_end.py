@@ -16,7 +16,7 @@ from colmap_multimatch.database import read_verified_matches
 from colmap_multimatch.evaluate import pose_auc, relative_pose_errors, track_consistency
 from colmap_multimatch.reconstruct import list_images, load_ground_truth, reconstruct
 
-from _helpers import (verified_pairs, assert_written_matches_valid, keypoint_counts, options, read_raw_pairs,
+from _helpers import (assert_summary_agrees_with_database, verified_pairs, assert_written_matches_valid, keypoint_counts, options, read_raw_pairs,
                       read_two_view_configs, staged_leftovers)
 
 
@@ -147,16 +147,7 @@ def test_reconstruct_checks_the_ground_truth_before_any_work(box_scene, tmp_path
 def test_match_database_on_extracted_features(box_db):
     summary = match_database(box_db, options())
     raw = assert_written_matches_valid(box_db)
-    database = pycolmap.Database.open(str(box_db))
-    try:
-        assert summary.num_images == database.num_images() == 10
-        assert summary.num_features == database.num_descriptors()
-        assert summary.num_pairs_written == database.num_matched_image_pairs() == len(raw)
-        assert summary.num_matches_written == database.num_matches()
-        assert summary.num_verified_pairs == verified_pairs(database)
-        assert summary.num_inlier_matches == database.num_inlier_matches()
-    finally:
-        database.close()
+    assert_summary_agrees_with_database(summary, box_db, raw, 10, summary.num_features)
     hist = summary.track_length_histogram
     assert summary.num_tracks == sum(hist.values()) > 0
     assert summary.num_matches_written == sum(v * k * (k - 1) // 2 for k, v in hist.items())

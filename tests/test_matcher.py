@@ -11,7 +11,7 @@ from colmap_multimatch import MatchSummary, match_database, match_features
 from colmap_multimatch.database import read_feature_set, read_verified_matches
 from colmap_multimatch.evaluate import track_consistency
 
-from _helpers import (verified_pairs, as_sets, assert_track_invariants, assert_written_matches_valid,
+from _helpers import (assert_summary_agrees_with_database, as_sets, assert_track_invariants, assert_written_matches_valid,
                       exact_options, expected_pair_matches, keypoint_counts,
                       make_synthetic_database, options, point3D_ids, read_raw_pairs,
                       synthesize, track_precision_recall)
@@ -82,16 +82,7 @@ def test_match_database_writes_what_match_features_finds(tmp_path):
     raw = assert_written_matches_valid(path)
     assert as_sets(raw) == expected_pair_matches(labels, fs)
 
-    database = pycolmap.Database.open(str(path))
-    try:
-        assert summary.num_images == database.num_images() == fs.num_images
-        assert summary.num_features == database.num_descriptors() == fs.num_features
-        assert summary.num_pairs_written == database.num_matched_image_pairs() == len(raw)
-        assert summary.num_matches_written == database.num_matches()
-        assert summary.num_verified_pairs == verified_pairs(database)
-        assert summary.num_inlier_matches == database.num_inlier_matches()
-    finally:
-        database.close()
+    assert_summary_agrees_with_database(summary, path, raw, fs.num_images, fs.num_features)
     assert summary.geometric_verification is True
     hist = summary.track_length_histogram
     assert summary.num_tracks == sum(hist.values()) == labels.max() + 1

@@ -9,6 +9,8 @@ report.json, report.md, auc.png, track_lengths.png and <method>/points.ply.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import functools
 import json
 import logging
 import os
@@ -29,6 +31,7 @@ from .mapping import incremental_mapping
 from .matcher import match_database
 from .options import Method, MultiMatchOptions
 from .reconstruct import extract_features, list_images, load_ground_truth
+from .tracks import length_histogram
 
 logger = logging.getLogger(__name__)
 
@@ -107,8 +110,7 @@ def _match(method: str, database_path: Path, options: MultiMatchOptions, verific
     if method == "exhaustive":
         pycolmap.match_exhaustive(str(database_path), verification_options=verification_options)
     else:
-        match_options = MultiMatchOptions(**{**vars(options), "method": Method(method),
-                                             "overwrite": True})
+        match_options = dataclasses.replace(options, method=Method(method), overwrite=True)
         match_database(database_path, match_options, verification_options=verification_options)
 
 
@@ -193,12 +195,9 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
                "tracks": consistency.num_tracks,
                "mean_track_length": consistency.mean_track_length,
                "conflicted_share": consistency.conflicted_share,
-               "models": [m.todict() for m in models],
-               "track_length_histogram": {}}
+               "models": [m.todict() for m in models]}
         labels = component_labels(num_keypoints, inliers)
-        lengths = np.bincount(labels[labels >= 0]) if (labels >= 0).any() else np.zeros(0, int)
-        values, counts = np.unique(lengths, return_counts=True)
-        row["track_length_histogram"] = {int(v): int(c) for v, c in zip(values, counts)}
+        row["track_length_histogram"] = length_histogram(labels)
         best = max(reconstructions.values(), key=lambda r: r.num_reg_images(), default=None)
         if models:
             row.update(registered=models[0].num_registered_images, points3D=models[0].num_points3D,
@@ -250,6 +249,7 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
     return report
 
 
+@functools.cache  # one load attempt, one warning per process
 def _open3d():
     """open3d, or None with a warning where it cannot load (it needs libusb-1.0 from the OS)
     or cannot load safely (pycolmap was imported before colmap_multimatch)."""

@@ -140,36 +140,35 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
     )
 
 
+def _query_without_writing(database_path: str | os.PathLike, sql: str) -> list[tuple]:
+    """Rows of one query on a database, through an immutable connection that writes nothing
+    (pycolmap.Database.open would bump the file header; a plain SQLite reader, -shm files)."""
+    path = check_database_path(database_path)
+    try:
+        connection = sqlite3.connect(f"file:{path.resolve()}?mode=ro&immutable=1", uri=True)
+        try:
+            return connection.execute(sql).fetchall()
+        finally:
+            connection.close()
+    except sqlite3.Error as error:
+        raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
+
+
 def existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
     """(rows in the matches table, rows in two_view_geometries), read without writing.
 
     Every row counts, empty ones too: COLMAP keys both tables by image pair, so a pair that
     has any row cannot be written again without replacing it.
     """
-    path = check_database_path(database_path)
-    uri = f"file:{path.resolve()}?mode=ro&immutable=1"
-    try:
-        connection = sqlite3.connect(uri, uri=True)
-        try:
-            counts = tuple(connection.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
-                           for table in ("matches", "two_view_geometries"))
-        finally:
-            connection.close()
-    except sqlite3.Error as error:
-        raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
-    return counts  # type: ignore[return-value]
+    ((pairs, geometries),) = _query_without_writing(
+        database_path,
+        "SELECT (SELECT COUNT(*) FROM matches), (SELECT COUNT(*) FROM two_view_geometries)")
+    return pairs, geometries
 
 
 def image_names(database_path: str | os.PathLike) -> list[str]:
     """Names of the images of a database, read without writing to it."""
-    path = check_database_path(database_path)
-    connection = sqlite3.connect(f"file:{path.resolve()}?mode=ro&immutable=1", uri=True)
-    try:
-        return [row[0] for row in connection.execute("SELECT name FROM images")]
-    except sqlite3.Error as error:
-        raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
-    finally:
-        connection.close()
+    return [name for (name,) in _query_without_writing(database_path, "SELECT name FROM images")]
 
 
 def check_writable(database_path: str | os.PathLike, *, overwrite: bool) -> Path:

@@ -12,7 +12,7 @@ import os
 import platform
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import pycolmap
@@ -175,7 +175,7 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
     if matched:
         report.reused.append("matches")
     else:
-        match_options = MultiMatchOptions(**{**vars(options), "overwrite": True})
+        match_options = replace(options, overwrite=True)
         summary: MatchSummary = match_database(database_path, match_options,
                                                verification_options=verification_options)
         report.match = summary.todict()

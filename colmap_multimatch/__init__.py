@@ -26,7 +26,7 @@ from .database import DatabaseNotEmptyError
 from .features import FeatureSet
 from .matcher import MatchSummary, match_database, match_features
 from .options import (GameOptions, Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
-                      QuickMatchOptions)
+                      QuickMatchOptions, SelectionPayoff)
 
 __version__ = "0.1.0"
 
@@ -40,6 +40,7 @@ __all__ = [
     "NeighborBackend",
     "NeighborOptions",
     "QuickMatchOptions",
+    "SelectionPayoff",
     "match_database",
     "match_features",
     "__version__",

@@ -14,6 +14,11 @@ Approach for Joint Matching of Multiple Feature throughout Unordered Images":
 Choices where the paper is silent or does not scale (README, "game"):
 
 - Descriptor distances are between L2-normalised descriptors (SIFT rows / 512), in [0, sqrt 2].
+- "SIFT distance [19]" (Lowe) is read, by default (``payoff="ratio"``), as Lowe's distance
+  ratio: the Gaussian of Eq. 2 is taken of r(f, g) = d(f, g) / (distance from f to the
+  nearest feature of g's image other than g), the larger of both directions, from the k-NN
+  graph. A fixed-width Gaussian of the distance itself (``payoff="distance"``, Eq. 2 as
+  printed) cannot tell a distinctive wide-baseline match from clutter at the same distance.
 - Hypotheses of a query come from the k-NN graph: among the query's k nearest descriptors,
   the closest ceil(p K_i) of each image i, capped at ``max_hypotheses_per_image``.
 - Exact ties between two features of one image are no ESS (the dynamics keep their ratio
@@ -38,6 +43,8 @@ import os
 
 import numba
 import numpy as np
+
+from .options import SelectionPayoff
 
 logger = logging.getLogger(__name__)
 
@@ -196,17 +203,80 @@ def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_i
     return out
 
 
+@numba.njit(cache=True, parallel=True)
+def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_index,
+                  num_images, chunks):
+    """Lowe's ratio of every hypothesis pair of every game, from the k-NN graph.
+
+    r(a -> b) = d(a, b) / e, with e the distance from a to its nearest neighbour in b's image
+    other than b: its second nearest there if b is its nearest, its nearest if not. Where the
+    k-NN list of a holds no (other) neighbour in b's image, e is the list's last distance, a
+    lower bound of the true one: the ratio errs towards rejecting. Returns the larger of both
+    directions; inf within an image and on padding.
+    """
+    num_games, n = hypotheses.shape
+    k = graph_indices.shape[1]
+    out = np.full((num_games, n, n), np.inf)
+    step = (num_games + chunks - 1) // chunks
+    for chunk in numba.prange(chunks):
+        first = np.full(num_images, -1, np.int64)  # per image: nearest neighbour of a
+        first_d = np.zeros(num_images)
+        second_d = np.full(num_images, np.inf)
+        touched = np.empty(k, np.int64)
+        for q in range(chunk * step, min((chunk + 1) * step, num_games)):
+            for a in range(n):
+                fa = hypotheses[q, a]
+                if fa < 0:
+                    continue
+                count = 0
+                last = 0.0  # largest distance of the list: a bound on what lies beyond it
+                for t in range(k):
+                    nb = graph_indices[fa, t]
+                    if nb < 0:
+                        continue
+                    last = max(last, graph_distances[fa, t])
+                    image = image_index[nb]
+                    if first[image] == -1:
+                        first[image] = nb
+                        first_d[image] = graph_distances[fa, t]
+                        touched[count] = image
+                        count += 1
+                    elif second_d[image] == np.inf:
+                        second_d[image] = graph_distances[fa, t]
+                for b in range(n):
+                    fb = hypotheses[q, b]
+                    if fb < 0 or image_index[fb] == image_index[fa]:
+                        continue
+                    image = image_index[fb]
+                    if first[image] == fb:
+                        bound = second_d[image] if second_d[image] < np.inf else last
+                    elif first[image] >= 0:
+                        bound = first_d[image]
+                    else:
+                        bound = last
+                    out[q, a, b] = distance[q, a, b] / max(bound, 1e-12)
+                for t in range(count):
+                    first[touched[t]] = -1
+                    second_d[touched[t]] = np.inf
+        for q in range(chunk * step, min((chunk + 1) * step, num_games)):
+            for a in range(n):
+                for b in range(a + 1, n):
+                    r = max(out[q, a, b], out[q, b, a])
+                    out[q, a, b] = r
+                    out[q, b, a] = r
+    return out
+
+
 def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_index: np.ndarray,
                          *, sigma_a: float, max_iterations: int = 1000,
-                         support_threshold: float = 1e-4,
-                         distinctiveness: np.ndarray | None = None
-                         ) -> tuple[np.ndarray, np.ndarray]:
+                         support_threshold: float = 1e-4, graph=None,
+                         num_images: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Selection games (Eq. 2) on padded hypothesis sets.
 
-    With ``distinctiveness`` (N,), the Gaussian of each pair has sigma = sigma_a times the
-    smaller distinctiveness of the two (their distance to the nearest descriptor of their
-    own image), without the normalising constant: descriptor distance read relative to
-    ambiguity, as in Lowe's ratio test and QuickMatch's EC1.
+    Without ``graph`` the Gaussian is of the descriptor distance (Eq. 2 as printed). With a
+    k-NN ``graph`` (``indices``, ``distances``) it is of Lowe's distance ratio of each pair
+    (see :func:`_ratio_matrix`), without the normalising constant, which only rescales the
+    game.
 
     Returns
     -------
@@ -219,14 +289,19 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
     safe = np.where(valid, hypotheses, 0)
     vectors = descriptors[safe].astype(np.float64)  # (Q, n, D)
     gram = np.einsum("qid,qjd->qij", vectors, vectors)
-    squared = np.maximum(2.0 - 2.0 * gram, 0.0)  # unit vectors
+    distance = np.sqrt(np.maximum(2.0 - 2.0 * gram, 0.0))  # unit vectors
     images = np.where(valid, image_index[safe], -1)
-    if distinctiveness is None:
-        payoff = gaussian_payoff(np.sqrt(squared), sigma_a)
+    if graph is None:
+        payoff = gaussian_payoff(distance, sigma_a)
     else:
-        local = np.where(valid, distinctiveness[safe], 1.0).astype(np.float64)
-        sigma = sigma_a * np.maximum(np.minimum(local[:, :, None], local[:, None, :]), 1e-6)
-        payoff = np.exp(-squared / (2.0 * sigma * sigma))
+        ratio = _ratio_matrix(hypotheses.astype(np.int64), distance,
+                              graph.indices.astype(np.int64),
+                              graph.distances.astype(np.float64),
+                              np.asarray(image_index, np.int64),
+                              int(num_images if num_images is not None
+                                  else image_index.max() + 1),
+                              numba.get_num_threads())
+        payoff = np.exp(-np.square(ratio) / (2.0 * sigma_a * sigma_a))
     payoff[images[:, :, None] == images[:, None, :]] = 0.0  # same image, diagonal included
     payoff *= valid[:, :, None] & valid[:, None, :]
     result = replicator_dynamics(payoff, valid, max_iterations=max_iterations,
@@ -467,26 +542,23 @@ def disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int
 def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
     """Games whose evolved population agrees closely enough to be kept.
 
-    For m members at mutual descriptor distance d, x^T Pi x = (1 - 1/m) payoff(d); the test
-    inverts that into an effective distance and compares it with
-    ``options.max_effective_distance`` (0: keep all); with ``distinctiveness_sigma`` the
-    distance is relative to the members' distinctiveness (a ratio, as in Lowe's test).
+    For m members at mutual distance d (in the payoff's units), x^T Pi x = (1 - 1/m) payoff(d);
+    the test inverts that into an effective distance and compares it with
+    ``options.max_effective_distance`` (0: keep all).
     """
     if options.max_effective_distance <= 0:
         return np.ones(cohesion.shape, bool)
     m = np.maximum(sizes, 2).astype(np.float64)
-    if options.distinctiveness_sigma:
-        # Unnormalised Gaussian of distance / distinctiveness: the bound is a distance ratio.
-        pair = np.exp(-options.max_effective_distance ** 2 / (2.0 * options.sigma_a ** 2))
+    bound = np.float64(options.max_effective_distance)
+    if options.payoff == SelectionPayoff.RATIO:
+        pair = np.exp(-bound ** 2 / (2.0 * options.sigma_a ** 2))  # unnormalised, as played
     else:
-        pair = gaussian_payoff(np.float64(options.max_effective_distance), options.sigma_a)
+        pair = gaussian_payoff(bound, options.sigma_a)
     return cohesion >= (1.0 - 1.0 / m) * pair
 
 
 def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, counts: np.ndarray,
-                          graph_indices: np.ndarray, graph_distances: np.ndarray, options,
-                          *, distinctiveness: np.ndarray | None = None,
-                          progress=None) -> tuple[np.ndarray, np.ndarray]:
+                          graph, options, *, progress=None) -> tuple[np.ndarray, np.ndarray]:
     """Multi-feature selection games (section III-A) for the least dense queries.
 
     With ``options.play_until_exhausted`` games are played in batches until every feature is
@@ -499,19 +571,20 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     members : (M, n) int64, -1 padded; cohesion : (M,) float64
     """
     num_points = descriptors.shape[0]
-    order = knn_radius_order(graph_distances, options.density_neighbors)
+    num_images = int(image_index.max()) + 1 if num_points else 1
+    ratio_graph = graph if options.payoff == SelectionPayoff.RATIO else None
+    order = knn_radius_order(graph.distances, options.density_neighbors)
     all_members, all_cohesion = [], []
     if not options.play_until_exhausted:
         order = order[:options.num_queries]
         for start in range(0, order.size, options.batch_size):
             queries = order[start:start + options.batch_size]
-            hypotheses = selection_hypotheses(queries, graph_indices, image_index, counts,
+            hypotheses = selection_hypotheses(queries, graph.indices, image_index, counts,
                                               ratio=options.hypothesis_ratio,
                                               cap=options.max_hypotheses_per_image)
             members, cohesion = play_selection_games(
                 hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
-                max_iterations=options.max_iterations,
-                distinctiveness=distinctiveness if options.distinctiveness_sigma else None)
+                max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images)
             all_members.append(members)
             all_cohesion.append(cohesion)
             if progress:
@@ -525,14 +598,13 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
                 break
             queries = candidates[:options.batch_size]
             untried[queries] = False
-            hypotheses = selection_hypotheses(queries, graph_indices, image_index, counts,
+            hypotheses = selection_hypotheses(queries, graph.indices, image_index, counts,
                                               ratio=options.hypothesis_ratio,
                                               cap=options.max_hypotheses_per_image,
                                               available=available)
             members, cohesion = play_selection_games(
                 hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
-                max_iterations=options.max_iterations,
-                distinctiveness=distinctiveness if options.distinctiveness_sigma else None)
+                max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images)
             sizes = (members >= 0).sum(axis=1)
             keep = (sizes >= 2) & _cohesive(cohesion, sizes, options)
             members, cohesion = members[keep], cohesion[keep]

@@ -96,8 +96,7 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
         with tqdm(total=features.num_features, desc="selection games", unit="feature",
                   disable=not progress, leave=False) as bar:
             members, strength = game.select_multi_features(
-                features.descriptors, features.image_index, counts, graph.indices,
-                graph.distances, options.game, distinctiveness=graph.distinctiveness,
+                features.descriptors, features.image_index, counts, graph, options.game,
                 progress=bar.update)
     else:  # pragma: no cover - check() rejects other values
         raise ValueError(f"unknown method {options.method!r}")

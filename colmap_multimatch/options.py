@@ -36,6 +36,16 @@ class NeighborBackend(str, enum.Enum):
         return self.value
 
 
+class SelectionPayoff(str, enum.Enum):
+    """What the Gaussian of the selection game's payoff (Eq. 2) is taken of."""
+
+    RATIO = "ratio"  # Lowe's distance ratio in the other feature's image (the "SIFT distance")
+    DISTANCE = "distance"  # the normalised descriptor distance itself (Eq. 2 as printed)
+
+    def __str__(self) -> str:
+        return self.value
+
+
 class _Options:
     """Shared behaviour of the option dataclasses."""
 
@@ -114,8 +124,9 @@ class GameOptions(_Options):
     """The game-theoretic matcher (Cosmo et al.), sections III-A and III-B.
 
     Descriptor distances are between L2-normalised descriptors (in [0, sqrt 2]); the paper's
-    setting is num_queries=2000, play_until_exhausted=0, max_hypotheses_per_image large,
-    validation_neighbors=0 (one global validation game), sigma_a=1, sigma_b=0.7.
+    setting is payoff=distance, num_queries=2000, play_until_exhausted=0,
+    max_hypotheses_per_image large, max_effective_distance=0, validation_neighbors=0 (one
+    global validation game), sigma_a=1, sigma_b=0.7.
     """
 
     density_neighbors: int = _opt(10, "k of the k-NN density d_k(x) = k / |B_k(x)| (paper: 10).")
@@ -128,15 +139,17 @@ class GameOptions(_Options):
                                    "that enter its game (paper: 20%), among the k-NN graph's "
                                    "neighbours of the query.")
     max_hypotheses_per_image: int = _opt(3, "Cap on the hypotheses of one image per game.")
-    sigma_a: float = _opt(0.15, "Descriptor payoff width (Eq. 2), in units of normalised "
-                          "descriptor distance (paper: 1 in its units).")
-    distinctiveness_sigma: bool = _opt(False, "Scale sigma_a of each pair by the smaller "
-                                       "distinctiveness of the two (distance to the nearest "
-                                       "descriptor of the same image): distance read relative "
-                                       "to ambiguity, as in Lowe's ratio test.")
-    max_effective_distance: float = _opt(0.25, "Keep a selection game's multi-feature only if "
-                                         "its members agree as if at most this descriptor "
-                                         "distance apart (from x^T Pi x); 0 keeps all.")
+    payoff: SelectionPayoff = _opt(SelectionPayoff.RATIO,
+        "What the selection payoff's Gaussian (Eq. 2) is of: 'ratio' = Lowe's distance ratio "
+        "of the pair (d(f, g) over the distance from f to the nearest other feature of g's "
+        "image, the stricter of both directions), 'distance' = the descriptor distance.")
+    sigma_a: float = _opt(0.5, "Selection payoff width (Eq. 2), in the payoff's units: "
+                          "distance ratio, or normalised descriptor distance (paper: 1 in "
+                          "its units).")
+    max_effective_distance: float = _opt(0.65, "Keep a selection game's multi-feature only if "
+                                         "its members agree as if at most this far apart, in "
+                                         "the payoff's units (from x^T Pi x; COLMAP's max_ratio is "
+                                         "0.8); 0 keeps all.")
     sigma_b: float = _opt(0.1, "Geometric payoff width (Eq. 5), on the relative "
                           "multi-feature variance (paper: 0.7 in its units).")
     validation_neighbors: int = _opt(16, "Each multi-feature plays its validation game against "
@@ -159,6 +172,8 @@ class GameOptions(_Options):
                  "in (0, 1]")
         _require(self.max_hypotheses_per_image >= 1, "max_hypotheses_per_image",
                  self.max_hypotheses_per_image, ">= 1")
+        _require(isinstance(self.payoff, SelectionPayoff), "payoff", self.payoff,
+                 f"one of {[p.value for p in SelectionPayoff]}")
         _require(self.sigma_a > 0, "sigma_a", self.sigma_a, "> 0")
         _require(self.sigma_b > 0, "sigma_b", self.sigma_b, "> 0")
         _require(self.validation_neighbors >= 0, "validation_neighbors",

@@ -15,6 +15,7 @@ import pytest
 from colmap_multimatch import (GameOptions, Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
                                QuickMatchOptions)
 from colmap_multimatch.cli import main, options_from_dict
+from colmap_multimatch.options import SelectionPayoff
 
 from _helpers import (verified_pairs, SAMPLE_SCENE, as_sets, assert_written_matches_valid, read_raw_pairs,
                       read_two_view_configs, staged_leftovers)
@@ -237,11 +238,13 @@ def test_options_from_dict():
     options = options_from_dict("quickmatch", {"QuickMatch.rho_edge": "0.5",
                                                "Neighbors.backend": "exact",
                                                "Neighbors.num_neighbors": "12",
+                                               "Game.payoff": "distance",
                                                "overwrite": "true", "min_track_length": 3})
     assert options.method == Method.QUICKMATCH
     assert options.quickmatch.rho_edge == 0.5
     assert options.neighbors.backend == NeighborBackend.EXACT
     assert options.neighbors.num_neighbors == 12
+    assert options.game.payoff == SelectionPayoff.DISTANCE
     assert options.overwrite is True and options.min_track_length == 3
     with pytest.raises(ValueError, match="rho_den"):
         options_from_dict("quickmatch", {"QuickMatch.rho_den": 1.5})

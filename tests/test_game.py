@@ -111,6 +111,65 @@ def test_selection_game_theorem1_holds_with_ties():
     assert 4 not in chosen and cohesion[0] > 0
 
 
+def _brute_force_ratio(descriptors, images, a, b):
+    """Lowe's ratio of a -> b: d(a, b) over the distance from a to the nearest other feature
+    of b's image."""
+    distance = np.linalg.norm(descriptors - descriptors[a], axis=1)
+    others = (images == images[b]) & (np.arange(images.size) != b)
+    return distance[b] / distance[others].min()
+
+
+def test_ratio_payoff_is_lowes_ratio_from_the_graph():
+    """With a k-NN list long enough to hold every feature, the ratio of every pair is the
+    brute-force Lowe ratio, the larger of both directions."""
+    from colmap_multimatch import NeighborOptions
+    from colmap_multimatch.game import _ratio_matrix
+
+    rng = np.random.default_rng(3)
+    descriptors = _unit(rng.normal(size=(12, 16)))
+    images = np.repeat(np.arange(3), 4)
+    graph = knn_graph(descriptors, np.array([0, 4, 8, 12]),
+                      NeighborOptions(num_neighbors=11))
+    hypotheses = np.array([[0, 1, 5, 6, 9]])
+    distance = np.linalg.norm(descriptors[hypotheses[0]][:, None]
+                              - descriptors[hypotheses[0]][None], axis=2)[None]
+    ratio = _ratio_matrix(hypotheses, distance.astype(np.float64), graph.indices,
+                          graph.distances.astype(np.float64), images, 3, 2)[0]
+    for i, a in enumerate(hypotheses[0]):
+        for j, b in enumerate(hypotheses[0]):
+            if images[a] == images[b]:
+                assert np.isinf(ratio[i, j])
+                continue
+            expected = max(_brute_force_ratio(descriptors, images, a, b),
+                           _brute_force_ratio(descriptors, images, b, a))
+            np.testing.assert_allclose(ratio[i, j], expected, rtol=1e-5)
+
+
+def test_ratio_payoff_drops_an_ambiguous_image_the_distance_payoff_keeps():
+    """Image 2 holds two near-identical candidates close to the query: by distance one of
+    them is the query's best partner and image 1's distinctive but farther feature falls out;
+    by Lowe's ratio (close to 1 for twins) image 2 is no evidence and image 1 is the match."""
+    from colmap_multimatch import NeighborOptions
+
+    rng = np.random.default_rng(5)
+    query = rng.normal(size=16)
+    query /= np.linalg.norm(query)
+    clutter = [rng.normal(size=16) for _ in range(6)]
+    rows = [query, *clutter[:3],  # image 0
+            query + 0.35 * rng.normal(size=16) / 4, *clutter[3:],  # image 1: distinctive
+            query + 0.02, query + 0.021]  # image 2: two twins
+    descriptors = _unit(rows)
+    images = np.array([0, 0, 0, 0, 1, 1, 1, 1, 2, 2])
+    offsets = np.array([0, 4, 8, 10])
+    graph = knn_graph(descriptors, offsets, NeighborOptions(num_neighbors=9))
+    hypotheses = np.array([[0, 4, 8, 9]])
+    by_distance, _ = play_selection_games(hypotheses, descriptors, images, sigma_a=0.2)
+    by_ratio, _ = play_selection_games(hypotheses, descriptors, images, sigma_a=0.5,
+                                       graph=graph, num_images=3)
+    assert set(images[by_distance[0][by_distance[0] >= 0]]) == {0, 2}
+    assert set(by_ratio[0][by_ratio[0] >= 0]) == {0, 4}
+
+
 def test_one_per_image_keeps_the_strongest():
     population = np.array([[0.4, 0.35, 0.25]])
     support = np.array([[True, True, True]])

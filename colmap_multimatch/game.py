@@ -79,7 +79,7 @@ class GameResult:
 def replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
                         max_iterations: int = 1000, tolerance: float = 1e-9,
                         support_threshold: float = 1e-4, perturbation: float = 0.0,
-                        seed: int = 0) -> GameResult:
+                        seed: int = 0, start: np.ndarray | None = None) -> GameResult:
     """Discrete replicator dynamics (Eq. 1) on a batch of symmetric games.
 
     x_i(t+1) = x_i(t) (Pi x(t))_i / (x(t)^T Pi x(t)), from the barycentre of the simplex (or a
@@ -94,6 +94,8 @@ def replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
         Strategies that exist in each game (padding False); all by default.
     perturbation : float
         Relative size of a uniform random perturbation of the starting barycentre.
+    start : (B, n) or (n,) array, optional
+        Starting population instead of the barycentre (normalised here; zero on padding).
 
     Returns
     -------
@@ -112,6 +114,8 @@ def replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
         valid = np.ones((batch, n), bool)
     valid = np.asarray(valid, bool).reshape(batch, n)
     x = valid.astype(np.float64)
+    if start is not None:
+        x = np.where(valid, np.maximum(np.asarray(start, np.float64).reshape(batch, n), 0.0), 0.0)
     if perturbation > 0:
         rng = np.random.default_rng(seed)
         x *= 1.0 + perturbation * rng.uniform(-1.0, 1.0, x.shape)
@@ -125,28 +129,53 @@ def replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
     return GameResult(x, support, iterations)
 
 
+#: Share below which a strategy is extinct in the replicator dynamics.
+_EXTINCT = 1e-15
+
+
 @numba.njit(cache=True, parallel=True)
 def _replicator_batch(payoff, x, max_iterations, tolerance):
-    """Eq. 1 on every game of the batch, in place on x; each game stops on its own."""
+    """Eq. 1 on every game of the batch, in place on x; each game stops on its own.
+
+    A share below _EXTINCT is set to 0 and its strategy leaves the sums: from there it could
+    not grow back above any support threshold within the iteration cap in practice, and
+    dropping it makes the late iterations cost O(support^2) instead of O(n^2).
+    """
     batch, n = x.shape
     iterations = np.zeros(batch, np.int64)
     for b in numba.prange(batch):
         fitness = np.empty(n)
+        alive = np.empty(n, np.int64)
+        count = 0
+        for i in range(n):
+            if x[b, i] > 0.0:
+                alive[count] = i
+                count += 1
         for it in range(max_iterations):
             mean = 0.0
-            for i in range(n):
+            for ii in range(count):
+                i = alive[ii]
                 acc = 0.0
-                for j in range(n):
+                for jj in range(count):
+                    j = alive[jj]
                     acc += payoff[b, i, j] * x[b, j]
                 fitness[i] = acc
                 mean += x[b, i] * acc
             if mean <= 0.0:
                 break  # an all-zero game stays where it is
             change = 0.0
-            for i in range(n):
+            kept = 0
+            for ii in range(count):
+                i = alive[ii]
                 new = x[b, i] * fitness[i] / mean
                 change = max(change, abs(new - x[b, i]))
+                if new < _EXTINCT:
+                    new = 0.0
+                else:
+                    alive[kept] = i
+                    kept += 1
                 x[b, i] = new
+            count = kept
             iterations[b] = it + 1
             if change <= tolerance:
                 break
@@ -205,14 +234,15 @@ def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_i
 
 @numba.njit(cache=True, parallel=True)
 def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_index,
-                  num_images, chunks):
+                  num_images, chunks, sigma):
     """Lowe's ratio of every hypothesis pair of every game, from the k-NN graph.
 
     r(a -> b) = d(a, b) / e, with e the distance from a to its nearest neighbour in b's image
     other than b: its second nearest there if b is its nearest, its nearest if not. Where the
     k-NN list of a holds no (other) neighbour in b's image, e is the list's last distance, a
     lower bound of the true one: the ratio errs towards rejecting. Returns the larger of both
-    directions; inf within an image and on padding.
+    directions; inf within an image and on padding. With ``sigma`` > 0 it returns the payoff
+    exp(-r^2 / (2 sigma^2)) instead (0 within an image and on padding), in the same pass.
     """
     num_games, n = hypotheses.shape
     k = graph_indices.shape[1]
@@ -260,8 +290,12 @@ def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_in
                     second_d[touched[t]] = np.inf
         for q in range(chunk * step, min((chunk + 1) * step, num_games)):
             for a in range(n):
+                if sigma > 0:
+                    out[q, a, a] = 0.0
                 for b in range(a + 1, n):
                     r = max(out[q, a, b], out[q, b, a])
+                    if sigma > 0:
+                        r = math.exp(-r * r / (2.0 * sigma * sigma)) if r < np.inf else 0.0
                     out[q, a, b] = r
                     out[q, b, a] = r
     return out
@@ -270,13 +304,17 @@ def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_in
 def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_index: np.ndarray,
                          *, sigma_a: float, max_iterations: int = 1000,
                          support_threshold: float = 1e-4, graph=None,
-                         num_images: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                         num_images: int | None = None, query_share: float = 0.0
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Selection games (Eq. 2) on padded hypothesis sets.
 
     Without ``graph`` the Gaussian is of the descriptor distance (Eq. 2 as printed). With a
     k-NN ``graph`` (``indices``, ``distances``) it is of Lowe's distance ratio of each pair
     (see :func:`_ratio_matrix`), without the normalising constant, which only rescales the
-    game.
+    game. With ``query_share`` > 0 the dynamics start from a population holding that share on
+    the query (column 0) and the rest evenly on the other hypotheses: the ESS found is then
+    the one in whose basin the query lies, the multi-feature of the query's point, rather
+    than the most coherent clique anywhere among its hypotheses (0: the barycentre).
 
     Returns
     -------
@@ -287,44 +325,57 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
     """
     valid = hypotheses >= 0
     safe = np.where(valid, hypotheses, 0)
-    vectors = descriptors[safe].astype(np.float64)  # (Q, n, D)
-    gram = np.einsum("qid,qjd->qij", vectors, vectors)
-    distance = np.sqrt(np.maximum(2.0 - 2.0 * gram, 0.0))  # unit vectors
+    vectors = descriptors[safe].astype(np.float32, copy=False)  # (Q, n, D)
+    gram = np.matmul(vectors, vectors.transpose(0, 2, 1))  # batched BLAS
+    distance = np.sqrt(np.maximum(2.0 - 2.0 * gram, 0.0)).astype(np.float64)  # unit vectors
     images = np.where(valid, image_index[safe], -1)
     if graph is None:
         payoff = gaussian_payoff(distance, sigma_a)
-    else:
-        ratio = _ratio_matrix(hypotheses.astype(np.int64), distance,
-                              graph.indices.astype(np.int64),
-                              graph.distances.astype(np.float64),
-                              np.asarray(image_index, np.int64),
-                              int(num_images if num_images is not None
-                                  else image_index.max() + 1),
-                              numba.get_num_threads())
-        payoff = np.exp(-np.square(ratio) / (2.0 * sigma_a * sigma_a))
-    payoff[images[:, :, None] == images[:, None, :]] = 0.0  # same image, diagonal included
-    payoff *= valid[:, :, None] & valid[:, None, :]
+        payoff[images[:, :, None] == images[:, None, :]] = 0.0  # same image, diagonal too
+        payoff *= valid[:, :, None] & valid[:, None, :]
+    else:  # zero within an image and on padding already
+        payoff = _ratio_matrix(hypotheses.astype(np.int64), distance,
+                               graph.indices, graph.distances, np.asarray(image_index, np.int64),
+                               int(num_images if num_images is not None
+                                   else image_index.max() + 1),
+                               numba.get_num_threads(), float(sigma_a))
+    start = None
+    if query_share > 0:
+        others = np.maximum(valid[:, 1:].sum(axis=1, keepdims=True), 1)
+        start = np.concatenate([np.full((valid.shape[0], 1), query_share),
+                                np.where(valid[:, 1:], (1.0 - query_share) / others, 0.0)],
+                               axis=1)
     result = replicator_dynamics(payoff, valid, max_iterations=max_iterations,
-                                 support_threshold=support_threshold)
+                                 support_threshold=support_threshold, start=start)
     support = one_per_image(result.population, result.support, images)
-    fitness = np.einsum("qij,qj->qi", payoff, result.population)
-    cohesion = np.einsum("qi,qi->q", result.population, fitness)
+    fitness = np.matmul(payoff, result.population[:, :, None])[:, :, 0]
+    cohesion = (result.population * fitness).sum(axis=1)
     members = np.where(support, hypotheses, -1)
     return members, cohesion
 
 
 def one_per_image(population: np.ndarray, support: np.ndarray, images: np.ndarray) -> np.ndarray:
     """Support reduced to the strongest strategy of each image (ties: lower index)."""
+    return _one_per_image(np.ascontiguousarray(population, np.float64),
+                          np.ascontiguousarray(support, np.bool_),
+                          np.ascontiguousarray(images, np.int64))
+
+
+@numba.njit(cache=True)
+def _one_per_image(population, support, images):
     batch, n = population.shape
     keep = support.copy()
-    score = np.where(support, population, -1.0)
-    for i in range(n):
-        for j in range(i + 1, n):
-            clash = keep[:, i] & keep[:, j] & (images[:, i] == images[:, j])
-            if clash.any():
-                drop_j = clash & (score[:, i] >= score[:, j])
-                keep[drop_j, j] = False
-                keep[clash & ~drop_j, i] = False
+    for b in range(batch):
+        for i in range(n):
+            if not keep[b, i]:
+                continue
+            for j in range(i + 1, n):
+                if keep[b, j] and images[b, i] == images[b, j]:
+                    if population[b, i] >= population[b, j]:
+                        keep[b, j] = False
+                    else:
+                        keep[b, i] = False
+                        break
     return keep
 
 
@@ -347,8 +398,9 @@ def _variance_at(ka, kb, va, vb, n):
     return max(total_sq / n - mean * mean, 0.0), mean
 
 
-@numba.njit(cache=True)
-def _pair_variances(table, coords, scales, pairs, min_shared, relative, iterations, refine):
+@numba.njit(cache=True, parallel=True)
+def _pair_variances(table, coords, scales, pairs, min_shared, relative, iterations, refine,
+                    chunks):
     """sigma^2_ab (Eq. 4 via Eq. 6-8) for each pair of multi-features.
 
     table: (M, I) feature of each track in each image (-1); coords (N, 2) normalised image
@@ -358,11 +410,23 @@ def _pair_variances(table, coords, scales, pairs, min_shared, relative, iteratio
     num_pairs = pairs.shape[0]
     num_images = table.shape[1]
     out = np.full(num_pairs, np.inf)
-    va = np.empty(3 * num_images)
-    vb = np.empty(3 * num_images)
+    step = (num_pairs + chunks - 1) // chunks
+    for chunk in numba.prange(chunks):
+        va = np.empty(3 * num_images)
+        vb = np.empty(3 * num_images)
+        for p in range(chunk * step, min((chunk + 1) * step, num_pairs)):
+            _pair_variance(table, coords, scales, pairs, min_shared, relative, iterations,
+                           refine, va, vb, num_images, out, p)
+    return out
+
+
+@numba.njit(cache=True)
+def _pair_variance(table, coords, scales, pairs, min_shared, relative, iterations, refine,
+                   va, vb, num_images, out, p):
+    """One pair of :func:`_pair_variances`, written to out[p]."""
     inv_sqrt3 = 1.0 / math.sqrt(3.0)
     golden = (math.sqrt(5.0) - 1.0) / 2.0
-    for p in range(num_pairs):
+    if True:
         a, b = pairs[p, 0], pairs[p, 1]
         n = 0
         for i in range(num_images):
@@ -376,7 +440,7 @@ def _pair_variances(table, coords, scales, pairs, min_shared, relative, iteratio
                 vb[3 * n + 2] = 1.0 / scales[fb]
                 n += 1
         if n < min_shared:
-            continue
+            return
         m = 3 * n
         saa = 0.0
         sbb = 0.0
@@ -445,12 +509,11 @@ def _pair_variances(table, coords, scales, pairs, min_shared, relative, iteratio
             theta = 0.5 * (lo + hi)
             ka, kb = math.cos(theta), math.sin(theta)
         if ka <= 0.0 or kb <= 0.0:
-            continue  # no positive patch sizes explain the pair
+            return  # no positive patch sizes explain the pair
         variance, mean = _variance_at(ka, kb, va, vb, n)
         if relative:
             variance = variance / (mean * mean) if mean > 0 else np.inf
         out[p] = variance
-    return out
 
 
 def multi_feature_variance(table: np.ndarray, coords: np.ndarray, scales: np.ndarray,
@@ -487,7 +550,8 @@ def multi_feature_variance(table: np.ndarray, coords: np.ndarray, scales: np.nda
     return _pair_variances(np.ascontiguousarray(table, dtype=np.int64),
                            np.ascontiguousarray(coords, dtype=np.float64),
                            np.ascontiguousarray(scales, dtype=np.float64), pairs,
-                           int(min_shared), bool(relative), int(iterations), bool(refine))
+                           int(min_shared), bool(relative), int(iterations), bool(refine),
+                           numba.get_num_threads())
 
 
 # ------------------------------------------------------------------------------ the matchers
@@ -539,6 +603,39 @@ def disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int
     return labels
 
 
+def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.ndarray,
+                  num_images: int) -> np.ndarray:
+    """Labels from possibly overlapping multi-features: overlapping ones are joined.
+
+    Multi-features are taken strongest first (ties: lower row); each joins the tracks of its
+    features, as a pairwise pipeline chains its matches into tracks, as long as the joined
+    track keeps at most one feature per image (QuickMatch's EC2): a member whose union would
+    put two features of one image in a track is left out of it. Two multi-features sharing a
+    feature see one point, so chaining them recovers tracks longer than one game's clique.
+    """
+    from .quickmatch import _break_tree
+
+    num_features = image_index.shape[0]
+    if num_features == 0 or members.shape[0] == 0:
+        return np.full(num_features, -1, np.int64)
+    order = np.lexsort((np.arange(members.shape[0]), -np.asarray(strength, np.float64)))
+    rows = members[order]
+    # A star of edges per multi-feature (first member to each other), in order of strength.
+    first = np.take_along_axis(rows, np.argmax(rows >= 0, axis=1)[:, None], axis=1)
+    child = np.repeat(first, rows.shape[1], axis=1).ravel()
+    parent = rows.ravel()
+    keep = (child >= 0) & (parent >= 0) & (child != parent)
+    child, parent = child[keep].astype(np.int64), parent[keep].astype(np.int64)
+    edges = np.arange(child.size, dtype=np.int64)
+    roots, size = _break_tree(edges, child, parent, np.zeros(child.size),
+                              image_index.astype(np.int64), np.ones(num_features), 1.0,
+                              int(max(num_images, 1)))
+    in_track = size[roots] >= 2
+    labels = np.full(num_features, -1, np.int64)
+    _, labels[in_track] = np.unique(roots[in_track], return_inverse=True)
+    return labels
+
+
 def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
     """Games whose evolved population agrees closely enough to be kept.
 
@@ -562,8 +659,9 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     """Multi-feature selection games (section III-A) for the least dense queries.
 
     With ``options.play_until_exhausted`` games are played in batches until every feature is
-    in a multi-feature or has been a query: features taken by a multi-feature are no longer
-    hypotheses of later batches. Otherwise the ``options.num_queries`` least dense features
+    in a multi-feature or has been a query: features taken by a multi-feature are not
+    queried again, and with ``options.withdraw_matched`` they are no longer hypotheses of
+    later batches either. Otherwise the ``options.num_queries`` least dense features
     each play one game on all features (the paper's setting).
 
     Returns
@@ -584,7 +682,8 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
                                               cap=options.max_hypotheses_per_image)
             members, cohesion = play_selection_games(
                 hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
-                max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images)
+                max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images,
+                query_share=options.query_share)
             all_members.append(members)
             all_cohesion.append(cohesion)
             if progress:
@@ -601,10 +700,12 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
             hypotheses = selection_hypotheses(queries, graph.indices, image_index, counts,
                                               ratio=options.hypothesis_ratio,
                                               cap=options.max_hypotheses_per_image,
-                                              available=available)
+                                              available=available if options.withdraw_matched
+                                              else None)
             members, cohesion = play_selection_games(
                 hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
-                max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images)
+                max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images,
+                query_share=options.query_share)
             sizes = (members >= 0).sum(axis=1)
             keep = (sizes >= 2) & _cohesive(cohesion, sizes, options)
             members, cohesion = members[keep], cohesion[keep]

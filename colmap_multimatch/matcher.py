@@ -104,8 +104,12 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
         survives, strength = game.validate_multi_features(
             members, features.image_index, features.num_images, features.normalized_coords,
             features.scales_normalized, options.game)
-        labels = game.disjoint_labels(members[survives], strength[survives],
-                                      features.num_features, min_length=2)
+        if options.game.merge_overlapping:
+            labels = game.merged_labels(members[survives], strength[survives],
+                                        features.image_index, features.num_images)
+        else:
+            labels = game.disjoint_labels(members[survives], strength[survives],
+                                          features.num_features, min_length=2)
     labels = drop_short_tracks(labels, options.min_track_length)
     check_tracks(labels, features.image_index)
     return labels

@@ -135,10 +135,18 @@ class GameOptions(_Options):
     play_until_exhausted: bool = _opt(True, "Keep playing selection games, least dense first, "
                                       "until every feature is in a multi-feature or has been a "
                                       "query (2000 tracks are too few for SfM).")
+    withdraw_matched: bool = _opt(False, "With play_until_exhausted: features taken by a "
+                                  "multi-feature stop being hypotheses of later games (faster, "
+                                  "but tracks fragment); 0 = every game sees every feature, as "
+                                  "in the paper, and overlaps are resolved at the end.")
     hypothesis_ratio: float = _opt(0.2, "Share p of each image's features closest to the query "
                                    "that enter its game (paper: 20%), among the k-NN graph's "
                                    "neighbours of the query.")
     max_hypotheses_per_image: int = _opt(3, "Cap on the hypotheses of one image per game.")
+    query_share: float = _opt(0.5, "Share of the query in the selection game's starting "
+                              "population (the rest even on the other hypotheses), so that "
+                              "the ESS found is the query's own multi-feature; 0 = the "
+                              "barycentre (paper).")
     payoff: SelectionPayoff = _opt(SelectionPayoff.RATIO,
         "What the selection payoff's Gaussian (Eq. 2) is of: 'ratio' = Lowe's distance ratio "
         "of the pair (d(f, g) over the distance from f to the nearest other feature of g's "
@@ -146,19 +154,23 @@ class GameOptions(_Options):
     sigma_a: float = _opt(0.5, "Selection payoff width (Eq. 2), in the payoff's units: "
                           "distance ratio, or normalised descriptor distance (paper: 1 in "
                           "its units).")
-    max_effective_distance: float = _opt(0.65, "Keep a selection game's multi-feature only if "
+    max_effective_distance: float = _opt(0.6, "Keep a selection game's multi-feature only if "
                                          "its members agree as if at most this far apart, in "
                                          "the payoff's units (from x^T Pi x; COLMAP's max_ratio is "
                                          "0.8); 0 keeps all.")
     sigma_b: float = _opt(0.1, "Geometric payoff width (Eq. 5), on the relative "
                           "multi-feature variance (paper: 0.7 in its units).")
-    validation_neighbors: int = _opt(16, "Each multi-feature plays its validation game against "
+    validation_neighbors: int = _opt(8, "Each multi-feature plays its validation game against "
                                      "this many multi-features nearest to it in the images; 0 "
                                      "plays one global game (the paper).")
     min_shared_images: int = _opt(3, "Images two multi-features must share for a geometric "
                                   "payoff (with two, every pair fits exactly).")
     relative_variance: bool = _opt(True, "Eq. 8 variance divided by the squared mean distance "
                                    "(scale-free); 0 = the raw variance.")
+    merge_overlapping: bool = _opt(True, "Join surviving multi-features that share a feature "
+                                   "into one track (at most one feature per image), as "
+                                   "pairwise matches chain into tracks; 0 = a shared feature "
+                                   "stays in the stronger multi-feature only.")
     keep_short_tracks: bool = _opt(True, "Keep multi-features too short to be validated "
                                    "(fewer than min_shared_images features); COLMAP's "
                                    "verification still checks them.")
@@ -174,6 +186,7 @@ class GameOptions(_Options):
                  self.max_hypotheses_per_image, ">= 1")
         _require(isinstance(self.payoff, SelectionPayoff), "payoff", self.payoff,
                  f"one of {[p.value for p in SelectionPayoff]}")
+        _require(0 <= self.query_share < 1, "query_share", self.query_share, "in [0, 1)")
         _require(self.sigma_a > 0, "sigma_a", self.sigma_a, "> 0")
         _require(self.sigma_b > 0, "sigma_b", self.sigma_b, "> 0")
         _require(self.validation_neighbors >= 0, "validation_neighbors",

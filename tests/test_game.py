@@ -134,7 +134,7 @@ def test_ratio_payoff_is_lowes_ratio_from_the_graph():
     distance = np.linalg.norm(descriptors[hypotheses[0]][:, None]
                               - descriptors[hypotheses[0]][None], axis=2)[None]
     ratio = _ratio_matrix(hypotheses, distance.astype(np.float64), graph.indices,
-                          graph.distances.astype(np.float64), images, 3, 2)[0]
+                          graph.distances.astype(np.float64), images, 3, 2, 0.0)[0]
     for i, a in enumerate(hypotheses[0]):
         for j, b in enumerate(hypotheses[0]):
             if images[a] == images[b]:

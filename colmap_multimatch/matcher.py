@@ -86,6 +86,8 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
              progress: bool = False) -> np.ndarray:
     from tqdm.auto import tqdm
 
+    game_options = options.game.effective()
+
     if options.method in (Method.QUICKMATCH, Method.HYBRID):
         labels = quickmatch(graph, features.image_index, num_images=features.num_images,
                             rho_den=options.quickmatch.rho_den,
@@ -93,18 +95,20 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
         members = game.labels_to_members(labels)
     elif options.method == Method.GAME:
         counts = np.diff(features.offsets)
-        with tqdm(total=features.num_features, desc="selection games", unit="feature",
+        total = (features.num_features if game_options.play_until_exhausted
+                 else min(game_options.num_queries, features.num_features))
+        with tqdm(total=total, desc="selection games", unit="query",
                   disable=not progress, leave=False) as bar:
             members, strength = game.select_multi_features(
-                features.descriptors, features.image_index, counts, graph, options.game,
+                features.descriptors, features.image_index, counts, graph, game_options,
                 progress=bar.update)
     else:  # pragma: no cover - check() rejects other values
         raise ValueError(f"unknown method {options.method!r}")
     if options.method in (Method.GAME, Method.HYBRID):
         survives, strength = game.validate_multi_features(
             members, features.image_index, features.num_images, features.normalized_coords,
-            features.scales_normalized, options.game)
-        if options.game.merge_overlapping:
+            features.scales_normalized, game_options)
+        if game_options.merge_overlapping:
             labels = game.merged_labels(members[survives], strength[survives],
                                         features.image_index, features.num_images)
         else:

@@ -303,6 +303,66 @@ def test_paper_setting_plays_a_fixed_number_of_games(synthetic_features):
     assert precision >= 0.9
 
 
+def test_paper_preset_is_the_papers_setting(synthetic_features):
+    from colmap_multimatch.options import GamePreset, SelectionPayoff
+
+    options = GameOptions(preset=GamePreset.PAPER, sigma_a=0.9, query_share=0.3)
+    effective = options.effective()
+    assert effective.payoff == SelectionPayoff.DISTANCE
+    assert (effective.num_queries, effective.play_until_exhausted) == (2000, False)
+    assert effective.query_share == 0.0 and effective.validation_neighbors == 0
+    assert not effective.merge_overlapping and effective.max_effective_distance == 0.0
+    assert GameOptions().effective() == GameOptions()  # sfm: the fields as set
+    features, truth = synthetic_features
+    labels = match_features(features, MultiMatchOptions(method=Method.GAME, progress=False,
+                                                        game=GameOptions(preset=GamePreset.PAPER)))
+    assert_track_invariants(labels, features.image_index)
+    assert labels.max() >= 0
+    # Validated multi-features only (>= 3 features; one that loses a feature to a stronger
+    # one in the disjoint resolution may end shorter).
+    assert np.median(np.bincount(labels[labels >= 0])) >= 3
+    precision, _ = track_precision_recall(labels, truth)
+    assert precision >= 0.9
+
+
+def test_merged_labels_chain_overlapping_multi_features_one_feature_per_image():
+    from colmap_multimatch.game import merged_labels
+
+    image_index = np.array([0, 1, 2, 3, 1, 0, 2])
+    # {0,1,2} and {2,3} share feature 2: one track {0,1,2,3}. {4,5,6} shares feature 6's image
+    # 2 with the track but no feature: its own track. {3, 4}: joining would put features 1
+    # and 4 (both image 1) in one track, so 4 stays where it is.
+    members = np.array([[0, 1, 2], [2, 3, -1], [4, 5, 6], [3, 4, -1]])
+    labels = merged_labels(members, np.array([0.9, 0.8, 0.7, 0.6]), image_index, 4)
+    assert labels[0] == labels[1] == labels[2] == labels[3]
+    assert labels[4] == labels[5] == labels[6] != labels[0]
+    assert_track_invariants(labels, image_index)
+    # Merging never splits what disjoint resolution keeps together.
+    assert set(np.unique(labels)) == {0, 1}
+
+
+def test_query_share_finds_the_querys_own_multi_feature():
+    """Two coherent cliques among the hypotheses: a tight one not holding the query and a
+    looser one holding it. From the barycentre the dynamics pick the tighter clique; started
+    at the query they keep the query's."""
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=16)
+    b = rng.normal(size=16)
+    rows = [a,                                      # 0: query, image 0
+            a + 0.25 * rng.normal(size=16) / 4,      # 1: image 1, the query's point
+            b, b + 0.01,                             # 2, 3: images 1 and 2, a tight pair
+            b + 0.012 * rng.normal(size=16),         # 4: image 3
+            a + 0.25 * rng.normal(size=16) / 4]      # 5: image 2, the query's point
+    descriptors = _unit(rows)
+    images = np.array([0, 1, 1, 2, 3, 2])
+    hypotheses = np.array([[0, 1, 2, 3, 4, 5]])
+    from_barycentre, _ = play_selection_games(hypotheses, descriptors, images, sigma_a=0.2)
+    from_query, _ = play_selection_games(hypotheses, descriptors, images, sigma_a=0.2,
+                                         query_share=0.5)
+    assert 0 not in from_barycentre[0]
+    assert set(from_query[0][from_query[0] >= 0]) == {0, 1, 5}
+
+
 def test_hybrid_tracks_are_subsets_of_quickmatch_tracks(synthetic_features):
     features, _ = synthetic_features
     options = MultiMatchOptions(method=Method.HYBRID, progress=False)

@@ -267,3 +267,34 @@ def test_script_wrappers_are_the_cli(script, command):
                              "--workspace_path", "/tmp/never-made"], capture_output=True, text=True)
     assert result.returncode == 1
     assert "/nonexistent/images" in result.stderr
+
+
+def test_track_accuracy_script_scores_the_written_tracks(tmp_path):
+    import json
+
+    from _helpers import make_synthetic_database
+
+    from colmap_multimatch import match_features
+    from colmap_multimatch.database import read_feature_set
+    from colmap_multimatch.evaluate import track_accuracy
+
+    scene = make_synthetic_database(tmp_path / "scene.db", num_frames=5, num_points3D=80, seed=2)
+    truth = tmp_path / "gt"
+    truth.mkdir()
+    scene.reconstruction.write_text(str(truth))
+    path = Path(__file__).resolve().parents[1] / "scripts" / "track_accuracy.py"
+    result = subprocess.run([sys.executable, str(path), "--database", str(scene.database_path),
+                             "--ground_truth", str(truth), "--method", "game",
+                             "--option", "Game.sigma_a=0.6"],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    features = read_feature_set(scene.database_path)
+    options = options_from_dict("game", {"Game.sigma_a": "0.6"})
+    options.progress = False
+    labels = match_features(features, options)
+    expected = track_accuracy(labels, features.image_index, features.keypoints[:, :2],
+                              features.image_names, scene.reconstruction)
+    assert report["tracks"] == expected.num_tracks > 0
+    assert report["correct_matches"] == expected.num_correct_matches
+    assert report["correct_track_ratio"] == round(expected.correct_track_ratio, 4) >= 0.9

@@ -21,6 +21,13 @@ Choices where the paper is silent or does not scale (README, "game"):
   printed) cannot tell a distinctive wide-baseline match from clutter at the same distance.
 - Hypotheses of a query come from the k-NN graph: among the query's k nearest descriptors,
   the closest ceil(p K_i) of each image i, capped at ``max_hypotheses_per_image``.
+- A game starts with ``query_share`` of its population on the query (the barycentre with 0):
+  the ESS found is then the query's own multi-feature, not the most coherent clique anywhere
+  among its hypotheses.
+- An ESS is a clique, so one game gives a short track where the views of a point are far
+  apart; features stay hypotheses after joining a multi-feature, and surviving multi-features
+  that share a feature are joined into one track under the one-feature-per-image rule
+  (``merge_overlapping``), or, without it, a shared feature stays in the stronger one.
 - Exact ties between two features of one image are no ESS (the dynamics keep their ratio
   forever); the support keeps, per image, the feature with the largest share (ties: lower
   index), which is what any perturbation breaking the tie would select.
@@ -426,94 +433,93 @@ def _pair_variance(table, coords, scales, pairs, min_shared, relative, iteration
     """One pair of :func:`_pair_variances`, written to out[p]."""
     inv_sqrt3 = 1.0 / math.sqrt(3.0)
     golden = (math.sqrt(5.0) - 1.0) / 2.0
-    if True:
-        a, b = pairs[p, 0], pairs[p, 1]
-        n = 0
-        for i in range(num_images):
-            fa, fb = table[a, i], table[b, i]
-            if fa >= 0 and fb >= 0:
-                va[3 * n] = coords[fa, 0] / scales[fa]  # Eq. 6
-                va[3 * n + 1] = coords[fa, 1] / scales[fa]
-                va[3 * n + 2] = 1.0 / scales[fa]
-                vb[3 * n] = coords[fb, 0] / scales[fb]
-                vb[3 * n + 1] = coords[fb, 1] / scales[fb]
-                vb[3 * n + 2] = 1.0 / scales[fb]
-                n += 1
-        if n < min_shared:
-            return
-        m = 3 * n
-        saa = 0.0
-        sbb = 0.0
-        sab = 0.0
+    a, b = pairs[p, 0], pairs[p, 1]
+    n = 0
+    for i in range(num_images):
+        fa, fb = table[a, i], table[b, i]
+        if fa >= 0 and fb >= 0:
+            va[3 * n] = coords[fa, 0] / scales[fa]  # Eq. 6
+            va[3 * n + 1] = coords[fa, 1] / scales[fa]
+            va[3 * n + 2] = 1.0 / scales[fa]
+            vb[3 * n] = coords[fb, 0] / scales[fb]
+            vb[3 * n + 1] = coords[fb, 1] / scales[fb]
+            vb[3 * n + 2] = 1.0 / scales[fb]
+            n += 1
+    if n < min_shared:
+        return
+    m = 3 * n
+    saa = 0.0
+    sbb = 0.0
+    sab = 0.0
+    for t in range(m):
+        saa += va[t] * va[t]
+        sbb += vb[t] * vb[t]
+        sab += va[t] * vb[t]
+    ka = math.sqrt(0.5)
+    kb = math.sqrt(0.5)
+    for _ in range(iterations):
+        # Eq. 7: A = [[va' E va, -va' E vb], [-vb' E va, vb' E vb]], E = I - s s' / n,
+        # s the sign vector of ka va - kb vb. It is scaled by 1/sqrt(3), so that
+        # |s|^2 = n and E is a projection: with the literal +-1 entries E has the
+        # eigenvalue -2 and A is indefinite (measured on exact synthetic tracks).
+        sa = 0.0
+        sb = 0.0
         for t in range(m):
-            saa += va[t] * va[t]
-            sbb += vb[t] * vb[t]
-            sab += va[t] * vb[t]
-        ka = math.sqrt(0.5)
-        kb = math.sqrt(0.5)
-        for _ in range(iterations):
-            # Eq. 7: A = [[va' E va, -va' E vb], [-vb' E va, vb' E vb]], E = I - s s' / n,
-            # s the sign vector of ka va - kb vb. It is scaled by 1/sqrt(3), so that
-            # |s|^2 = n and E is a projection: with the literal +-1 entries E has the
-            # eigenvalue -2 and A is indefinite (measured on exact synthetic tracks).
-            sa = 0.0
-            sb = 0.0
-            for t in range(m):
-                sign = inv_sqrt3 if ka * va[t] - kb * vb[t] >= 0 else -inv_sqrt3
-                sa += sign * va[t]
-                sb += sign * vb[t]
-            a11 = saa - sa * sa / n
-            a22 = sbb - sb * sb / n
-            a12 = -(sab - sa * sb / n)
-            # Eigenvector of the smallest eigenvalue of the symmetric 2x2 A.
-            trace_half = 0.5 * (a11 + a22)
-            det = a11 * a22 - a12 * a12
-            smallest = trace_half - math.sqrt(max(trace_half * trace_half - det, 0.0))
-            if abs(a12) > 1e-300:
-                ex, ey = smallest - a22, a12
-            elif a11 <= a22:
-                ex, ey = 1.0, 0.0
+            sign = inv_sqrt3 if ka * va[t] - kb * vb[t] >= 0 else -inv_sqrt3
+            sa += sign * va[t]
+            sb += sign * vb[t]
+        a11 = saa - sa * sa / n
+        a22 = sbb - sb * sb / n
+        a12 = -(sab - sa * sb / n)
+        # Eigenvector of the smallest eigenvalue of the symmetric 2x2 A.
+        trace_half = 0.5 * (a11 + a22)
+        det = a11 * a22 - a12 * a12
+        smallest = trace_half - math.sqrt(max(trace_half * trace_half - det, 0.0))
+        if abs(a12) > 1e-300:
+            ex, ey = smallest - a22, a12
+        elif a11 <= a22:
+            ex, ey = 1.0, 0.0
+        else:
+            ex, ey = 0.0, 1.0
+        norm = math.sqrt(ex * ex + ey * ey)
+        if norm == 0.0:
+            break
+        ex /= norm
+        ey /= norm
+        if ex + ey < 0:
+            ex, ey = -ex, -ey
+        converged = abs(ex - ka) < 1e-12 and abs(ey - kb) < 1e-12
+        ka, kb = ex, ey
+        if converged:
+            break
+    if refine:
+        # Polish the Eq. 7 estimate: golden-section search of the exact Eq. 8 variance
+        # over k = (cos t, sin t) in a bracket around it (the sign approximation is
+        # "a bit rough", as the paper says).
+        centre = math.atan2(max(kb, 0.0), max(ka, 0.0)) if ka > 0 or kb > 0 else 0.25 * math.pi
+        lo = max(1e-6, centre - 0.35)
+        hi = min(0.5 * math.pi - 1e-6, centre + 0.35)
+        x1 = hi - golden * (hi - lo)
+        x2 = lo + golden * (hi - lo)
+        f1 = _variance_at(math.cos(x1), math.sin(x1), va, vb, n)[0]
+        f2 = _variance_at(math.cos(x2), math.sin(x2), va, vb, n)[0]
+        for _ in range(40):
+            if f1 <= f2:
+                hi, x2, f2 = x2, x1, f1
+                x1 = hi - golden * (hi - lo)
+                f1 = _variance_at(math.cos(x1), math.sin(x1), va, vb, n)[0]
             else:
-                ex, ey = 0.0, 1.0
-            norm = math.sqrt(ex * ex + ey * ey)
-            if norm == 0.0:
-                break
-            ex /= norm
-            ey /= norm
-            if ex + ey < 0:
-                ex, ey = -ex, -ey
-            converged = abs(ex - ka) < 1e-12 and abs(ey - kb) < 1e-12
-            ka, kb = ex, ey
-            if converged:
-                break
-        if refine:
-            # Polish the Eq. 7 estimate: golden-section search of the exact Eq. 8 variance
-            # over k = (cos t, sin t) in a bracket around it (the sign approximation is
-            # "a bit rough", as the paper says).
-            centre = math.atan2(max(kb, 0.0), max(ka, 0.0)) if ka > 0 or kb > 0 else 0.25 * math.pi
-            lo = max(1e-6, centre - 0.35)
-            hi = min(0.5 * math.pi - 1e-6, centre + 0.35)
-            x1 = hi - golden * (hi - lo)
-            x2 = lo + golden * (hi - lo)
-            f1 = _variance_at(math.cos(x1), math.sin(x1), va, vb, n)[0]
-            f2 = _variance_at(math.cos(x2), math.sin(x2), va, vb, n)[0]
-            for _ in range(40):
-                if f1 <= f2:
-                    hi, x2, f2 = x2, x1, f1
-                    x1 = hi - golden * (hi - lo)
-                    f1 = _variance_at(math.cos(x1), math.sin(x1), va, vb, n)[0]
-                else:
-                    lo, x1, f1 = x1, x2, f2
-                    x2 = lo + golden * (hi - lo)
-                    f2 = _variance_at(math.cos(x2), math.sin(x2), va, vb, n)[0]
-            theta = 0.5 * (lo + hi)
-            ka, kb = math.cos(theta), math.sin(theta)
-        if ka <= 0.0 or kb <= 0.0:
-            return  # no positive patch sizes explain the pair
-        variance, mean = _variance_at(ka, kb, va, vb, n)
-        if relative:
-            variance = variance / (mean * mean) if mean > 0 else np.inf
-        out[p] = variance
+                lo, x1, f1 = x1, x2, f2
+                x2 = lo + golden * (hi - lo)
+                f2 = _variance_at(math.cos(x2), math.sin(x2), va, vb, n)[0]
+        theta = 0.5 * (lo + hi)
+        ka, kb = math.cos(theta), math.sin(theta)
+    if ka <= 0.0 or kb <= 0.0:
+        return  # no positive patch sizes explain the pair
+    variance, mean = _variance_at(ka, kb, va, vb, n)
+    if relative:
+        variance = variance / (mean * mean) if mean > 0 else np.inf
+    out[p] = variance
 
 
 def multi_feature_variance(table: np.ndarray, coords: np.ndarray, scales: np.ndarray,

@@ -140,9 +140,10 @@ class GameOptions(_Options):
 
     #: The paper's setting: N = 2000 games on the least dense queries, each from the
     #: barycentre, over p = 20% of every image's features, Eq. 2 on the descriptor distance,
-    #: every multi-feature kept, one global validation game, disjoint tracks, sigma_a = 1 and
-    #: sigma_b = 0.7 as printed (Table I; its descriptor scaling is not stated) on the raw
-    #: variance of Eq. 8.
+    #: every multi-feature kept, one global validation game, validated multi-features only,
+    #: disjoint tracks. Its sigma_a = 1 and sigma_b = 0.7 (Table I) are for a descriptor
+    #: scaling it does not state; here sigma_a = 0.15 on unit descriptors and sigma_b = 0.1 on
+    #: the relative variance, the values measured for those payoffs (README).
     PAPER = {"payoff": "distance", "num_queries": 2000, "play_until_exhausted": False,
              "query_share": 0.0, "max_hypotheses_per_image": 1_000_000, "sigma_a": 0.15,
              "max_effective_distance": 0.0, "sigma_b": 0.1, "validation_neighbors": 0,
@@ -150,9 +151,10 @@ class GameOptions(_Options):
              "merge_overlapping": False, "density_neighbors": 10, "hypothesis_ratio": 0.2}
 
     preset: GamePreset = _opt(GamePreset.SFM, "'sfm' = the options as set; 'paper' = the "
-                              "paper's setting (N = 2000 games, Eq. 2 on the distance, one "
-                              "global validation game, sigma_a = 1, sigma_b = 0.7, ...) in "
-                              "place of the fields it fixes.")
+                              "paper's setting in place of the fields it fixes (N = 2000 games "
+                              "from the barycentre, Eq. 2 on the descriptor distance, one "
+                              "global validation game, disjoint tracks; sigma_a = 0.15, "
+                              "sigma_b = 0.1 in our units for the paper's 1 and 0.7).")
 
     density_neighbors: int = _opt(10, "k of the k-NN density d_k(x) = k / |B_k(x)| (paper: 10).")
     num_queries: int = _opt(2000, "Selection games played on the N least dense descriptors "

@@ -647,17 +647,20 @@ def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
 
     For m members at mutual distance d (in the payoff's units), x^T Pi x = (1 - 1/m) payoff(d);
     the test inverts that into an effective distance and compares it with
-    ``options.max_effective_distance`` (0: keep all).
+    ``options.max_effective_distance``, or, for multi-features too short for the validation
+    game (fewer than ``min_shared_images`` members), with the stricter
+    ``options.max_effective_distance_short``: nothing geometric checks those later. A bound
+    of 0 keeps all.
     """
-    if options.max_effective_distance <= 0:
-        return np.ones(cohesion.shape, bool)
+    short = sizes < options.min_shared_images
+    bound = np.where(short, options.max_effective_distance_short,
+                     options.max_effective_distance).astype(np.float64)
     m = np.maximum(sizes, 2).astype(np.float64)
-    bound = np.float64(options.max_effective_distance)
     if options.payoff == SelectionPayoff.RATIO:
         pair = np.exp(-bound ** 2 / (2.0 * options.sigma_a ** 2))  # unnormalised, as played
     else:
         pair = gaussian_payoff(bound, options.sigma_a)
-    return cohesion >= (1.0 - 1.0 / m) * pair
+    return (cohesion >= (1.0 - 1.0 / m) * pair) | (bound <= 0)
 
 
 def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, counts: np.ndarray,

@@ -146,7 +146,8 @@ class GameOptions(_Options):
     #: the relative variance, the values measured for those payoffs (README).
     PAPER = {"payoff": "distance", "num_queries": 2000, "play_until_exhausted": False,
              "query_share": 0.0, "max_hypotheses_per_image": 1_000_000, "sigma_a": 0.15,
-             "max_effective_distance": 0.0, "sigma_b": 0.1, "validation_neighbors": 0,
+             "max_effective_distance": 0.0, "max_effective_distance_short": 0.0,
+             "sigma_b": 0.1, "validation_neighbors": 0,
              "relative_variance": True, "keep_short_tracks": False,
              "merge_overlapping": False, "density_neighbors": 10, "hypothesis_ratio": 0.2}
 
@@ -181,10 +182,15 @@ class GameOptions(_Options):
     sigma_a: float = _opt(0.5, "Selection payoff width (Eq. 2), in the payoff's units: "
                           "distance ratio, or normalised descriptor distance (paper: 1 in "
                           "its units).")
-    max_effective_distance: float = _opt(0.6, "Keep a selection game's multi-feature only if "
+    max_effective_distance: float = _opt(0.7, "Keep a selection game's multi-feature only if "
                                          "its members agree as if at most this far apart, in "
-                                         "the payoff's units (from x^T Pi x; COLMAP's max_ratio is "
-                                         "0.8); 0 keeps all.")
+                                         "the payoff's units (from x^T Pi x; a Lowe ratio with "
+                                         "the ratio payoff, COLMAP's max_ratio is 0.8); 0 "
+                                         "keeps all.")
+    max_effective_distance_short: float = _opt(0.6, "The same bound for multi-features too "
+                                               "short for the validation game (fewer than "
+                                               "min_shared_images members): stricter, as "
+                                               "nothing geometric checks them later.")
     sigma_b: float = _opt(0.1, "Geometric payoff width (Eq. 5), on the relative "
                           "multi-feature variance (paper: 0.7 in its units).")
     validation_neighbors: int = _opt(8, "Each multi-feature plays its validation game against "
@@ -217,6 +223,10 @@ class GameOptions(_Options):
                  f"one of {[p.value for p in SelectionPayoff]}")
         _require(0 <= self.query_share < 1, "query_share", self.query_share, "in [0, 1)")
         _require(self.sigma_a > 0, "sigma_a", self.sigma_a, "> 0")
+        _require(self.max_effective_distance >= 0, "max_effective_distance",
+                 self.max_effective_distance, ">= 0")
+        _require(self.max_effective_distance_short >= 0, "max_effective_distance_short",
+                 self.max_effective_distance_short, ">= 0")
         _require(self.sigma_b > 0, "sigma_b", self.sigma_b, "> 0")
         _require(self.validation_neighbors >= 0, "validation_neighbors",
                  self.validation_neighbors, ">= 0")

@@ -180,3 +180,20 @@ def test_an_unreadable_image_is_a_clear_error_and_leaves_the_workspace_usable(bo
     assert not [p.name for p in workspace.iterdir() if p.name.startswith(".")]
     (images / "broken.png").unlink()
     assert reconstruct(images, workspace, options=options()).reused == ["features", "matches"]
+
+
+def test_game_method_reconstructs_the_sample_scene(box_db, box_scene, tmp_path):
+    """The game method's defaults are SfM-usable: on the sample scene (views 20 degrees apart
+    on an arc) every image registers and the relative poses are accurate."""
+    from colmap_multimatch import Method
+    from colmap_multimatch.mapping import incremental_mapping
+
+    match_database(box_db, options(method=Method.GAME))
+    _, inliers = read_verified_matches(box_db)
+    assert track_consistency(keypoint_counts(box_db), inliers).num_conflicted_tracks == 0
+    reconstructions, models, _ = incremental_mapping(box_db, box_scene / "images",
+                                                     tmp_path / "sparse", progress=False)
+    assert models and models[0].num_registered_images == 10
+    best = max(reconstructions.values(), key=lambda r: r.num_reg_images())
+    errors = relative_pose_errors(best, pycolmap.Reconstruction(str(box_scene / "gt_colmap")))
+    assert pose_auc(errors)[5] > 80.0

@@ -307,6 +307,7 @@ def test_paper_preset_is_the_papers_setting(synthetic_features):
     from colmap_multimatch.options import GamePreset, SelectionPayoff
 
     options = GameOptions(preset=GamePreset.PAPER, sigma_a=0.9, query_share=0.3)
+
     effective = options.effective()
     assert effective.payoff == SelectionPayoff.DISTANCE
     assert (effective.num_queries, effective.play_until_exhausted) == (2000, False)

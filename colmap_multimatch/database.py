@@ -142,10 +142,19 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
 
 def _query_without_writing(database_path: str | os.PathLike, sql: str) -> list[tuple]:
     """Rows of one query on a database, through an immutable connection that writes nothing
-    (pycolmap.Database.open would bump the file header; a plain SQLite reader, -shm files)."""
+    (pycolmap.Database.open would bump the file header; a plain SQLite reader, -shm files).
+
+    COLMAP databases are in WAL mode: while a writer has not checkpointed (a pipeline that
+    just returned, COLMAP's GUI holding the file open) committed pages are only in the -wal
+    file, which an immutable connection ignores, reading a stale or torn file. Then a plain
+    read-only connection reads through the WAL; it may add a -shm file, never touches the
+    database file itself.
+    """
     path = check_database_path(database_path)
+    wal = Path(f"{path}-wal")
+    mode = "mode=ro" if wal.exists() and wal.stat().st_size > 0 else "mode=ro&immutable=1"
     try:
-        connection = sqlite3.connect(f"file:{path.resolve()}?mode=ro&immutable=1", uri=True)
+        connection = sqlite3.connect(f"file:{path.resolve()}?{mode}", uri=True, timeout=10)
         try:
             return connection.execute(sql).fetchall()
         finally:

@@ -399,3 +399,26 @@ def test_package_exports():
     assert issubclass(colmap_multimatch.DatabaseNotEmptyError, ValueError)
     for name in colmap_multimatch.__all__:
         assert hasattr(colmap_multimatch, name)
+
+
+def test_reads_see_what_an_open_writer_has_committed_to_the_wal(synthetic):
+    """COLMAP databases are in WAL mode: rows a writer committed but has not checkpointed are
+    only in the -wal file. Reads must see them (an immutable connection would not), and must
+    not change the database file."""
+    import sqlite3
+    from pathlib import Path
+
+    path = synthetic.database_path
+    writer = sqlite3.connect(str(path))
+    try:
+        assert writer.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        writer.execute("PRAGMA wal_autocheckpoint = 0")
+        first = writer.execute("SELECT image_id FROM images ORDER BY image_id").fetchone()[0]
+        writer.execute("UPDATE images SET name = 'renamed.png' WHERE image_id = ?", (first,))
+        writer.commit()
+        assert Path(f"{path}-wal").stat().st_size > 0
+        before = sha256(path)
+        assert "renamed.png" in cdb.image_names(path)
+        assert sha256(path) == before
+    finally:
+        writer.close()

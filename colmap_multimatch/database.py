@@ -213,12 +213,7 @@ def staged_copy(database_path: Path):
         # SQLite connection to the original would leave -shm/-wal files beside it.
         shutil.copyfile(database_path, staged)
         yield staged
-        # Fold any write-ahead log into the file so the rename carries everything.
-        connection = sqlite3.connect(str(staged))
-        try:
-            connection.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-        finally:
-            connection.close()
+        checkpoint(staged)
         try:
             os.chmod(staged, database_path.stat().st_mode & 0o7777)
         except OSError:
@@ -228,6 +223,20 @@ def staged_copy(database_path: Path):
     except BaseException:
         _remove_database_files(staged)
         raise
+
+
+def checkpoint(database_path: str | os.PathLike) -> None:
+    """Fold the write-ahead log into the database file, so that the file alone (renamed,
+    copied) holds every committed row: COLMAP databases are in WAL mode, and a pipeline that
+    has just returned may not have checkpointed yet."""
+    connection = sqlite3.connect(str(database_path), timeout=30)
+    try:
+        busy, _, _ = connection.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+    finally:
+        connection.close()
+    if busy:
+        raise RuntimeError(f"{str(database_path)!r} is still being written by another "
+                           "connection: its write-ahead log could not be folded in")
 
 
 def _remove_database_files(path: Path) -> None:

@@ -89,6 +89,7 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
             shown = ", ".join(unreadable[:5]) + (" ..." if len(unreadable) > 5 else "")
             raise ValueError(f"{len(unreadable)} of {len(names)} images in {str(image_path)!r} "
                              f"could not be read: {shown}; fix or remove them and run again")
+        db.checkpoint(staged)  # the rename below carries the file only, not its -wal
         os.replace(staged, database_path)
     finally:
         for suffix in ("", "-wal", "-shm"):

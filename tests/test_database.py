@@ -11,6 +11,8 @@ import pycolmap
 import pytest
 
 import colmap_multimatch
+import shutil
+
 import colmap_multimatch.database as cdb
 from colmap_multimatch import DatabaseNotEmptyError, FeatureSet, match_database, match_features
 from colmap_multimatch.database import read_feature_set, write_matches
@@ -422,3 +424,28 @@ def test_reads_see_what_an_open_writer_has_committed_to_the_wal(synthetic):
         assert sha256(path) == before
     finally:
         writer.close()
+
+
+def test_checkpoint_folds_the_wal_into_the_file(synthetic, tmp_path):
+    """After checkpoint() the database file alone (as a rename or copy carries it) holds the
+    rows a writer committed to the write-ahead log."""
+    import sqlite3
+    from pathlib import Path
+
+    path = synthetic.database_path
+    writer = sqlite3.connect(str(path))
+    try:
+        writer.execute("PRAGMA wal_autocheckpoint = 0")
+        first = writer.execute("SELECT image_id FROM images ORDER BY image_id").fetchone()[0]
+        writer.execute("UPDATE images SET name = 'renamed.png' WHERE image_id = ?", (first,))
+        writer.commit()
+        copy_before = tmp_path / "before.db"
+        shutil.copyfile(path, copy_before)
+        cdb.checkpoint(path)
+        assert Path(f"{path}-wal").stat().st_size == 0
+        copy_after = tmp_path / "after.db"
+        shutil.copyfile(path, copy_after)
+    finally:
+        writer.close()
+    assert "renamed.png" not in cdb.image_names(copy_before)  # the file alone lacked it
+    assert "renamed.png" in cdb.image_names(copy_after)

@@ -144,7 +144,7 @@ class GameOptions(_Options):
     #: disjoint tracks. Its sigma_a = 1 and sigma_b = 0.7 (Table I) are for a descriptor
     #: scaling it does not state; here sigma_a = 0.15 on unit descriptors and sigma_b = 0.1 on
     #: the relative variance, the values measured for those payoffs (README).
-    PAPER = {"payoff": "distance", "num_queries": 2000, "play_until_exhausted": False,
+    PAPER = {"payoff": SelectionPayoff.DISTANCE, "num_queries": 2000, "play_until_exhausted": False,
              "query_share": 0.0, "max_hypotheses_per_image": 1_000_000, "sigma_a": 0.15,
              "max_effective_distance": 0.0, "max_effective_distance_short": 0.0,
              "sigma_b": 0.1, "validation_neighbors": 0,
@@ -194,8 +194,9 @@ class GameOptions(_Options):
     sigma_b: float = _opt(0.1, "Geometric payoff width (Eq. 5), on the relative "
                           "multi-feature variance (paper: 0.7 in its units).")
     validation_neighbors: int = _opt(8, "Each multi-feature plays its validation game against "
-                                     "this many multi-features nearest to it in the images; 0 "
-                                     "plays one global game (the paper).")
+                                     "this many partners drawn at random among those sharing "
+                                     "min_shared_images images with it; 0 plays one global "
+                                     "game (the paper).")
     min_shared_images: int = _opt(3, "Images two multi-features must share for a geometric "
                                   "payoff (with two, every pair fits exactly).")
     relative_variance: bool = _opt(True, "Eq. 8 variance divided by the squared mean distance "
@@ -238,10 +239,7 @@ class GameOptions(_Options):
         """The options the matcher plays with: these, or with ``preset="paper"`` the paper's."""
         if self.preset != GamePreset.PAPER:
             return self
-        values = {name: type(getattr(self, name))(value) if isinstance(getattr(self, name),
-                                                                       enum.Enum) else value
-                  for name, value in self.PAPER.items()}
-        return dataclasses.replace(self, **values)
+        return dataclasses.replace(self, **self.PAPER)
 
 
 @dataclass(kw_only=True)

@@ -44,9 +44,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-
 import os
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -682,17 +681,22 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     ratio_graph = graph if options.payoff == SelectionPayoff.RATIO else None
     order = knn_radius_order(graph.distances, options.density_neighbors)
     all_members, all_cohesion = [], []
+
+    def play(queries, available=None):
+        hypotheses = selection_hypotheses(queries, graph.indices, image_index, counts,
+                                          ratio=options.hypothesis_ratio,
+                                          cap=options.max_hypotheses_per_image,
+                                          available=available)
+        return play_selection_games(
+            hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
+            max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images,
+            query_share=options.query_share)
+
     if not options.play_until_exhausted:
         order = order[:options.num_queries]
         for start in range(0, order.size, options.batch_size):
             queries = order[start:start + options.batch_size]
-            hypotheses = selection_hypotheses(queries, graph.indices, image_index, counts,
-                                              ratio=options.hypothesis_ratio,
-                                              cap=options.max_hypotheses_per_image)
-            members, cohesion = play_selection_games(
-                hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
-                max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images,
-                query_share=options.query_share)
+            members, cohesion = play(queries)
             all_members.append(members)
             all_cohesion.append(cohesion)
             if progress:
@@ -706,20 +710,11 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
                 break
             queries = candidates[:options.batch_size]
             untried[queries] = False
-            hypotheses = selection_hypotheses(queries, graph.indices, image_index, counts,
-                                              ratio=options.hypothesis_ratio,
-                                              cap=options.max_hypotheses_per_image,
-                                              available=available if options.withdraw_matched
-                                              else None)
-            members, cohesion = play_selection_games(
-                hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
-                max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images,
-                query_share=options.query_share)
+            members, cohesion = play(queries, available if options.withdraw_matched else None)
             sizes = (members >= 0).sum(axis=1)
             keep = (sizes >= 2) & _cohesive(cohesion, sizes, options)
             members, cohesion = members[keep], cohesion[keep]
-            taken = members[members >= 0]
-            available[taken] = False
+            available[members[members >= 0]] = False
             all_members.append(members)
             all_cohesion.append(cohesion)
             if progress:

@@ -207,7 +207,7 @@ def staged_copy(database_path: Path):
     """A private copy of the database that replaces the original only on success."""
     database_path = Path(database_path)
     staged = database_path.with_name(f".{database_path.name}.multimatch-{os.getpid()}.tmp")
-    _remove_database_files(staged)
+    remove_database_files(staged)
     try:
         # A plain file copy: check_writable made sure no write-ahead log is pending, and an
         # SQLite connection to the original would leave -shm/-wal files beside it.
@@ -219,9 +219,9 @@ def staged_copy(database_path: Path):
         except OSError:
             pass
         os.replace(staged, database_path)
-        _remove_database_files(staged)
+        remove_database_files(staged)
     except BaseException:
-        _remove_database_files(staged)
+        remove_database_files(staged)
         raise
 
 
@@ -239,7 +239,8 @@ def checkpoint(database_path: str | os.PathLike) -> None:
                            "connection: its write-ahead log could not be folded in")
 
 
-def _remove_database_files(path: Path) -> None:
+def remove_database_files(path: Path) -> None:
+    """Delete a database file and its -wal, -shm and -journal companions, where present."""
     for suffix in ("", "-wal", "-shm", "-journal"):
         with contextlib.suppress(FileNotFoundError):
             os.remove(path.with_name(path.name + suffix))

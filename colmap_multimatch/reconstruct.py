@@ -66,8 +66,7 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
     """
     names = list_images(image_path)
     staged = database_path.with_name(f".{database_path.name}.extracting.tmp")
-    for suffix in ("", "-wal", "-shm"):
-        Path(str(staged) + suffix).unlink(missing_ok=True)
+    db.remove_database_files(staged)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     extraction = pycolmap.FeatureExtractionOptions()
@@ -92,8 +91,7 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
         db.checkpoint(staged)  # the rename below carries the file only, not its -wal
         os.replace(staged, database_path)
     finally:
-        for suffix in ("", "-wal", "-shm"):
-            Path(str(staged) + suffix).unlink(missing_ok=True)
+        db.remove_database_files(staged)
 
 
 @dataclass

@@ -28,6 +28,12 @@ Choices where the paper is silent or does not scale (README, "game"):
   apart; features stay hypotheses after joining a multi-feature, and surviving multi-features
   that share a feature are joined into one track under the one-feature-per-image rule
   (``merge_overlapping``), or, without it, a shared feature stays in the stronger one.
+- Descriptors alone cannot tell a point from its repetition elsewhere in the scene: by
+  default (``epipolar_gate``) the fundamental matrix of every image pair is estimated first
+  (RANSAC on the mutual ratio-test matches read off the k-NN graph, colmap_multimatch.geometry)
+  and the selection payoff is zero between features off each other's epipolar line and
+  between images without a geometry. A multi-feature then agrees in appearance and in every
+  pairwise epipolar constraint; the selection bounds can be loose (Lowe ratio 1.0).
 - Exact ties between two features of one image are no ESS (the dynamics keep their ratio
   forever); the support keeps, per image, the feature with the largest share (ties: lower
   index), which is what any perturbation breaking the tie would select.
@@ -50,6 +56,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .geometry import epipolar_gate
 from .options import SelectionPayoff
 
 logger = logging.getLogger(__name__)
@@ -310,8 +317,9 @@ def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_in
 def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_index: np.ndarray,
                          *, sigma_a: float, max_iterations: int = 1000,
                          support_threshold: float = 1e-4, graph=None,
-                         num_images: int | None = None, query_share: float = 0.0
-                         ) -> tuple[np.ndarray, np.ndarray]:
+                         num_images: int | None = None, query_share: float = 0.0,
+                         geometry=None, points: np.ndarray | None = None,
+                         epipolar_max_error: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Selection games (Eq. 2) on padded hypothesis sets.
 
     Without ``graph`` the Gaussian is of the descriptor distance (Eq. 2 as printed). With a
@@ -321,6 +329,10 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
     the query (column 0) and the rest evenly on the other hypotheses: the ESS found is then
     the one in whose basin the query lies, the multi-feature of the query's point, rather
     than the most coherent clique anywhere among its hypotheses (0: the barycentre).
+    With a :class:`~colmap_multimatch.geometry.PairGeometry` and the keypoint ``points``
+    (pixels), the payoff is zero between features off each other's epipolar line by more
+    than ``epipolar_max_error`` px and between images without a geometry (the epipolar
+    gate, :func:`~colmap_multimatch.geometry.epipolar_gate`).
 
     Returns
     -------
@@ -345,6 +357,8 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
                                int(num_images if num_images is not None
                                    else image_index.max() + 1),
                                numba.get_num_threads(), float(sigma_a))
+    if geometry is not None:
+        epipolar_gate(payoff, hypotheses, image_index, points, geometry, epipolar_max_error)
     start = None
     if query_share > 0:
         others = np.maximum(valid[:, 1:].sum(axis=1, keepdims=True), 1)
@@ -663,7 +677,8 @@ def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
 
 
 def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, counts: np.ndarray,
-                          graph, options, *, progress=None) -> tuple[np.ndarray, np.ndarray]:
+                          graph, options, *, progress=None, geometry=None,
+                          points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Multi-feature selection games (section III-A) for the least dense queries.
 
     With ``options.play_until_exhausted`` games are played in batches until every feature is
@@ -671,6 +686,8 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     queried again, and with ``options.withdraw_matched`` they are no longer hypotheses of
     later batches either. Otherwise the ``options.num_queries`` least dense features
     each play one game on all features (the paper's setting).
+    ``geometry`` and ``points`` (pixels) put the epipolar gate into every game's payoff
+    (see :func:`play_selection_games`).
 
     Returns
     -------
@@ -690,7 +707,8 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
         return play_selection_games(
             hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
             max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images,
-            query_share=options.query_share)
+            query_share=options.query_share, geometry=geometry, points=points,
+            epipolar_max_error=options.epipolar_max_error)
 
     if not options.play_until_exhausted:
         order = order[:options.num_queries]

@@ -1,7 +1,8 @@
 """match_database(): the drop-in for ``pycolmap.match_exhaustive``.
 
 database -> FeatureSet -> k-NN graph -> multi-image matcher -> tracks -> pairwise matches
--> database write + COLMAP geometric verification.
+-> database write + COLMAP geometric verification. The game's epipolar gate estimates the
+two-view geometries of the view graph from the k-NN graph before its games.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from . import database as db
-from . import game
+from . import game, geometry
 from .features import FeatureSet
 from .neighbors import knn_graph, set_num_threads
 from .options import Method, MultiMatchOptions
@@ -95,13 +96,18 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
         members = game.labels_to_members(labels)
     elif options.method == Method.GAME:
         counts = np.diff(features.offsets)
+        pair_geometry = points = None
+        if game_options.epipolar_gate:
+            pair_geometry = estimate_view_graph(features, graph, game_options,
+                                                seed=options.random_seed)
+            points = features.keypoints[:, :2]
         total = (features.num_features if game_options.play_until_exhausted
                  else min(game_options.num_queries, features.num_features))
         with tqdm(total=total, desc="selection games", unit="query",
                   disable=not progress, leave=False) as bar:
             members, strength = game.select_multi_features(
                 features.descriptors, features.image_index, counts, graph, game_options,
-                progress=bar.update)
+                progress=bar.update, geometry=pair_geometry, points=points)
     else:  # pragma: no cover - check() rejects other values
         raise ValueError(f"unknown method {options.method!r}")
     if options.method in (Method.GAME, Method.HYBRID):
@@ -117,6 +123,26 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
     labels = drop_short_tracks(labels, options.min_track_length)
     check_tracks(labels, features.image_index)
     return labels
+
+
+def estimate_view_graph(features: FeatureSet, graph, game_options, *, seed: int = 0
+                        ) -> geometry.PairGeometry:
+    """Two-view geometries for the epipolar gate: RANSAC on the k-NN graph's putative matches."""
+    a, b = geometry.putative_matches(graph, features.image_index,
+                                     max_ratio=game_options.geometry_max_ratio)
+    result = geometry.estimate_pair_geometry(
+        features.keypoints[:, :2], features.image_index, features.num_images, a, b,
+        max_error=game_options.geometry_max_error,
+        min_num_inliers=game_options.geometry_min_num_inliers, seed=seed)
+    logger.info("two-view geometries for the epipolar gate: %d image pairs from %d putative "
+                "matches", result.num_pairs, a.size)
+    if result.num_pairs == 0 and features.num_images > 1:
+        logger.warning(
+            "no image pair has %d putative matches consistent with one fundamental matrix "
+            "(Game.geometry_min_num_inliers): with the epipolar gate the game finds no "
+            "tracks; --Game.epipolar_gate 0 matches on descriptors alone",
+            game_options.geometry_min_num_inliers)
+    return result
 
 
 def match_database(database_path: str | os.PathLike, options: MultiMatchOptions | None = None,

@@ -149,7 +149,8 @@ class GameOptions(_Options):
              "max_effective_distance": 0.0, "max_effective_distance_short": 0.0,
              "sigma_b": 0.1, "validation_neighbors": 0,
              "relative_variance": True, "keep_short_tracks": False,
-             "merge_overlapping": False, "density_neighbors": 10, "hypothesis_ratio": 0.2}
+             "merge_overlapping": False, "density_neighbors": 10, "hypothesis_ratio": 0.2,
+             "epipolar_gate": False}
 
     preset: GamePreset = _opt(GamePreset.SFM, "'sfm' = the options as set; 'paper' = the "
                               "paper's setting in place of the fields it fixes (N = 2000 games "
@@ -179,15 +180,31 @@ class GameOptions(_Options):
         "What the selection payoff's Gaussian (Eq. 2) is of: 'ratio' = Lowe's distance ratio "
         "of the pair (d(f, g) over the distance from f to the nearest other feature of g's "
         "image, the stricter of both directions), 'distance' = the descriptor distance.")
-    sigma_a: float = _opt(0.5, "Selection payoff width (Eq. 2), in the payoff's units: "
+    epipolar_gate: bool = _opt(True, "Zero the selection payoff between two features more than "
+                               "epipolar_max_error px from each other's epipolar line, and "
+                               "between images without an estimated two-view geometry "
+                               "(fundamental matrices by RANSAC on the putative matches of "
+                               "each image pair, before the games); 0 = descriptors only, as "
+                               "in the paper.")
+    epipolar_max_error: float = _opt(3.0, "Epipolar gate: largest symmetric epipolar distance, "
+                                     "in pixels, of two features that may match.")
+    geometry_max_ratio: float = _opt(0.8, "Putative matches the two-view geometries are "
+                                     "estimated from: cross-image mutual nearest neighbours "
+                                     "below this Lowe ratio (COLMAP's SiftMatching.max_ratio).")
+    geometry_max_error: float = _opt(1.5, "RANSAC inlier threshold of the two-view geometries, "
+                                     "in pixels.")
+    geometry_min_num_inliers: int = _opt(20, "An image pair gets a geometry only with at least "
+                                         "this many RANSAC inliers (below it, fits to "
+                                         "repeated structure are common).")
+    sigma_a: float = _opt(0.9, "Selection payoff width (Eq. 2), in the payoff's units: "
                           "distance ratio, or normalised descriptor distance (paper: 1 in "
                           "its units).")
-    max_effective_distance: float = _opt(0.7, "Keep a selection game's multi-feature only if "
+    max_effective_distance: float = _opt(1.0, "Keep a selection game's multi-feature only if "
                                          "its members agree as if at most this far apart, in "
                                          "the payoff's units (from x^T Pi x; a Lowe ratio with "
                                          "the ratio payoff, COLMAP's max_ratio is 0.8); 0 "
                                          "keeps all.")
-    max_effective_distance_short: float = _opt(0.6, "The same bound for multi-features too "
+    max_effective_distance_short: float = _opt(1.0, "The same bound for multi-features too "
                                                "short for the validation game (fewer than "
                                                "min_shared_images members): stricter, as "
                                                "nothing geometric checks them later.")
@@ -224,6 +241,12 @@ class GameOptions(_Options):
                  f"one of {[p.value for p in SelectionPayoff]}")
         _require(0 <= self.query_share < 1, "query_share", self.query_share, "in [0, 1)")
         _require(self.sigma_a > 0, "sigma_a", self.sigma_a, "> 0")
+        _require(self.epipolar_max_error > 0, "epipolar_max_error", self.epipolar_max_error, "> 0")
+        _require(0 < self.geometry_max_ratio <= 1, "geometry_max_ratio", self.geometry_max_ratio,
+                 "in (0, 1]")
+        _require(self.geometry_max_error > 0, "geometry_max_error", self.geometry_max_error, "> 0")
+        _require(self.geometry_min_num_inliers >= 8, "geometry_min_num_inliers",
+                 self.geometry_min_num_inliers, ">= 8 (the 8-point fundamental matrix)")
         _require(self.max_effective_distance >= 0, "max_effective_distance",
                  self.max_effective_distance, ">= 0")
         _require(self.max_effective_distance_short >= 0, "max_effective_distance_short",

@@ -313,6 +313,7 @@ def test_paper_preset_is_the_papers_setting(synthetic_features):
     assert (effective.num_queries, effective.play_until_exhausted) == (2000, False)
     assert effective.query_share == 0.0 and effective.validation_neighbors == 0
     assert not effective.merge_overlapping and effective.max_effective_distance == 0.0
+    assert not effective.epipolar_gate  # descriptors only, as in the paper
     assert GameOptions().effective() == GameOptions()  # sfm: the fields as set
     features, truth = synthetic_features
     labels = match_features(features, MultiMatchOptions(method=Method.GAME, progress=False,

@@ -1,0 +1,225 @@
+"""Two-view epipolar geometry of the view graph, for the selection games' epipolar gate.
+
+The game's payoffs are of descriptors only, and descriptors cannot tell a point from its
+repetition elsewhere in the scene. Before the games, the fundamental matrix of every image
+pair that shares enough putative matches is estimated by RANSAC (OpenCV's MAGSAC++); the
+selection payoff is then zero between two features that are not within a few pixels of each
+other's epipolar line (and between images without an estimated geometry), so that a
+multi-feature is a set of features that agree in appearance *and* in every pairwise
+epipolar constraint.
+
+graph (k-NN) -> putative_matches (mutual nearest neighbours, Lowe ratio) ->
+estimate_pair_geometry (RANSAC per image pair) -> epipolar_gate (inside the games).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PairGeometry:
+    """Fundamental matrices of the image pairs that have one.
+
+    Attributes
+    ----------
+    index : (I, I) int64
+        Row of ``fundamentals`` for image pair (i, j), -1 where none was estimated.
+    fundamentals : (P, 3, 3) float64
+        ``fundamentals[index[i, j]]`` maps a point of image i (pixels, homogeneous) to its
+        epipolar line in image j; ``index[j, i]`` holds the transpose.
+    num_inliers : (I, I) int64
+        RANSAC inliers of each estimated pair (0 where none).
+    """
+
+    index: np.ndarray
+    fundamentals: np.ndarray
+    num_inliers: np.ndarray
+
+    @property
+    def num_pairs(self) -> int:
+        """Image pairs (unordered) with an estimated geometry."""
+        return int((self.index >= 0).sum() // 2)
+
+    @classmethod
+    def empty(cls, num_images: int) -> "PairGeometry":
+        return cls(np.full((num_images, num_images), -1, np.int64), np.zeros((0, 3, 3)),
+                   np.zeros((num_images, num_images), np.int64))
+
+
+@numba.njit(cache=True)
+def _nearest_per_image(graph_indices, graph_distances, image_index, max_ratio):
+    """For every feature a and image j != image(a) in its k-NN list: a's nearest neighbour
+    b in j, kept when d(a, b) / (distance to a's next neighbour in j) < max_ratio. Where the
+    list holds no second neighbour in j, its last distance bounds the ratio from below."""
+    n, k = graph_indices.shape
+    num_images = int(image_index.max()) + 1 if n else 1
+    out_a = np.empty(n * k, np.int64)
+    out_b = np.empty(n * k, np.int64)
+    first = np.full(num_images, -1, np.int64)
+    first_d = np.zeros(num_images)
+    second_d = np.full(num_images, np.inf)
+    touched = np.empty(k, np.int64)
+    count = 0
+    for a in range(n):
+        seen = 0
+        last = 0.0
+        for t in range(k):
+            nb = graph_indices[a, t]
+            if nb < 0:
+                continue
+            last = max(last, graph_distances[a, t])
+            image = image_index[nb]
+            if image == image_index[a]:
+                continue
+            if first[image] == -1:
+                first[image] = nb
+                first_d[image] = graph_distances[a, t]
+                touched[seen] = image
+                seen += 1
+            elif second_d[image] == np.inf:
+                second_d[image] = graph_distances[a, t]
+        for s in range(seen):
+            image = touched[s]
+            bound = second_d[image] if second_d[image] < np.inf else last
+            if first_d[image] < max_ratio * max(bound, 1e-12):
+                out_a[count] = a
+                out_b[count] = first[image]
+                count += 1
+            first[image] = -1
+            second_d[image] = np.inf
+    return out_a[:count], out_b[:count]
+
+
+def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-image mutual nearest neighbours that pass Lowe's ratio test, from the k-NN graph.
+
+    What COLMAP's exhaustive matcher keeps before verification (cross-check, ``max_ratio``),
+    without searching again: both directions are read off the graph.
+
+    Returns
+    -------
+    a, b : (M,) int64
+        Feature pairs with image_index[a] < image_index[b].
+    """
+    image_index = np.asarray(image_index, np.int64)
+    a, b = _nearest_per_image(graph.indices, graph.distances.astype(np.float64), image_index,
+                              float(max_ratio))
+    n = np.int64(max(image_index.shape[0], 1))
+    forward = a * n + b
+    mutual = np.isin(b * n + a, forward)
+    keep = mutual & (image_index[a] < image_index[b])
+    return a[keep], b[keep]
+
+
+def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_images: int,
+                           a: np.ndarray, b: np.ndarray, *, max_error: float,
+                           min_num_inliers: int, confidence: float = 0.9999,
+                           max_iterations: int = 10000, seed: int = 0) -> PairGeometry:
+    """Fundamental matrix of every image pair with at least ``min_num_inliers`` inliers.
+
+    Parameters
+    ----------
+    points : (N, 2) float
+        Keypoint positions in pixels.
+    a, b : (M,) int
+        Putative matches (features), image_index[a] < image_index[b].
+    max_error : float
+        RANSAC inlier threshold in pixels.
+    """
+    import cv2
+
+    cv2.setRNGSeed(int(seed))
+    points = np.asarray(points, np.float64)
+    image_index = np.asarray(image_index, np.int64)
+    index = np.full((num_images, num_images), -1, np.int64)
+    inliers = np.zeros((num_images, num_images), np.int64)
+    fundamentals = []
+    if a.size:
+        pair = image_index[a] * num_images + image_index[b]
+        order = np.argsort(pair, kind="stable")
+        pair, a, b = pair[order], a[order], b[order]
+        starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
+        ends = np.r_[starts[1:], pair.size]
+        for start, end in zip(starts, ends):
+            if end - start < min_num_inliers:
+                continue
+            i, j = divmod(int(pair[start]), num_images)
+            matrix, mask = cv2.findFundamentalMat(
+                points[a[start:end]], points[b[start:end]], cv2.USAC_MAGSAC, float(max_error),
+                float(confidence), int(max_iterations))
+            if matrix is None or matrix.shape != (3, 3) or mask is None:
+                continue
+            count = int(mask.sum())
+            if count < min_num_inliers:
+                continue
+            index[i, j] = len(fundamentals)
+            index[j, i] = len(fundamentals) + 1
+            fundamentals += [matrix, matrix.T]
+            inliers[i, j] = inliers[j, i] = count
+    stacked = np.asarray(fundamentals, np.float64).reshape(-1, 3, 3)
+    return PairGeometry(index, stacked, inliers)
+
+
+@numba.njit(cache=True, parallel=True)
+def _epipolar_gate(payoff, hypotheses, image_index, points, index, fundamentals, max_error):
+    num_games, n = hypotheses.shape
+    for q in numba.prange(num_games):
+        for s in range(n):
+            fa = hypotheses[q, s]
+            if fa < 0:
+                continue
+            ia = image_index[fa]
+            for t in range(s + 1, n):
+                fb = hypotheses[q, t]
+                if fb < 0:
+                    continue
+                ib = image_index[fb]
+                if ia == ib:
+                    continue
+                row = index[ia, ib]
+                if row < 0:
+                    payoff[q, s, t] = 0.0
+                    payoff[q, t, s] = 0.0
+                    continue
+                f = fundamentals[row]
+                x1, y1 = points[fa, 0], points[fa, 1]
+                x2, y2 = points[fb, 0], points[fb, 1]
+                # line in image b of point a, and line in image a of point b
+                l0 = f[0, 0] * x1 + f[0, 1] * y1 + f[0, 2]
+                l1 = f[1, 0] * x1 + f[1, 1] * y1 + f[1, 2]
+                l2 = f[2, 0] * x1 + f[2, 1] * y1 + f[2, 2]
+                m0 = f[0, 0] * x2 + f[1, 0] * y2 + f[2, 0]
+                m1 = f[0, 1] * x2 + f[1, 1] * y2 + f[2, 1]
+                residual = abs(x2 * l0 + y2 * l1 + l2)
+                distance = 0.5 * (residual / max(math.hypot(l0, l1), 1e-12)
+                                  + residual / max(math.hypot(m0, m1), 1e-12))
+                if distance > max_error:
+                    payoff[q, s, t] = 0.0
+                    payoff[q, t, s] = 0.0
+
+
+def epipolar_gate(payoff: np.ndarray, hypotheses: np.ndarray, image_index: np.ndarray,
+                  points: np.ndarray, geometry: PairGeometry, max_error: float) -> np.ndarray:
+    """Zero, in place, the payoff of hypothesis pairs that break their pair's epipolar geometry.
+
+    A pair of features of images i != j keeps its payoff only if (i, j) has an estimated
+    fundamental matrix and their symmetric epipolar distance (the mean of both point-to-line
+    distances, as in the correct-track ratio) is at most ``max_error`` pixels.
+
+    Parameters
+    ----------
+    payoff : (Q, n, n) float64
+        Selection payoffs of Q games, modified and returned.
+    hypotheses : (Q, n) int
+        Features of each game, -1 padded.
+    """
+    _epipolar_gate(payoff, np.asarray(hypotheses, np.int64), np.asarray(image_index, np.int64),
+                   np.asarray(points, np.float64), geometry.index, geometry.fundamentals,
+                   float(max_error))
+    return payoff

@@ -1,0 +1,139 @@
+"""Two-view geometry for the game's epipolar gate: putative matches from the k-NN graph,
+fundamental matrices by RANSAC, the gate on the payoff, and what it does in a game."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from colmap_multimatch.evaluate import symmetric_epipolar_distance
+from colmap_multimatch.game import play_selection_games
+from colmap_multimatch.geometry import (PairGeometry, epipolar_gate, estimate_pair_geometry,
+                                        putative_matches)
+from colmap_multimatch.neighbors import knn_graph
+from colmap_multimatch.options import NeighborBackend, NeighborOptions
+
+
+def _unit(x):
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def _two_views(rng, n):
+    """n points in front of two 500 px cameras (640 x 480) and the true F of view 0 -> 1."""
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(4, 6, n)]
+    angle = 0.15
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    t = np.array([-0.8, 0.05, 0.1])
+    x0 = X @ K.T
+    x1 = (X @ R.T + t) @ K.T
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Kinv = np.linalg.inv(K)
+    F = Kinv.T @ tx @ R @ Kinv
+    return x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:], F / np.linalg.norm(F)
+
+
+def test_putative_matches_are_mutual_ratio_test_matches():
+    """Against brute force on an exact k-NN graph that holds every descriptor."""
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(30, 16))
+    descriptors = np.vstack([_unit(base + rng.normal(0, 0.1, base.shape)),  # close copies
+                             _unit(base[:25] + rng.normal(0, 0.4, (25, 16))),  # far copies
+                             _unit(base), _unit(rng.normal(size=(5, 16)))])  # + clutter
+    counts = [30, 25, 35]
+    offsets = np.r_[0, np.cumsum(counts)]
+    image_index = np.repeat(np.arange(3), counts)
+    graph = knn_graph(descriptors, offsets, NeighborOptions(num_neighbors=int(offsets[-1]) - 1,
+                                                            backend=NeighborBackend.EXACT))
+    a, b = putative_matches(graph, image_index, max_ratio=0.8)
+    distance = np.linalg.norm(descriptors[:, None] - descriptors[None], axis=2)
+    expected = set()
+    for i in range(3):
+        for j in range(i + 1, 3):
+            rows = np.flatnonzero(image_index == i)
+            cols = np.flatnonzero(image_index == j)
+            block = distance[np.ix_(rows, cols)]
+            for r, row in enumerate(rows):
+                order = np.argsort(block[r])
+                c = order[0]
+                ratio_ab = block[r, order[0]] / block[r, order[1]]
+                back = np.argsort(block[:, c])
+                ratio_ba = block[back[0], c] / block[back[1], c]
+                if back[0] == r and ratio_ab < 0.8 and ratio_ba < 0.8:
+                    expected.add((row, cols[c]))
+    assert set(zip(a.tolist(), b.tolist())) == expected
+    assert len(expected) > 20  # the test checks something: the near copies pass
+    assert np.all(image_index[a] < image_index[b])
+
+
+def test_pair_geometry_recovers_the_fundamental_matrix_and_rejects_unrelated_pairs():
+    rng = np.random.default_rng(1)
+    p0, p1, F_true = _two_views(rng, 120)
+    p1[:30] = rng.uniform([0, 0], [640, 480], (30, 2))  # 25% outliers
+    unrelated = rng.uniform([0, 0], [640, 480], (2, 60, 2))  # images 2 and 3: no geometry
+    few0, few1, _ = _two_views(rng, 12)  # images 4 and 5: too few matches
+    points = np.vstack([p0, p1, unrelated[0], unrelated[1], few0, few1])
+    sizes = [120, 120, 60, 60, 12, 12]
+    image_index = np.repeat(np.arange(6), sizes)
+    start = np.r_[0, np.cumsum(sizes)]
+    a = np.r_[np.arange(120), start[2] + np.arange(60), start[4] + np.arange(12)]
+    b = np.r_[start[1] + np.arange(120), start[3] + np.arange(60), start[5] + np.arange(12)]
+    geometry = estimate_pair_geometry(points, image_index, 6, a, b, max_error=1.5,
+                                      min_num_inliers=20)
+    assert geometry.num_pairs == 1
+    assert geometry.index[2, 3] == -1 and geometry.index[4, 5] == -1
+    F = geometry.fundamentals[geometry.index[0, 1]]
+    true = symmetric_epipolar_distance(F, p0[30:], p1[30:])
+    assert np.all(true < 0.5), true.max()
+    np.testing.assert_allclose(geometry.fundamentals[geometry.index[1, 0]], F.T)
+    assert 90 <= geometry.num_inliers[0, 1] == geometry.num_inliers[1, 0] <= 95
+    # The same estimate twice (seeded RANSAC).
+    again = estimate_pair_geometry(points, image_index, 6, a, b, max_error=1.5,
+                                   min_num_inliers=20)
+    np.testing.assert_array_equal(again.fundamentals, geometry.fundamentals)
+
+
+def test_epipolar_gate_zeroes_pairs_off_the_line_and_without_geometry():
+    rng = np.random.default_rng(2)
+    p0, p1, F = _two_views(rng, 3)
+    # features: 0 = p0[0] (image 0); 1 = p1[0] on its line, 2 = p1[0] moved 10 px along the
+    # normal of the line (image 1); 3 = anywhere in image 2 (no geometry with 0 or 1);
+    # 4 = another feature of image 0.
+    line = F @ np.r_[p0[0], 1.0]
+    normal = line[:2] / np.linalg.norm(line[:2])
+    points = np.vstack([p0[0], p1[0], p1[0] + 10 * normal, [100, 100], p0[1]])
+    image_index = np.array([0, 1, 1, 2, 0])
+    index = np.full((3, 3), -1, np.int64)
+    index[0, 1], index[1, 0] = 0, 1
+    geometry = PairGeometry(index, np.stack([F, F.T]), np.zeros((3, 3), np.int64))
+    hypotheses = np.array([[0, 1, 2, 3, 4, -1]])
+    payoff = np.ones((1, 6, 6))
+    epipolar_gate(payoff, hypotheses, image_index, points, geometry, 3.0)
+    p = payoff[0]
+    assert p[0, 1] == p[1, 0] == 1.0  # on the line
+    assert p[0, 2] == p[2, 0] == 0.0  # 10 px off (the mean of both distances is > 3 px)
+    assert p[0, 3] == p[3, 1] == p[2, 3] == 0.0  # no geometry between the images
+    assert p[0, 4] == 1.0 and p[1, 2] == 1.0  # same image: left to the game's own rule
+    assert p[0, 5] == 1.0  # padding untouched
+
+
+def test_gate_picks_the_true_feature_among_repeated_structure():
+    """Image 1 holds two features with the same descriptor (a repeated window), only one on
+    the query's epipolar line: descriptors alone tie (and the tie goes to the first, the
+    wrong one); with the gate the game selects the true one."""
+    rng = np.random.default_rng(3)
+    p0, p1, F = _two_views(rng, 2)
+    line = F @ np.r_[p0[0], 1.0]
+    normal = line[:2] / np.linalg.norm(line[:2])
+    descriptor = _unit(rng.normal(size=(1, 8)))[0]
+    descriptors = np.vstack([descriptor, descriptor, descriptor]).astype(np.float32)
+    points = np.vstack([p0[0], p1[0] + 40 * normal, p1[0]])  # query, decoy, true
+    image_index = np.array([0, 1, 1])
+    index = np.full((2, 2), -1, np.int64)
+    index[0, 1], index[1, 0] = 0, 1
+    geometry = PairGeometry(index, np.stack([F, F.T]), np.zeros((2, 2), np.int64))
+    hypotheses = np.array([[0, 1, 2]])
+    plain, _ = play_selection_games(hypotheses, descriptors, image_index, sigma_a=0.2)
+    gated, _ = play_selection_games(hypotheses, descriptors, image_index, sigma_a=0.2,
+                                    geometry=geometry, points=points)
+    assert sorted(plain[0][plain[0] >= 0]) == [0, 1]
+    assert sorted(gated[0][gated[0] >= 0]) == [0, 2]

@@ -334,12 +334,16 @@ def count_verified_pairs(database: "pycolmap.Database") -> int:
                if len(geometry.inlier_matches))
 
 
-def run_with_progress(function, database_path: Path, *, table: str, total: int, desc: str,
+def run_with_progress(function, *, total: int, desc: str, unit: str,
                       progress: bool = True) -> None:
-    """Run a pycolmap pipeline call with a progress bar that counts rows of ``table``.
+    """Run a pycolmap pipeline call in a worker thread under a bar that shows elapsed time.
 
-    COLMAP's pipelines take no callback, but they write their results in batches as they
-    go: a read-only connection counts them while the call runs in a worker thread.
+    COLMAP's pipelines take no callback. The database they write is not polled for a row
+    count: pycolmap links its own copy of SQLite, and a second copy in the same process
+    (Python's sqlite3) opening and closing the file while pycolmap writes it releases
+    pycolmap's POSIX locks and can reset the shared WAL index under it (SQLite, "How To
+    Corrupt An SQLite Database File", 2.2.1); measured here as a SIGBUS inside pycolmap's
+    geometric verification.
     """
     from tqdm.auto import tqdm
 
@@ -352,20 +356,12 @@ def run_with_progress(function, database_path: Path, *, table: str, total: int, 
             errors.append(error)
 
     worker = threading.Thread(target=run, daemon=True)
-    bar = tqdm(total=total, desc=desc, unit="row", disable=not progress, leave=False)
+    bar = tqdm(total=None, desc=f"{desc} ({total} {unit})", disable=not progress, leave=False,
+               bar_format="{desc}: {elapsed}")
     worker.start()
     while worker.is_alive():
         worker.join(timeout=0.5)
-        if progress and database_path.exists():
-            with contextlib.suppress(sqlite3.Error):
-                connection = sqlite3.connect(f"file:{database_path}?mode=ro", uri=True,
-                                             timeout=0.1)
-                try:
-                    done = connection.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
-                finally:
-                    connection.close()
-                bar.update(max(0, min(done, total) - bar.n))
-    bar.update(max(0, total - bar.n))
+        bar.refresh()
     bar.close()
     if errors:
         raise errors[0]
@@ -389,8 +385,7 @@ def verify(database_path: Path, verification_options=None, *, num_threads: int =
             str(database_path), verifier_options=verifier_options,
             pairing_options=pycolmap.ExistingMatchedPairingOptions(),
             two_view_geometry_options=two_view_options),
-        database_path, table="two_view_geometries", total=num_pairs,
-        desc="geometric verification", progress=progress)
+        total=num_pairs, desc="geometric verification", unit="image pairs", progress=progress)
 
 
 def read_raw_matches(database_path: str | os.PathLike) -> dict[tuple[int, int], np.ndarray]:

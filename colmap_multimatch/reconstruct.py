@@ -81,8 +81,7 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
                                               reader_options=reader,
                                               extraction_options=extraction,
                                               device=pycolmap.Device.cpu),
-            staged, table="descriptors", total=len(names), desc="feature extraction",
-            progress=progress)
+            total=len(names), desc="feature extraction", unit="images", progress=progress)
         unreadable = sorted(set(names) - set(db.image_names(staged)))
         if unreadable:
             shown = ", ".join(unreadable[:5]) + (" ..." if len(unreadable) > 5 else "")

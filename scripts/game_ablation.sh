@@ -5,13 +5,16 @@
 set -euo pipefail
 cache=${1:?features cache folder}
 datasets=${2:-$(dirname "$0")/../../shared/datasets}
-previous="Game.payoff=distance Game.sigma_a=0.15 Game.max_effective_distance=0.25 Game.max_effective_distance_short=0.25 Game.query_share=0 Game.merge_overlapping=0 Game.withdraw_matched=1 Game.validation_neighbors=16"
-ratio="Game.max_effective_distance=0.6 Game.query_share=0 Game.merge_overlapping=0 Game.withdraw_matched=1 Game.validation_neighbors=16"
-query="Game.max_effective_distance=0.6 Game.merge_overlapping=0 Game.withdraw_matched=1"
-merged="Game.max_effective_distance=0.6"
+old="Game.epipolar_gate=0 Game.sigma_a=0.5 Game.max_effective_distance_short=0.6"
+previous="$old Game.payoff=distance Game.sigma_a=0.15 Game.max_effective_distance=0.25 Game.max_effective_distance_short=0.25 Game.query_share=0 Game.merge_overlapping=0 Game.withdraw_matched=1 Game.validation_neighbors=16"
+ratio="$old Game.max_effective_distance=0.6 Game.query_share=0 Game.merge_overlapping=0 Game.withdraw_matched=1 Game.validation_neighbors=16"
+query="$old Game.max_effective_distance=0.6 Game.merge_overlapping=0 Game.withdraw_matched=1"
+merged="$old Game.max_effective_distance=0.6"
+bound="$old Game.max_effective_distance=0.7"
+gate="Game.sigma_a=0.5 Game.max_effective_distance=0.7 Game.max_effective_distance_short=0.6"
 defaults=""
 for scene in fountain-P11 Herz-Jesus-P8 templeSparseRing dinoSparseRing; do
-  for step in previous ratio query merged defaults; do
+  for step in previous ratio query merged bound gate defaults; do
     args=()
     for option in ${!step}; do args+=(--option "$option"); done
     echo -n "$scene $step "

@@ -449,3 +449,21 @@ def test_checkpoint_folds_the_wal_into_the_file(synthetic, tmp_path):
         writer.close()
     assert "renamed.png" not in cdb.image_names(copy_before)  # the file alone lacked it
     assert "renamed.png" in cdb.image_names(copy_after)
+
+
+def test_progress_bar_never_opens_the_database_while_pycolmap_writes(monkeypatch):
+    """pycolmap links its own SQLite: a second copy (Python's sqlite3) opening and closing
+    the file during a pycolmap pipeline releases pycolmap's locks and can reset its WAL
+    index (a SIGBUS in geometric verification was measured). The bar only shows time."""
+    import time
+
+    import colmap_multimatch.database as database
+
+    opened = []
+    monkeypatch.setattr(database.sqlite3, "connect", lambda *a, **k: opened.append(a))
+    ran = []
+    database.run_with_progress(lambda: (time.sleep(1.2), ran.append(True)), total=3,
+                               desc="test", unit="rows", progress=True)
+    assert ran == [True] and opened == []
+    with pytest.raises(ZeroDivisionError):  # errors of the call reach the caller
+        database.run_with_progress(lambda: 1 / 0, total=1, desc="test", unit="rows")

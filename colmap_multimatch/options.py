@@ -188,9 +188,11 @@ class GameOptions(_Options):
                                "in the paper.")
     epipolar_max_error: float = _opt(3.0, "Epipolar gate: largest symmetric epipolar distance, "
                                      "in pixels, of two features that may match.")
-    geometry_max_ratio: float = _opt(0.8, "Putative matches the two-view geometries are "
+    geometry_max_ratio: float = _opt(0.9, "Putative matches the two-view geometries are "
                                      "estimated from: cross-image mutual nearest neighbours "
-                                     "below this Lowe ratio (COLMAP's SiftMatching.max_ratio).")
+                                     "below this Lowe ratio (looser than COLMAP's 0.8: only "
+                                     "RANSAC sees them; wide-baseline pairs keep enough "
+                                     "inliers).")
     geometry_max_error: float = _opt(1.5, "RANSAC inlier threshold of the two-view geometries, "
                                      "in pixels.")
     geometry_min_num_inliers: int = _opt(20, "An image pair gets a geometry only with at least "

@@ -98,9 +98,9 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
         counts = np.diff(features.offsets)
         pair_geometry = points = None
         if game_options.epipolar_gate:
+            points = geometry_points(features)
             pair_geometry = estimate_view_graph(features, graph, game_options,
-                                                seed=options.random_seed)
-            points = features.keypoints[:, :2]
+                                                seed=options.random_seed, points=points)
         total = (features.num_features if game_options.play_until_exhausted
                  else min(game_options.num_queries, features.num_features))
         with tqdm(total=total, desc="selection games", unit="query",
@@ -125,13 +125,22 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
     return labels
 
 
-def estimate_view_graph(features: FeatureSet, graph, game_options, *, seed: int = 0
-                        ) -> geometry.PairGeometry:
-    """Two-view geometries for the epipolar gate: RANSAC on the k-NN graph's putative matches."""
+def geometry_points(features: FeatureSet) -> np.ndarray:
+    """(N, 2) keypoints for epipolar geometry: undistorted, in pixels of each camera's focal
+    length (the camera's normalised coordinates times its focal length; the principal point
+    is left out, which a fundamental matrix absorbs). Without cameras: the keypoints."""
+    return features.normalized_coords * features.focal_lengths[features.image_index, None]
+
+
+def estimate_view_graph(features: FeatureSet, graph, game_options, *, seed: int = 0,
+                        points: np.ndarray | None = None) -> geometry.PairGeometry:
+    """Two-view geometries for the epipolar gate: RANSAC on the k-NN graph's putative matches
+    (``points``: :func:`geometry_points` unless given)."""
     a, b = geometry.putative_matches(graph, features.image_index,
                                      max_ratio=game_options.geometry_max_ratio)
     result = geometry.estimate_pair_geometry(
-        features.keypoints[:, :2], features.image_index, features.num_images, a, b,
+        geometry_points(features) if points is None else points,
+        features.image_index, features.num_images, a, b,
         max_error=game_options.geometry_max_error,
         min_num_inliers=game_options.geometry_min_num_inliers, seed=seed)
     logger.info("two-view geometries for the epipolar gate: %d image pairs from %d putative "

@@ -137,3 +137,20 @@ def test_gate_picks_the_true_feature_among_repeated_structure():
                                     geometry=geometry, points=points)
     assert sorted(plain[0][plain[0] >= 0]) == [0, 1]
     assert sorted(gated[0][gated[0] >= 0]) == [0, 2]
+
+
+def test_geometry_points_are_undistorted_pixels_or_the_keypoints():
+    from colmap_multimatch import FeatureSet
+    from colmap_multimatch.matcher import geometry_points
+
+    rng = np.random.default_rng(4)
+    descriptors = [rng.normal(size=(3, 8)), rng.normal(size=(2, 8))]
+    keypoints = [rng.uniform(0, 600, (3, 2)), rng.uniform(0, 600, (2, 2))]
+    plain = FeatureSet.from_arrays(descriptors, keypoints)
+    np.testing.assert_allclose(geometry_points(plain), np.vstack(keypoints))
+    normalized = [rng.normal(size=(3, 2)), rng.normal(size=(2, 2))]  # as cam_from_img gives
+    calibrated = FeatureSet.from_arrays(descriptors, keypoints,
+                                        normalized_coords_per_image=normalized,
+                                        focal_lengths=[500.0, 800.0])
+    np.testing.assert_allclose(geometry_points(calibrated),
+                               np.vstack([normalized[0] * 500, normalized[1] * 800]))

@@ -45,15 +45,24 @@ _CHILD = textwrap.dedent("""
 """)
 
 
-def extract(scene_dir: Path, cache: Path) -> Path:
+def extract(scene_dir: Path, cache: Path, peak_threshold: float | None = None) -> Path:
+    """SIFT features of a scene (pycolmap's defaults, one camera), cached in ``cache``."""
+    from colmap_multimatch.database import checkpoint, remove_database_files
+
     features = cache / scene_dir.name / "features.db"
     if not features.exists():
         features.parent.mkdir(parents=True, exist_ok=True)
         staged = features.with_suffix(".tmp")
-        staged.unlink(missing_ok=True)
+        remove_database_files(staged)
+        extraction = pycolmap.FeatureExtractionOptions()
+        if peak_threshold is not None:
+            extraction.sift.peak_threshold = peak_threshold
         pycolmap.extract_features(str(staged), str(scene_dir / "images"),
-                                  camera_mode=pycolmap.CameraMode.SINGLE)
+                                  camera_mode=pycolmap.CameraMode.SINGLE,
+                                  extraction_options=extraction)
+        checkpoint(staged)  # the rename carries the file, not its -wal
         staged.rename(features)
+        remove_database_files(staged)
     return features
 
 
@@ -121,6 +130,9 @@ def main(argv=None) -> int:
     parser.add_argument("--work_dir", type=Path, default=Path("benchmark_work"))
     parser.add_argument("--cache_dir", type=Path, default=None,
                         help="where features databases are kept between runs (default: work_dir)")
+    parser.add_argument("--sift_peak_threshold", type=float, default=None,
+                        help="SIFT peak threshold of the extraction (default pycolmap's, "
+                             "0.0067; lower = more features); use its own --cache_dir")
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value, e.g. QuickMatch.rho_edge=0.8")
     parser.add_argument("--output", type=Path, default=None, help="write results as JSON here")
@@ -140,7 +152,7 @@ def main(argv=None) -> int:
     print(header)
     for scene in args.scenes:
         scene_dir = args.datasets / scene
-        features = extract(scene_dir, args.cache_dir or args.work_dir)
+        features = extract(scene_dir, args.cache_dir or args.work_dir, args.sift_peak_threshold)
         ground_truth = pycolmap.Reconstruction(str(scene_dir / "gt_colmap"))
         reference = None
         for method in args.methods:

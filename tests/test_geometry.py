@@ -154,3 +154,28 @@ def test_geometry_points_are_undistorted_pixels_or_the_keypoints():
                                         focal_lengths=[500.0, 800.0])
     np.testing.assert_allclose(geometry_points(calibrated),
                                np.vstack([normalized[0] * 500, normalized[1] * 800]))
+
+
+def test_without_any_two_view_geometry_the_game_warns_and_finds_nothing(caplog):
+    """Copies of descriptors at random, unrelated positions: matches on descriptors alone,
+    no epipolar geometry; the gate then leaves no track and says how to match without it."""
+    import logging
+
+    from colmap_multimatch import FeatureSet, GameOptions, Method, MultiMatchOptions, match_features
+
+    rng = np.random.default_rng(5)
+    base = rng.normal(size=(60, 32))
+    descriptors = [base + rng.normal(0, 0.05, base.shape) for _ in range(3)]
+    keypoints = [rng.uniform(0, 640, (60, 2)) for _ in range(3)]
+    features = FeatureSet.from_arrays(descriptors, keypoints)
+    gated = MultiMatchOptions(method=Method.GAME, progress=False)
+    with caplog.at_level(logging.WARNING, logger="colmap_multimatch.matcher"):
+        labels = match_features(features, gated)
+    assert (labels < 0).all()
+    assert "--Game.epipolar_gate 0" in caplog.text
+    plain = MultiMatchOptions(method=Method.GAME, progress=False,
+                              game=GameOptions(epipolar_gate=False, sigma_a=0.5,
+                                               max_effective_distance=0.7,
+                                               max_effective_distance_short=0.6))
+    labels = match_features(features, plain)
+    assert (labels >= 0).sum() >= 0.5 * labels.size  # the descriptors do match

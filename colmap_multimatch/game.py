@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .geometry import epipolar_gate
+from .geometry import epipolar_gate, scan_neighbours
 from .options import SelectionPayoff
 
 logger = logging.getLogger(__name__)
@@ -271,21 +271,8 @@ def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_in
                 fa = hypotheses[q, a]
                 if fa < 0:
                     continue
-                count = 0
-                last = 0.0  # largest distance of the list: a bound on what lies beyond it
-                for t in range(k):
-                    nb = graph_indices[fa, t]
-                    if nb < 0:
-                        continue
-                    last = max(last, graph_distances[fa, t])
-                    image = image_index[nb]
-                    if first[image] == -1:
-                        first[image] = nb
-                        first_d[image] = graph_distances[fa, t]
-                        touched[count] = image
-                        count += 1
-                    elif second_d[image] == np.inf:
-                        second_d[image] = graph_distances[fa, t]
+                count, last = scan_neighbours(graph_indices, graph_distances, image_index, fa,
+                                              first, first_d, second_d, touched)
                 for b in range(n):
                     fb = hypotheses[q, b]
                     if fb < 0 or image_index[fb] == image_index[fa]:
@@ -661,9 +648,9 @@ def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
     For m members at mutual distance d (in the payoff's units), x^T Pi x = (1 - 1/m) payoff(d);
     the test inverts that into an effective distance and compares it with
     ``options.max_effective_distance``, or, for multi-features too short for the validation
-    game (fewer than ``min_shared_images`` members), with the stricter
-    ``options.max_effective_distance_short``: nothing geometric checks those later. A bound
-    of 0 keeps all.
+    game (fewer than ``min_shared_images`` members), with
+    ``options.max_effective_distance_short`` (without the epipolar gate nothing geometric
+    checks those, and it should be the stricter). A bound of 0 keeps all.
     """
     short = sizes < options.min_shared_images
     bound = np.where(short, options.max_effective_distance_short,

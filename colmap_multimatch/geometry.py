@@ -52,6 +52,34 @@ class PairGeometry:
 
 
 @numba.njit(cache=True)
+def scan_neighbours(graph_indices, graph_distances, image_index, feature, first, first_d,
+                    second_d, touched):
+    """Per image, the nearest and second-nearest distance in ``feature``'s k-NN list.
+
+    Fills ``first[j]`` (nearest neighbour in image j), ``first_d[j]`` and ``second_d[j]``
+    (inf where the list holds one) for the images j it meets, listed in ``touched[:count]``;
+    the caller resets ``first`` to -1 and ``second_d`` to inf there afterwards. Returns
+    (count, last), last = the list's largest distance, a lower bound of any distance beyond it.
+    """
+    count = 0
+    last = 0.0
+    for t in range(graph_indices.shape[1]):
+        nb = graph_indices[feature, t]
+        if nb < 0:
+            continue
+        last = max(last, graph_distances[feature, t])
+        image = image_index[nb]
+        if first[image] == -1:
+            first[image] = nb
+            first_d[image] = graph_distances[feature, t]
+            touched[count] = image
+            count += 1
+        elif second_d[image] == np.inf:
+            second_d[image] = graph_distances[feature, t]
+    return count, last
+
+
+@numba.njit(cache=True)
 def _nearest_per_image(graph_indices, graph_distances, image_index, max_ratio):
     """For every feature a and image j != image(a) in its k-NN list: a's nearest neighbour
     b in j, kept when d(a, b) / (distance to a's next neighbour in j) < max_ratio. Where the
@@ -66,27 +94,12 @@ def _nearest_per_image(graph_indices, graph_distances, image_index, max_ratio):
     touched = np.empty(k, np.int64)
     count = 0
     for a in range(n):
-        seen = 0
-        last = 0.0
-        for t in range(k):
-            nb = graph_indices[a, t]
-            if nb < 0:
-                continue
-            last = max(last, graph_distances[a, t])
-            image = image_index[nb]
-            if image == image_index[a]:
-                continue
-            if first[image] == -1:
-                first[image] = nb
-                first_d[image] = graph_distances[a, t]
-                touched[seen] = image
-                seen += 1
-            elif second_d[image] == np.inf:
-                second_d[image] = graph_distances[a, t]
+        seen, last = scan_neighbours(graph_indices, graph_distances, image_index, a, first,
+                                     first_d, second_d, touched)
         for s in range(seen):
             image = touched[s]
             bound = second_d[image] if second_d[image] < np.inf else last
-            if first_d[image] < max_ratio * max(bound, 1e-12):
+            if image != image_index[a] and first_d[image] < max_ratio * max(bound, 1e-12):
                 out_a[count] = a
                 out_b[count] = first[image]
                 count += 1

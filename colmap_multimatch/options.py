@@ -208,8 +208,9 @@ class GameOptions(_Options):
                                          "keeps all.")
     max_effective_distance_short: float = _opt(1.0, "The same bound for multi-features too "
                                                "short for the validation game (fewer than "
-                                               "min_shared_images members): stricter, as "
-                                               "nothing geometric checks them later.")
+                                               "min_shared_images members); without the "
+                                               "epipolar gate nothing geometric checks them: "
+                                               "then stricter (0.6).")
     sigma_b: float = _opt(0.1, "Geometric payoff width (Eq. 5), on the relative "
                           "multi-feature variance (paper: 0.7 in its units).")
     validation_neighbors: int = _opt(8, "Each multi-feature plays its validation game against "

@@ -23,32 +23,50 @@ import numpy as np
 
 @dataclass(frozen=True)
 class PairGeometry:
-    """Fundamental matrices of the image pairs that have one.
+    """Fundamental matrices of the image pairs that have one (memory linear in the pairs).
 
     Attributes
     ----------
-    index : (I, I) int64
-        Row of ``fundamentals`` for image pair (i, j), -1 where none was estimated.
+    num_images : int
+    keys : (P,) int64
+        i * num_images + j of each pair (i < j), sorted.
     fundamentals : (P, 3, 3) float64
-        ``fundamentals[index[i, j]]`` maps a point of image i (pixels, homogeneous) to its
-        epipolar line in image j; ``index[j, i]`` holds the transpose.
-    num_inliers : (I, I) int64
-        RANSAC inliers of each estimated pair (0 where none).
+        Maps a point of image i (pixels, homogeneous) to its epipolar line in image j.
+    num_inliers : (P,) int64
+        RANSAC inliers of each pair.
     """
 
-    index: np.ndarray
+    num_images: int
+    keys: np.ndarray
     fundamentals: np.ndarray
     num_inliers: np.ndarray
 
     @property
     def num_pairs(self) -> int:
         """Image pairs (unordered) with an estimated geometry."""
-        return int((self.index >= 0).sum() // 2)
+        return int(self.keys.shape[0])
+
+    def fundamental(self, i: int, j: int) -> np.ndarray | None:
+        """F with x_j^T F x_i = 0 for image i to image j, or None without a geometry."""
+        low, high = min(i, j), max(i, j)
+        key = low * self.num_images + high
+        row = int(np.searchsorted(self.keys, key))
+        if row == self.keys.shape[0] or self.keys[row] != key:
+            return None
+        return self.fundamentals[row] if i < j else self.fundamentals[row].T
 
     @classmethod
-    def empty(cls, num_images: int) -> "PairGeometry":
-        return cls(np.full((num_images, num_images), -1, np.int64), np.zeros((0, 3, 3)),
-                   np.zeros((num_images, num_images), np.int64))
+    def from_pairs(cls, num_images: int, pairs, fundamentals, num_inliers) -> "PairGeometry":
+        """From (i, j) pairs (any order, i != j) and F mapping image i to image j."""
+        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        fundamentals = np.asarray(fundamentals, np.float64).reshape(-1, 3, 3)
+        swap = pairs[:, 0] > pairs[:, 1]
+        fundamentals = np.where(swap[:, None, None], fundamentals.transpose(0, 2, 1),
+                                fundamentals)
+        keys = pairs.min(axis=1) * num_images + pairs.max(axis=1)
+        order = np.argsort(keys, kind="stable")
+        return cls(int(num_images), keys[order], np.ascontiguousarray(fundamentals[order]),
+                   np.asarray(num_inliers, np.int64).reshape(-1)[order])
 
 
 @numba.njit(cache=True)
@@ -150,9 +168,7 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
     cv2.setRNGSeed(int(seed))
     points = np.asarray(points, np.float64)
     image_index = np.asarray(image_index, np.int64)
-    index = np.full((num_images, num_images), -1, np.int64)
-    inliers = np.zeros((num_images, num_images), np.int64)
-    fundamentals = []
+    pairs, fundamentals, inliers = [], [], []
     if a.size:
         pair = image_index[a] * num_images + image_index[b]
         order = np.argsort(pair, kind="stable")
@@ -162,7 +178,6 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
         for start, end in zip(starts, ends):
             if end - start < min_num_inliers:
                 continue
-            i, j = divmod(int(pair[start]), num_images)
             matrix, mask = cv2.findFundamentalMat(
                 points[a[start:end]], points[b[start:end]], cv2.USAC_MAGSAC, float(max_error),
                 float(confidence), int(max_iterations))
@@ -171,32 +186,27 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
             count = int(mask.sum())
             if count < min_num_inliers:
                 continue
-            index[i, j] = len(fundamentals)
-            index[j, i] = len(fundamentals) + 1
-            fundamentals += [matrix, matrix.T]
-            inliers[i, j] = inliers[j, i] = count
-    stacked = np.asarray(fundamentals, np.float64).reshape(-1, 3, 3)
-    return PairGeometry(index, stacked, inliers)
+            pairs.append(divmod(int(pair[start]), num_images))
+            fundamentals.append(matrix)
+            inliers.append(count)
+    return PairGeometry.from_pairs(num_images, pairs, fundamentals, inliers)
 
 
 @numba.njit(cache=True, parallel=True)
-def _epipolar_gate(payoff, hypotheses, image_index, points, index, fundamentals, max_error):
+def _epipolar_gate(payoff, hypotheses, image_index, points, num_images, keys, fundamentals,
+                   max_error):
     num_games, n = hypotheses.shape
     for q in numba.prange(num_games):
         for s in range(n):
-            fa = hypotheses[q, s]
-            if fa < 0:
-                continue
-            ia = image_index[fa]
             for t in range(s + 1, n):
-                fb = hypotheses[q, t]
-                if fb < 0:
+                fa, fb = hypotheses[q, s], hypotheses[q, t]
+                if fa < 0 or fb < 0 or image_index[fa] == image_index[fb]:
                     continue
-                ib = image_index[fb]
-                if ia == ib:
-                    continue
-                row = index[ia, ib]
-                if row < 0:
+                if image_index[fa] > image_index[fb]:  # F maps the lower image's points
+                    fa, fb = fb, fa
+                key = image_index[fa] * num_images + image_index[fb]
+                row = np.searchsorted(keys, key)
+                if row == keys.shape[0] or keys[row] != key:
                     payoff[q, s, t] = 0.0
                     payoff[q, t, s] = 0.0
                     continue
@@ -233,6 +243,7 @@ def epipolar_gate(payoff: np.ndarray, hypotheses: np.ndarray, image_index: np.nd
         Features of each game, -1 padded.
     """
     _epipolar_gate(payoff, np.asarray(hypotheses, np.int64), np.asarray(image_index, np.int64),
-                   np.asarray(points, np.float64), geometry.index, geometry.fundamentals,
+                   np.asarray(points, np.float64), np.int64(geometry.num_images),
+                   geometry.keys, geometry.fundamentals,
                    float(max_error))
     return payoff

@@ -80,12 +80,12 @@ def test_pair_geometry_recovers_the_fundamental_matrix_and_rejects_unrelated_pai
     geometry = estimate_pair_geometry(points, image_index, 6, a, b, max_error=1.5,
                                       min_num_inliers=20)
     assert geometry.num_pairs == 1
-    assert geometry.index[2, 3] == -1 and geometry.index[4, 5] == -1
-    F = geometry.fundamentals[geometry.index[0, 1]]
+    assert geometry.fundamental(2, 3) is None and geometry.fundamental(4, 5) is None
+    F = geometry.fundamental(0, 1)
     true = symmetric_epipolar_distance(F, p0[30:], p1[30:])
     assert np.all(true < 0.5), true.max()
-    np.testing.assert_allclose(geometry.fundamentals[geometry.index[1, 0]], F.T)
-    assert 90 <= geometry.num_inliers[0, 1] == geometry.num_inliers[1, 0] <= 95
+    np.testing.assert_allclose(geometry.fundamental(1, 0), F.T)
+    assert 90 <= geometry.num_inliers[0] <= 95
     # The same estimate twice (seeded RANSAC).
     again = estimate_pair_geometry(points, image_index, 6, a, b, max_error=1.5,
                                    min_num_inliers=20)
@@ -102,9 +102,8 @@ def test_epipolar_gate_zeroes_pairs_off_the_line_and_without_geometry():
     normal = line[:2] / np.linalg.norm(line[:2])
     points = np.vstack([p0[0], p1[0], p1[0] + 10 * normal, [100, 100], p0[1]])
     image_index = np.array([0, 1, 1, 2, 0])
-    index = np.full((3, 3), -1, np.int64)
-    index[0, 1], index[1, 0] = 0, 1
-    geometry = PairGeometry(index, np.stack([F, F.T]), np.zeros((3, 3), np.int64))
+    geometry = PairGeometry.from_pairs(3, [(1, 0)], [F.T], [0])  # stored as 0 -> 1
+    np.testing.assert_allclose(geometry.fundamental(0, 1), F)
     hypotheses = np.array([[0, 1, 2, 3, 4, -1]])
     payoff = np.ones((1, 6, 6))
     epipolar_gate(payoff, hypotheses, image_index, points, geometry, 3.0)
@@ -114,6 +113,10 @@ def test_epipolar_gate_zeroes_pairs_off_the_line_and_without_geometry():
     assert p[0, 3] == p[3, 1] == p[2, 3] == 0.0  # no geometry between the images
     assert p[0, 4] == 1.0 and p[1, 2] == 1.0  # same image: left to the game's own rule
     assert p[0, 5] == 1.0  # padding untouched
+    # The same pairs with the image-1 feature first in the game.
+    swapped = epipolar_gate(np.ones((1, 3, 3)), np.array([[1, 0, 2]]), image_index, points,
+                            geometry, 3.0)[0]
+    assert swapped[0, 1] == swapped[1, 0] == 1.0 and swapped[1, 2] == 0.0
 
 
 def test_gate_picks_the_true_feature_among_repeated_structure():
@@ -128,9 +131,7 @@ def test_gate_picks_the_true_feature_among_repeated_structure():
     descriptors = np.vstack([descriptor, descriptor, descriptor]).astype(np.float32)
     points = np.vstack([p0[0], p1[0] + 40 * normal, p1[0]])  # query, decoy, true
     image_index = np.array([0, 1, 1])
-    index = np.full((2, 2), -1, np.int64)
-    index[0, 1], index[1, 0] = 0, 1
-    geometry = PairGeometry(index, np.stack([F, F.T]), np.zeros((2, 2), np.int64))
+    geometry = PairGeometry.from_pairs(2, [(0, 1)], [F], [0])
     hypotheses = np.array([[0, 1, 2]])
     plain, _ = play_selection_games(hypotheses, descriptors, image_index, sigma_a=0.2)
     gated, _ = play_selection_games(hypotheses, descriptors, image_index, sigma_a=0.2,

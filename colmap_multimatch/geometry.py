@@ -98,20 +98,21 @@ def scan_neighbours(graph_indices, graph_distances, image_index, feature, first,
 
 
 @numba.njit(cache=True)
-def _nearest_per_image(graph_indices, graph_distances, image_index, max_ratio):
-    """For every feature a and image j != image(a) in its k-NN list: a's nearest neighbour
-    b in j, kept when d(a, b) / (distance to a's next neighbour in j) < max_ratio. Where the
-    list holds no second neighbour in j, its last distance bounds the ratio from below."""
-    n, k = graph_indices.shape
-    num_images = int(image_index.max()) + 1 if n else 1
-    out_a = np.empty(n * k, np.int64)
-    out_b = np.empty(n * k, np.int64)
+def _nearest_per_image(graph_indices, graph_distances, image_index, num_images, max_ratio,
+                       begin, end):
+    """For every feature a in [begin, end) and image j != image(a) in its k-NN list: a's
+    nearest neighbour b in j, kept when d(a, b) / (distance to a's next neighbour in j) <
+    max_ratio. Where the list holds no second neighbour in j, its last distance bounds the
+    ratio from below."""
+    k = graph_indices.shape[1]
+    out_a = np.empty((end - begin) * k, np.int64)
+    out_b = np.empty((end - begin) * k, np.int64)
     first = np.full(num_images, -1, np.int64)
     first_d = np.zeros(num_images)
     second_d = np.full(num_images, np.inf)
     touched = np.empty(k, np.int64)
     count = 0
-    for a in range(n):
+    for a in range(begin, end):
         seen, last = scan_neighbours(graph_indices, graph_distances, image_index, a, first,
                                      first_d, second_d, touched)
         for s in range(seen):
@@ -126,8 +127,8 @@ def _nearest_per_image(graph_indices, graph_distances, image_index, max_ratio):
     return out_a[:count], out_b[:count]
 
 
-def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
+                     chunk: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
     """Cross-image mutual nearest neighbours that pass Lowe's ratio test, from the k-NN graph.
 
     What COLMAP's exhaustive matcher keeps before verification (cross-check, ``max_ratio``),
@@ -139,8 +140,15 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float
         Feature pairs with image_index[a] < image_index[b].
     """
     image_index = np.asarray(image_index, np.int64)
-    a, b = _nearest_per_image(graph.indices, graph.distances.astype(np.float64), image_index,
-                              float(max_ratio))
+    num_images = int(image_index.max()) + 1 if image_index.size else 1
+    parts_a, parts_b = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    for begin in range(0, image_index.shape[0], chunk):  # bounded scratch memory
+        end = min(begin + chunk, image_index.shape[0])
+        part_a, part_b = _nearest_per_image(graph.indices, graph.distances, image_index,
+                                            num_images, float(max_ratio), begin, end)
+        parts_a.append(part_a)
+        parts_b.append(part_b)
+    a, b = np.concatenate(parts_a), np.concatenate(parts_b)
     n = np.int64(max(image_index.shape[0], 1))
     forward = a * n + b
     mutual = np.isin(b * n + a, forward)

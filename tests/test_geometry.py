@@ -61,6 +61,8 @@ def test_putative_matches_are_mutual_ratio_test_matches():
                 if back[0] == r and ratio_ab < 0.8 and ratio_ba < 0.8:
                     expected.add((row, cols[c]))
     assert set(zip(a.tolist(), b.tolist())) == expected
+    chunked = putative_matches(graph, image_index, max_ratio=0.8, chunk=7)
+    np.testing.assert_array_equal(np.stack(chunked), np.stack([a, b]))
     assert len(expected) > 20  # the test checks something: the near copies pass
     assert np.all(image_index[a] < image_index[b])
 

@@ -4,13 +4,17 @@ checked against the ground-truth cameras (epipolar distance), without RANSAC."""
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pycolmap
 import pytest
 
-from colmap_multimatch import match_database
+from colmap_multimatch import GameOptions, Method, match_database, match_features
+from colmap_multimatch.database import read_feature_set
 from colmap_multimatch.evaluate import (fundamental_from_ground_truth,
-                                        symmetric_epipolar_distance, track_consistency)
+                                        symmetric_epipolar_distance, track_accuracy,
+                                        track_consistency)
 from colmap_multimatch.reconstruct import extract_features
 
 from _helpers import SHARED_DATASETS, assert_written_matches_valid, keypoint_counts, options
@@ -18,11 +22,22 @@ from _helpers import SHARED_DATASETS, assert_written_matches_valid, keypoint_cou
 TEMPLE = SHARED_DATASETS / "templeSparseRing"
 
 
-@pytest.mark.skipif(not (TEMPLE / "images").is_dir() or not (TEMPLE / "gt_colmap").is_dir(),
-                    reason=f"shared dataset not available: {TEMPLE}")
-def test_temple_sparse_ring_matches_agree_with_ground_truth(tmp_path):
-    database_path = tmp_path / "database.db"
+needs_temple = pytest.mark.skipif(
+    not (TEMPLE / "images").is_dir() or not (TEMPLE / "gt_colmap").is_dir(),
+    reason=f"shared dataset not available: {TEMPLE}")
+
+
+@pytest.fixture(scope="module")
+def temple_features(tmp_path_factory):
+    database_path = tmp_path_factory.mktemp("temple") / "features.db"
     extract_features(TEMPLE / "images", database_path, num_threads=2, progress=False)
+    return database_path
+
+
+@needs_temple
+def test_temple_sparse_ring_matches_agree_with_ground_truth(temple_features, tmp_path):
+    database_path = tmp_path / "database.db"
+    shutil.copyfile(temple_features, database_path)
     summary = match_database(database_path, options(skip_geometric_verification=True))
     raw = assert_written_matches_valid(database_path)
     database = pycolmap.Database.open(str(database_path))
@@ -55,3 +70,23 @@ def test_temple_sparse_ring_matches_agree_with_ground_truth(tmp_path):
     assert total > 2000
     assert correct / total >= 0.5, correct / total
     assert chance / total < 0.25
+
+
+@needs_temple
+def test_game_tracks_on_temple_are_precise_and_many(temple_features):
+    """The game method's written tracks (epipolar gate on) against the ground truth: the
+    issue's correct-track ratio (>= 0.95) with more correct matches than the paper's 2.0k;
+    without the gate and with its bounds opened, repeated structure brings the ratio down."""
+    features = read_feature_set(temple_features)
+    truth = pycolmap.Reconstruction(str(TEMPLE / "gt_colmap"))
+
+    def accuracy(**game):
+        labels = match_features(features, options(method=Method.GAME, game=GameOptions(**game)))
+        return track_accuracy(labels, features.image_index, features.keypoints[:, :2],
+                              features.image_names, truth)
+
+    gated = accuracy()
+    assert gated.correct_track_ratio >= 0.95, gated.correct_track_ratio
+    assert gated.num_correct_matches > 2000, gated.num_correct_matches
+    ungated = accuracy(epipolar_gate=False)
+    assert ungated.correct_track_ratio < gated.correct_track_ratio - 0.05

@@ -159,7 +159,7 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
 def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_images: int,
                            a: np.ndarray, b: np.ndarray, *, max_error: float,
                            min_num_inliers: int, confidence: float = 0.9999,
-                           max_iterations: int = 10000, seed: int = 0) -> PairGeometry:
+                           max_iterations: int = 10000) -> PairGeometry:
     """Fundamental matrix of every image pair with at least ``min_num_inliers`` inliers.
 
     Parameters
@@ -170,10 +170,12 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
         Putative matches (features), image_index[a] < image_index[b].
     max_error : float
         RANSAC inlier threshold in pixels.
+
+    OpenCV's USAC keeps its own fixed-seed generator: the same input gives the same
+    geometries whatever the state of cv2's global RNG (tested), so nothing is seeded here.
     """
     import cv2
 
-    cv2.setRNGSeed(int(seed))
     points = np.asarray(points, np.float64)
     image_index = np.asarray(image_index, np.int64)
     pairs, fundamentals, inliers = [], [], []

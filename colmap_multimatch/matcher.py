@@ -99,8 +99,7 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
         pair_geometry = points = None
         if game_options.epipolar_gate:
             points = geometry_points(features)
-            pair_geometry = estimate_view_graph(features, graph, game_options,
-                                                seed=options.random_seed, points=points)
+            pair_geometry = estimate_view_graph(features, graph, game_options, points=points)
         total = (features.num_features if game_options.play_until_exhausted
                  else min(game_options.num_queries, features.num_features))
         with tqdm(total=total, desc="selection games", unit="query",
@@ -132,7 +131,7 @@ def geometry_points(features: FeatureSet) -> np.ndarray:
     return features.normalized_coords * features.focal_lengths[features.image_index, None]
 
 
-def estimate_view_graph(features: FeatureSet, graph, game_options, *, seed: int = 0,
+def estimate_view_graph(features: FeatureSet, graph, game_options, *,
                         points: np.ndarray | None = None) -> geometry.PairGeometry:
     """Two-view geometries for the epipolar gate: RANSAC on the k-NN graph's putative matches
     (``points``: :func:`geometry_points` unless given)."""
@@ -142,7 +141,7 @@ def estimate_view_graph(features: FeatureSet, graph, game_options, *, seed: int 
         geometry_points(features) if points is None else points,
         features.image_index, features.num_images, a, b,
         max_error=game_options.geometry_max_error,
-        min_num_inliers=game_options.geometry_min_num_inliers, seed=seed)
+        min_num_inliers=game_options.geometry_min_num_inliers)
     logger.info("two-view geometries for the epipolar gate: %d image pairs from %d putative "
                 "matches", result.num_pairs, a.size)
     if result.num_pairs == 0 and features.num_images > 1:

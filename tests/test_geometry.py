@@ -88,7 +88,10 @@ def test_pair_geometry_recovers_the_fundamental_matrix_and_rejects_unrelated_pai
     assert np.all(true < 0.5), true.max()
     np.testing.assert_allclose(geometry.fundamental(1, 0), F.T)
     assert 90 <= geometry.num_inliers[0] <= 95
-    # The same estimate twice (seeded RANSAC).
+    # The same estimate again, whatever cv2's global generator holds.
+    import cv2
+
+    cv2.setRNGSeed(12345)
     again = estimate_pair_geometry(points, image_index, 6, a, b, max_error=1.5,
                                    min_num_inliers=20)
     np.testing.assert_array_equal(again.fundamentals, geometry.fundamentals)

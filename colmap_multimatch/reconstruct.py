@@ -58,9 +58,12 @@ def load_ground_truth(path: str | os.PathLike, image_names: list[str]) -> "pycol
 
 def extract_features(image_path: Path, database_path: Path, *, camera_model: str = "SIMPLE_RADIAL",
                      single_camera: bool = True, max_image_size: int = 3200,
-                     max_num_features: int = 8192, num_threads: int = -1,
-                     progress: bool = True) -> None:
+                     max_num_features: int = 8192, peak_threshold: float | None = None,
+                     num_threads: int = -1, progress: bool = True) -> None:
     """pycolmap SIFT extraction (CPU) into a new database, staged then renamed into place.
+
+    ``max_image_size`` -1 keeps images at full size; ``peak_threshold`` None keeps SIFT's
+    default (0.0067; lower finds more features).
 
     Raises ValueError, leaving ``database_path`` as it was, if some image cannot be read.
     """
@@ -74,6 +77,8 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
     extraction.num_threads = num_threads
     extraction.use_gpu = False
     extraction.sift.max_num_features = max_num_features
+    if peak_threshold is not None:
+        extraction.sift.peak_threshold = peak_threshold
     mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.AUTO
     try:
         db.run_with_progress(

@@ -24,6 +24,7 @@ import pycolmap
 from colmap_multimatch.evaluate import (best_model_auc, component_labels, track_accuracy,
                                        track_consistency)
 from colmap_multimatch.mapping import incremental_mapping
+from colmap_multimatch.reconstruct import extract_features
 
 SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing"]
 
@@ -46,23 +47,12 @@ _CHILD = textwrap.dedent("""
 
 
 def extract(scene_dir: Path, cache: Path, peak_threshold: float | None = None) -> Path:
-    """SIFT features of a scene (pycolmap's defaults, one camera), cached in ``cache``."""
-    from colmap_multimatch.database import checkpoint, remove_database_files
-
+    """SIFT features of a scene (pycolmap's defaults: full size, one camera), cached."""
     features = cache / scene_dir.name / "features.db"
     if not features.exists():
         features.parent.mkdir(parents=True, exist_ok=True)
-        staged = features.with_suffix(".tmp")
-        remove_database_files(staged)
-        extraction = pycolmap.FeatureExtractionOptions()
-        if peak_threshold is not None:
-            extraction.sift.peak_threshold = peak_threshold
-        pycolmap.extract_features(str(staged), str(scene_dir / "images"),
-                                  camera_mode=pycolmap.CameraMode.SINGLE,
-                                  extraction_options=extraction)
-        checkpoint(staged)  # the rename carries the file, not its -wal
-        staged.rename(features)
-        remove_database_files(staged)
+        extract_features(scene_dir / "images", features, max_image_size=-1,
+                         peak_threshold=peak_threshold, progress=False)
     return features
 
 

@@ -25,8 +25,8 @@ if "pycolmap" not in _sys.modules:
 from .database import DatabaseNotEmptyError
 from .features import FeatureSet
 from .matcher import MatchSummary, match_database, match_features
-from .options import (GameOptions, GamePreset, Method, MultiMatchOptions, NeighborBackend,
-                      NeighborOptions, QuickMatchOptions, SelectionPayoff)
+from .options import (GameOptions, GamePreset, GeometryOptions, Method, MultiMatchOptions,
+                      NeighborBackend, NeighborOptions, QuickMatchOptions, SelectionPayoff)
 
 __version__ = "0.1.0"
 
@@ -35,6 +35,7 @@ __all__ = [
     "FeatureSet",
     "GameOptions",
     "GamePreset",
+    "GeometryOptions",
     "MatchSummary",
     "Method",
     "MultiMatchOptions",

@@ -21,7 +21,8 @@ from .options import Method, MultiMatchOptions
 logger = logging.getLogger("colmap_multimatch")
 
 #: Option sections: CLI name -> field of MultiMatchOptions.
-_SECTIONS = {"Neighbors": "neighbors", "QuickMatch": "quickmatch", "Game": "game"}
+_SECTIONS = {"Neighbors": "neighbors", "Geometry": "geometry", "QuickMatch": "quickmatch",
+             "Game": "game"}
 #: COLMAP's names for the top-level options, accepted beside ours.
 _ALIASES = {"skip_geometric_verification": ["--FeatureMatching.skip_geometric_verification"],
             "num_threads": ["--FeatureMatching.num_threads"]}
@@ -231,8 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "match, verify, map; report side by side (report.md, report.json, PNG plots, "
                     "PLY point clouds), with ground-truth metrics when --ground_truth is given.")
     _add_extraction_flags(cmp_parser)
-    cmp_parser.add_argument("--methods", default="exhaustive,quickmatch,game,hybrid",
-                            help="comma-separated: exhaustive, quickmatch, game, hybrid")
+    cmp_parser.add_argument("--methods", default="exhaustive,quickmatch,game",
+                            help="comma-separated: exhaustive, quickmatch, game")
     _add_matcher_options(cmp_parser)
     cmp_parser.set_defaults(run=_cmd_compare)
     return parser

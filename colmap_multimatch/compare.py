@@ -35,7 +35,7 @@ from .tracks import length_histogram
 
 logger = logging.getLogger(__name__)
 
-METHODS = ("exhaustive", "quickmatch", "game", "hybrid")
+METHODS = ("exhaustive", "quickmatch", "game")
 
 
 @contextlib.contextmanager

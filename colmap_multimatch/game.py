@@ -610,7 +610,7 @@ def disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int
 
 
 def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.ndarray,
-                  num_images: int) -> np.ndarray:
+                  num_images: int, gate=None) -> np.ndarray:
     """Labels from possibly overlapping multi-features: overlapping ones are joined.
 
     Multi-features are taken strongest first (ties: lower row); each joins the tracks of its
@@ -618,8 +618,10 @@ def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.nda
     track keeps at most one feature per image (QuickMatch's EC2): a member whose union would
     put two features of one image in a track is left out of it. Two multi-features sharing a
     feature see one point, so chaining them recovers tracks longer than one game's clique.
+    With a ``gate`` (:class:`~colmap_multimatch.quickmatch.EpipolarGate`) a union must also
+    keep every pair of the joined track within its images' epipolar geometry (EC3).
     """
-    from .quickmatch import _break_tree
+    from .quickmatch import merge_edges
 
     num_features = image_index.shape[0]
     if num_features == 0 or members.shape[0] == 0:
@@ -631,11 +633,8 @@ def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.nda
     child = np.repeat(first, rows.shape[1], axis=1).ravel()
     parent = rows.ravel()
     keep = (child >= 0) & (parent >= 0) & (child != parent)
-    child, parent = child[keep].astype(np.int64), parent[keep].astype(np.int64)
-    edges = np.arange(child.size, dtype=np.int64)
-    roots, size = _break_tree(edges, child, parent, np.zeros(child.size),
-                              image_index.astype(np.int64), np.ones(num_features), 1.0,
-                              int(max(num_images, 1)))
+    roots, size = merge_edges(child[keep], parent[keep], image_index, num_images=num_images,
+                              gate=gate)
     in_track = size[roots] >= 2
     labels = np.full(num_features, -1, np.int64)
     _, labels[in_track] = np.unique(roots[in_track], return_inverse=True)
@@ -664,8 +663,8 @@ def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
 
 
 def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, counts: np.ndarray,
-                          graph, options, *, progress=None, geometry=None,
-                          points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                          graph, options, *, progress=None, gate=None
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """Multi-feature selection games (section III-A) for the least dense queries.
 
     With ``options.play_until_exhausted`` games are played in batches until every feature is
@@ -673,8 +672,8 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     queried again, and with ``options.withdraw_matched`` they are no longer hypotheses of
     later batches either. Otherwise the ``options.num_queries`` least dense features
     each play one game on all features (the paper's setting).
-    ``geometry`` and ``points`` (pixels) put the epipolar gate into every game's payoff
-    (see :func:`play_selection_games`).
+    A ``gate`` (:class:`~colmap_multimatch.geometry.EpipolarGate`) puts the epipolar gate
+    into every game's payoff (see :func:`play_selection_games`).
 
     Returns
     -------
@@ -694,8 +693,10 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
         return play_selection_games(
             hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
             max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images,
-            query_share=options.query_share, geometry=geometry, points=points,
-            epipolar_max_error=options.epipolar_max_error)
+            query_share=options.query_share,
+            geometry=None if gate is None else gate.geometry,
+            points=None if gate is None else gate.points,
+            epipolar_max_error=3.0 if gate is None else gate.max_error)
 
     if not options.play_until_exhausted:
         order = order[:options.num_queries]

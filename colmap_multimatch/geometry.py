@@ -14,11 +14,16 @@ estimate_pair_geometry (RANSAC per image pair) -> epipolar_gate (inside the game
 
 from __future__ import annotations
 
+import logging
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numba
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,21 @@ class PairGeometry:
         if row == self.keys.shape[0] or self.keys[row] != key:
             return None
         return self.fundamentals[row] if i < j else self.fundamentals[row].T
+
+    def has_pairs(self, images_a: np.ndarray, images_b: np.ndarray) -> np.ndarray:
+        """(M,) bool: which image pairs (images_a[m], images_b[m]) have a geometry."""
+        images_a, images_b = np.asarray(images_a, np.int64), np.asarray(images_b, np.int64)
+        keys = np.minimum(images_a, images_b) * self.num_images + np.maximum(images_a, images_b)
+        return np.isin(keys, self.keys)
+
+    def joined(self, other: "PairGeometry") -> "PairGeometry":
+        """The geometries of both (of pairs in both: this one's)."""
+        new = ~np.isin(other.keys, self.keys)
+        keys = np.concatenate([self.keys, other.keys[new]])
+        order = np.argsort(keys, kind="stable")
+        return PairGeometry(self.num_images, keys[order],
+                            np.concatenate([self.fundamentals, other.fundamentals[new]])[order],
+                            np.concatenate([self.num_inliers, other.num_inliers[new]])[order])
 
     @classmethod
     def from_pairs(cls, num_images: int, pairs, fundamentals, num_inliers) -> "PairGeometry":
@@ -159,7 +179,7 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
 def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_images: int,
                            a: np.ndarray, b: np.ndarray, *, max_error: float,
                            min_num_inliers: int, confidence: float = 0.9999,
-                           max_iterations: int = 10000) -> PairGeometry:
+                           max_iterations: int = 2000, num_threads: int = -1) -> PairGeometry:
     """Fundamental matrix of every image pair with at least ``min_num_inliers`` inliers.
 
     Parameters
@@ -170,36 +190,219 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
         Putative matches (features), image_index[a] < image_index[b].
     max_error : float
         RANSAC inlier threshold in pixels.
+    max_iterations : int
+        RANSAC iteration cap per pair. Pairs that share no scene run to it, so it bounds the
+        cost of the unrelated pairs (2000: the same geometries as 10 000 on the shared
+        scenes at a fifth of the time, docs/experiments.md).
+    num_threads : int
+        Image pairs estimated at once (OpenCV releases the GIL); -1 = all cores.
 
     OpenCV's USAC keeps its own fixed-seed generator: the same input gives the same
-    geometries whatever the state of cv2's global RNG (tested), so nothing is seeded here.
+    geometries whatever the state of cv2's global RNG or the thread schedule (tested), so
+    nothing is seeded here.
     """
     import cv2
 
     points = np.asarray(points, np.float64)
     image_index = np.asarray(image_index, np.int64)
+    if not a.size:
+        return PairGeometry.from_pairs(num_images, [], [], [])
+    pair = image_index[a] * num_images + image_index[b]
+    order = np.argsort(pair, kind="stable")
+    pair, a, b = pair[order], a[order], b[order]
+    starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
+    ends = np.r_[starts[1:], pair.size]
+    runs = [(start, end) for start, end in zip(starts, ends) if end - start >= min_num_inliers]
+
+    def estimate(run):
+        start, end = run
+        matrix, mask = cv2.findFundamentalMat(
+            points[a[start:end]], points[b[start:end]], cv2.USAC_MAGSAC, float(max_error),
+            float(confidence), int(max_iterations))
+        if matrix is None or matrix.shape != (3, 3) or mask is None:
+            return None
+        count = int(mask.sum())
+        return (matrix, count) if count >= min_num_inliers else None
+
+    workers = num_threads if num_threads and num_threads > 0 else (os.cpu_count() or 1)
+    if workers > 1 and len(runs) > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            estimates = list(pool.map(estimate, runs))
+    else:
+        estimates = [estimate(run) for run in runs]
     pairs, fundamentals, inliers = [], [], []
-    if a.size:
-        pair = image_index[a] * num_images + image_index[b]
-        order = np.argsort(pair, kind="stable")
-        pair, a, b = pair[order], a[order], b[order]
-        starts = np.flatnonzero(np.r_[True, pair[1:] != pair[:-1]])
-        ends = np.r_[starts[1:], pair.size]
-        for start, end in zip(starts, ends):
-            if end - start < min_num_inliers:
-                continue
-            matrix, mask = cv2.findFundamentalMat(
-                points[a[start:end]], points[b[start:end]], cv2.USAC_MAGSAC, float(max_error),
-                float(confidence), int(max_iterations))
-            if matrix is None or matrix.shape != (3, 3) or mask is None:
-                continue
-            count = int(mask.sum())
-            if count < min_num_inliers:
-                continue
+    for (start, _), found in zip(runs, estimates):
+        if found is not None:
             pairs.append(divmod(int(pair[start]), num_images))
-            fundamentals.append(matrix)
-            inliers.append(count)
+            fundamentals.append(found[0])
+            inliers.append(found[1])
     return PairGeometry.from_pairs(num_images, pairs, fundamentals, inliers)
+
+
+@numba.njit(cache=True)
+def pair_row(keys, num_images, image_a, image_b):
+    """Row of the image pair in ``PairGeometry.keys``, -1 without a geometry."""
+    low, high = min(image_a, image_b), max(image_a, image_b)
+    key = low * num_images + high
+    row = np.searchsorted(keys, key)
+    if row == keys.shape[0] or keys[row] != key:
+        return -1
+    return row
+
+
+@numba.njit(cache=True)
+def symmetric_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b):
+    """Mean of both point-to-epipolar-line distances of features fa (image_a) and fb
+    (image_b) under the pair's F (which maps the lower image's points)."""
+    p, q = np.int64(fa), np.int64(fb)  # one integer type (a prange index is unsigned)
+    if image_a > image_b:
+        p, q = q, p
+    f = fundamentals[row]
+    x1, y1 = points[p, 0], points[p, 1]
+    x2, y2 = points[q, 0], points[q, 1]
+    # line in image b of point a, and line in image a of point b
+    l0 = f[0, 0] * x1 + f[0, 1] * y1 + f[0, 2]
+    l1 = f[1, 0] * x1 + f[1, 1] * y1 + f[1, 2]
+    l2 = f[2, 0] * x1 + f[2, 1] * y1 + f[2, 2]
+    m0 = f[0, 0] * x2 + f[1, 0] * y2 + f[2, 0]
+    m1 = f[0, 1] * x2 + f[1, 1] * y2 + f[2, 1]
+    residual = abs(x2 * l0 + y2 * l1 + l2)
+    return 0.5 * (residual / max(math.hypot(l0, l1), 1e-12)
+                  + residual / max(math.hypot(m0, m1), 1e-12))
+
+
+@numba.njit(cache=True, parallel=True)
+def _gate_neighbours(indices, distances, image_index, points, num_images, keys, fundamentals,
+                     max_error):
+    num_points, k = indices.shape
+    out_indices = np.full((num_points, k), -1, np.int64)
+    out_distances = np.full((num_points, k), np.inf, np.float32)
+    for a in numba.prange(num_points):
+        kept = 0
+        for t in range(k):
+            b = indices[a, t]
+            if b < 0:
+                continue
+            ia, ib = image_index[a], image_index[b]
+            if ia != ib:
+                row = pair_row(keys, num_images, ia, ib)
+                if row >= 0 and symmetric_epipolar_distance(
+                        points, fundamentals, row, a, b, ia, ib) > max_error:
+                    continue
+            out_indices[a, kept] = b
+            out_distances[a, kept] = distances[a, t]
+            kept += 1
+    return out_indices, out_distances
+
+
+def gate_neighbours(indices: np.ndarray, distances: np.ndarray, image_index: np.ndarray,
+                    points: np.ndarray, geometry: PairGeometry, max_error: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The k-NN lists without the cross-image neighbours that break the epipolar gate.
+
+    A neighbour in another image is dropped where the two images have an estimated geometry
+    and the pair's symmetric epipolar distance exceeds ``max_error`` pixels. Between images
+    without a geometry neighbours stay: the putative matches of a wide-baseline pair can be
+    too few for RANSAC while tracks still join its views; such a pair's matches are written
+    only if the tracks give it a geometry (:func:`complete_view_graph`). Kept neighbours
+    keep their order, moved to the front.
+
+    Returns
+    -------
+    indices : (N, k) int64, -1 padded; distances : (N, k) float32, inf padded
+    """
+    return _gate_neighbours(np.asarray(indices, np.int64), np.asarray(distances, np.float32),
+                            np.asarray(image_index, np.int64), np.asarray(points, np.float64),
+                            np.int64(geometry.num_images), geometry.keys,
+                            geometry.fundamentals, float(max_error))
+
+
+@numba.njit(cache=True, parallel=True)
+def _admits(a, b, image_index, points, num_images, keys, fundamentals, max_error):
+    out = np.zeros(a.shape[0], np.bool_)
+    for m in numba.prange(a.shape[0]):
+        ia, ib = image_index[a[m]], image_index[b[m]]
+        if ia == ib:
+            continue
+        row = pair_row(keys, num_images, ia, ib)
+        out[m] = row >= 0 and symmetric_epipolar_distance(
+            points, fundamentals, row, a[m], b[m], ia, ib) <= max_error
+    return out
+
+
+@dataclass(frozen=True)
+class EpipolarGate:
+    """Two-view geometries of the view graph and the keypoints they constrain.
+
+    Attributes
+    ----------
+    points : (N, 2) float64
+        Keypoints in pixels (:func:`feature_points`).
+    geometry : PairGeometry
+    max_error : float
+        Largest symmetric epipolar distance, in pixels, of two features that may match.
+    """
+
+    points: np.ndarray
+    geometry: PairGeometry
+    max_error: float
+
+    def admits(self, a: np.ndarray, b: np.ndarray, image_index: np.ndarray) -> np.ndarray:
+        """(M,) bool: feature pairs (a, b) of two images with a geometry, within the gate."""
+        return _admits(np.asarray(a, np.int64), np.asarray(b, np.int64),
+                       np.asarray(image_index, np.int64), np.asarray(self.points, np.float64),
+                       np.int64(self.geometry.num_images), self.geometry.keys,
+                       self.geometry.fundamentals, float(self.max_error))
+
+
+def feature_points(features) -> np.ndarray:
+    """(N, 2) keypoints of a FeatureSet for epipolar geometry: undistorted, in pixels of each
+    camera's focal length (the camera's normalised coordinates times its focal length; the
+    principal point is left out, which a fundamental matrix absorbs). Without cameras: the
+    keypoints."""
+    return features.normalized_coords * features.focal_lengths[features.image_index, None]
+
+
+def estimate_view_graph(features, graph, options, *, num_threads: int = -1) -> EpipolarGate:
+    """Two-view geometries of a FeatureSet's view graph: RANSAC on the k-NN ``graph``'s
+    putative matches, with ``options`` a :class:`~colmap_multimatch.options.GeometryOptions`.
+    """
+    points = feature_points(features)
+    a, b = putative_matches(graph, features.image_index, max_ratio=options.max_ratio)
+    result = estimate_pair_geometry(points, features.image_index, features.num_images, a, b,
+                                    max_error=options.max_error,
+                                    min_num_inliers=options.min_num_inliers,
+                                    max_iterations=options.max_iterations,
+                                    num_threads=num_threads)
+    logger.info("two-view geometries: %d image pairs from %d putative matches",
+                result.num_pairs, a.size)
+    if result.num_pairs == 0 and features.num_images > 1:
+        logger.warning(
+            "no image pair has %d putative matches consistent with one fundamental matrix "
+            "(Geometry.min_num_inliers): with the epipolar gate nothing is matched; "
+            "--Geometry.epipolar_gate 0 matches on descriptors alone", options.min_num_inliers)
+    return EpipolarGate(points, result, float(options.epipolar_max_error))
+
+
+def complete_view_graph(gate: EpipolarGate, first: np.ndarray, second: np.ndarray,
+                        image_index: np.ndarray, options, *, min_num_inliers: int,
+                        num_threads: int = -1) -> EpipolarGate:
+    """The gate with geometries for the image pairs the tracks connect and it has none for.
+
+    Tracks chain views: two images whose putative matches were too few for a geometry (wide
+    baselines) may share many tracks. Each such pair with at least ``min_num_inliers`` track
+    matches ``(first, second)`` (features, image_index[first] < image_index[second]) gets a
+    fundamental matrix by the same RANSAC on those matches, kept with ``min_num_inliers``
+    inliers (COLMAP's verification minimum): its matches are then written, within it.
+    """
+    missing = ~gate.geometry.has_pairs(image_index[first], image_index[second])
+    extra = estimate_pair_geometry(gate.points, image_index, gate.geometry.num_images,
+                                   first[missing], second[missing], max_error=options.max_error,
+                                   min_num_inliers=min_num_inliers,
+                                   max_iterations=options.max_iterations,
+                                   num_threads=num_threads)
+    logger.info("two-view geometries from the tracks: %d more image pairs", extra.num_pairs)
+    return EpipolarGate(gate.points, gate.geometry.joined(extra), gate.max_error)
 
 
 @numba.njit(cache=True, parallel=True)
@@ -212,27 +415,10 @@ def _epipolar_gate(payoff, hypotheses, image_index, points, num_images, keys, fu
                 fa, fb = hypotheses[q, s], hypotheses[q, t]
                 if fa < 0 or fb < 0 or image_index[fa] == image_index[fb]:
                     continue
-                if image_index[fa] > image_index[fb]:  # F maps the lower image's points
-                    fa, fb = fb, fa
-                key = image_index[fa] * num_images + image_index[fb]
-                row = np.searchsorted(keys, key)
-                if row == keys.shape[0] or keys[row] != key:
-                    payoff[q, s, t] = 0.0
-                    payoff[q, t, s] = 0.0
-                    continue
-                f = fundamentals[row]
-                x1, y1 = points[fa, 0], points[fa, 1]
-                x2, y2 = points[fb, 0], points[fb, 1]
-                # line in image b of point a, and line in image a of point b
-                l0 = f[0, 0] * x1 + f[0, 1] * y1 + f[0, 2]
-                l1 = f[1, 0] * x1 + f[1, 1] * y1 + f[1, 2]
-                l2 = f[2, 0] * x1 + f[2, 1] * y1 + f[2, 2]
-                m0 = f[0, 0] * x2 + f[1, 0] * y2 + f[2, 0]
-                m1 = f[0, 1] * x2 + f[1, 1] * y2 + f[2, 1]
-                residual = abs(x2 * l0 + y2 * l1 + l2)
-                distance = 0.5 * (residual / max(math.hypot(l0, l1), 1e-12)
-                                  + residual / max(math.hypot(m0, m1), 1e-12))
-                if distance > max_error:
+                ia, ib = image_index[fa], image_index[fb]
+                row = pair_row(keys, num_images, ia, ib)
+                if row < 0 or symmetric_epipolar_distance(
+                        points, fundamentals, row, fa, fb, ia, ib) > max_error:
                     payoff[q, s, t] = 0.0
                     payoff[q, t, s] = 0.0
 

@@ -20,8 +20,8 @@ from .features import FeatureSet
 from .neighbors import knn_graph, set_num_threads
 from .options import Method, MultiMatchOptions
 from .quickmatch import quickmatch
-from .tracks import (check_tracks, drop_short_tracks, length_histogram,
-                     tracks_to_pair_matches)
+from .tracks import (check_tracks, drop_short_tracks, length_histogram, track_feature_pairs,
+                     tracks_to_pair_matches, written_tracks)
 
 logger = logging.getLogger(__name__)
 
@@ -80,77 +80,54 @@ def match_features(features: FeatureSet, options: MultiMatchOptions | None = Non
     options.check()
     graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
                       seed=options.random_seed, progress=progress_bar)
-    return _cluster(features, graph, options)
+    labels, _ = _cluster(features, graph, options)
+    return labels
 
 
-def _cluster(features: FeatureSet, graph, options: MultiMatchOptions,
-             progress: bool = False) -> np.ndarray:
+def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: bool = False
+             ) -> tuple[np.ndarray, geometry.EpipolarGate | None]:
+    """Track labels, and the epipolar gate they were made under (None without)."""
     from tqdm.auto import tqdm
 
-    game_options = options.game.effective()
-
-    if options.method in (Method.QUICKMATCH, Method.HYBRID):
+    options = options.effective()
+    gate = None
+    if options.geometry.epipolar_gate:
+        gate = geometry.estimate_view_graph(features, graph, options.geometry,
+                                            num_threads=options.num_threads)
+    if options.method == Method.QUICKMATCH:
         labels = quickmatch(graph, features.image_index, num_images=features.num_images,
                             rho_den=options.quickmatch.rho_den,
-                            rho_edge=options.quickmatch.rho_edge)
-        members = game.labels_to_members(labels)
+                            rho_edge=options.quickmatch.rho_edge, gate=gate)
     elif options.method == Method.GAME:
+        game_options = options.game
         counts = np.diff(features.offsets)
-        pair_geometry = points = None
-        if game_options.epipolar_gate:
-            points = geometry_points(features)
-            pair_geometry = estimate_view_graph(features, graph, game_options, points=points)
         total = (features.num_features if game_options.play_until_exhausted
                  else min(game_options.num_queries, features.num_features))
         with tqdm(total=total, desc="selection games", unit="query",
                   disable=not progress, leave=False) as bar:
             members, strength = game.select_multi_features(
                 features.descriptors, features.image_index, counts, graph, game_options,
-                progress=bar.update, geometry=pair_geometry, points=points)
-    else:  # pragma: no cover - check() rejects other values
-        raise ValueError(f"unknown method {options.method!r}")
-    if options.method in (Method.GAME, Method.HYBRID):
+                progress=bar.update, gate=gate)
         survives, strength = game.validate_multi_features(
             members, features.image_index, features.num_images, features.normalized_coords,
-            features.scales_normalized, game_options)
+            features.scales_normalized, game_options, seed=options.random_seed)
         if game_options.merge_overlapping:
             labels = game.merged_labels(members[survives], strength[survives],
-                                        features.image_index, features.num_images)
+                                        features.image_index, features.num_images, gate=gate)
         else:
             labels = game.disjoint_labels(members[survives], strength[survives],
                                           features.num_features, min_length=2)
+    else:  # pragma: no cover - check() rejects other values
+        raise ValueError(f"unknown method {options.method!r}")
     labels = drop_short_tracks(labels, options.min_track_length)
     check_tracks(labels, features.image_index)
-    return labels
+    return labels, gate
 
 
-def geometry_points(features: FeatureSet) -> np.ndarray:
-    """(N, 2) keypoints for epipolar geometry: undistorted, in pixels of each camera's focal
-    length (the camera's normalised coordinates times its focal length; the principal point
-    is left out, which a fundamental matrix absorbs). Without cameras: the keypoints."""
-    return features.normalized_coords * features.focal_lengths[features.image_index, None]
+def _min_num_inliers(verification_options) -> int:
+    import pycolmap
 
-
-def estimate_view_graph(features: FeatureSet, graph, game_options, *,
-                        points: np.ndarray | None = None) -> geometry.PairGeometry:
-    """Two-view geometries for the epipolar gate: RANSAC on the k-NN graph's putative matches
-    (``points``: :func:`geometry_points` unless given)."""
-    a, b = geometry.putative_matches(graph, features.image_index,
-                                     max_ratio=game_options.geometry_max_ratio)
-    result = geometry.estimate_pair_geometry(
-        geometry_points(features) if points is None else points,
-        features.image_index, features.num_images, a, b,
-        max_error=game_options.geometry_max_error,
-        min_num_inliers=game_options.geometry_min_num_inliers)
-    logger.info("two-view geometries for the epipolar gate: %d image pairs from %d putative "
-                "matches", result.num_pairs, a.size)
-    if result.num_pairs == 0 and features.num_images > 1:
-        logger.warning(
-            "no image pair has %d putative matches consistent with one fundamental matrix "
-            "(Game.geometry_min_num_inliers): with the epipolar gate the game finds no "
-            "tracks; --Game.epipolar_gate 0 matches on descriptors alone",
-            game_options.geometry_min_num_inliers)
-    return result
+    return int((verification_options or pycolmap.TwoViewGeometryOptions()).min_num_inliers)
 
 
 def match_database(database_path: str | os.PathLike, options: MultiMatchOptions | None = None,
@@ -208,9 +185,20 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         timings["neighbors"] = time.perf_counter() - start
 
         start = time.perf_counter()
-        labels = _cluster(features, graph, options, progress=options.progress)
-        pair_matches = tracks_to_pair_matches(labels, features.image_index,
-                                              features.keypoint_index)
+        labels, gate = _cluster(features, graph, options, progress=options.progress)
+        min_matches = 1
+        if gate is not None:
+            # Only what COLMAP's verification can keep is written: matches within the pair's
+            # geometry, pairs with at least its min_num_inliers of them.
+            min_matches = _min_num_inliers(verification_options)
+            gate = geometry.complete_view_graph(
+                gate, *track_feature_pairs(labels, features.image_index), features.image_index,
+                options.geometry, min_num_inliers=min_matches, num_threads=options.num_threads)
+        pair_matches = tracks_to_pair_matches(
+            labels, features.image_index, features.keypoint_index,
+            admits=None if gate is None else (
+                lambda a, b: gate.admits(a, b, features.image_index)),
+            min_matches=min_matches)
         timings["matching"] = time.perf_counter() - start
 
         result = db.write_matches(
@@ -222,6 +210,8 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     timings["verification"] = result.seconds_verification
     timings["total"] = time.perf_counter() - total_start
 
+    # The tracks the database holds: components of the written matches.
+    labels = written_tracks(pair_matches, features.offsets)
     histogram = length_histogram(labels)
     return MatchSummary(
         num_images=features.num_images + len(features.skipped_images),

@@ -19,7 +19,14 @@ class Method(str, enum.Enum):
 
     QUICKMATCH = "quickmatch"
     GAME = "game"  # multi-feature selection games, then the validation game
-    HYBRID = "hybrid"  # QuickMatch tracks as the hypotheses of the validation game
+
+    @classmethod
+    def _missing_(cls, value):
+        if value == "hybrid":
+            raise ValueError("method 'hybrid' was removed in 0.2: it lost to both QuickMatch "
+                             "and the game on every measured axis (docs/experiments.md); use "
+                             "'quickmatch' (default) or 'game'")
+        return None
 
     def __str__(self) -> str:
         return self.value
@@ -130,6 +137,44 @@ class QuickMatchOptions(_Options):
 
 
 @dataclass(kw_only=True)
+class GeometryOptions(_Options):
+    """Two-view geometry of the view graph and the epipolar gate (both methods).
+
+    Before matching, the fundamental matrix of every image pair is estimated by RANSAC on
+    the putative matches read off the k-NN graph. With the gate on, a track never holds two
+    features that break their images' geometry, and only image pairs with a geometry get
+    matches: what is written is what COLMAP's verification keeps.
+    """
+
+    epipolar_gate: bool = _opt(True, "Keep every track within the two-view geometries: two "
+                               "features of one track are at most epipolar_max_error px from "
+                               "each other's epipolar line wherever their images have a "
+                               "geometry, and image pairs without one get no matches (their "
+                               "tracks may still pass through both); 0 = descriptors only (the "
+                               "papers' matchers).")
+    epipolar_max_error: float = _opt(3.0, "Largest symmetric epipolar distance, in pixels, of "
+                                     "two features in one track.")
+    max_ratio: float = _opt(0.9, "Putative matches the geometries are estimated from: "
+                            "cross-image mutual nearest neighbours below this Lowe ratio "
+                            "(looser than COLMAP's 0.8: only RANSAC sees them; wide-baseline "
+                            "pairs keep enough inliers).")
+    max_error: float = _opt(1.5, "RANSAC inlier threshold of the geometries, in pixels.")
+    min_num_inliers: int = _opt(20, "An image pair gets a geometry only with at least this "
+                                "many RANSAC inliers (below it, fits to repeated structure are "
+                                "common).")
+    max_iterations: int = _opt(2000, "RANSAC iterations per image pair at most (pairs that "
+                               "share no scene run to the cap).")
+
+    def check(self) -> None:
+        _require(self.epipolar_max_error > 0, "epipolar_max_error", self.epipolar_max_error, "> 0")
+        _require(0 < self.max_ratio <= 1, "max_ratio", self.max_ratio, "in (0, 1]")
+        _require(self.max_error > 0, "max_error", self.max_error, "> 0")
+        _require(self.min_num_inliers >= 8, "min_num_inliers", self.min_num_inliers,
+                 ">= 8 (the 8-point fundamental matrix)")
+        _require(self.max_iterations >= 1, "max_iterations", self.max_iterations, ">= 1")
+
+
+@dataclass(kw_only=True)
 class GameOptions(_Options):
     """The game-theoretic matcher (Cosmo et al.), sections III-A and III-B.
 
@@ -149,14 +194,14 @@ class GameOptions(_Options):
              "max_effective_distance": 0.0, "max_effective_distance_short": 0.0,
              "sigma_b": 0.1, "validation_neighbors": 0,
              "relative_variance": True, "keep_short_tracks": False,
-             "merge_overlapping": False, "density_neighbors": 10, "hypothesis_ratio": 0.2,
-             "epipolar_gate": False}
+             "merge_overlapping": False, "density_neighbors": 10, "hypothesis_ratio": 0.2}
 
     preset: GamePreset = _opt(GamePreset.SFM, "'sfm' = the options as set; 'paper' = the "
                               "paper's setting in place of the fields it fixes (N = 2000 games "
                               "from the barycentre, Eq. 2 on the descriptor distance, one "
-                              "global validation game, disjoint tracks; sigma_a = 0.15, "
-                              "sigma_b = 0.1 in our units for the paper's 1 and 0.7).")
+                              "global validation game, disjoint tracks, no epipolar gate; "
+                              "sigma_a = 0.15, sigma_b = 0.1 in our units for the paper's 1 "
+                              "and 0.7).")
 
     density_neighbors: int = _opt(10, "k of the k-NN density d_k(x) = k / |B_k(x)| (paper: 10).")
     num_queries: int = _opt(2000, "Selection games played on the N least dense descriptors "
@@ -180,24 +225,6 @@ class GameOptions(_Options):
         "What the selection payoff's Gaussian (Eq. 2) is of: 'ratio' = Lowe's distance ratio "
         "of the pair (d(f, g) over the distance from f to the nearest other feature of g's "
         "image, the stricter of both directions), 'distance' = the descriptor distance.")
-    epipolar_gate: bool = _opt(True, "Zero the selection payoff between two features more than "
-                               "epipolar_max_error px from each other's epipolar line, and "
-                               "between images without an estimated two-view geometry "
-                               "(fundamental matrices by RANSAC on the putative matches of "
-                               "each image pair, before the games); 0 = descriptors only, as "
-                               "in the paper.")
-    epipolar_max_error: float = _opt(3.0, "Epipolar gate: largest symmetric epipolar distance, "
-                                     "in pixels, of two features that may match.")
-    geometry_max_ratio: float = _opt(0.9, "Putative matches the two-view geometries are "
-                                     "estimated from: cross-image mutual nearest neighbours "
-                                     "below this Lowe ratio (looser than COLMAP's 0.8: only "
-                                     "RANSAC sees them; wide-baseline pairs keep enough "
-                                     "inliers).")
-    geometry_max_error: float = _opt(1.5, "RANSAC inlier threshold of the two-view geometries, "
-                                     "in pixels.")
-    geometry_min_num_inliers: int = _opt(20, "An image pair gets a geometry only with at least "
-                                         "this many RANSAC inliers (below it, fits to "
-                                         "repeated structure are common).")
     sigma_a: float = _opt(0.9, "Selection payoff width (Eq. 2), in the payoff's units: "
                           "distance ratio, or normalised descriptor distance (paper: 1 in "
                           "its units).")
@@ -244,12 +271,6 @@ class GameOptions(_Options):
                  f"one of {[p.value for p in SelectionPayoff]}")
         _require(0 <= self.query_share < 1, "query_share", self.query_share, "in [0, 1)")
         _require(self.sigma_a > 0, "sigma_a", self.sigma_a, "> 0")
-        _require(self.epipolar_max_error > 0, "epipolar_max_error", self.epipolar_max_error, "> 0")
-        _require(0 < self.geometry_max_ratio <= 1, "geometry_max_ratio", self.geometry_max_ratio,
-                 "in (0, 1]")
-        _require(self.geometry_max_error > 0, "geometry_max_error", self.geometry_max_error, "> 0")
-        _require(self.geometry_min_num_inliers >= 8, "geometry_min_num_inliers",
-                 self.geometry_min_num_inliers, ">= 8 (the 8-point fundamental matrix)")
         _require(self.max_effective_distance >= 0, "max_effective_distance",
                  self.max_effective_distance, ">= 0")
         _require(self.max_effective_distance_short >= 0, "max_effective_distance_short",
@@ -274,6 +295,7 @@ class MultiMatchOptions(_Options):
 
     method: Method = _opt(Method.QUICKMATCH, "Multi-image matching method")
     neighbors: NeighborOptions = field(default_factory=NeighborOptions)
+    geometry: GeometryOptions = field(default_factory=GeometryOptions)
     quickmatch: QuickMatchOptions = field(default_factory=QuickMatchOptions)
     game: GameOptions = field(default_factory=GameOptions)
     min_track_length: int = _opt(2,
@@ -297,5 +319,15 @@ class MultiMatchOptions(_Options):
                  "-1 (all cores) or >= 1")
         _require(self.random_seed >= 0, "random_seed", self.random_seed, ">= 0")
         self.neighbors.check()
+        self.geometry.check()
         self.quickmatch.check()
         self.game.check()
+
+    def effective(self) -> "MultiMatchOptions":
+        """The options the matcher runs with: the game's preset applied (the paper's setting
+        has no epipolar gate)."""
+        game = self.game.effective()
+        geometry = self.geometry
+        if self.method == Method.GAME and self.game.preset == GamePreset.PAPER:
+            geometry = dataclasses.replace(geometry, epipolar_gate=False)
+        return dataclasses.replace(self, game=game, geometry=geometry)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .geometry import EpipolarGate, gate_neighbours, pair_row, symmetric_epipolar_distance
 from .neighbors import NeighborGraph
 
 #: Floor of the kernel bandwidth, so that zero distinctiveness does not divide by zero.
@@ -97,8 +98,26 @@ def _find(root, x):
 
 
 @numba.njit(cache=True)
+def _consistent(head_a, head_b, next_member, image_index, points, num_images, keys,
+                fundamentals, max_error):
+    """EC3: every cross pair of the two clusters whose images have a geometry is within
+    ``max_error`` px of its epipolar lines."""
+    m = head_a
+    while m != -1:
+        n = head_b
+        while n != -1:
+            row = pair_row(keys, num_images, image_index[m], image_index[n])
+            if row >= 0 and symmetric_epipolar_distance(
+                    points, fundamentals, row, m, n, image_index[m], image_index[n]) > max_error:
+                return False
+            n = next_member[n]
+        m = next_member[m]
+    return True
+
+
+@numba.njit(cache=True)
 def _break_tree(edge_order, child, parent, edge_length, image_index, distinctiveness,
-                rho_edge, num_images):
+                rho_edge, num_images, points, keys, fundamentals, max_error):
     num_points = image_index.shape[0]
     root = np.arange(num_points)
     size = np.ones(num_points, np.int64)
@@ -134,6 +153,10 @@ def _break_tree(edge_order, child, parent, edge_length, image_index, distinctive
             m = next_member[m]
         if conflict:
             continue
+        if max_error >= 0.0 and not _consistent(head[a], head[b], next_member, image_index,
+                                                points, num_images, keys, fundamentals,
+                                                max_error):
+            continue
         root[b] = a
         size[a] += size[b]
         next_member[tail[a]] = head[b]
@@ -146,8 +169,10 @@ def _break_tree(edge_order, child, parent, edge_length, image_index, distinctive
 
 
 def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.ndarray,
-               distinctiveness: np.ndarray, *, rho_edge: float, num_images: int) -> np.ndarray:
-    """Break the tree into clusters under EC1 and EC2 (section 4.3).
+               distinctiveness: np.ndarray, *, rho_edge: float, num_images: int,
+               gate: "EpipolarGate | None" = None) -> np.ndarray:
+    """Break the tree into clusters under EC1 and EC2 (section 4.3), and with a ``gate``
+    under EC3: no two features of the merged cluster break their images' epipolar geometry.
 
     Returns
     -------
@@ -166,7 +191,8 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
                               parent_distance.astype(np.float64),
                               image_index.astype(np.int64),
                               distinctiveness.astype(np.float64),
-                              float(rho_edge), int(max(num_images, 1)))
+                              float(rho_edge), int(max(num_images, 1)),
+                              *_gate_arrays(gate, int(max(num_images, 1))))
     in_track = size[roots] >= 2
     labels = np.full(num_points, -1, np.int64)
     unique_roots, first_seen = np.unique(roots[in_track], return_index=True)
@@ -178,9 +204,48 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
     return labels
 
 
+def _gate_arrays(gate: EpipolarGate | None, num_images: int) -> tuple:
+    """The gate as the tree-breaking kernel's arguments (max_error -1: no gate)."""
+    if gate is None:
+        return np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 3, 3)), -1.0
+    if gate.geometry.num_images != num_images:
+        raise ValueError(f"the gate's geometry is of {gate.geometry.num_images} images, "
+                         f"the features of {num_images}")
+    return (np.asarray(gate.points, np.float64), gate.geometry.keys,
+            gate.geometry.fundamentals, float(gate.max_error))
+
+
+def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, *,
+                num_images: int, gate: EpipolarGate | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Union-find over edges in the given order under EC2 (and EC3 with a ``gate``), without
+    EC1: the tree breaking's merge rule for edges that carry no descriptor distance (the
+    game's overlapping multi-features).
+
+    Returns
+    -------
+    roots : (N,) int64
+        Cluster root of every feature.
+    size : (N,) int64
+        Cluster size, indexed by root.
+    """
+    child = np.asarray(child, np.int64)
+    edges = np.arange(child.size, dtype=np.int64)
+    num_images = int(max(num_images, 1))
+    return _break_tree(edges, child, np.asarray(parent, np.int64), np.zeros(child.size),
+                       np.asarray(image_index, np.int64), np.ones(image_index.shape[0]), 1.0,
+                       num_images, *_gate_arrays(gate, num_images))
+
+
 def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int,
-               rho_den: float = 0.25, rho_edge: float = 0.9) -> np.ndarray:
+               rho_den: float = 0.25, rho_edge: float = 0.9,
+               gate: EpipolarGate | None = None) -> np.ndarray:
     """QuickMatch on a k-NN graph: track label of every feature.
+
+    With a ``gate`` the density stays that of the descriptors, but a feature's parent is its
+    nearest denser neighbour in another image *within the epipolar gate* (see
+    :func:`colmap_multimatch.geometry.gate_neighbours`), and clusters merge only under EC3
+    (:func:`break_tree`): a track then agrees in appearance and in every two-view geometry.
 
     Parameters
     ----------
@@ -191,6 +256,7 @@ def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int
     num_images : int
     rho_den, rho_edge : float
         See :class:`colmap_multimatch.options.QuickMatchOptions`.
+    gate : EpipolarGate, optional
 
     Returns
     -------
@@ -199,6 +265,11 @@ def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int
     """
     image_index = np.asarray(image_index)
     values = density(graph, rho_den=rho_den)
-    parent, parent_distance = build_tree(graph, image_index, density_rank(values))
+    tree_graph = graph
+    if gate is not None:
+        indices, distances = gate_neighbours(graph.indices, graph.distances, image_index,
+                                             gate.points, gate.geometry, gate.max_error)
+        tree_graph = NeighborGraph(indices, distances, graph.distinctiveness)
+    parent, parent_distance = build_tree(tree_graph, image_index, density_rank(values))
     return break_tree(parent, parent_distance, image_index, graph.distinctiveness,
-                      rho_edge=rho_edge, num_images=num_images)
+                      rho_edge=rho_edge, num_images=num_images, gate=gate)

@@ -96,12 +96,47 @@ def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
     return out
 
 
+def track_feature_pairs(labels: np.ndarray, image_index: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair of features inside a track, as feature indices.
+
+    Returns
+    -------
+    first, second : (M,) int64
+        image_index[first] <= image_index[second] (equal only where a track holds two
+        features of one image).
+    """
+    labels = np.asarray(labels)
+    image_index = np.asarray(image_index, dtype=np.int64)
+    members = np.flatnonzero(labels >= 0)
+    # Sort members by (track, image): each track is a contiguous, image-ordered run.
+    members = members[np.lexsort((image_index[members], labels[members]))]
+    run_labels = labels[members]
+    starts = np.flatnonzero(np.r_[True, run_labels[1:] != run_labels[:-1]]) if members.size else \
+        np.zeros(0, np.int64)
+    lengths = np.diff(np.r_[starts, members.size])
+    firsts, seconds = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    for length in np.unique(lengths):
+        if length < 2:
+            continue
+        # (T, L) feature indices of all tracks of this length, images increasing along rows.
+        block = members[starts[lengths == length][:, None] + np.arange(length)]
+        a, b = np.triu_indices(int(length), k=1)
+        firsts.append(block[:, a].ravel())
+        seconds.append(block[:, b].ravel())
+    return np.concatenate(firsts), np.concatenate(seconds)
+
+
 def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
-                           keypoint_index: np.ndarray, *, check: bool = True) -> PairMatches:
+                           keypoint_index: np.ndarray, *, check: bool = True,
+                           admits=None, min_matches: int = 1) -> PairMatches:
     """Every pair of features inside a track, grouped by image pair (i1 < i2).
 
     With ``check=False`` tracks may hold several features of one image (a pairwise
     matcher's components, for evaluation): pairs within one image are left out.
+    ``admits(a, b) -> (M,) bool`` keeps only the feature pairs it admits (the epipolar
+    gate: :meth:`colmap_multimatch.geometry.EpipolarGate.admits`), and image pairs with
+    fewer than ``min_matches`` matches are left out (COLMAP's verification would drop them).
 
     Parameters
     ----------
@@ -118,37 +153,57 @@ def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
     keypoint_index = np.asarray(keypoint_index, dtype=np.int64)
     if check:
         check_tracks(labels, image_index)
-    members = np.flatnonzero(labels >= 0)
-    # Sort members by (track, image): each track is a contiguous, image-ordered run.
-    members = members[np.lexsort((image_index[members], labels[members]))]
-    run_labels = labels[members]
-    starts = np.flatnonzero(np.r_[True, run_labels[1:] != run_labels[:-1]]) if members.size else \
-        np.zeros(0, np.int64)
-    lengths = np.diff(np.r_[starts, members.size])
-    firsts, seconds = [], []
-    for length in np.unique(lengths):
-        if length < 2:
-            continue
-        # (T, L) feature indices of all tracks of this length, images increasing along rows.
-        block = members[starts[lengths == length][:, None] + np.arange(length)]
-        a, b = np.triu_indices(int(length), k=1)
-        firsts.append(block[:, a].ravel())
-        seconds.append(block[:, b].ravel())
-    if not firsts:
-        return PairMatches(np.zeros((0, 2), np.int64), np.zeros(1, np.int64),
-                           np.zeros((0, 2), np.uint32))
-    first = np.concatenate(firsts)
-    second = np.concatenate(seconds)
-    different = image_index[first] != image_index[second]
-    first, second = first[different], second[different]
+    first, second = track_feature_pairs(labels, image_index)
+    empty = PairMatches(np.zeros((0, 2), np.int64), np.zeros(1, np.int64),
+                        np.zeros((0, 2), np.uint32))
+    keep = image_index[first] != image_index[second]
+    if admits is not None:
+        keep &= admits(first, second)
+    first, second = first[keep], second[keep]
+    if not first.size:
+        return empty
     img1, img2 = image_index[first], image_index[second]
     kp1, kp2 = keypoint_index[first], keypoint_index[second]
     order = np.lexsort((kp2, kp1, img2, img1))
     img1, img2, kp1, kp2 = img1[order], img2[order], kp1[order], kp2[order]
     new_pair = np.r_[True, (img1[1:] != img1[:-1]) | (img2[1:] != img2[:-1])]
     pair_starts = np.flatnonzero(new_pair)
+    if min_matches > 1:
+        counts = np.diff(np.r_[pair_starts, img1.size])
+        enough = counts >= min_matches
+        rows = np.repeat(enough, counts)
+        img1, img2, kp1, kp2 = img1[rows], img2[rows], kp1[rows], kp2[rows]
+        pair_starts = np.cumsum(counts[enough]) - counts[enough]
     return PairMatches(
         image_pairs=np.stack([img1[pair_starts], img2[pair_starts]], axis=1),
         offsets=np.r_[pair_starts, img1.size].astype(np.int64),
         matches=np.stack([kp1, kp2], axis=1).astype(np.uint32),
     )
+
+
+def written_tracks(pair_matches: PairMatches, offsets: np.ndarray) -> np.ndarray:
+    """Track labels as the database will hold them: connected components of the written
+    matches (features row ``offsets[i] + keypoint`` of image i), -1 for unmatched features.
+
+    Where the epipolar gate leaves a track's pair out, the track falls into the components
+    its written matches still join; each lies inside one track, so none holds two features
+    of one image.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    offsets = np.asarray(offsets, np.int64)
+    num_features = int(offsets[-1])
+    counts = np.diff(pair_matches.offsets)
+    first = (np.repeat(offsets[pair_matches.image_pairs[:, 0]], counts)
+             + pair_matches.matches[:, 0].astype(np.int64))
+    second = (np.repeat(offsets[pair_matches.image_pairs[:, 1]], counts)
+              + pair_matches.matches[:, 1].astype(np.int64))
+    graph = coo_matrix((np.ones(first.size, np.int8), (first, second)),
+                       shape=(num_features, num_features))
+    _, components = connected_components(graph, directed=False)
+    matched = np.zeros(num_features, bool)
+    matched[first] = matched[second] = True
+    labels = np.full(num_features, -1, np.int64)
+    _, labels[matched] = np.unique(components[matched], return_inverse=True)
+    return labels

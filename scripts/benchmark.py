@@ -2,9 +2,13 @@
 """Benchmark colmap_multimatch against pycolmap.match_exhaustive on real scenes, in one run.
 
 For every scene: SIFT features once (cached), then for each method its own copy of that
-features database: matching + verification wall time and peak memory (each in a child
-process), verified pairs, inlier matches, conflicted tracks of the verified match graph; then
-pycolmap.incremental_mapping and, against the scene's gt_colmap, relative-pose AUC.
+features database, matched by a child process exactly as a user runs it (``python -c
+"pycolmap.match_exhaustive(db)"``, ``python -m colmap_multimatch matcher --database_path db``):
+the wall time of that whole process from start to exit (imports, JIT loading, reading,
+matching, writing, COLMAP's verification) and its peak memory; pairs written and verified,
+raw precision of the written matches, conflicted tracks of the verified match graph; then
+pycolmap.incremental_mapping and, against the scene's gt_colmap, relative-pose AUC. At the
+end, the import times and which of issue 9's figures hold.
 
     python scripts/benchmark.py --datasets ../shared/datasets --scenes fountain-P11 Herz-Jesus-P8
 """
@@ -13,37 +17,55 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import shutil
 import subprocess
 import sys
-import textwrap
+import tempfile
+import time
 from pathlib import Path
 
 from colmap_multimatch import database as cmdb  # noqa: I001  (before pycolmap: README)
 import pycolmap
-from colmap_multimatch.evaluate import (best_model_auc, component_labels, track_accuracy,
+from colmap_multimatch.evaluate import (best_model_auc, component_labels,
+                                       pairwise_match_accuracy, track_accuracy,
                                        track_consistency)
 from colmap_multimatch.mapping import incremental_mapping
 from colmap_multimatch.reconstruct import extract_features
 
-SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing"]
+SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing", "scan37"]
 
-_CHILD = textwrap.dedent("""
-    import json, resource, sys, time
-    method, database, options = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
-    import colmap_multimatch  # before pycolmap (see the README's Python API)
-    import pycolmap
-    start = time.perf_counter()
+#: The exhaustive matcher as a user runs it, RANSAC seeded as ours is (random_seed 0).
+_EXHAUSTIVE = ("import sys, pycolmap\n"
+               "pycolmap.logging.minloglevel = 2\n"
+               "options = pycolmap.TwoViewGeometryOptions()\n"
+               "options.ransac.random_seed = 0\n"
+               "pycolmap.match_exhaustive(sys.argv[1], verification_options=options)\n")
+
+
+def timed_process(command: list[str]) -> tuple[float, float, str]:
+    """Wall seconds from start to exit, peak memory (MiB) and stdout of one child process:
+    what the user waits for, imports and JIT loading included."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        start = time.perf_counter()
+        child = subprocess.Popen(command, stdout=out, stderr=err, text=True)
+        _, status, usage = os.wait4(child.pid, 0)
+        seconds = time.perf_counter() - start
+        child.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        if child.returncode != 0:
+            raise RuntimeError(f"{' '.join(command[:5])} failed:\n{err.read()[-3000:]}")
+        return seconds, usage.ru_maxrss / 1024.0, out.read()
+
+
+def matcher_command(method: str, database: Path, options: dict) -> list[str]:
     if method == "exhaustive":
-        pycolmap.match_exhaustive(database)
-    else:
-        from colmap_multimatch.cli import options_from_dict
-        from colmap_multimatch import match_database
-        match_database(database, options_from_dict(method, options))
-    seconds = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    print("RESULT " + json.dumps({"seconds": seconds, "peak_mib": peak}))
-""")
+        return [sys.executable, "-c", _EXHAUSTIVE, str(database)]
+    flags = [item for key, value in options.items() for item in (f"--{key}", str(value))]
+    return [sys.executable, "-m", "colmap_multimatch", "matcher", "--database_path",
+            str(database), "--no_progress", "--method", method, *flags]
 
 
 def extract(scene_dir: Path, cache: Path, peak_threshold: float | None = None) -> Path:
@@ -64,6 +86,12 @@ def accuracy(labels, feature_set, ground_truth) -> dict:
             "match_precision": result.match_precision}
 
 
+def stage_seconds(stdout: str) -> dict[str, float]:
+    """The matcher's own per-stage seconds from its summary's ``time:`` line."""
+    line = next((line for line in stdout.splitlines() if line.startswith("time: ")), "")
+    return {name: float(value) for name, value in re.findall(r"(\w+) ([0-9.]+) s", line)}
+
+
 def run_method(method: str, features: Path, work: Path, image_path: Path, ground_truth,
                options: dict) -> dict:
     run_dir = work / method
@@ -71,19 +99,16 @@ def run_method(method: str, features: Path, work: Path, image_path: Path, ground
     run_dir.mkdir(parents=True)
     database = run_dir / "database.db"
     shutil.copyfile(features, database)
-    child = subprocess.run([sys.executable, "-c", _CHILD, method, str(database), json.dumps(options)],
-                           capture_output=True, text=True)
-    if child.returncode != 0:
-        raise RuntimeError(f"{method} failed:\n{child.stderr[-3000:]}")
-    timing = json.loads(next(line[7:] for line in child.stdout.splitlines()
-                             if line.startswith("RESULT ")))
+    seconds, peak_mib, stdout = timed_process(matcher_command(method, database, options))
+    stages = stage_seconds(stdout)
     num_keypoints, inliers = cmdb.read_verified_matches(database)
+    raw_matches = cmdb.read_raw_matches(database)
     consistency = track_consistency(num_keypoints, inliers)
     feature_set = cmdb.read_feature_set(database)
+    written, written_correct = pairwise_match_accuracy(feature_set, raw_matches, ground_truth)
     # Tracks as written (for a pairwise matcher: components of its raw matches) and as left
     # by COLMAP's verification (components of the inlier matches), against the ground truth.
-    raw = accuracy(component_labels(num_keypoints, cmdb.read_raw_matches(database)),
-                   feature_set, ground_truth)
+    raw = accuracy(component_labels(num_keypoints, raw_matches), feature_set, ground_truth)
     verified = accuracy(component_labels(num_keypoints, inliers), feature_set, ground_truth)
     reconstructions, models, mapping_seconds = incremental_mapping(
         database, image_path, run_dir / "sparse", progress=False)
@@ -91,9 +116,14 @@ def run_method(method: str, features: Path, work: Path, image_path: Path, ground
     best = models[0] if models else None
     return {
         "method": method,
-        "seconds_matching_verification": timing["seconds"],
-        "peak_memory_mib": timing["peak_mib"],
+        "seconds_process": seconds,
+        "seconds_verification": stages.get("verification"),
+        "stage_seconds": stages,
+        "peak_memory_mib": peak_mib,
+        "pairs_written": len(raw_matches),
         "verified_pairs": len(inliers),
+        "matches_written": written,
+        "raw_precision": written_correct / written if written else 0.0,
         "inlier_matches": int(sum(len(m) for m in inliers.values())),
         "tracks": consistency.num_tracks,
         "conflicted_tracks": consistency.num_conflicted_tracks,
@@ -116,7 +146,7 @@ def main(argv=None) -> int:
                         / "shared" / "datasets")
     parser.add_argument("--scenes", nargs="+", default=SCENES)
     parser.add_argument("--methods", nargs="+",
-                        default=["exhaustive", "quickmatch", "game", "hybrid"])
+                        default=["exhaustive", "quickmatch", "game"])
     parser.add_argument("--work_dir", type=Path, default=Path("benchmark_work"))
     parser.add_argument("--cache_dir", type=Path, default=None,
                         help="where features databases are kept between runs (default: work_dir)")
@@ -135,11 +165,7 @@ def main(argv=None) -> int:
     pycolmap.logging.minloglevel = 2
     options = dict(item.split("=", 1) for item in args.option)
     results = []
-    header = (f"{'scene':18s} {'method':11s} {'match+verif s':>13s} {'ratio':>6s} {'peak MiB':>8s} "
-              f"{'pairs':>6s} {'inliers':>8s} {'tracks':>7s} {'conflicted':>10s} {'reg':>6s} "
-              f"{'points':>7s} {'trk len':>7s} {'reproj':>6s} {'AUC@5':>6s} {'raw ctr':>7s} "
-              f"{'raw ok':>7s} {'ver ctr':>7s} {'ver ok':>7s}")
-    print(header)
+    print(ROW.format(*COLUMNS))
     for scene in args.scenes:
         scene_dir = args.datasets / scene
         features = extract(scene_dir, args.cache_dir or args.work_dir, args.sift_peak_threshold)
@@ -149,42 +175,109 @@ def main(argv=None) -> int:
             row = run_method(method, features, args.work_dir / scene, scene_dir / "images",
                              ground_truth, options)
             row["scene"] = scene
-            reference = reference or row["seconds_matching_verification"]
-            row["time_ratio_to_first"] = row["seconds_matching_verification"] / reference
+            reference = reference or row["seconds_process"]
+            row["time_ratio_to_first"] = row["seconds_process"] / reference
             results.append(row)
-            print(f"{scene:18s} {method:11s} {row['seconds_matching_verification']:13.2f} "
-                  f"{row['time_ratio_to_first']:6.2f} {row['peak_memory_mib']:8.0f} "
-                  f"{row['verified_pairs']:6d} {row['inlier_matches']:8d} {row['tracks']:7d} "
-                  f"{row['conflicted_tracks']:10d} {row['registered']:>2d}/{row['images']:<3d} "
-                  f"{row['points3D']:7d} {row['mean_track_length']:7.2f} "
-                  f"{row['reprojection_error']:6.3f} {row['auc']['5']:6.1f} "
-                  f"{row['raw_tracks']['correct_track_ratio']:7.3f} "
-                  f"{row['raw_tracks']['correct_matches']:7d} "
-                  f"{row['verified_tracks']['correct_track_ratio']:7.3f} "
-                  f"{row['verified_tracks']['correct_matches']:7d}", flush=True)
+            print(ROW.format(*cells(row)), flush=True)
+    imports = import_seconds()
+    print(f"import (median of 5 processes): pycolmap {imports['pycolmap']:.2f} s, "
+          f"colmap_multimatch {imports['colmap_multimatch']:.2f} s, its matcher "
+          f"{imports['matcher']:.2f} s")
+    verdicts = criteria(results, imports)
+    for line in verdicts:
+        print(line)
     if args.output:
-        args.output.write_text(json.dumps(results, indent=2))
+        args.output.write_text(json.dumps({"results": results, "imports": imports,
+                                           "criteria": verdicts}, indent=2))
     if args.markdown:
-        args.markdown.write_text(markdown_table(results))
+        args.markdown.write_text(markdown_table(results, imports))
     return 0
 
 
-def markdown_table(results: list[dict]) -> str:
-    lines = ["| scene | method | match + verification s | time ratio | peak MiB | verified pairs | "
-             "inlier matches | tracks | conflicted tracks | registered | 3D points | "
-             "mean track length | reprojection error px | AUC@5 | correct-track ratio (written / "
-             "verified) | correct matches (written / verified) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+COLUMNS = ["scene", "method", "process s", "ratio", "verif %", "peak MiB", "pairs written",
+           "verified", "matches written", "raw precision", "inlier matches", "conflicted",
+           "registered", "AUC@5", "correct-track ratio"]
+ROW = ("{:18s} {:10s} {:>9s} {:>5s} {:>7s} {:>8s} {:>13s} {:>8s} {:>15s} {:>13s} {:>14s} "
+       "{:>10s} {:>10s} {:>6s} {:>19s}")
+
+
+def cells(r: dict) -> list[str]:
+    share = (f"{100 * r['seconds_verification'] / r['seconds_process']:.0f}"
+             if r["seconds_verification"] is not None else "-")
+    return [r["scene"], r["method"], f"{r['seconds_process']:.2f}",
+            f"{r['time_ratio_to_first']:.2f}", share, f"{r['peak_memory_mib']:.0f}",
+            str(r["pairs_written"]),
+            f"{r['verified_pairs']} ({100 * r['verified_pairs'] / max(r['pairs_written'], 1):.0f}%)",
+            str(r["matches_written"]), f"{r['raw_precision']:.3f}", str(r["inlier_matches"]),
+            str(r["conflicted_tracks"]), f"{r['registered']}/{r['images']}",
+            f"{r['auc']['5']:.1f}", f"{r['raw_tracks']['correct_track_ratio']:.3f}"]
+
+
+def import_seconds(runs: int = 5) -> dict[str, float]:
+    """Median whole-process seconds of ``python -c "import X"``."""
+    out = {}
+    for name, statement in [("pycolmap", "import pycolmap"),
+                            ("colmap_multimatch", "import colmap_multimatch"),
+                            ("matcher", "from colmap_multimatch import match_database")]:
+        times = sorted(timed_process([sys.executable, "-c", statement])[0] for _ in range(runs))
+        out[name] = times[runs // 2]
+    return out
+
+
+#: Issue 9's figures: whole-process time limit (ratio to the exhaustive matcher) per scene.
+TIME_LIMITS = {"fountain-P11": 0.5, "scan37": 0.5}
+AUC_MARGIN = {"templeSparseRing": 20.0}
+
+
+def criteria(results: list[dict], imports: dict[str, float]) -> list[str]:
+    """One line per method and scene: which of the figures hold, against the exhaustive row."""
+    lines = []
+    by_scene: dict[str, dict[str, dict]] = {}
     for r in results:
-        lines.append(
-            f"| {r['scene']} | {r['method']} | {r['seconds_matching_verification']:.2f} | "
-            f"{r['time_ratio_to_first']:.2f} | {r['peak_memory_mib']:.0f} | {r['verified_pairs']} | "
-            f"{r['inlier_matches']} | {r['tracks']} | {r['conflicted_tracks']} | "
-            f"{r['registered']}/{r['images']} | {r['points3D']} | {r['mean_track_length']:.2f} | "
-            f"{r['reprojection_error']:.3f} | {r['auc']['5']:.1f} | "
-            f"{r['raw_tracks']['correct_track_ratio']:.3f} / "
-            f"{r['verified_tracks']['correct_track_ratio']:.3f} | "
-            f"{r['raw_tracks']['correct_matches']} / {r['verified_tracks']['correct_matches']} |")
+        by_scene.setdefault(r["scene"], {})[r["method"]] = r
+    for scene, rows in by_scene.items():
+        reference = rows.get("exhaustive")
+        if reference is None:
+            continue
+        for method, r in rows.items():
+            if method == "exhaustive":
+                continue
+            auc, ref_auc = r["auc"]["5"], reference["auc"]["5"]
+            margin = AUC_MARGIN.get(scene, -0.5)
+            ratio = r["seconds_process"] / reference["seconds_process"]
+            share = (r["seconds_verification"] or 0.0) / r["seconds_process"]
+            verified = r["verified_pairs"] / max(r["pairs_written"], 1)
+            checks = {
+                "registered": r["registered"] >= reference["registered"],
+                f"AUC@5 >= exhaustive{margin:+.1f}": auc >= ref_auc + margin,
+                "raw precision": r["raw_precision"] >= reference["raw_precision"],
+                "no conflicted track": r["conflicted_tracks"] == 0,
+                f"time <= {TIME_LIMITS.get(scene, 1.0)}x": ratio <= TIME_LIMITS.get(scene, 1.0),
+                "verification <= 25%": share <= 0.25,
+                ">= 80% of written pairs verify": verified >= 0.8,
+            }
+            failed = [name for name, ok in checks.items() if not ok]
+            lines.append(f"{scene} {method}: time {ratio:.2f}x, verification {100 * share:.0f}%, "
+                         f"{100 * verified:.0f}% of pairs verify; "
+                         + ("all hold" if not failed else "NOT: " + ", ".join(failed)))
+    extra = imports["colmap_multimatch"] - imports["pycolmap"]
+    lines.append(f"import colmap_multimatch - import pycolmap = {extra:+.2f} s "
+                 f"({'holds' if extra <= 0.5 else 'NOT'} <= 0.5 s)")
+    return lines
+
+
+def markdown_table(results: list[dict], imports: dict[str, float]) -> str:
+    header = ["scene", "method", "whole process s", "ratio to exhaustive", "verification %",
+              "peak MiB", "pairs written", "verified pairs", "matches written",
+              "raw precision", "inlier matches", "conflicted tracks", "registered", "AUC@5",
+              "correct-track ratio (written)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in results:
+        lines.append("| " + " | ".join(cells(r)) + " |")
+    lines.append("")
+    lines.append(f"Import, median of 5 processes: `import pycolmap` {imports['pycolmap']:.2f} s, "
+                 f"`import colmap_multimatch` {imports['colmap_multimatch']:.2f} s, "
+                 f"`from colmap_multimatch import match_database` {imports['matcher']:.2f} s.")
     return "\n".join(lines) + "\n"
 
 

@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     parser.add_argument("--num_images", type=int, nargs="+", default=[10, 20, 30, 40, 50])
     parser.add_argument("--num_points", type=int, default=1000)
     parser.add_argument("--noise", type=float, default=0.05)
-    parser.add_argument("--methods", nargs="+", default=["quickmatch", "game", "hybrid"])
+    parser.add_argument("--methods", nargs="+", default=["quickmatch", "game"])
     args = parser.parse_args(argv)
     pycolmap.logging.minloglevel = 2
     print(f"{'images':>6s} {'features':>8s} " + " ".join(f"{m + ' s':>12s}" for m in args.methods))

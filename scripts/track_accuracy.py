@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument("--database", required=True, help="COLMAP database with features")
     parser.add_argument("--ground_truth", required=True, help="COLMAP model of the cameras")
-    parser.add_argument("--method", default="game", choices=["quickmatch", "game", "hybrid"])
+    parser.add_argument("--method", default="game", choices=["quickmatch", "game"])
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value, e.g. Game.sigma_a=0.6")
     args = parser.parse_args(argv)

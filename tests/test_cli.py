@@ -12,7 +12,7 @@ from pathlib import Path
 import pycolmap
 import pytest
 
-from colmap_multimatch import (GameOptions, Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
+from colmap_multimatch import (GameOptions, GeometryOptions, Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
                                QuickMatchOptions)
 from colmap_multimatch.cli import main, options_from_dict
 from colmap_multimatch.options import SelectionPayoff
@@ -70,11 +70,11 @@ def test_command_help_exits_zero(command, capsys):
             assert flag in out
         # Every option field has its flag.
         for section, cls in (("Neighbors", NeighborOptions), ("QuickMatch", QuickMatchOptions),
-                             ("Game", GameOptions)):
+                             ("Game", GameOptions), ("Geometry", GeometryOptions)):
             for f in dataclasses.fields(cls):
                 assert f"--{section}.{f.name}" in out
         for f in dataclasses.fields(MultiMatchOptions):
-            if f.name not in ("neighbors", "quickmatch", "game"):
+            if f.name not in ("neighbors", "quickmatch", "game", "geometry"):
                 assert f"--{f.name}" in out
 
 

@@ -150,7 +150,10 @@ def test_match_database_on_extracted_features(box_db):
     assert_summary_agrees_with_database(summary, box_db, raw, 10, summary.num_features)
     hist = summary.track_length_histogram
     assert summary.num_tracks == sum(hist.values()) > 0
-    assert summary.num_matches_written == sum(v * k * (k - 1) // 2 for k, v in hist.items())
+    # Tracks are the components of the written matches: connected (at least k - 1 matches
+    # each), at most complete (the gate may leave pairs of a track out).
+    assert (sum(v * (k - 1) for k, v in hist.items()) <= summary.num_matches_written
+            <= sum(v * k * (k - 1) // 2 for k, v in hist.items()))
     # All 45 pairs of this small ring see each other; most survive verification.
     assert summary.num_verified_pairs >= 30
     assert summary.num_inlier_matches > 1000

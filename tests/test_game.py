@@ -275,10 +275,9 @@ def synthetic_features(tmp_path_factory):
     return features, scene.labels_of(features)
 
 
-@pytest.mark.parametrize("method", [Method.GAME, Method.HYBRID])
-def test_game_and_hybrid_tracks_are_valid_and_correct(synthetic_features, method):
+def test_game_tracks_are_valid_and_correct(synthetic_features):
     features, truth = synthetic_features
-    options = MultiMatchOptions(method=method, progress=False)
+    options = MultiMatchOptions(method=Method.GAME, progress=False)
     labels = match_features(features, options)
     assert_track_invariants(labels, features.image_index)
     precision, recall = track_precision_recall(labels, truth)
@@ -313,8 +312,11 @@ def test_paper_preset_is_the_papers_setting(synthetic_features):
     assert (effective.num_queries, effective.play_until_exhausted) == (2000, False)
     assert effective.query_share == 0.0 and effective.validation_neighbors == 0
     assert not effective.merge_overlapping and effective.max_effective_distance == 0.0
-    assert not effective.epipolar_gate  # descriptors only, as in the paper
     assert GameOptions().effective() == GameOptions()  # sfm: the fields as set
+    # Descriptors only, as in the paper: the preset switches the epipolar gate off.
+    paper = MultiMatchOptions(method=Method.GAME, game=options).effective()
+    assert not paper.geometry.epipolar_gate and paper.game == effective
+    assert MultiMatchOptions(method=Method.GAME).effective().geometry.epipolar_gate
     features, truth = synthetic_features
     labels = match_features(features, MultiMatchOptions(method=Method.GAME, progress=False,
                                                         game=GameOptions(preset=GamePreset.PAPER)))
@@ -365,13 +367,7 @@ def test_query_share_finds_the_querys_own_multi_feature():
     assert set(from_query[0][from_query[0] >= 0]) == {0, 1, 5}
 
 
-def test_hybrid_tracks_are_subsets_of_quickmatch_tracks(synthetic_features):
-    features, _ = synthetic_features
-    options = MultiMatchOptions(method=Method.HYBRID, progress=False)
-    hybrid = match_features(features, options)
-    graph = knn_graph(features.descriptors, features.offsets, options.neighbors)
-    qm = quickmatch(graph, features.image_index, num_images=features.num_images,
-                    rho_den=options.quickmatch.rho_den, rho_edge=options.quickmatch.rho_edge)
-    for t in range(hybrid.max() + 1):
-        parents = np.unique(qm[hybrid == t])
-        assert parents.size == 1 and parents[0] >= 0
+def test_hybrid_was_removed_with_a_message():
+    with pytest.raises(ValueError, match="removed"):
+        Method("hybrid")
+

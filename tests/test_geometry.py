@@ -147,7 +147,7 @@ def test_gate_picks_the_true_feature_among_repeated_structure():
 
 def test_geometry_points_are_undistorted_pixels_or_the_keypoints():
     from colmap_multimatch import FeatureSet
-    from colmap_multimatch.matcher import geometry_points
+    from colmap_multimatch.geometry import feature_points as geometry_points
 
     rng = np.random.default_rng(4)
     descriptors = [rng.normal(size=(3, 8)), rng.normal(size=(2, 8))]
@@ -167,7 +167,8 @@ def test_without_any_two_view_geometry_the_game_warns_and_finds_nothing(caplog):
     no epipolar geometry; the gate then leaves no track and says how to match without it."""
     import logging
 
-    from colmap_multimatch import FeatureSet, GameOptions, Method, MultiMatchOptions, match_features
+    from colmap_multimatch import (FeatureSet, GameOptions, GeometryOptions, Method,
+                                   MultiMatchOptions, match_features)
 
     rng = np.random.default_rng(5)
     base = rng.normal(size=(60, 32))
@@ -175,12 +176,13 @@ def test_without_any_two_view_geometry_the_game_warns_and_finds_nothing(caplog):
     keypoints = [rng.uniform(0, 640, (60, 2)) for _ in range(3)]
     features = FeatureSet.from_arrays(descriptors, keypoints)
     gated = MultiMatchOptions(method=Method.GAME, progress=False)
-    with caplog.at_level(logging.WARNING, logger="colmap_multimatch.matcher"):
+    with caplog.at_level(logging.WARNING, logger="colmap_multimatch.geometry"):
         labels = match_features(features, gated)
     assert (labels < 0).all()
-    assert "--Game.epipolar_gate 0" in caplog.text
+    assert "--Geometry.epipolar_gate 0" in caplog.text
     plain = MultiMatchOptions(method=Method.GAME, progress=False,
-                              game=GameOptions(epipolar_gate=False, sigma_a=0.5,
+                              geometry=GeometryOptions(epipolar_gate=False),
+                              game=GameOptions(sigma_a=0.5,
                                                max_effective_distance=0.7,
                                                max_effective_distance_short=0.6))
     labels = match_features(features, plain)

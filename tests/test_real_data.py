@@ -10,7 +10,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_multimatch import GameOptions, Method, match_database, match_features
+from colmap_multimatch import GeometryOptions, Method, match_database, match_features
 from colmap_multimatch.database import read_feature_set
 from colmap_multimatch.evaluate import (fundamental_from_ground_truth,
                                         symmetric_epipolar_distance, track_accuracy,
@@ -80,8 +80,9 @@ def test_game_tracks_on_temple_are_precise_and_many(temple_features):
     features = read_feature_set(temple_features)
     truth = pycolmap.Reconstruction(str(TEMPLE / "gt_colmap"))
 
-    def accuracy(**game):
-        labels = match_features(features, options(method=Method.GAME, game=GameOptions(**game)))
+    def accuracy(epipolar_gate=True):
+        labels = match_features(features, options(
+            method=Method.GAME, geometry=GeometryOptions(epipolar_gate=epipolar_gate)))
         return track_accuracy(labels, features.image_index, features.keypoints[:, :2],
                               features.image_names, truth)
 

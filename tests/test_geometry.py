@@ -187,3 +187,106 @@ def test_without_any_two_view_geometry_the_game_warns_and_finds_nothing(caplog):
                                                max_effective_distance_short=0.6))
     labels = match_features(features, plain)
     assert (labels >= 0).sum() >= 0.5 * labels.size  # the descriptors do match
+
+
+def _gate_of_two_views(rng, n=60):
+    """Two views of n points (image 0, image 1) and a third, unrelated image 2 of n points;
+    the true geometry of (0, 1) only."""
+    from colmap_multimatch.geometry import EpipolarGate
+
+    p0, p1, F = _two_views(rng, n)
+    p2 = rng.uniform([0, 0], [640, 480], (n, 2))
+    points = np.vstack([p0, p1, p2])
+    image_index = np.repeat(np.arange(3), n)
+    geometry = PairGeometry.from_pairs(3, [(0, 1)], [F], [n])
+    # The view-1 point farthest from feature 0's epipolar line: its wrong match.
+    wrong = n + int(np.argmax(symmetric_epipolar_distance(F, np.repeat(p0[:1], n, 0), p1)))
+    return points, image_index, EpipolarGate(points, geometry, 3.0), wrong
+
+
+def test_gate_neighbours_drops_only_neighbours_that_break_a_geometry():
+    from colmap_multimatch.geometry import gate_neighbours
+
+    rng = np.random.default_rng(7)
+    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    # Feature 0 (image 0): its true match 10, a wrong one (image 1), 20 (image 2, no
+    # geometry: kept), 1 (own image: kept).
+    indices = np.array([[wrong, 10, 20, 1]])
+    distances = np.array([[0.1, 0.2, 0.3, 0.4]], np.float32)
+    all_indices = np.full((30, 4), -1)
+    all_distances = np.full((30, 4), np.inf, np.float32)
+    all_indices[0], all_distances[0] = indices[0], distances[0]
+    kept, kept_distances = gate_neighbours(all_indices, all_distances, image_index, points,
+                                           gate.geometry, gate.max_error)
+    assert kept[0].tolist() == [10, 20, 1, -1]
+    np.testing.assert_allclose(kept_distances[0, :3], [0.2, 0.3, 0.4])
+    assert np.isinf(kept_distances[0, 3])
+    admitted = gate.admits(np.array([0, 0, 0]), np.array([10, wrong, 20]), image_index)
+    assert admitted.tolist() == [True, False, False]  # no geometry: not written
+
+
+def test_tree_breaking_keeps_clusters_apart_that_break_a_geometry():
+    """EC3: a chain 0 - 20 - wrong (image 2 without geometry) would put 0 and its wrong match
+    in one track; with the gate, the merge that does so is refused."""
+    from colmap_multimatch.quickmatch import break_tree
+
+    rng = np.random.default_rng(8)
+    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    true = 10 if wrong != 10 else 11
+    parent = np.full(30, -1)
+    distance = np.full(30, np.inf, np.float32)
+    parent[20], distance[20] = 0, 0.1  # 20 -> 0
+    parent[wrong], distance[wrong] = 20, 0.2  # wrong -> 20
+    distinctiveness = np.ones(30, np.float32)
+    plain = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                       num_images=3)
+    assert plain[0] == plain[20] == plain[wrong] >= 0
+    gated = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                       num_images=3, gate=gate)
+    assert gated[0] == gated[20] >= 0 and gated[wrong] != gated[0]
+    # The true match may join instead: it agrees with the geometry.
+    parent[wrong], distance[wrong] = -1, np.inf
+    parent[true], distance[true] = 20, 0.2
+    gated = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                       num_images=3, gate=gate)
+    assert gated[0] == gated[20] == gated[true] >= 0
+
+
+def test_tracks_complete_the_view_graph_and_only_admitted_pairs_are_written():
+    """Image pair (1, 2) has no geometry from putative matches; 40 tracks through it that
+    agree with one F give it one; the unrelated pair (0, 3) gets none from random tracks."""
+    from colmap_multimatch.geometry import EpipolarGate, complete_view_graph
+    from colmap_multimatch.options import GeometryOptions
+    from colmap_multimatch.tracks import track_feature_pairs, tracks_to_pair_matches
+
+    rng = np.random.default_rng(9)
+    p0, p1, F = _two_views(rng, 40)
+    noise = rng.uniform([0, 0], [640, 480], (2, 40, 2))
+    points = np.vstack([noise[0], p0, p1, noise[1]])
+    image_index = np.repeat(np.arange(4), 40)
+    labels = np.r_[np.arange(40), np.arange(40), np.arange(40), np.arange(40)]
+    gate = EpipolarGate(points, PairGeometry.from_pairs(4, [], [], []), 3.0)
+    first, second = track_feature_pairs(labels, image_index)
+    completed = complete_view_graph(gate, first, second, image_index, GeometryOptions(),
+                                    min_num_inliers=15, num_threads=1)
+    assert completed.geometry.fundamental(1, 2) is not None
+    assert completed.geometry.fundamental(0, 3) is None and completed.geometry.num_pairs == 1
+    keypoint_index = np.tile(np.arange(40), 4)
+    written = tracks_to_pair_matches(labels, image_index, keypoint_index,
+                                     admits=lambda a, b: completed.admits(a, b, image_index),
+                                     min_matches=15)
+    assert written.image_pairs.tolist() == [[1, 2]] and written.num_matches == 40
+    assert tracks_to_pair_matches(labels, image_index, keypoint_index,
+                                  admits=lambda a, b: completed.admits(a, b, image_index),
+                                  min_matches=41).num_pairs == 0
+
+
+def test_written_tracks_are_the_components_of_the_written_matches():
+    from colmap_multimatch.tracks import PairMatches, written_tracks
+
+    # Image 0 keypoint 0 - image 1 keypoint 1 - image 2 keypoint 0; image 1 keypoint 0 alone.
+    pairs = PairMatches(np.array([[0, 1], [1, 2]]), np.array([0, 1, 2]),
+                        np.array([[0, 1], [1, 0]], np.uint32))
+    labels = written_tracks(pairs, np.array([0, 2, 4, 6]))
+    assert labels[0] == labels[3] == labels[4] >= 0
+    assert (labels[[1, 2, 5]] == -1).all()

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass
 
 import faiss
+import numba
 import numpy as np
 
 from .options import NeighborBackend, NeighborOptions
@@ -133,6 +134,40 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     return NeighborGraph(kept_idx, kept_dist, distinctiveness)
 
 
+@numba.njit(cache=True)
+def _cell_neighbours(gram, squared_norms, queries, listed, image_of, indices, distances,
+                     distinctiveness):
+    """The k nearest listed descriptors of every query of one cell (sorted, itself left
+    out), and its nearest listed descriptor of the same image, from the cell's Gram matrix."""
+    k = indices.shape[1]
+    best_d = np.empty(k, np.float32)
+    best_i = np.empty(k, np.int64)
+    for r in range(queries.shape[0]):
+        query = queries[r]
+        best_d[:] = np.inf
+        best_i[:] = -1
+        own = np.inf
+        for c in range(listed.shape[0]):
+            other = listed[c]
+            if other == query:
+                continue
+            d = max(squared_norms[query] + squared_norms[other] - 2.0 * gram[r, c], 0.0)
+            if image_of[other] == image_of[query] and d < own:
+                own = d
+            if d < best_d[k - 1]:
+                t = k - 1  # insertion into the sorted top-k; ties keep the earlier one
+                while t > 0 and best_d[t - 1] > d:
+                    best_d[t] = best_d[t - 1]
+                    best_i[t] = best_i[t - 1]
+                    t -= 1
+                best_d[t] = d
+                best_i[t] = other
+        for t in range(k):
+            distances[query, t] = math.sqrt(best_d[t]) if best_i[t] >= 0 else np.inf
+            indices[query, t] = best_i[t]
+        distinctiveness[query] = math.sqrt(own) if own < np.inf else np.inf
+
+
 def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
                seed: int, progress=None) -> NeighborGraph:
     """Approximate k-NN graph by an inverted-file self-join.
@@ -174,26 +209,14 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     distances = np.full((num_points, k), np.inf, np.float32)
     distinctiveness = np.full(num_points, np.inf, np.float32)
     step = max(1, num_lists // max(1, len(offsets) - 1))
+    image_of = image_of.astype(np.int64)
     for cell in range(num_lists):
         queries = query_order[query_start[cell]:query_start[cell + 1]]
         listed = listed_points[list_start[cell]:list_start[cell + 1]]
         if queries.size and listed.size:
-            squared = (squared_norms[queries, None] + squared_norms[None, listed]
-                       - 2.0 * (descriptors[queries] @ descriptors[listed].T))
-            np.maximum(squared, 0.0, out=squared)
-            squared[queries[:, None] == listed[None, :]] = np.inf
-            same_image = image_of[queries][:, None] == image_of[listed][None, :]
-            distinctiveness[queries] = np.sqrt(np.where(same_image, squared, np.inf).min(axis=1))
-            kk = min(k, listed.size)
-            if kk < listed.size:
-                part = np.argpartition(squared, kk - 1, axis=1)[:, :kk]
-            else:
-                part = np.broadcast_to(np.arange(listed.size), (queries.size, listed.size))
-            part_squared = np.take_along_axis(squared, part, axis=1)
-            rank = np.argsort(part_squared, axis=1, kind="stable")
-            best = np.take_along_axis(part, rank, axis=1)
-            indices[queries, :kk] = listed[best]
-            distances[queries, :kk] = np.sqrt(np.take_along_axis(part_squared, rank, axis=1))
+            gram = descriptors[queries] @ descriptors[listed].T  # one BLAS call per cell
+            _cell_neighbours(gram, squared_norms, queries, listed, image_of, indices,
+                             distances, distinctiveness)
         if progress and (cell + 1) % step == 0:
             progress(1)
     indices[~np.isfinite(distances)] = -1

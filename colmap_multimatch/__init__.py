@@ -1,49 +1,50 @@
 """colmap_multimatch: multi-image feature matching for COLMAP.
 
-Matches all images of a COLMAP database at once (QuickMatch) into tracks that hold at most
-one feature per image, and writes them back as COLMAP matches and two-view geometries.
+Matches all images of a COLMAP database at once (QuickMatch, or the game-theoretic matcher)
+into tracks that hold at most one feature per image, and writes them back as COLMAP matches
+and two-view geometries.
+
+The public names load on first use (PEP 562): ``import colmap_multimatch`` itself loads
+neither pycolmap nor numba, open3d or matplotlib, so the command line and
+``colmap_multimatch.compare`` can still load open3d before pycolmap (loaded after it, open3d
+and Pillow corrupt the heap when writing PLY or PNG files).
 """
 
-# open3d and Pillow must be loaded before pycolmap: loaded after it, writing PNG or PLY
-# files later corrupts the heap (measured: "free(): invalid pointer" in zlib's deflateEnd,
-# "corrupted size vs. prev_size" in Pillow's ImagingZipEncode). Neither is needed by the
-# matcher itself, so a failure to load them is not an error; and where pycolmap is already
-# loaded, they are left alone (compare then does without open3d).
-import sys as _sys
+from __future__ import annotations
 
-OPEN3D_SAFE = "pycolmap" not in _sys.modules or "open3d" in _sys.modules
-if "pycolmap" not in _sys.modules:
-    try:
-        import open3d  # noqa: F401
-    except (ImportError, OSError):  # e.g. the system's libusb-1.0 is missing
-        pass
-    try:
-        import PIL.Image  # noqa: F401
-    except ImportError:
-        pass
+import importlib
 
-from .database import DatabaseNotEmptyError
-from .features import FeatureSet
-from .matcher import MatchSummary, match_database, match_features
-from .options import (GameOptions, GamePreset, GeometryOptions, Method, MultiMatchOptions,
-                      NeighborBackend, NeighborOptions, QuickMatchOptions, SelectionPayoff)
+__version__ = "0.2.0"
 
-__version__ = "0.1.0"
+#: Public name -> the module that defines it.
+_EXPORTS = {
+    "DatabaseNotEmptyError": ".database",
+    "FeatureSet": ".features",
+    "MatchSummary": ".matcher",
+    "match_database": ".matcher",
+    "match_features": ".matcher",
+    "GameOptions": ".options",
+    "GamePreset": ".options",
+    "GeometryOptions": ".options",
+    "Method": ".options",
+    "MultiMatchOptions": ".options",
+    "NeighborBackend": ".options",
+    "NeighborOptions": ".options",
+    "QuickMatchOptions": ".options",
+    "SelectionPayoff": ".options",
+}
 
-__all__ = [
-    "DatabaseNotEmptyError",
-    "FeatureSet",
-    "GameOptions",
-    "GamePreset",
-    "GeometryOptions",
-    "MatchSummary",
-    "Method",
-    "MultiMatchOptions",
-    "NeighborBackend",
-    "NeighborOptions",
-    "QuickMatchOptions",
-    "SelectionPayoff",
-    "match_database",
-    "match_features",
-    "__version__",
-]
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -161,7 +161,7 @@ def _cmd_reconstruct(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from .compare import compare
+    from .compare import compare  # first: it loads open3d before pycolmap
 
     options, two_view = _options_from_args(args)
     report = compare(args.image_path, args.workspace_path,
@@ -240,6 +240,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "compare" in argv:
+        # Before the parser loads pycolmap (for its defaults): compare loads open3d first.
+        from . import compare  # noqa: F401
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")

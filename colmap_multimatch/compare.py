@@ -8,6 +8,23 @@ report.json, report.md, auc.png, track_lengths.png and <method>/points.ply.
 
 from __future__ import annotations
 
+import sys
+
+# open3d and Pillow must be loaded before pycolmap: loaded after it, writing PNG or PLY files
+# later corrupts the heap (measured: "free(): invalid pointer" in zlib's deflateEnd,
+# "corrupted size vs. prev_size" in Pillow's ImagingZipEncode). Where pycolmap is already
+# loaded they are left alone and compare does without open3d.
+OPEN3D_SAFE = "pycolmap" not in sys.modules or "open3d" in sys.modules
+if "pycolmap" not in sys.modules:
+    try:
+        import open3d  # noqa: F401
+    except (ImportError, OSError):  # e.g. the system's libusb-1.0 is missing: _open3d() says
+        pass
+    try:
+        import PIL.Image  # noqa: F401
+    except ImportError:
+        pass
+
 import contextlib
 import dataclasses
 import functools
@@ -252,13 +269,12 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
 @functools.cache  # one load attempt, one warning per process
 def _open3d():
     """open3d, or None with a warning where it cannot load (it needs libusb-1.0 from the OS)
-    or cannot load safely (pycolmap was imported before colmap_multimatch)."""
-    from . import OPEN3D_SAFE
-
+    or cannot load safely (pycolmap was imported before colmap_multimatch.compare)."""
     if not OPEN3D_SAFE:
-        logger.warning("pycolmap was imported before colmap_multimatch, so open3d is not loaded "
-                       "(it would corrupt the heap): PLY files are written without it and "
-                       "cloud distances use scipy; import colmap_multimatch first to use open3d")
+        logger.warning("pycolmap was imported before colmap_multimatch.compare, so open3d is "
+                       "not loaded (it would corrupt the heap): PLY files are written without "
+                       "it and cloud distances use scipy; import colmap_multimatch.compare "
+                       "first to use open3d")
         return None
     try:
         import open3d

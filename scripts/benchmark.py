@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from colmap_multimatch import database as cmdb  # noqa: I001  (before pycolmap: README)
+from colmap_multimatch import database as cmdb
 import pycolmap
 from colmap_multimatch.evaluate import (best_model_auc, component_labels,
                                        pairwise_match_accuracy, track_accuracy,

@@ -18,7 +18,6 @@ import json
 import sys
 import time
 
-import colmap_multimatch  # noqa: F401  (before pycolmap, see README)
 import numpy as np
 import pycolmap
 

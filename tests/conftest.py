@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import colmap_multimatch.compare  # noqa: F401, I001  (loads open3d before pycolmap)
 import pycolmap
 import pytest
 

@@ -298,3 +298,21 @@ def test_track_accuracy_script_scores_the_written_tracks(tmp_path):
     assert report["tracks"] == expected.num_tracks > 0
     assert report["correct_matches"] == expected.num_correct_matches
     assert report["correct_track_ratio"] == round(expected.correct_track_ratio, 4) >= 0.9
+
+
+def test_importing_the_package_loads_no_heavy_module():
+    """Start-up: ``import colmap_multimatch`` loads neither open3d, matplotlib, pycolmap nor
+    numba; the matcher loads pycolmap and numba but still neither open3d nor matplotlib."""
+    import subprocess
+    import sys
+
+    probe = ("import sys\n"
+             "import colmap_multimatch\n"
+             "heavy = ('open3d', 'matplotlib', 'pycolmap', 'numba')\n"
+             "print(*[name in sys.modules for name in heavy])\n"
+             "from colmap_multimatch import match_database\n"
+             "print(*[name in sys.modules for name in heavy])\n")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True).stdout.split("\n")
+    assert out[0] == "False False False False"
+    assert out[1] == "False False True True"

@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .geometry import epipolar_gate, scan_neighbours
+from .geometry import epipolar_gate, gate_neighbours, scan_neighbours
 from .options import SelectionPayoff
 
 logger = logging.getLogger(__name__)
@@ -685,8 +685,16 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     order = knn_radius_order(graph.distances, options.density_neighbors)
     all_members, all_cohesion = [], []
 
+    neighbour_lists = graph.indices
+    if gate is not None:
+        # A feature the gate keeps from the query has no payoff with it: it cannot be in the
+        # query's multi-feature, so it does not enter the game (smaller, faster games).
+        neighbour_lists, _ = gate_neighbours(graph.indices, graph.distances, image_index,
+                                             gate.points, gate.geometry, gate.max_error,
+                                             keep_without_geometry=False)
+
     def play(queries, available=None):
-        hypotheses = selection_hypotheses(queries, graph.indices, image_index, counts,
+        hypotheses = selection_hypotheses(queries, neighbour_lists, image_index, counts,
                                           ratio=options.hypothesis_ratio,
                                           cap=options.max_hypotheses_per_image,
                                           available=available)

@@ -273,7 +273,7 @@ def symmetric_epipolar_distance(points, fundamentals, row, fa, fb, image_a, imag
 
 @numba.njit(cache=True, parallel=True)
 def _gate_neighbours(indices, distances, image_index, points, num_images, keys, fundamentals,
-                     max_error):
+                     max_error, keep_without_geometry):
     num_points, k = indices.shape
     out_indices = np.full((num_points, k), -1, np.int64)
     out_distances = np.full((num_points, k), np.inf, np.float32)
@@ -286,8 +286,11 @@ def _gate_neighbours(indices, distances, image_index, points, num_images, keys, 
             ia, ib = image_index[a], image_index[b]
             if ia != ib:
                 row = pair_row(keys, num_images, ia, ib)
-                if row >= 0 and symmetric_epipolar_distance(
-                        points, fundamentals, row, a, b, ia, ib) > max_error:
+                if row < 0:
+                    if not keep_without_geometry:
+                        continue
+                elif symmetric_epipolar_distance(points, fundamentals, row, a, b, ia,
+                                                 ib) > max_error:
                     continue
             out_indices[a, kept] = b
             out_distances[a, kept] = distances[a, t]
@@ -296,16 +299,17 @@ def _gate_neighbours(indices, distances, image_index, points, num_images, keys, 
 
 
 def gate_neighbours(indices: np.ndarray, distances: np.ndarray, image_index: np.ndarray,
-                    points: np.ndarray, geometry: PairGeometry, max_error: float
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    points: np.ndarray, geometry: PairGeometry, max_error: float, *,
+                    keep_without_geometry: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The k-NN lists without the cross-image neighbours that break the epipolar gate.
 
     A neighbour in another image is dropped where the two images have an estimated geometry
     and the pair's symmetric epipolar distance exceeds ``max_error`` pixels. Between images
     without a geometry neighbours stay: the putative matches of a wide-baseline pair can be
     too few for RANSAC while tracks still join its views; such a pair's matches are written
-    only if the tracks give it a geometry (:func:`complete_view_graph`). Kept neighbours
-    keep their order, moved to the front.
+    only if the tracks give it a geometry (:func:`complete_view_graph`); with
+    ``keep_without_geometry=False`` they are dropped too. Kept neighbours keep their order,
+    moved to the front.
 
     Returns
     -------
@@ -314,7 +318,7 @@ def gate_neighbours(indices: np.ndarray, distances: np.ndarray, image_index: np.
     return _gate_neighbours(np.asarray(indices, np.int64), np.asarray(distances, np.float32),
                             np.asarray(image_index, np.int64), np.asarray(points, np.float64),
                             np.int64(geometry.num_images), geometry.keys,
-                            geometry.fundamentals, float(max_error))
+                            geometry.fundamentals, float(max_error), bool(keep_without_geometry))
 
 
 @numba.njit(cache=True, parallel=True)

@@ -134,38 +134,48 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     return NeighborGraph(kept_idx, kept_dist, distinctiveness)
 
 
-@numba.njit(cache=True)
-def _cell_neighbours(gram, squared_norms, queries, listed, image_of, indices, distances,
-                     distinctiveness):
-    """The k nearest listed descriptors of every query of one cell (sorted, itself left
-    out), and its nearest listed descriptor of the same image, from the cell's Gram matrix."""
+@numba.njit(cache=True, parallel=True)
+def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
+                      squared_norms, image_of, indices, distances, distinctiveness):
+    """The k nearest listed descriptors of every query of a group of cells (sorted, itself
+    left out), and its nearest listed descriptor of the same image, from each cell's Gram
+    matrix (``grams[gram_start[c]:]``, row-major queries x listed); one cell per thread."""
     k = indices.shape[1]
-    best_d = np.empty(k, np.float32)
-    best_i = np.empty(k, np.int64)
-    for r in range(queries.shape[0]):
-        query = queries[r]
-        best_d[:] = np.inf
-        best_i[:] = -1
-        own = np.inf
-        for c in range(listed.shape[0]):
-            other = listed[c]
-            if other == query:
-                continue
-            d = max(squared_norms[query] + squared_norms[other] - 2.0 * gram[r, c], 0.0)
-            if image_of[other] == image_of[query] and d < own:
-                own = d
-            if d < best_d[k - 1]:
-                t = k - 1  # insertion into the sorted top-k; ties keep the earlier one
-                while t > 0 and best_d[t - 1] > d:
-                    best_d[t] = best_d[t - 1]
-                    best_i[t] = best_i[t - 1]
-                    t -= 1
-                best_d[t] = d
-                best_i[t] = other
-        for t in range(k):
-            distances[query, t] = math.sqrt(best_d[t]) if best_i[t] >= 0 else np.inf
-            indices[query, t] = best_i[t]
-        distinctiveness[query] = math.sqrt(own) if own < np.inf else np.inf
+    for c in numba.prange(query_start.shape[0] - 1):
+        queries = cell_queries[query_start[c]:query_start[c + 1]]
+        listed = cell_listed[listed_start[c]:listed_start[c + 1]]
+        num_listed = listed.shape[0]
+        listed_norms = squared_norms[listed]  # gathered once per cell
+        listed_images = image_of[listed]
+        best_d = np.empty(k, np.float32)
+        best_i = np.empty(k, np.int64)
+        for r in range(queries.shape[0]):
+            query = queries[r]
+            row = gram_start[c] + r * num_listed
+            norm, image = squared_norms[query], image_of[query]
+            best_d[:] = np.inf
+            best_i[:] = -1
+            own = np.float32(np.inf)
+            for t in range(num_listed):
+                other = listed[t]
+                if other == query:
+                    continue
+                d = max(norm + listed_norms[t] - np.float32(2.0) * grams[row + t],
+                        np.float32(0.0))
+                if listed_images[t] == image and d < own:
+                    own = d
+                if d < best_d[k - 1]:
+                    u = k - 1  # insertion into the sorted top-k; ties keep the earlier one
+                    while u > 0 and best_d[u - 1] > d:
+                        best_d[u] = best_d[u - 1]
+                        best_i[u] = best_i[u - 1]
+                        u -= 1
+                    best_d[u] = d
+                    best_i[u] = other
+            for u in range(k):
+                distances[query, u] = math.sqrt(best_d[u]) if best_i[u] >= 0 else np.inf
+                indices[query, u] = best_i[u]
+            distinctiveness[query] = math.sqrt(own) if own < np.inf else np.inf
 
 
 def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
@@ -208,17 +218,39 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     indices = np.full((num_points, k), -1, np.int64)
     distances = np.full((num_points, k), np.inf, np.float32)
     distinctiveness = np.full(num_points, np.inf, np.float32)
-    step = max(1, num_lists // max(1, len(offsets) - 1))
     image_of = image_of.astype(np.int64)
-    for cell in range(num_lists):
-        queries = query_order[query_start[cell]:query_start[cell + 1]]
-        listed = listed_points[list_start[cell]:list_start[cell + 1]]
-        if queries.size and listed.size:
-            gram = descriptors[queries] @ descriptors[listed].T  # one BLAS call per cell
-            _cell_neighbours(gram, squared_norms, queries, listed, image_of, indices,
-                             distances, distinctiveness)
-        if progress and (cell + 1) % step == 0:
-            progress(1)
+    sizes_q = np.diff(query_start)
+    sizes_l = np.diff(list_start)
+    # Cells in groups of about 16 M Gram entries (64 MiB): one BLAS call per cell into the
+    # group's buffer, then one parallel pass over the group's cells.
+    num_images = len(offsets) - 1
+    reported = 0
+    group_end = 0
+    while group_end < num_lists:
+        group_start = group_end
+        budget = 0
+        while group_end < num_lists and (budget == 0 or budget + sizes_q[group_end]
+                                          * sizes_l[group_end] <= 16_000_000):
+            budget += int(sizes_q[group_end] * sizes_l[group_end])
+            group_end += 1
+        cells_of_group = range(group_start, group_end)
+        gram_start = np.r_[0, np.cumsum([sizes_q[c] * sizes_l[c] for c in cells_of_group])]
+        grams = np.empty(int(gram_start[-1]), np.float32)
+        for i, cell in enumerate(cells_of_group):
+            if sizes_q[cell] and sizes_l[cell]:
+                queries = query_order[query_start[cell]:query_start[cell + 1]]
+                listed = listed_points[list_start[cell]:list_start[cell + 1]]
+                np.matmul(descriptors[queries], descriptors[listed].T,
+                          out=grams[gram_start[i]:gram_start[i + 1]].reshape(queries.size,
+                                                                             listed.size))
+        _cells_neighbours(grams, gram_start.astype(np.int64), query_order,
+                          query_start[group_start:group_end + 1].astype(np.int64),
+                          listed_points, list_start[group_start:group_end + 1].astype(np.int64),
+                          squared_norms, image_of, indices, distances, distinctiveness)
+        if progress:  # the bar counts images: the share of cells done, in images
+            units = round(group_end / num_lists * num_images) - reported
+            reported += units
+            progress(units)
     indices[~np.isfinite(distances)] = -1
     # Descriptors whose own image had no listed neighbour: exact search within the image.
     missing = np.flatnonzero(~np.isfinite(distinctiveness))

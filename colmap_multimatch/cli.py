@@ -26,6 +26,12 @@ _SECTIONS = {"Neighbors": "neighbors", "Geometry": "geometry", "QuickMatch": "qu
 #: COLMAP's names for the top-level options, accepted beside ours.
 _ALIASES = {"skip_geometric_verification": ["--FeatureMatching.skip_geometric_verification"],
             "num_threads": ["--FeatureMatching.num_threads"]}
+#: Flags of 0.1 that moved (Game -> Geometry), still accepted: new key -> old flags.
+_MOVED = {"geometry.epipolar_gate": ["--Game.epipolar_gate"],
+          "geometry.epipolar_max_error": ["--Game.epipolar_max_error"],
+          "geometry.max_ratio": ["--Game.geometry_max_ratio"],
+          "geometry.max_error": ["--Game.geometry_max_error"],
+          "geometry.min_num_inliers": ["--Game.geometry_min_num_inliers"]}
 #: TwoViewGeometryOptions fields taken from the command line (ransac ones flattened, as COLMAP).
 _TWO_VIEW_FIELDS = ["min_num_inliers", "min_E_F_inlier_ratio", "max_H_inlier_ratio",
                     "detect_watermark", "multiple_models", "force_H_use", "compute_relative_pose"]
@@ -68,8 +74,10 @@ def _add_matcher_options(parser: argparse.ArgumentParser) -> None:
         sub = getattr(defaults, attribute)
         group = parser.add_argument_group(f"{section} options")
         for f in dataclasses.fields(sub):
+            old = _MOVED.get(f"{attribute}.{f.name}", [])
+            note = f" (also accepted as {', '.join(old)}, its name in 0.1)" if old else ""
             _add_field(group, f"--{section}.{f.name}", f"opt:{attribute}.{f.name}",
-                       getattr(sub, f.name), f.metadata.get("help", ""))
+                       getattr(sub, f.name), f.metadata.get("help", "") + note, aliases=old)
     import pycolmap
 
     two_view = pycolmap.TwoViewGeometryOptions()
@@ -92,7 +100,11 @@ def _coerce(current, value):
 def options_from_dict(method: str, values: dict) -> MultiMatchOptions:
     """MultiMatchOptions from ``{"Section.name" or "name": value}`` (strings allowed)."""
     options = MultiMatchOptions(method=Method(method))
+    moved = {flag[2:]: new for new, flags in _MOVED.items() for flag in flags}
     for key, value in values.items():
+        if key in moved:  # 0.1's name
+            section, name = moved[key].split(".")
+            key = f"{next(k for k, v in _SECTIONS.items() if v == section)}.{name}"
         section, _, name = key.rpartition(".")
         if section and section not in _SECTIONS:
             raise ValueError(f"unknown matcher option {key!r}: sections are {sorted(_SECTIONS)}")

@@ -316,3 +316,15 @@ def test_importing_the_package_loads_no_heavy_module():
                          check=True).stdout.split("\n")
     assert out[0] == "False False False False"
     assert out[1] == "False False True True"
+
+
+def test_flags_that_moved_to_the_geometry_section_still_work():
+    from colmap_multimatch.cli import _options_from_args, build_parser
+
+    args = build_parser().parse_args(["matcher", "--database_path", "db.db",
+                                      "--Game.epipolar_gate", "0",
+                                      "--Game.geometry_min_num_inliers", "30"])
+    options, _ = _options_from_args(args)
+    assert not options.geometry.epipolar_gate and options.geometry.min_num_inliers == 30
+    options = options_from_dict("game", {"Game.geometry_max_ratio": "0.8"})
+    assert options.geometry.max_ratio == 0.8

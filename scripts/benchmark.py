@@ -44,20 +44,38 @@ _EXHAUSTIVE = ("import sys, pycolmap\n"
                "pycolmap.match_exhaustive(sys.argv[1], verification_options=options)\n")
 
 
+#: Runs a command's Python code and reports the process's own peak memory (VmHWM: the high
+#: water mark of this program's address space, not of the forked benchmark before exec).
+_PEAK = ("import atexit, runpy, sys\n"
+         "def peak():\n"
+         "    with open('/proc/self/status') as status:\n"
+         "        line = next(l for l in status if l.startswith('VmHWM'))\n"
+         "    sys.stderr.write('PEAK_KIB ' + line.split()[1] + '\\n')\n"
+         "atexit.register(peak)\n"
+         "kind, target = sys.argv[1], sys.argv[2]\n"
+         "sys.argv = [target] + sys.argv[3:]\n"
+         "if kind == '-m':\n"
+         "    runpy.run_module(target, run_name='__main__', alter_sys=True)\n"
+         "else:\n"
+         "    exec(compile(target, '<command>', 'exec'), {'__name__': '__main__'})\n")
+
+
 def timed_process(command: list[str]) -> tuple[float, float, str]:
     """Wall seconds from start to exit, peak memory (MiB) and stdout of one child process:
-    what the user waits for, imports and JIT loading included."""
+    what the user waits for, imports and JIT loading included. ``command`` is
+    ``[python, "-m", module, args...]`` or ``[python, "-c", code, args...]``."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         start = time.perf_counter()
-        child = subprocess.Popen(command, stdout=out, stderr=err, text=True)
-        _, status, usage = os.wait4(child.pid, 0)
+        child = subprocess.run([command[0], "-c", _PEAK, *command[1:]], stdout=out, stderr=err,
+                               text=True)
         seconds = time.perf_counter() - start
-        child.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0)
         err.seek(0)
+        errors = err.read()
         if child.returncode != 0:
-            raise RuntimeError(f"{' '.join(command[:5])} failed:\n{err.read()[-3000:]}")
-        return seconds, usage.ru_maxrss / 1024.0, out.read()
+            raise RuntimeError(f"{' '.join(command[:5])} failed:\n{errors[-3000:]}")
+        peaks = re.findall(r"PEAK_KIB (\d+)", errors)
+        return seconds, (int(peaks[-1]) / 1024.0 if peaks else float("nan")), out.read()
 
 
 def matcher_command(method: str, database: Path, options: dict) -> list[str]:

@@ -383,7 +383,8 @@ def estimate_view_graph(features, graph, options, *, num_threads: int = -1) -> E
     if result.num_pairs == 0 and features.num_images > 1:
         logger.warning(
             "no image pair has %d putative matches consistent with one fundamental matrix "
-            "(Geometry.min_num_inliers): with the epipolar gate nothing is matched; "
+            "(Geometry.min_num_inliers): with the epipolar gate only the image pairs whose "
+            "tracks give them a geometry are matched (the game finds no tracks); "
             "--Geometry.epipolar_gate 0 matches on descriptors alone", options.min_num_inliers)
     return EpipolarGate(points, result, float(options.epipolar_max_error))
 

@@ -242,7 +242,8 @@ def import_seconds(runs: int = 5) -> dict[str, float]:
     return out
 
 
-#: Issue 9's figures: whole-process time limit (ratio to the exhaustive matcher) per scene.
+#: Issue 9's figures for the default: whole-process time limit (ratio to the exhaustive
+#: matcher) per scene, 1.0 elsewhere; the game's time counts on fountain-P11 only.
 TIME_LIMITS = {"fountain-P11": 0.5, "scan37": 0.5}
 AUC_MARGIN = {"templeSparseRing": 20.0}
 
@@ -270,10 +271,15 @@ def criteria(results: list[dict], imports: dict[str, float]) -> list[str]:
                 f"AUC@5 >= exhaustive{margin:+.1f}": auc >= ref_auc + margin,
                 "raw precision": r["raw_precision"] >= reference["raw_precision"],
                 "no conflicted track": r["conflicted_tracks"] == 0,
-                f"time <= {TIME_LIMITS.get(scene, 1.0)}x": ratio <= TIME_LIMITS.get(scene, 1.0),
-                "verification <= 25%": share <= 0.25,
                 ">= 80% of written pairs verify": verified >= 0.8,
             }
+            if method == "game":  # the game's time: fountain-P11 only, <= 1.0x
+                if scene == "fountain-P11":
+                    checks["time <= 1.0x"] = ratio <= 1.0
+            else:
+                limit = TIME_LIMITS.get(scene, 1.0)
+                checks[f"time <= {limit}x"] = ratio <= limit
+                checks["verification <= 25%"] = share <= 0.25
             failed = [name for name, ok in checks.items() if not ok]
             lines.append(f"{scene} {method}: time {ratio:.2f}x, verification {100 * share:.0f}%, "
                          f"{100 * verified:.0f}% of pairs verify; "

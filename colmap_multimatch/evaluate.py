@@ -16,8 +16,8 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
-import scipy.sparse.csgraph
+
+from .tracks import match_components
 
 
 def _poses_by_name(reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -243,21 +243,12 @@ def component_labels(num_keypoints: dict[int, int],
     for image_id in image_ids:
         offset[image_id] = start
         start += int(num_keypoints[image_id])
-    labels = np.full(start, -1, np.int64)
-    rows, cols = [], []
+    rows, cols = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     for (id1, id2), matches in pair_matches.items():
         matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
         rows.append(matches[:, 0] + offset[id1])
         cols.append(matches[:, 1] + offset[id2])
-    if not rows or start == 0:
-        return labels
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(start, start))
-    _, component = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    sizes = np.bincount(component)
-    in_track = sizes[component] >= 2
-    _, labels[in_track] = np.unique(component[in_track], return_inverse=True)
-    return labels
+    return match_components(np.concatenate(rows), np.concatenate(cols), start)
 
 
 def pairwise_match_accuracy(features, pair_matches: dict[tuple[int, int], np.ndarray],

@@ -618,7 +618,7 @@ def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.nda
     track keeps at most one feature per image (QuickMatch's EC2): a member whose union would
     put two features of one image in a track is left out of it. Two multi-features sharing a
     feature see one point, so chaining them recovers tracks longer than one game's clique.
-    With a ``gate`` (:class:`~colmap_multimatch.quickmatch.EpipolarGate`) a union must also
+    With a ``gate`` (:class:`~colmap_multimatch.geometry.EpipolarGate`) a union must also
     keep every pair of the joined track within its images' epipolar geometry (EC3).
     """
     from .quickmatch import merge_edges

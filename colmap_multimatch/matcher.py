@@ -20,8 +20,8 @@ from .features import FeatureSet
 from .neighbors import knn_graph, set_num_threads
 from .options import Method, MultiMatchOptions
 from .quickmatch import quickmatch
-from .tracks import (check_tracks, drop_short_tracks, length_histogram, track_feature_pairs,
-                     tracks_to_pair_matches, written_tracks)
+from .tracks import (check_tracks, drop_short_tracks, feature_pairs_to_pair_matches,
+                     length_histogram, track_feature_pairs, written_tracks)
 
 logger = logging.getLogger(__name__)
 
@@ -186,19 +186,20 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
 
         start = time.perf_counter()
         labels, gate = _cluster(features, graph, options, progress=options.progress)
+        first, second = track_feature_pairs(labels, features.image_index)
         min_matches = 1
         if gate is not None:
             # Only what COLMAP's verification can keep is written: matches within the pair's
             # geometry, pairs with at least its min_num_inliers of them.
             min_matches = _min_num_inliers(verification_options)
             gate = geometry.complete_view_graph(
-                gate, *track_feature_pairs(labels, features.image_index), features.image_index,
-                options.geometry, min_num_inliers=min_matches, num_threads=options.num_threads)
-        pair_matches = tracks_to_pair_matches(
-            labels, features.image_index, features.keypoint_index,
-            admits=None if gate is None else (
-                lambda a, b: gate.admits(a, b, features.image_index)),
-            min_matches=min_matches)
+                gate, first, second, features.image_index, options.geometry,
+                min_num_inliers=min_matches, num_threads=options.num_threads)
+            admitted = gate.admits(first, second, features.image_index)
+            first, second = first[admitted], second[admitted]
+        pair_matches = feature_pairs_to_pair_matches(first, second, features.image_index,
+                                                     features.keypoint_index,
+                                                     min_matches=min_matches)
         timings["matching"] = time.perf_counter() - start
 
         result = db.write_matches(

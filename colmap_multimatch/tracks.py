@@ -128,15 +128,11 @@ def track_feature_pairs(labels: np.ndarray, image_index: np.ndarray
 
 
 def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
-                           keypoint_index: np.ndarray, *, check: bool = True,
-                           admits=None, min_matches: int = 1) -> PairMatches:
+                           keypoint_index: np.ndarray, *, check: bool = True) -> PairMatches:
     """Every pair of features inside a track, grouped by image pair (i1 < i2).
 
     With ``check=False`` tracks may hold several features of one image (a pairwise
     matcher's components, for evaluation): pairs within one image are left out.
-    ``admits(a, b) -> (M,) bool`` keeps only the feature pairs it admits (the epipolar
-    gate: :meth:`colmap_multimatch.geometry.EpipolarGate.admits`), and image pairs with
-    fewer than ``min_matches`` matches are left out (COLMAP's verification would drop them).
 
     Parameters
     ----------
@@ -148,20 +144,32 @@ def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
     PairMatches
         One entry per image pair; within a pair, matches ordered by keypoint in i1.
     """
-    labels = np.asarray(labels)
-    image_index = np.asarray(image_index, dtype=np.int64)
-    keypoint_index = np.asarray(keypoint_index, dtype=np.int64)
     if check:
         check_tracks(labels, image_index)
-    first, second = track_feature_pairs(labels, image_index)
-    empty = PairMatches(np.zeros((0, 2), np.int64), np.zeros(1, np.int64),
-                        np.zeros((0, 2), np.uint32))
+    return feature_pairs_to_pair_matches(*track_feature_pairs(labels, image_index),
+                                         image_index, keypoint_index)
+
+
+def feature_pairs_to_pair_matches(first: np.ndarray, second: np.ndarray,
+                                  image_index: np.ndarray, keypoint_index: np.ndarray, *,
+                                  min_matches: int = 1) -> PairMatches:
+    """Feature pairs (image_index[first] <= image_index[second]) grouped by image pair.
+
+    Pairs within one image are left out, and image pairs with fewer than ``min_matches``
+    matches (COLMAP's verification would drop them).
+
+    Returns
+    -------
+    PairMatches
+        One entry per image pair; within a pair, matches ordered by keypoint in i1.
+    """
+    image_index = np.asarray(image_index, dtype=np.int64)
+    keypoint_index = np.asarray(keypoint_index, dtype=np.int64)
     keep = image_index[first] != image_index[second]
-    if admits is not None:
-        keep &= admits(first, second)
     first, second = first[keep], second[keep]
     if not first.size:
-        return empty
+        return PairMatches(np.zeros((0, 2), np.int64), np.zeros(1, np.int64),
+                           np.zeros((0, 2), np.uint32))
     img1, img2 = image_index[first], image_index[second]
     kp1, kp2 = keypoint_index[first], keypoint_index[second]
     order = np.lexsort((kp2, kp1, img2, img1))
@@ -181,6 +189,24 @@ def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
     )
 
 
+def match_components(first: np.ndarray, second: np.ndarray, num_features: int) -> np.ndarray:
+    """Connected components of a match graph over features: (N,) labels 0..T-1 in order of
+    each component's smallest feature, -1 for features in no match."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    labels = np.full(num_features, -1, np.int64)
+    if first.size == 0 or num_features == 0:
+        return labels
+    graph = coo_matrix((np.ones(first.size, np.int8), (first, second)),
+                       shape=(num_features, num_features))
+    _, components = connected_components(graph, directed=False)
+    matched = np.zeros(num_features, bool)
+    matched[first] = matched[second] = True
+    _, labels[matched] = np.unique(components[matched], return_inverse=True)
+    return labels
+
+
 def written_tracks(pair_matches: PairMatches, offsets: np.ndarray) -> np.ndarray:
     """Track labels as the database will hold them: connected components of the written
     matches (features row ``offsets[i] + keypoint`` of image i), -1 for unmatched features.
@@ -189,21 +215,10 @@ def written_tracks(pair_matches: PairMatches, offsets: np.ndarray) -> np.ndarray
     its written matches still join; each lies inside one track, so none holds two features
     of one image.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     offsets = np.asarray(offsets, np.int64)
-    num_features = int(offsets[-1])
     counts = np.diff(pair_matches.offsets)
     first = (np.repeat(offsets[pair_matches.image_pairs[:, 0]], counts)
              + pair_matches.matches[:, 0].astype(np.int64))
     second = (np.repeat(offsets[pair_matches.image_pairs[:, 1]], counts)
               + pair_matches.matches[:, 1].astype(np.int64))
-    graph = coo_matrix((np.ones(first.size, np.int8), (first, second)),
-                       shape=(num_features, num_features))
-    _, components = connected_components(graph, directed=False)
-    matched = np.zeros(num_features, bool)
-    matched[first] = matched[second] = True
-    labels = np.full(num_features, -1, np.int64)
-    _, labels[matched] = np.unique(components[matched], return_inverse=True)
-    return labels
+    return match_components(first, second, int(offsets[-1]))

@@ -257,7 +257,7 @@ def test_tracks_complete_the_view_graph_and_only_admitted_pairs_are_written():
     agree with one F give it one; the unrelated pair (0, 3) gets none from random tracks."""
     from colmap_multimatch.geometry import EpipolarGate, complete_view_graph
     from colmap_multimatch.options import GeometryOptions
-    from colmap_multimatch.tracks import track_feature_pairs, tracks_to_pair_matches
+    from colmap_multimatch.tracks import feature_pairs_to_pair_matches, track_feature_pairs
 
     rng = np.random.default_rng(9)
     p0, p1, F = _two_views(rng, 40)
@@ -272,13 +272,12 @@ def test_tracks_complete_the_view_graph_and_only_admitted_pairs_are_written():
     assert completed.geometry.fundamental(1, 2) is not None
     assert completed.geometry.fundamental(0, 3) is None and completed.geometry.num_pairs == 1
     keypoint_index = np.tile(np.arange(40), 4)
-    written = tracks_to_pair_matches(labels, image_index, keypoint_index,
-                                     admits=lambda a, b: completed.admits(a, b, image_index),
-                                     min_matches=15)
+    admitted = completed.admits(first, second, image_index)
+    written = feature_pairs_to_pair_matches(first[admitted], second[admitted], image_index,
+                                            keypoint_index, min_matches=15)
     assert written.image_pairs.tolist() == [[1, 2]] and written.num_matches == 40
-    assert tracks_to_pair_matches(labels, image_index, keypoint_index,
-                                  admits=lambda a, b: completed.admits(a, b, image_index),
-                                  min_matches=41).num_pairs == 0
+    assert feature_pairs_to_pair_matches(first[admitted], second[admitted], image_index,
+                                         keypoint_index, min_matches=41).num_pairs == 0
 
 
 def test_written_tracks_are_the_components_of_the_written_matches():

@@ -1,7 +1,5 @@
 """``python -m colmap_multimatch``: the ``colmap-multimatch`` command."""
 
-import sys
+from .cli import run
 
-from .cli import main
-
-sys.exit(main())
+run()

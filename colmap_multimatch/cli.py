@@ -12,8 +12,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import enum
+import errno
 import logging
+import os
 import sys
+import threading
+import traceback
 from pathlib import Path
 
 from .options import Method, MultiMatchOptions
@@ -211,6 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "a drop-in for `colmap exhaustive_matcher`.")
     parser.add_argument("--log_level", default="warning",
                         choices=["debug", "info", "warning", "error"])
+    parser.add_argument("--verbose", action="store_true",
+                        help="on an error, the Python traceback as well as the one-line reason")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     matcher = commands.add_parser(
@@ -251,27 +257,72 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(error: BaseException) -> str:
+    """The cause and the fix in one line, for errors that carry no message of ours."""
+    if isinstance(error, MemoryError):
+        return ("out of memory: use fewer features (--SiftExtraction.max_num_features), the "
+                "approximate search (--Neighbors.backend ivf) or a machine with more memory")
+    if isinstance(error, OSError) and error.errno == errno.ENOSPC:
+        return error.strerror if error.strerror and "space" in error.strerror else (
+            f"no space left on the device{f' writing {error.filename!r}' if error.filename else ''}"
+            ": free some space and run again")
+    if isinstance(error, OSError) and error.strerror:
+        where = f" {error.filename!r}" if error.filename else ""
+        return f"{error.strerror}:{where}"
+    return " ".join(str(error).split()) or type(error).__name__
+
+
 def main(argv=None) -> int:
+    """Run one command; the exit status: 0, 1 with a one-line reason (traceback with
+    --verbose), 2 for bad usage, 128 + the signal (130 for Ctrl-C) when interrupted."""
+    from . import _signals
+
+    if threading.current_thread() is threading.main_thread():
+        _signals.install()
     argv = sys.argv[1:] if argv is None else list(argv)
-    if "compare" in argv:
-        # Before the parser loads pycolmap (for its defaults): compare loads open3d first.
-        from . import compare  # noqa: F401
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    verbose = "--verbose" in argv  # accepted anywhere on the line
+    argv = [a for a in argv if a != "--verbose"]
+    command = next((a for a in argv if not a.startswith("-")), "colmap-multimatch")
     try:
+        if "compare" in argv:
+            # Before the parser loads pycolmap (for its defaults): compare loads open3d first.
+            from . import compare  # noqa: F401
+        parser = build_parser()  # loads pycolmap, whose glog installs its own SIGTERM handler
+        if threading.current_thread() is threading.main_thread():
+            _signals.install()  # ours again: clean up, then exit 143, not a stack dump
+        args = parser.parse_args(argv)
+        command = args.command
+        logging.basicConfig(level=args.log_level.upper(),
+                            format="%(levelname)s %(name)s: %(message)s")
         import pycolmap
 
         pycolmap.logging.minloglevel = 2  # COLMAP's INFO chatter off; warnings and errors stay
         return args.run(args)
     except KeyboardInterrupt:
-        print("colmap-multimatch: interrupted; nothing was written", file=sys.stderr)
-        return 130
-    except (FileNotFoundError, ValueError, PermissionError, RuntimeError) as error:
-        message = " ".join(str(error).split())
-        print(f"colmap-multimatch {args.command}: error: {message}", file=sys.stderr)
+        status = _signals.exit_status()
+        print(f"colmap-multimatch {command}: interrupted; no database or model was left "
+              "half-written (each is as before or complete)", file=sys.stderr)
+        return status
+    except SystemExit:
+        raise
+    except Exception as error:  # every failure: exit 1 and one line
+        if verbose:
+            traceback.print_exc()
+        print(f"colmap-multimatch {command}: error: {_one_line(error)}", file=sys.stderr)
         return 1
 
 
+def run() -> None:
+    """The program's entry point: :func:`main`, and after an interrupt (its clean-up done)
+    an immediate exit: a COLMAP pipeline or numba's thread pool may still be running, and
+    the interpreter's teardown under them crashes (measured: SIGSEGV, SIGABRT)."""
+    status = main()
+    if status >= 128:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

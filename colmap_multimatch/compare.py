@@ -16,14 +16,18 @@ import sys
 # loaded they are left alone and compare does without open3d.
 OPEN3D_SAFE = "pycolmap" not in sys.modules or "open3d" in sys.modules
 if "pycolmap" not in sys.modules:
+    from . import _signals
+
     try:
         import open3d  # noqa: F401
     except (ImportError, OSError):  # e.g. the system's libusb-1.0 is missing: _open3d() says
-        pass
+        if _signals.received() is not None:  # Ctrl-C while it loaded, not a missing library
+            raise KeyboardInterrupt from None
     try:
         import PIL.Image  # noqa: F401
     except ImportError:
-        pass
+        if _signals.received() is not None:
+            raise KeyboardInterrupt from None
 
 import contextlib
 import dataclasses

@@ -1,17 +1,22 @@
 """Everything that touches a COLMAP database: reading features, writing matches.
 
-The user's database is never left half-written. The original is only ever read through an
-immutable SQLite connection (which writes nothing, not even the header's change counter);
-everything else, pycolmap's reading included, happens on a staged copy beside it (matches
-written in one transaction, then COLMAP's own geometric verification). Only when all has
-succeeded does the copy atomically replace the original (``os.replace``). An exception or
-Ctrl-C at any point before that leaves the original byte-for-byte as it was and removes
-the copy.
+The user's database is theirs. A run takes its :class:`RunLock` (one run per database; it
+removes what dead runs left), snapshots the database with SQLite's backup API inside one
+read transaction (honouring other programs' locks, reading through the write-ahead log,
+writing nothing), and does everything else, pycolmap's reading and COLMAP's geometric
+verification included, on that private staged copy. At the end one ``BEGIN IMMEDIATE``
+transaction on the original replaces its matches and two-view geometries by the copy's
+(:meth:`StagedDatabase.commit`): SQLite's own atomic commit, so an exception, a signal or a
+kill at any moment leaves the original either as it was or completely matched, and the file
+is never swapped under other programs' connections.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
+import glob
 import logging
 import os
 import shutil
@@ -140,27 +145,70 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
     )
 
 
-def _query_without_writing(database_path: str | os.PathLike, sql: str) -> list[tuple]:
-    """Rows of one query on a database, through an immutable connection that writes nothing
-    (pycolmap.Database.open would bump the file header; a plain SQLite reader, -shm files).
+#: Seconds a run waits for another program's lock on the user's database before it refuses.
+DEFAULT_BUSY_TIMEOUT = 60.0
 
-    COLMAP databases are in WAL mode: while a writer has not checkpointed (a pipeline that
-    just returned, COLMAP's GUI holding the file open) committed pages are only in the -wal
-    file, which an immutable connection ignores, reading a stale or torn file. Then a plain
-    read-only connection reads through the WAL; it may add a -shm file, never touches the
-    database file itself.
+
+class DatabaseBusyError(RuntimeError):
+    """Another program holds the database (or its run lock) longer than the busy timeout."""
+
+
+class DatabaseChangedError(RuntimeError):
+    """The database's images or keypoints changed while the matcher worked on a snapshot."""
+
+
+def _connect(path: Path, *, timeout: float) -> sqlite3.Connection:
+    """A connection to a user's database that honours other programs' locks and, for the
+    reads, writes nothing.
+
+    Python's SQLite, never pycolmap's: pycolmap only ever opens the private staged copy, so
+    two SQLite libraries in one process never share a file (closing one releases the
+    other's POSIX locks). A read-write connection that only reads leaves the file's bytes
+    as they were and, closing last, removes the -wal and -shm it made; a read-only one
+    would leave them behind. A file or folder we may not write is opened read-only.
     """
+    path = Path(path).resolve()
+    if os.access(path, os.W_OK) and os.access(path.parent, os.W_OK):
+        uri = f"file:{path}"
+    else:
+        wal = Path(f"{path}-wal")
+        pending = wal.exists() and wal.stat().st_size > 0
+        uri = f"file:{path}?mode=ro" + ("" if pending or os.access(path.parent, os.W_OK)
+                                        else "&immutable=1")
+    connection = sqlite3.connect(uri, uri=True, timeout=timeout, isolation_level=None)
+    return connection
+
+
+def _query_without_writing(database_path: str | os.PathLike, sql: str,
+                           timeout: float = DEFAULT_BUSY_TIMEOUT) -> list[tuple]:
+    """Rows of one query on a database, through a connection that honours locks and reads
+    through the write-ahead log (rows a running writer committed but has not checkpointed
+    are only in the -wal file); the database file itself is never written."""
     path = check_database_path(database_path)
-    wal = Path(f"{path}-wal")
-    mode = "mode=ro" if wal.exists() and wal.stat().st_size > 0 else "mode=ro&immutable=1"
     try:
-        connection = sqlite3.connect(f"file:{path.resolve()}?{mode}", uri=True, timeout=10)
+        connection = _connect(path, timeout=timeout)
         try:
+            connection.execute("PRAGMA query_only = 1")
             return connection.execute(sql).fetchall()
         finally:
             connection.close()
-    except sqlite3.Error as error:
+    except sqlite3.OperationalError as error:
+        _raise_busy(error, path, timeout)
+        raise ValueError(f"{str(path)!r} is not a usable COLMAP database: {error}") from error
+    except sqlite3.DatabaseError as error:
         raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
+
+
+def _raise_busy(error: sqlite3.Error, path: Path, timeout: float) -> None:
+    text = str(error).lower()
+    if "locked" in text or "busy" in text:
+        raise DatabaseBusyError(
+            f"{str(path)!r} is locked by another program (waited {timeout:g} s): close it, or "
+            "let it finish, and run again (--busy_timeout waits longer); nothing was "
+            "written") from error
+    if "disk is full" in text or "disk i/o" in text:
+        raise OSError(errno.ENOSPC, f"no space left to write {str(path)!r}: free some space and "
+                      "run again; the database is unchanged") from error
 
 
 def existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
@@ -180,21 +228,65 @@ def image_names(database_path: str | os.PathLike) -> list[str]:
     return [name for (name,) in _query_without_writing(database_path, "SELECT name FROM images")]
 
 
-def check_writable(database_path: str | os.PathLike, *, overwrite: bool) -> Path:
-    """Refuse a database that already holds matches unless ``overwrite``; checked before work.
+#: The tables a matcher run reads (and COLMAP's verification needs), and the ones it writes.
+_REQUIRED_TABLES = ("cameras", "images", "keypoints", "descriptors", "matches",
+                    "two_view_geometries")
+_WRITTEN_TABLES = ("matches", "two_view_geometries")
 
-    Returns the database path. Reads the database without writing to it.
+
+def _check_schema(connection: sqlite3.Connection, path: Path) -> None:
+    """Refuse, with the fix, what would otherwise reach a C++ abort inside COLMAP."""
+    tables = {name for (name,) in connection.execute(
+        "SELECT name FROM sqlite_master WHERE type = 'table'")}
+    missing = [t for t in _REQUIRED_TABLES if t not in tables]
+    if missing:
+        raise ValueError(f"{str(path)!r} is not a COLMAP database: it lacks the table(s) "
+                         f"{', '.join(missing)} (make it with colmap feature_extractor or "
+                         "pycolmap.extract_features)")
+    orphans = connection.execute(
+        "SELECT name, camera_id FROM images WHERE camera_id NOT IN "
+        "(SELECT camera_id FROM cameras) LIMIT 3").fetchall()
+    if orphans:
+        shown = ", ".join(f"{name!r} (camera {camera})" for name, camera in orphans)
+        raise ValueError(f"{str(path)!r} has images whose camera is missing from the cameras "
+                         f"table: {shown}; add the cameras (or extract the features again)")
+
+
+def _fingerprint(connection: sqlite3.Connection) -> list[tuple]:
+    """What the written matches refer to: every image (id, name, camera) and the shape of
+    its keypoints. If it changes while we match, the matches no longer fit."""
+    return connection.execute(
+        "SELECT images.image_id, images.name, images.camera_id, keypoints.rows, "
+        "keypoints.cols FROM images LEFT JOIN keypoints ON keypoints.image_id = "
+        "images.image_id ORDER BY images.image_id").fetchall()
+
+
+def check_writable(database_path: str | os.PathLike, *, overwrite: bool,
+                   busy_timeout: float = DEFAULT_BUSY_TIMEOUT) -> Path:
+    """Refuse a database that already holds matches unless ``overwrite``, one we may not
+    write, or one that lacks what COLMAP needs; checked before any work, writing nothing.
+
+    Returns the database path.
     """
     path = check_database_path(database_path)
     if not os.access(path.parent, os.W_OK) or not os.access(path, os.W_OK):
-        raise PermissionError(f"cannot write {str(path)!r} or its folder")
-    for suffix in ("-wal", "-journal"):
-        sidecar = path.with_name(path.name + suffix)
-        if sidecar.exists() and sidecar.stat().st_size > 0:
-            raise RuntimeError(f"{str(sidecar)!r} exists: another program has the database "
-                               "open, or crashed while writing it; close it (or open and close "
-                               "the database once with colmap) and try again")
-    pairs, geometries = existing_matches(path)
+        raise PermissionError(f"cannot write {str(path)!r} or its folder: check its "
+                              "permissions")
+    try:
+        connection = _connect(path, timeout=busy_timeout)
+        try:
+            connection.execute("PRAGMA query_only = 1")
+            _check_schema(connection, path)
+            ((pairs, geometries),) = connection.execute(
+                "SELECT (SELECT COUNT(*) FROM matches), "
+                "(SELECT COUNT(*) FROM two_view_geometries)").fetchall()
+        finally:
+            connection.close()
+    except sqlite3.OperationalError as error:
+        _raise_busy(error, path, busy_timeout)
+        raise ValueError(f"{str(path)!r} is not a usable COLMAP database: {error}") from error
+    except sqlite3.DatabaseError as error:
+        raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
     if (pairs or geometries) and not overwrite:
         raise DatabaseNotEmptyError(
             f"{str(path)!r} already holds matches for {pairs} image pairs and {geometries} "
@@ -202,27 +294,177 @@ def check_writable(database_path: str | os.PathLike, *, overwrite: bool) -> Path
     return path
 
 
-@contextlib.contextmanager
-def staged_copy(database_path: Path):
-    """A private copy of the database that replaces the original only on success."""
-    database_path = Path(database_path)
-    staged = database_path.with_name(f".{database_path.name}.multimatch-{os.getpid()}.tmp")
-    remove_database_files(staged)
-    try:
-        # A plain file copy: check_writable made sure no write-ahead log is pending, and an
-        # SQLite connection to the original would leave -shm/-wal files beside it.
-        shutil.copyfile(database_path, staged)
-        yield staged
-        checkpoint(staged)
+class RunLock:
+    """One matcher run per database, and the cleaning up of dead runs' leftovers.
+
+    The lock is an advisory ``flock`` on ``.<name>.multimatch.lock`` beside the database
+    (independent of SQLite's own POSIX locks, which other programs keep honouring). A
+    second run refuses at once, naming the holder. The holder owns every
+    ``.<name>.multimatch-<pid>.*`` file: the lock released means the run that made them
+    is dead (the kernel drops an flock with its process, SIGKILL included), so the next
+    run removes them.
+    """
+
+    def __init__(self, path: Path, *, prefix: str | None = None) -> None:
+        path = Path(path)
+        self.target = path
+        self.folder = path.parent if prefix is None else path
+        self.prefix = f".{path.name}.multimatch" if prefix is None else prefix
+        self.lock_path = self.folder / f"{self.prefix}.lock"
+        self._fd: int | None = None
+
+    def staged(self, suffix: str) -> Path:
+        """A file name that belongs to this run: ``.<name>.multimatch-<pid>.<suffix>``."""
+        return self.folder / f"{self.prefix}-{os.getpid()}.{suffix}"
+
+    def leftovers(self) -> list[Path]:
+        return sorted(self.folder.glob(f"{glob.escape(self.prefix)}-*"))
+
+    def __enter__(self) -> "RunLock":
+        while True:
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise DatabaseBusyError(
+                    f"another colmap-multimatch run (process {holder}) is working on "
+                    f"{str(self.target)!r}: wait for it to finish, or stop it, and run "
+                    "again") from None
+            try:  # the file may have been unlinked by its last holder since we opened it
+                same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        self._fd = fd
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        for leftover in self.leftovers():  # of runs that died: no live run holds the lock
+            logger.info("removing %s, left by a run that did not finish", leftover)
+            with contextlib.suppress(FileNotFoundError, IsADirectoryError):
+                if leftover.is_dir():
+                    shutil.rmtree(leftover, ignore_errors=True)
+                else:
+                    os.remove(leftover)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        mine = f"{self.prefix}-{os.getpid()}."
+        for leftover in self.leftovers():
+            if leftover.name.startswith(mine):
+                if leftover.is_dir():
+                    shutil.rmtree(leftover, ignore_errors=True)
+                else:
+                    with contextlib.suppress(FileNotFoundError):
+                        os.remove(leftover)
+        if self._fd is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(self.lock_path)
+            os.close(self._fd)  # releases the flock
+            self._fd = None
+
+
+def check_free_space(folder: Path, needed_bytes: int, what: str) -> None:
+    """OSError(ENOSPC) with the figures if ``folder``'s file system has too little room."""
+    free = shutil.disk_usage(folder).free
+    if free < needed_bytes:
+        raise OSError(errno.ENOSPC, f"{what} needs about {needed_bytes / 2**20:.0f} MiB in "
+                      f"{str(folder)!r}, which has {free / 2**20:.0f} MiB free: free some space "
+                      "and run again; nothing was changed")
+
+
+@dataclass
+class StagedDatabase:
+    """A private snapshot of the user's database that pycolmap reads and writes, and the
+    write-back of its matches into the original in one SQLite transaction."""
+
+    path: Path
+    original: Path
+    fingerprint: list
+    busy_timeout: float
+
+    def commit(self, *, overwrite: bool) -> None:
+        """Replace the original's matches and two-view geometries by the staged copy's, in
+        one ``BEGIN IMMEDIATE`` transaction on the original (waiting at most busy_timeout
+        for other programs' locks). The original file is never swapped, so other programs'
+        connections, links and permissions stay valid; a failure rolls back to the old rows.
+        """
+        original = self.original
         try:
-            os.chmod(staged, database_path.stat().st_mode & 0o7777)
-        except OSError:
-            pass
-        os.replace(staged, database_path)
-        remove_database_files(staged)
-    except BaseException:
-        remove_database_files(staged)
-        raise
+            connection = _connect(original, timeout=self.busy_timeout)
+        except sqlite3.Error as error:
+            raise ValueError(f"cannot open {str(original)!r}: {error}") from error
+        try:
+            connection.execute("ATTACH DATABASE ? AS staged",
+                               (f"file:{self.path.resolve()}?mode=ro",))
+            connection.execute("BEGIN IMMEDIATE")
+            try:
+                if _fingerprint(connection) != self.fingerprint:
+                    raise DatabaseChangedError(
+                        f"another program changed the images or keypoints of "
+                        f"{str(original)!r} while it was being matched: nothing was written; "
+                        "run the matcher again")
+                pairs, geometries = connection.execute(
+                    "SELECT (SELECT COUNT(*) FROM main.matches), "
+                    "(SELECT COUNT(*) FROM main.two_view_geometries)").fetchone()
+                if (pairs or geometries) and not overwrite:
+                    raise DatabaseNotEmptyError(
+                        f"another program wrote matches for {pairs} image pairs to "
+                        f"{str(original)!r} while this run was matching: nothing was "
+                        "written; pass --overwrite (options.overwrite=True) to replace them")
+                for table in _WRITTEN_TABLES:
+                    columns = [row[1] for row in connection.execute(
+                        f"PRAGMA main.table_info({table})")]
+                    staged = {row[1] for row in connection.execute(
+                        f"PRAGMA staged.table_info({table})")}
+                    common = ", ".join(c for c in columns if c in staged)
+                    connection.execute(f"DELETE FROM main.{table}")
+                    connection.execute(f"INSERT INTO main.{table} ({common}) "
+                                       f"SELECT {common} FROM staged.{table}")
+                connection.execute("COMMIT")
+            except BaseException:
+                if connection.in_transaction:
+                    connection.execute("ROLLBACK")
+                raise
+        except sqlite3.OperationalError as error:
+            _raise_busy(error, original, self.busy_timeout)
+            raise
+        finally:
+            connection.close()
+
+
+@contextlib.contextmanager
+def staged_copy(database_path: Path, *, busy_timeout: float = DEFAULT_BUSY_TIMEOUT):
+    """A :class:`StagedDatabase`: the user's database copied by SQLite's backup API inside
+    one read transaction (a consistent snapshot that honours locks and reads through the
+    write-ahead log), under the database's :class:`RunLock`. The copy and its companions
+    are removed on every exit; the original changes only by ``commit()``."""
+    database_path = Path(database_path)
+    with RunLock(database_path) as lock:
+        staged = lock.staged("tmp")
+        check_free_space(database_path.parent, int(database_path.stat().st_size * 1.1) + 2**20,
+                         "the staged copy of the database")
+        try:
+            source = _connect(database_path, timeout=busy_timeout)
+            try:
+                source.execute("PRAGMA query_only = 1")
+                source.execute("BEGIN")
+                fingerprint = _fingerprint(source)  # takes the read lock (busy timeout)
+                target = sqlite3.connect(str(staged))
+                try:
+                    source.backup(target)
+                finally:
+                    target.close()
+                source.execute("COMMIT")
+            finally:
+                source.close()
+        except sqlite3.OperationalError as error:
+            _raise_busy(error, database_path, busy_timeout)
+            raise ValueError(f"cannot read {str(database_path)!r}: {error}") from error
+        yield StagedDatabase(staged, database_path, fingerprint, busy_timeout)
 
 
 def checkpoint(database_path: str | os.PathLike) -> None:
@@ -380,12 +622,64 @@ def verify(database_path: Path, verification_options=None, *, num_threads: int =
         (verification_options or pycolmap.TwoViewGeometryOptions()).todict())
     if two_view_options.ransac.random_seed == -1:
         two_view_options.ransac.random_seed = random_seed
+    logger.info("stage: verification")
     run_with_progress(
         lambda: pycolmap.geometric_verification(
             str(database_path), verifier_options=verifier_options,
             pairing_options=pycolmap.ExistingMatchedPairingOptions(),
             two_view_geometry_options=two_view_options),
         total=num_pairs, desc="geometric verification", unit="image pairs", progress=progress)
+
+
+def check_verification_options(verification_options=None) -> None:
+    """ValueError naming the field if COLMAP's verification would reject these options.
+
+    COLMAP checks its options only when verification starts, after all the matching work
+    (and some checks end in an abort). The fields the command line sets are checked here by
+    their allowed ranges; then COLMAP's own check runs on a two-image probe database in a
+    temporary folder, which catches everything else the same way COLMAP will.
+    """
+    import tempfile
+
+    options = verification_options or pycolmap.TwoViewGeometryOptions()
+    unit = lambda v: 0 <= v <= 1  # noqa: E731
+    checks = [("min_num_inliers", options.min_num_inliers >= 0, ">= 0"),
+              ("min_E_F_inlier_ratio", unit(options.min_E_F_inlier_ratio), "in [0, 1]"),
+              ("max_H_inlier_ratio", unit(options.max_H_inlier_ratio), "in [0, 1]"),
+              ("max_error", options.ransac.max_error > 0, "> 0 pixels"),
+              ("confidence", 0 < options.ransac.confidence <= 1, "in (0, 1]"),
+              ("min_num_trials", options.ransac.min_num_trials >= 0, ">= 0"),
+              ("max_num_trials", options.ransac.max_num_trials >= max(
+                  options.ransac.min_num_trials, 1), ">= max(min_num_trials, 1)")]
+    for name, ok, allowed in checks:
+        if not ok:
+            value = getattr(options, name, None)
+            value = getattr(options.ransac, name) if value is None else value
+            raise ValueError(f"--TwoViewGeometry.{name}={value!r} is invalid: it must be "
+                             f"{allowed}")
+    with tempfile.TemporaryDirectory(prefix="colmap-multimatch-probe-") as folder:
+        probe = os.path.join(folder, "probe.db")
+        database = pycolmap.Database.open(probe)
+        try:
+            camera = pycolmap.Camera.create_from_model_id(
+                1, pycolmap.CameraModelId.SIMPLE_PINHOLE, 100.0, 200, 200)
+            camera_id = database.write_camera(camera)
+            ids = [database.write_image(pycolmap.Image(name=f"{k}.png", camera_id=camera_id))
+                   for k in range(2)]
+            points = np.random.default_rng(0).uniform(0, 200, (32, 2)).astype(np.float32)
+            for k, image_id in enumerate(ids):
+                database.write_keypoints(image_id, points + k)
+            database.write_matches(ids[0], ids[1],
+                                   np.stack([np.arange(32)] * 2, axis=1).astype(np.uint32))
+        finally:
+            database.close()
+        try:
+            pycolmap.geometric_verification(
+                probe, pairing_options=pycolmap.ExistingMatchedPairingOptions(),
+                two_view_geometry_options=options)
+        except Exception as error:
+            raise ValueError(f"COLMAP rejects the TwoViewGeometry options ({error}); see "
+                             "its message above for the field") from error
 
 
 def read_raw_matches(database_path: str | os.PathLike) -> dict[tuple[int, int], np.ndarray]:

@@ -165,18 +165,24 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     options.check()
     total_start = time.perf_counter()
     timings: dict[str, float] = {}
-    path = db.check_writable(database_path, overwrite=options.overwrite)
+    db.check_verification_options(verification_options)
+    path = db.check_writable(database_path, overwrite=options.overwrite,
+                             busy_timeout=options.busy_timeout)
     set_num_threads(options.num_threads)
 
-    # Everything from here on works on a staged copy that replaces the database only at
-    # the end: an error or Ctrl-C anywhere leaves the user's file untouched.
-    with db.staged_copy(path) as staged:
+    # Everything from here on works on a private snapshot; its matches reach the user's
+    # database in one SQLite transaction at the end (stage.commit): an error, a signal or a
+    # kill anywhere before leaves the user's file as it was.
+    with db.staged_copy(path, busy_timeout=options.busy_timeout) as stage:
+        staged = stage.path
+        logger.info("stage: read")
         start = time.perf_counter()
         features = db.read_feature_set(staged, label=path)
         timings["read"] = time.perf_counter() - start
         logger.info("read %d features from %d images", features.num_features,
                     features.num_images)
 
+        logger.info("stage: neighbors")
         start = time.perf_counter()
         with tqdm(total=features.num_images + 1, desc="nearest neighbours", unit="image",
                   disable=not options.progress, leave=False) as bar:
@@ -184,6 +190,7 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
                               seed=options.random_seed, progress=bar.update)
         timings["neighbors"] = time.perf_counter() - start
 
+        logger.info("stage: matching")
         start = time.perf_counter()
         labels, gate = _cluster(features, graph, options, progress=options.progress)
         first, second = track_feature_pairs(labels, features.image_index)
@@ -202,11 +209,20 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
                                                      min_matches=min_matches)
         timings["matching"] = time.perf_counter() - start
 
+        # Room for the matches in the copy and, at the commit, in the original and its log.
+        db.check_free_space(path.parent, 3 * 16 * pair_matches.num_matches + 2**22,
+                            "writing the matches")
+        logger.info("stage: write")
         result = db.write_matches(
             staged, features, pair_matches, overwrite=options.overwrite,
             skip_geometric_verification=options.skip_geometric_verification,
             verification_options=verification_options, num_threads=options.num_threads,
             random_seed=options.random_seed, progress=options.progress)
+        logger.info("stage: commit")
+        start = time.perf_counter()
+        stage.commit(overwrite=options.overwrite)
+        result.seconds_write += time.perf_counter() - start
+        logger.info("stage: done")
     timings["write"] = result.seconds_write
     timings["verification"] = result.seconds_verification
     timings["total"] = time.perf_counter() - total_start

@@ -306,6 +306,9 @@ class MultiMatchOptions(_Options):
         "Replace matches and two-view geometries already in the database.")
     num_threads: int = _opt(-1,
         "Threads for nearest-neighbour search and verification; -1 = all cores.")
+    busy_timeout: float = _opt(60.0, "Seconds to wait for another program's lock on the "
+                               "database (COLMAP's GUI, a pipeline still writing) before "
+                               "refusing; nothing is written then.")
     random_seed: int = _opt(0, "Seed of every random choice: IVF k-means, and COLMAP's RANSAC "
                             "unless the verification options seed it; same seed, same result")
     progress: bool = _opt(True,
@@ -317,7 +320,11 @@ class MultiMatchOptions(_Options):
         _require(self.min_track_length >= 2, "min_track_length", self.min_track_length, ">= 2")
         _require(self.num_threads == -1 or self.num_threads >= 1, "num_threads", self.num_threads,
                  "-1 (all cores) or >= 1")
-        _require(self.random_seed >= 0, "random_seed", self.random_seed, ">= 0")
+        _require(isinstance(self.num_threads, int) and self.num_threads < 2**15, "num_threads",
+                 self.num_threads, "below 32768")
+        _require(isinstance(self.random_seed, int) and 0 <= self.random_seed < 2**31,
+                 "random_seed", self.random_seed, "an integer in [0, 2^31) (COLMAP's int)")
+        _require(self.busy_timeout >= 0, "busy_timeout", self.busy_timeout, ">= 0 seconds")
         self.neighbors.check()
         self.geometry.check()
         self.quickmatch.check()

@@ -1,0 +1,41 @@
+"""Signals as exceptions: SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt in the main
+thread, so every ``finally`` and context manager runs (staged copies removed, locks
+released, SQLite transactions rolled back) and the command exits 128 + the signal.
+
+After the first signal, later ones are only recorded: a second Ctrl-C cannot cut the
+clean-up short (SIGKILL still can; the next run then removes what was left).
+"""
+
+from __future__ import annotations
+
+import signal
+
+_received: list[int] = []
+HANDLED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def _record(signum, frame) -> None:
+    _received.append(signum)
+
+
+def _interrupt(signum, frame) -> None:
+    _received.append(signum)
+    for other in HANDLED:
+        signal.signal(other, _record)
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def install() -> None:
+    """Route the signals to KeyboardInterrupt (main thread of the main interpreter only)."""
+    for signum in HANDLED:
+        signal.signal(signum, _interrupt)
+
+
+def received() -> int | None:
+    """The first signal received, or None."""
+    return _received[0] if _received else None
+
+
+def exit_status(default: int = 130) -> int:
+    signum = received()
+    return 128 + int(signum) if signum is not None else default

@@ -51,7 +51,9 @@ from .evaluate import (component_labels, pairwise_match_accuracy, pose_auc,
 from .mapping import incremental_mapping
 from .matcher import match_database
 from .options import Method, MultiMatchOptions
-from .reconstruct import extract_features, list_images, load_ground_truth
+from . import workspace as ws
+from .reconstruct import (extract_features, extraction_options, list_images,
+                          load_ground_truth)
 from .tracks import length_histogram
 
 logger = logging.getLogger(__name__)
@@ -168,7 +170,7 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
     image_path, workspace = Path(image_path), Path(workspace_path)
     names = list_images(image_path)
     truth = load_ground_truth(ground_truth, names) if ground_truth is not None else None
-    workspace.mkdir(parents=True, exist_ok=True)
+    db.check_verification_options(verification_options)
     verification_options = verification_options or pycolmap.TwoViewGeometryOptions()
     if verification_options.ransac.random_seed == -1:
         verification_options = pycolmap.TwoViewGeometryOptions(verification_options.todict())
@@ -183,14 +185,36 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
                  "random_seed": options.random_seed,
                  "ground_truth": str(ground_truth) if ground_truth else None})
 
+    with ws.open_workspace(workspace) as lock:
+        _compare_in(lock, report, image_path, workspace, names, truth, methods, options,
+                    verification_options, camera_model=camera_model,
+                    single_camera=single_camera, max_image_size=max_image_size,
+                    max_num_features=max_num_features, redo=redo, total_start=total_start)
+    return report
+
+
+def _compare_in(lock, report, image_path, workspace, names, truth, methods, options,
+                verification_options, *, camera_model, single_camera, max_image_size,
+                max_num_features, redo, total_start) -> None:
+    """compare()'s work, in the workspace it has locked."""
     features_path = workspace / "features.db"
     start = time.perf_counter()
-    stale = features_path.exists() and set(db.image_names(features_path)) != set(names)
-    if redo or stale or not features_path.exists():
+    extraction = extraction_options(camera_model=camera_model, single_camera=single_camera,
+                                    max_image_size=max_image_size,
+                                    max_num_features=max_num_features)
+    state = ws.read_state(workspace)
+    records = ws.image_records(image_path, names, state.get("features", {}).get("images"))
+    why = ("--redo" if redo else "no features in the workspace"
+           if not features_path.exists() else ws.features_stale(state, records, extraction))
+    if why is not None:
+        if features_path.exists():
+            logger.warning("extracting features again: %s", why)
         extract_features(image_path, features_path, camera_model=camera_model,
                          single_camera=single_camera, max_image_size=max_image_size,
                          max_num_features=max_num_features, num_threads=options.num_threads,
                          progress=options.progress)
+        ws.write_state(workspace, {"features": {"options": extraction, "images": records}},
+                       lock)
     report.timings["extraction"] = time.perf_counter() - start
     feature_set = None
 
@@ -264,10 +288,9 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
     (workspace / "report.json").write_text(json.dumps(vars(report), indent=2, default=str))
     (workspace / "report.md").write_text(
         f"# Matcher comparison\n\nImages: `{image_path}` ({len(names)}); ground truth: "
-        f"`{ground_truth}`\n\n{report.summary()}\n\n"
+        f"`{report.options['ground_truth']}`\n\n{report.summary()}\n\n"
         + ("![AUC](auc.png)\n\n" if truth is not None else "")
         + "![track lengths](track_lengths.png)\n")
-    return report
 
 
 @functools.cache  # one load attempt, one warning per process

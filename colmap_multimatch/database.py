@@ -576,6 +576,29 @@ def count_verified_pairs(database: "pycolmap.Database") -> int:
                if len(geometry.inlier_matches))
 
 
+def run_in_thread(function, *, tick=None) -> None:
+    """Run ``function`` in a daemon worker thread and wait for it, calling ``tick`` every
+    half second; its exception is re-raised here. The main thread stays in Python, so a
+    signal interrupts the wait at once (COLMAP's C++ in the main thread would delay it to
+    the end of the pipeline)."""
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            function()
+        except BaseException as error:  # re-raised in the caller's thread
+            errors.append(error)
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    while worker.is_alive():
+        worker.join(timeout=0.5)
+        if tick is not None:
+            tick()
+    if errors:
+        raise errors[0]
+
+
 def run_with_progress(function, *, total: int, desc: str, unit: str,
                       progress: bool = True) -> None:
     """Run a pycolmap pipeline call in a worker thread under a bar that shows elapsed time.
@@ -589,24 +612,12 @@ def run_with_progress(function, *, total: int, desc: str, unit: str,
     """
     from tqdm.auto import tqdm
 
-    errors: list[BaseException] = []
-
-    def run() -> None:
-        try:
-            function()
-        except BaseException as error:  # re-raised in the caller's thread
-            errors.append(error)
-
-    worker = threading.Thread(target=run, daemon=True)
     bar = tqdm(total=None, desc=f"{desc} ({total} {unit})", disable=not progress, leave=False,
                bar_format="{desc}: {elapsed}")
-    worker.start()
-    while worker.is_alive():
-        worker.join(timeout=0.5)
-        bar.refresh()
-    bar.close()
-    if errors:
-        raise errors[0]
+    try:
+        run_in_thread(function, tick=bar.refresh)
+    finally:
+        bar.close()
 
 
 def verify(database_path: Path, verification_options=None, *, num_threads: int = -1,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pycolmap
 
-from .database import count_verified_pairs, open_database
+from .database import count_verified_pairs, open_database, run_in_thread
 
 logger = logging.getLogger(__name__)
 
@@ -76,14 +76,18 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
     output.mkdir(parents=True, exist_ok=True)
     options = options or pycolmap.IncrementalPipelineOptions()
     start = time.perf_counter()
+    result: list = []
     with tqdm(total=num_images, desc="incremental mapping", unit="image",
               disable=not progress, leave=False) as bar:
         def next_image() -> None:
             bar.update(1)
         callbacks = ({"initial_image_pair_callback": lambda: bar.update(2),
                       "next_image_callback": next_image} if progress else {})
-        reconstructions = pycolmap.incremental_mapping(
-            str(database_path), str(image_path), str(output), options=options, **callbacks)
+        # In a worker thread, so that Ctrl-C and SIGTERM reach the main thread at once (the
+        # callbacks run in the worker, never raising into COLMAP).
+        run_in_thread(lambda: result.append(pycolmap.incremental_mapping(
+            str(database_path), str(image_path), str(output), options=options, **callbacks)))
+    reconstructions = result[0]
     seconds = time.perf_counter() - start
     summaries = [summarize_model(index, rec, num_images) for index, rec in reconstructions.items()]
     summaries.sort(key=lambda s: (-s.num_registered_images, -s.num_points3D))

@@ -6,6 +6,7 @@ in the workspace (features, matches) is reused unless ``redo`` is asked for.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -29,6 +30,9 @@ IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".ppm", ".
 def list_images(image_path: str | os.PathLike) -> list[str]:
     """Names (relative paths) of the image files under a folder, sorted."""
     folder = Path(image_path)
+    if folder.is_file():
+        raise NotADirectoryError(f"--image_path {str(folder)!r} is a file: name the folder "
+                                 "that holds the images")
     if not folder.is_dir():
         raise FileNotFoundError(f"image folder {str(folder)!r} does not exist")
     names = sorted(str(p.relative_to(folder)) for p in folder.rglob("*")
@@ -68,8 +72,7 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
     Raises ValueError, leaving ``database_path`` as it was, if some image cannot be read.
     """
     names = list_images(image_path)
-    staged = database_path.with_name(f".{database_path.name}.extracting.tmp")
-    db.remove_database_files(staged)
+    database_path = Path(database_path)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     extraction = pycolmap.FeatureExtractionOptions()
@@ -80,7 +83,9 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
     if peak_threshold is not None:
         extraction.sift.peak_threshold = peak_threshold
     mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.AUTO
-    try:
+    # The database's own run lock: one writer, and a dead run's staged file is removed.
+    with db.RunLock(database_path) as lock:
+        staged = lock.staged("extracting")
         db.run_with_progress(
             lambda: pycolmap.extract_features(str(staged), str(image_path), camera_mode=mode,
                                               reader_options=reader,
@@ -89,13 +94,34 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
             total=len(names), desc="feature extraction", unit="images", progress=progress)
         unreadable = sorted(set(names) - set(db.image_names(staged)))
         if unreadable:
-            shown = ", ".join(unreadable[:5]) + (" ..." if len(unreadable) > 5 else "")
-            raise ValueError(f"{len(unreadable)} of {len(names)} images in {str(image_path)!r} "
-                             f"could not be read: {shown}; fix or remove them and run again")
+            raise ValueError(_unreadable_message(image_path, names, unreadable, single_camera))
         db.checkpoint(staged)  # the rename below carries the file only, not its -wal
         os.replace(staged, database_path)
-    finally:
-        db.remove_database_files(staged)
+
+
+def _unreadable_message(image_path: Path, names: list[str], unreadable: list[str],
+                        single_camera: bool) -> str:
+    """Why extraction skipped images: COLMAP's single camera refuses other image sizes."""
+    shown = ", ".join(unreadable[:5]) + (" ..." if len(unreadable) > 5 else "")
+    sizes = {}
+    try:
+        from PIL import Image
+
+        for name in names:
+            with contextlib.suppress(Exception), Image.open(Path(image_path) / name) as image:
+                sizes[name] = image.size
+    except ImportError:
+        pass
+    readable = [n for n in unreadable if n in sizes]
+    if single_camera and readable and len(set(sizes.values())) > 1:
+        kept = sorted({sizes[n] for n in names if n in sizes and n not in unreadable})
+        return (f"{len(unreadable)} of {len(names)} images in {str(image_path)!r} differ in "
+                f"size from the others (e.g. {readable[0]!r} is {sizes[readable[0]][0]}x"
+                f"{sizes[readable[0]][1]}, the single camera {kept[0][0] if kept else '?'}x"
+                f"{kept[0][1] if kept else '?'}): pass --ImageReader.single_camera 0 to give "
+                "each image its own camera")
+    return (f"{len(unreadable)} of {len(names)} images in {str(image_path)!r} could not be "
+            f"read: {shown}; fix or remove them and run again")
 
 
 @dataclass
@@ -103,6 +129,8 @@ class ReconstructReport:
     workspace_path: str
     num_images: int
     reused: list[str] = field(default_factory=list)
+    #: What was redone, and why (changed images or options).
+    redone: dict[str, str] = field(default_factory=dict)
     match: dict = field(default_factory=dict)
     models: list[dict] = field(default_factory=list)
     auc: dict | None = None
@@ -114,6 +142,8 @@ class ReconstructReport:
         lines = [f"workspace: {self.workspace_path}"]
         if self.reused:
             lines.append(f"reused from the workspace: {', '.join(self.reused)}")
+        for what, why in self.redone.items():
+            lines.append(f"{what} made again: {why}")
         if self.match:
             lines.append(f"matcher: {self.match.get('num_tracks', '?')} tracks, "
                          f"{self.match.get('num_verified_pairs', '?')} verified pairs, "
@@ -133,65 +163,133 @@ class ReconstructReport:
         return "\n".join(lines)
 
 
+def extraction_options(*, camera_model: str, single_camera: bool, max_image_size: int,
+                       max_num_features: int) -> dict:
+    """The options that make the features, as the workspace records them."""
+    return {"camera_model": camera_model, "single_camera": single_camera,
+            "max_image_size": max_image_size, "max_num_features": max_num_features}
+
+
+def matcher_record(options: MultiMatchOptions, verification_options) -> dict:
+    """The options that make the matches, as the workspace records them (effective ones:
+    presets applied; what does not change the matches left out)."""
+    matcher = options.effective().todict()
+    for key in ("overwrite", "progress", "num_threads", "busy_timeout"):
+        matcher.pop(key, None)
+    verification = (verification_options or pycolmap.TwoViewGeometryOptions()).todict()
+    return {"matcher": matcher, "verification": verification}
+
+
 def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
                 options: MultiMatchOptions | None = None, verification_options=None,
                 ground_truth: str | os.PathLike | None = None, camera_model: str = "SIMPLE_RADIAL",
                 single_camera: bool = True, max_image_size: int = 3200,
                 max_num_features: int = 8192, redo: bool = False) -> ReconstructReport:
-    """Image folder -> features -> multi-image matching -> incremental mapping -> report."""
+    """Image folder -> features -> multi-image matching -> incremental mapping -> report.
+
+    Features and matches already in the workspace are reused only when what made them still
+    holds (the images' content, the extraction and matcher options; ``state.json``). The
+    model is mapped into a staging folder and replaces ``sparse/`` only on success: a failed
+    mapping raises and keeps the previous model and report.
+
+    Raises
+    ------
+    NoModelError
+        No model could be reconstructed (the previous one, if any, is kept).
+    """
     from . import __version__
+    from . import workspace as ws
     from .evaluate import best_model_auc
     from .mapping import incremental_mapping
 
     options = options or MultiMatchOptions()
     options.check()
+    db.check_verification_options(verification_options)
     image_path, workspace = Path(image_path), Path(workspace_path)
     names = list_images(image_path)
     truth = load_ground_truth(ground_truth, names) if ground_truth is not None else None
-    workspace.mkdir(parents=True, exist_ok=True)
-    database_path = workspace / "database.db"
-    report = ReconstructReport(
-        workspace_path=str(workspace), num_images=len(names),
-        versions={"colmap_multimatch": __version__, "pycolmap": pycolmap.__version__,
-                  "python": platform.python_version()},
-        options={"matcher": options.todict(), "camera_model": camera_model,
-                 "single_camera": single_camera, "max_image_size": max_image_size,
-                 "max_num_features": max_num_features, "random_seed": options.random_seed})
+    extraction = extraction_options(camera_model=camera_model, single_camera=single_camera,
+                                    max_image_size=max_image_size,
+                                    max_num_features=max_num_features)
+    record = matcher_record(options, verification_options)
+    with ws.open_workspace(workspace) as lock:
+        database_path = workspace / "database.db"
+        sparse = workspace / "sparse"
+        ws.recover(sparse)
+        state = ws.read_state(workspace)
+        report = ReconstructReport(
+            workspace_path=str(workspace), num_images=len(names),
+            versions={"colmap_multimatch": __version__, "pycolmap": pycolmap.__version__,
+                      "python": platform.python_version()},
+            options={"matcher": record["matcher"], "verification": record["verification"],
+                     **extraction, "random_seed": options.random_seed})
 
-    start = time.perf_counter()
-    stale = database_path.exists() and set(db.image_names(database_path)) != set(names)
-    if stale:
-        logger.warning("the images in %s changed since %s was made: extracting again",
-                       image_path, database_path)
-    if redo or stale or not database_path.exists():
-        extract_features(image_path, database_path, camera_model=camera_model,
-                         single_camera=single_camera, max_image_size=max_image_size,
-                         max_num_features=max_num_features, num_threads=options.num_threads,
-                         progress=options.progress)
-        matched = False
-    else:
-        report.reused.append("features")
-        matched = db.existing_matches(database_path)[1] > 0
-    report.timings["extraction"] = time.perf_counter() - start
+        start = time.perf_counter()
+        records = ws.image_records(image_path, names,
+                                   state.get("features", {}).get("images"))
+        why = ("--redo" if redo else "no database in the workspace"
+               if not database_path.exists() else ws.features_stale(state, records, extraction))
+        if why is None:
+            report.reused.append("features")
+        else:
+            if database_path.exists():
+                logger.warning("extracting features again: %s", why)
+                report.redone["features"] = why
+            logger.info("stage: extraction")
+            extract_features(image_path, database_path, camera_model=camera_model,
+                             single_camera=single_camera, max_image_size=max_image_size,
+                             max_num_features=max_num_features, num_threads=options.num_threads,
+                             progress=options.progress)
+            # Recorded once the new database is in place (a failed extraction keeps the old).
+            state = {"features": {"options": extraction, "images": records}}
+            ws.write_state(workspace, state, lock)
+        report.timings["extraction"] = time.perf_counter() - start
 
-    start = time.perf_counter()
-    if matched:
-        report.reused.append("matches")
-    else:
-        match_options = replace(options, overwrite=True)
-        summary: MatchSummary = match_database(database_path, match_options,
-                                               verification_options=verification_options)
-        report.match = summary.todict()
-    report.timings["matching"] = time.perf_counter() - start
+        start = time.perf_counter()
+        why = "--redo" if redo else ws.matches_stale(state, record)
+        if why is None and db.existing_matches(database_path)[1] > 0:
+            report.reused.append("matches")
+            report.match = state["matches"].get("summary", {})
+        else:
+            if "matches" in state:
+                logger.warning("matching again: %s", why)
+                report.redone["matches"] = why
+            state.pop("matches", None)
+            ws.write_state(workspace, state, lock)
+            summary: MatchSummary = match_database(
+                database_path, replace(options, overwrite=True),
+                verification_options=verification_options)
+            report.match = summary.todict()
+            state["matches"] = {"options": record, "summary": report.match}
+            ws.write_state(workspace, state, lock)
+        report.timings["matching"] = time.perf_counter() - start
+        if not report.match.get("num_verified_pairs", 1):
+            raise NoModelError(
+                f"COLMAP's verification kept no image pair of the {report.num_images} images "
+                "(the matcher wrote " f"{report.match.get('num_pairs_written', 0)}): the images "
+                "may not overlap, or have too few features (--SiftExtraction.max_num_features);"
+                " the previous model, if any, is kept")
 
-    sparse = workspace / "sparse"
-    shutil.rmtree(sparse, ignore_errors=True)
-    reconstructions, models, seconds = incremental_mapping(database_path, image_path, sparse,
-                                                           progress=options.progress)
-    report.timings["mapping"] = seconds
-    report.models = [m.todict() for m in models]
-    if truth is not None:
-        report.auc = best_model_auc(list(reconstructions.values()), truth)
-    (workspace / "report.json").write_text(json.dumps(
-        {k: v for k, v in vars(report).items()}, indent=2, default=str))
+        staging = lock.staged("sparse")
+        logger.info("stage: mapping")
+        reconstructions, models, seconds = incremental_mapping(database_path, image_path,
+                                                               staging, progress=options.progress)
+        report.timings["mapping"] = seconds
+        report.models = [m.todict() for m in models]
+        if not models:
+            raise NoModelError(
+                f"incremental mapping built no model from the {report.match.get('num_verified_pairs', '?')} "
+                "verified image pairs; the previous model, if any, is kept in "
+                f"{str(sparse)!r}")
+        if truth is not None:
+            report.auc = best_model_auc(list(reconstructions.values()), truth)
+        logger.info("stage: swap")
+        ws.swap_in(staging, sparse)
+        ws.write_json_atomically(workspace / "report.json", vars(report),
+                                 lock.staged("report.json"))
+        logger.info("stage: done")
     return report
+
+
+class NoModelError(RuntimeError):
+    """No model was reconstructed; the workspace keeps its previous one."""

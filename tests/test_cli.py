@@ -123,13 +123,19 @@ def test_matcher_then_mapper_on_the_sample_scene(box_db, tmp_path, capsys):
     assert best == 10
     assert f"{best}/10 images registered" in captured.out
 
-    # reconstruct on a workspace holding this matched database: everything is reused.
+    # A database brought into a workspace: nothing records the images it came from, so
+    # reconstruct extracts again and says why; a second run then reuses everything.
     workspace = tmp_path / "workspace"
     workspace.mkdir()
     shutil.copy(box_db, workspace / "database.db")
-    code = main(["reconstruct", "--image_path", str(SAMPLE_SCENE / "images"),
-                 "--workspace_path", str(workspace), "--ground_truth",
-                 str(SAMPLE_SCENE / "gt_colmap"), "--no_progress"])
+    argv = ["reconstruct", "--image_path", str(SAMPLE_SCENE / "images"),
+            "--workspace_path", str(workspace), "--ground_truth",
+            str(SAMPLE_SCENE / "gt_colmap"), "--no_progress"]
+    code = main(argv)
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "features made again: the workspace has no record" in captured.out
+    code = main(argv)
     captured = capsys.readouterr()
     assert code == 0, captured.err
     assert "reused from the workspace: features, matches" in captured.out

@@ -133,7 +133,18 @@ def matches_stale(state: dict, matcher: dict) -> str | None:
     if not recorded:
         return "the workspace has no matches made from its current features"
     if recorded.get("options") != matcher:
-        changed = sorted(k for k in set(matcher) | set(recorded.get("options", {}))
-                         if matcher.get(k) != recorded.get("options", {}).get(k))
-        return f"the matcher options changed ({', '.join(changed)})"
+        old, new = _flat(recorded.get("options", {})), _flat(matcher)
+        changed = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        return f"the matcher options changed ({', '.join(changed[:6])})"
     return None
+
+
+def _flat(options: dict, prefix: str = "") -> dict:
+    """{"matcher.geometry.max_error": 1.5, ...} of nested option dicts."""
+    out = {}
+    for key, value in options.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out

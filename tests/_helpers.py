@@ -17,7 +17,8 @@ import pycolmap
 from colmap_multimatch import MultiMatchOptions, NeighborBackend, NeighborOptions
 
 TESTS = Path(__file__).resolve().parent
-SAMPLE_SCENE = TESTS.parent / "sample_scenes" / "box"
+REPO = TESTS.parent
+SAMPLE_SCENE = REPO / "sample_scenes" / "box"
 SHARED_DATASETS = TESTS.parents[1] / "shared" / "datasets"
 
 #: COLMAP's pair id: image_id1 * MAX_NUM_IMAGES + image_id2 with image_id1 < image_id2.
@@ -48,8 +49,9 @@ def sha256(path: Path) -> str:
 
 
 def staged_leftovers(folder: Path) -> list[str]:
-    """Files the matcher stages beside a database (``.<name>.multimatch-*.tmp*``)."""
-    return sorted(p.name for p in Path(folder).iterdir() if ".multimatch-" in p.name)
+    """Files a run keeps beside a database while it works: its run lock
+    (``.<name>.multimatch.lock``) and staged copy (``.<name>.multimatch-<pid>.tmp*``)."""
+    return sorted(p.name for p in Path(folder).iterdir() if ".multimatch" in p.name)
 
 
 def copy_database(source: Path, target: Path) -> Path:

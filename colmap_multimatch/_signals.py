@@ -4,10 +4,16 @@ released, SQLite transactions rolled back) and the command exits 128 + the signa
 
 After the first signal, later ones are only recorded: a second Ctrl-C cannot cut the
 clean-up short (SIGKILL still can; the next run then removes what was left).
+
+Inside :func:`deferred` (the numba and OpenCV stages) a signal is only recorded and raised
+at the next :func:`checkpoint` (progress callbacks, stage ends): a KeyboardInterrupt raised
+while numba boxes a kernel's results corrupts the heap (measured: a SIGSEGV in about one in
+twenty interrupts during matching).
 """
 
 from __future__ import annotations
 
+import contextlib
 import signal
 
 _received: list[int] = []
@@ -18,11 +24,34 @@ def _record(signum, frame) -> None:
     _received.append(signum)
 
 
+_state = {"deferring": 0, "raised": False}
+
+
 def _interrupt(signum, frame) -> None:
     _received.append(signum)
     for other in HANDLED:
         signal.signal(other, _record)
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+    if not _state["deferring"]:
+        _state["raised"] = True
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def checkpoint() -> None:
+    """Raise the KeyboardInterrupt of a signal received while deferred (once)."""
+    if _received and not _state["raised"]:
+        _state["raised"] = True
+        raise KeyboardInterrupt(signal.Signals(_received[0]).name)
+
+
+@contextlib.contextmanager
+def deferred():
+    """Signals are recorded, and raised at a checkpoint or at the end of the block."""
+    _state["deferring"] += 1
+    try:
+        yield
+    finally:
+        _state["deferring"] -= 1
+    checkpoint()
 
 
 def install() -> None:

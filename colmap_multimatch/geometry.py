@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from . import _signals
+
 logger = logging.getLogger(__name__)
 
 
@@ -227,9 +229,19 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
     workers = num_threads if num_threads and num_threads > 0 else (os.cpu_count() or 1)
     if workers > 1 and len(runs) > 1:
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            estimates = list(pool.map(estimate, runs))
+            estimates = []
+            try:
+                for found in pool.map(estimate, runs):
+                    estimates.append(found)
+                    _signals.checkpoint()
+            except BaseException:
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
     else:
-        estimates = [estimate(run) for run in runs]
+        estimates = []
+        for run in runs:
+            estimates.append(estimate(run))
+            _signals.checkpoint()
     pairs, fundamentals, inliers = [], [], []
     for (start, _), found in zip(runs, estimates):
         if found is not None:

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from . import _signals
 from . import database as db
 from . import game, geometry
 from .features import FeatureSet
@@ -107,7 +108,7 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: 
                   disable=not progress, leave=False) as bar:
             members, strength = game.select_multi_features(
                 features.descriptors, features.image_index, counts, graph, game_options,
-                progress=bar.update, gate=gate)
+                progress=_checked(bar.update), gate=gate)
         survives, strength = game.validate_multi_features(
             members, features.image_index, features.num_images, features.normalized_coords,
             features.scales_normalized, game_options, seed=options.random_seed)
@@ -122,6 +123,14 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: 
     labels = drop_short_tracks(labels, options.min_track_length)
     check_tracks(labels, features.image_index)
     return labels, gate
+
+
+def _checked(update):
+    """A progress callback that is also a signal checkpoint (see ``_signals.deferred``)."""
+    def call(n=1):
+        update(n)
+        _signals.checkpoint()
+    return call
 
 
 def _min_num_inliers(verification_options) -> int:
@@ -185,28 +194,29 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         logger.info("stage: neighbors")
         start = time.perf_counter()
         with tqdm(total=features.num_images + 1, desc="nearest neighbours", unit="image",
-                  disable=not options.progress, leave=False) as bar:
+                  disable=not options.progress, leave=False) as bar, _signals.deferred():
             graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
-                              seed=options.random_seed, progress=bar.update)
+                              seed=options.random_seed, progress=_checked(bar.update))
         timings["neighbors"] = time.perf_counter() - start
 
         logger.info("stage: matching")
         start = time.perf_counter()
-        labels, gate = _cluster(features, graph, options, progress=options.progress)
-        first, second = track_feature_pairs(labels, features.image_index)
-        min_matches = 1
-        if gate is not None:
-            # Only what COLMAP's verification can keep is written: matches within the pair's
-            # geometry, pairs with at least its min_num_inliers of them.
-            min_matches = _min_num_inliers(verification_options)
-            gate = geometry.complete_view_graph(
-                gate, first, second, features.image_index, options.geometry,
-                min_num_inliers=min_matches, num_threads=options.num_threads)
-            admitted = gate.admits(first, second, features.image_index)
-            first, second = first[admitted], second[admitted]
-        pair_matches = feature_pairs_to_pair_matches(first, second, features.image_index,
-                                                     features.keypoint_index,
-                                                     min_matches=min_matches)
+        with _signals.deferred():
+            labels, gate = _cluster(features, graph, options, progress=options.progress)
+            first, second = track_feature_pairs(labels, features.image_index)
+            min_matches = 1
+            if gate is not None:
+                # Only what COLMAP's verification can keep is written: matches within the pair's
+                # geometry, pairs with at least its min_num_inliers of them.
+                min_matches = _min_num_inliers(verification_options)
+                gate = geometry.complete_view_graph(
+                    gate, first, second, features.image_index, options.geometry,
+                    min_num_inliers=min_matches, num_threads=options.num_threads)
+                admitted = gate.admits(first, second, features.image_index)
+                first, second = first[admitted], second[admitted]
+            pair_matches = feature_pairs_to_pair_matches(first, second, features.image_index,
+                                                         features.keypoint_index,
+                                                         min_matches=min_matches)
         timings["matching"] = time.perf_counter() - start
 
         # Room for the matches in the copy and, at the commit, in the original and its log.

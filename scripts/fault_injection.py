@@ -2,10 +2,11 @@
 """Kill colmap-multimatch at random moments and check that nothing is lost.
 
 On the bundled sample scene, each round starts one command as a user would (``python -m
-colmap_multimatch matcher`` on a copy of a features database, or ``reconstruct`` on a
-workspace that is empty or holds a previous model), sends it SIGKILL, SIGTERM or SIGINT
-after a random delay spread over the command's run (start-up, reading, matching, writing,
-verification, extraction, mapping), and then checks:
+colmap_multimatch matcher`` on a copy of a features database, or ``reconstruct --redo`` on a
+workspace that is empty or holds a previous model), waits until the command's log reaches
+the round's stage (start-up, read, neighbors, matching, write, verification, commit;
+extraction, mapping, swap), then a random delay more, sends SIGKILL, SIGTERM or SIGINT,
+and checks:
 
 - ``PRAGMA integrity_check`` is ok;
 - the database is byte-identical to before, or completely matched (as many matches and
@@ -34,6 +35,7 @@ import sqlite3
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -41,6 +43,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 SCENE = REPO / "sample_scenes" / "box"
 SIGNALS = [signal.SIGKILL, signal.SIGTERM, signal.SIGINT]
+STAGES = {"matcher": ["start-up", "read", "neighbors", "matching", "write", "verification",
+                      "commit"],
+          "reconstruct": ["start-up", "extraction", "matching", "verification", "mapping",
+                          "swap"]}
 
 
 def sha256(path: Path) -> str:
@@ -75,7 +81,7 @@ def command(kind: str, target: Path) -> list[str]:
         return base + ["matcher", "--database_path", str(target), "--no_progress",
                        "--overwrite", "1"]
     return base + ["reconstruct", "--image_path", str(SCENE / "images"), "--workspace_path",
-                   str(target), "--no_progress"]
+                   str(target), "--no_progress", "--redo"]
 
 
 def run(argv: list[str], timeout: float = 600) -> subprocess.CompletedProcess:
@@ -118,7 +124,7 @@ def prepare(work: Path) -> dict:
             "workspace": workspace}
 
 
-def one_round(kind: str, signum: int, delay: float, work: Path, ref: dict,
+def one_round(kind: str, target_stage: str, signum: int, delay: float, work: Path, ref: dict,
               previous_model: bool) -> dict:
     failures = []
     if kind == "matcher":
@@ -133,17 +139,33 @@ def one_round(kind: str, signum: int, delay: float, work: Path, ref: dict,
             old_points = (target / "sparse" / "0" / "points3D.bin").read_bytes()
         else:
             target.mkdir(parents=True)
-    child = subprocess.Popen(command(kind, target), stdout=subprocess.PIPE,
+    child = subprocess.Popen(command(kind, target), stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines: list[str] = []
+    reached = threading.Event()
+
+    def read() -> None:
+        for line in child.stderr:
+            lines.append(line)
+            if target_stage != "start-up" and f"stage: {target_stage}" in line:
+                reached.set()
+        reached.set()  # the process ended first
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    if target_stage != "start-up":
+        reached.wait(timeout=300)
     time.sleep(delay)
     child.send_signal(signum)
     try:
-        _, stderr = child.communicate(timeout=300)
+        child.wait(timeout=300)
     except subprocess.TimeoutExpired:
         child.kill()
-        _, stderr = child.communicate()
+        child.wait()
         failures.append("did not exit within 300 s of the signal")
+    reader.join(timeout=10)
+    stderr = "".join(lines)
     stage = last_stage(stderr)
     finished = child.returncode == 0
     expected = {signal.SIGKILL: -9, signal.SIGTERM: 143, signal.SIGINT: 130}[signum]
@@ -193,7 +215,7 @@ def one_round(kind: str, signum: int, delay: float, work: Path, ref: dict,
         failures.append(f"left after the rerun: {left}")
     shutil.rmtree(work / "round")
     return {"command": kind, "signal": signal.Signals(signum).name, "delay": round(delay, 2),
-            "stage": stage, "finished_before_signal": finished, "outcome": outcome,
+            "target": target_stage, "stage": stage, "finished_before_signal": finished, "outcome": outcome,
             "previous_model": previous_model, "failures": failures}
 
 
@@ -211,15 +233,21 @@ def main(argv=None) -> int:
         print(f"uninterrupted: matcher {ref['seconds']['matcher']:.1f} s, reconstruct "
               f"{ref['seconds']['reconstruct']:.1f} s; {ref['matched'][0]} matched pairs")
         rounds = []
+        order = {kind: [] for kind in STAGES}  # each stage once per cycle, in random order
         for k in range(args.kills):
             kind = "matcher" if k % 2 == 0 else "reconstruct"
+            if not order[kind]:
+                order[kind] = rng.sample(STAGES[kind], len(STAGES[kind]))
+            target_stage = order[kind].pop()
             signum = SIGNALS[(k // 2) % len(SIGNALS)]
-            delay = rng.uniform(0.0, ref["seconds"][kind])
-            result = one_round(kind, signum, delay, work, ref, previous_model=(k // 2) % 2 == 1)
+            delay = rng.uniform(0.0, 1.2 if target_stage == "start-up" else 0.3)
+            result = one_round(kind, target_stage, signum, delay, work, ref,
+                               previous_model=(k // 2) % 2 == 1)
             rounds.append(result)
             mark = "FAIL " + "; ".join(result["failures"]) if result["failures"] else "ok"
-            print(f"{k + 1:3d} {kind:11s} {result['signal']:7s} at {delay:5.2f} s "
-                  f"[{result['stage']}] -> {result['outcome']}: {mark}", flush=True)
+            print(f"{k + 1:3d} {kind:11s} {result['signal']:7s} {delay:4.2f} s after "
+                  f"{target_stage:12s} [last logged: {result['stage']}] -> "
+                  f"{result['outcome']}: {mark}", flush=True)
     counts = Counter((r["stage"], r["signal"]) for r in rounds)
     print("\nkills per stage and signal:")
     for (stage, name), n in sorted(counts.items()):

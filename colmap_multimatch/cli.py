@@ -56,7 +56,8 @@ def _add_field(parser, flag: str, dest: str, default, help_text: str = "", alias
     help_text = help_text.replace("%", "%%")  # argparse formats help with %
     if isinstance(default, bool):
         parser.add_argument(flag, *aliases, dest=dest, type=_parse_bool, nargs="?", const=True,
-                            default=None, metavar="0|1", help=f"{help_text} (default {int(default)})")
+                            default=None, metavar="0|1",
+                            help=f"{help_text} (default {int(default)})")
     elif isinstance(default, enum.Enum):
         parser.add_argument(flag, *aliases, dest=dest, choices=[m.value for m in type(default)],
                             default=None, help=f"{help_text} (default {default.value})")
@@ -228,7 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_matcher_options(matcher)
     matcher.set_defaults(run=_cmd_matcher)
 
-    mapper = commands.add_parser("mapper", help="pycolmap incremental mapping of a matched database")
+    mapper = commands.add_parser("mapper",
+                                 help="pycolmap incremental mapping of a matched database")
     mapper.add_argument("--database_path", required=True, type=Path)
     mapper.add_argument("--image_path", required=True, type=Path)
     mapper.add_argument("--output_path", required=True, type=Path)

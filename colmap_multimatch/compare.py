@@ -46,14 +46,19 @@ import numpy as np
 import pycolmap
 
 from . import database as db
-from .evaluate import (component_labels, pairwise_match_accuracy, pose_auc,
-                       relative_pose_errors, track_accuracy, track_consistency)
+from . import workspace as ws
+from .evaluate import (
+    component_labels,
+    pairwise_match_accuracy,
+    pose_auc,
+    relative_pose_errors,
+    track_accuracy,
+    track_consistency,
+)
 from .mapping import incremental_mapping
 from .matcher import match_database
 from .options import Method, MultiMatchOptions
-from . import workspace as ws
-from .reconstruct import (extract_features, extraction_options, list_images,
-                          load_ground_truth)
+from .reconstruct import extract_features, extraction_options, list_images, load_ground_truth
 from .tracks import length_histogram
 
 logger = logging.getLogger(__name__)
@@ -89,7 +94,8 @@ class CompareReport:
     options: dict = field(default_factory=dict)
 
     #: (column header, result key, format) of the comparison table.
-    COLUMNS = [("match+verif s", "seconds_matching", ".2f"), ("mapping s", "seconds_mapping", ".2f"),
+    COLUMNS = [("match+verif s", "seconds_matching", ".2f"),
+               ("mapping s", "seconds_mapping", ".2f"),
                ("verified pairs", "verified_pairs", "d"), ("inliers", "inlier_matches", "d"),
                ("tracks", "tracks", "d"), ("mean track", "mean_track_length", ".2f"),
                ("conflicted", "conflicted_share", ".3f"), ("registered", "registered", "d"),

@@ -86,6 +86,16 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
         No images, no descriptors anywhere, or descriptors of mixed dimensions.
     """
     name = str(label if label is not None else database_path)
+    try:
+        return _read_feature_set(database_path, name)
+    except (RuntimeError, ValueError) as error:
+        if "Check failed" not in str(error):
+            raise
+        raise ValueError(f"{name!r} is malformed ({' '.join(str(error).split())}): extract its "
+                         "features again (colmap feature_extractor)") from error
+
+
+def _read_feature_set(database_path: str | os.PathLike, name: str) -> FeatureSet:
     with open_database(database_path) as database:
         images = sorted(database.read_all_images(), key=lambda image: image.image_id)
         if not images:
@@ -320,7 +330,7 @@ class RunLock:
     def leftovers(self) -> list[Path]:
         return sorted(self.folder.glob(f"{glob.escape(self.prefix)}-*"))
 
-    def __enter__(self) -> "RunLock":
+    def __enter__(self) -> RunLock:
         while True:
             fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
@@ -489,7 +499,7 @@ def remove_database_files(path: Path) -> None:
 
 
 def _write_pair(database, image_id1: int, image_id2: int, matches: np.ndarray,
-                geometry: "pycolmap.TwoViewGeometry | None") -> None:
+                geometry: pycolmap.TwoViewGeometry | None) -> None:
     """One image pair's rows; the unit a failure test can interrupt."""
     database.write_matches(image_id1, image_id2, matches)
     if geometry is not None:
@@ -508,7 +518,7 @@ class WriteResult:
 
 def write_matches(database_path: str | os.PathLike, features: FeatureSet, pair_matches: PairMatches,
                   *, overwrite: bool = False, skip_geometric_verification: bool = False,
-                  verification_options: "pycolmap.TwoViewGeometryOptions | None" = None,
+                  verification_options: pycolmap.TwoViewGeometryOptions | None = None,
                   num_threads: int = -1, random_seed: int = -1,
                   progress: bool = True) -> WriteResult:
     """Write pairwise matches and make two-view geometries, as the exhaustive matcher would.
@@ -566,7 +576,7 @@ def write_matches(database_path: str | os.PathLike, features: FeatureSet, pair_m
                        seconds_write, seconds_verification)
 
 
-def count_verified_pairs(database: "pycolmap.Database") -> int:
+def count_verified_pairs(database: pycolmap.Database) -> int:
     """Image pairs whose two-view geometry has inlier matches.
 
     (``Database.num_verified_image_pairs`` counts every row, also the pairs that failed

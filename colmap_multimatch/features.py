@@ -76,7 +76,7 @@ class FeatureSet:
     @classmethod
     def from_arrays(cls, descriptors_per_image, keypoints_per_image=None, *, image_ids=None,
                     camera_ids=None, image_names=None, skipped_images=(),
-                    normalized_coords_per_image=None, focal_lengths=None) -> "FeatureSet":
+                    normalized_coords_per_image=None, focal_lengths=None) -> FeatureSet:
         """Stack per-image arrays into a FeatureSet.
 
         Parameters

@@ -68,7 +68,7 @@ class PairGeometry:
         keys = np.minimum(images_a, images_b) * self.num_images + np.maximum(images_a, images_b)
         return np.isin(keys, self.keys)
 
-    def joined(self, other: "PairGeometry") -> "PairGeometry":
+    def joined(self, other: PairGeometry) -> PairGeometry:
         """The geometries of both (of pairs in both: this one's)."""
         new = ~np.isin(other.keys, self.keys)
         keys = np.concatenate([self.keys, other.keys[new]])
@@ -78,7 +78,7 @@ class PairGeometry:
                             np.concatenate([self.num_inliers, other.num_inliers[new]])[order])
 
     @classmethod
-    def from_pairs(cls, num_images: int, pairs, fundamentals, num_inliers) -> "PairGeometry":
+    def from_pairs(cls, num_images: int, pairs, fundamentals, num_inliers) -> PairGeometry:
         """From (i, j) pairs (any order, i != j) and F mapping image i to image j."""
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
         fundamentals = np.asarray(fundamentals, np.float64).reshape(-1, 3, 3)

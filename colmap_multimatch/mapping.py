@@ -38,7 +38,7 @@ class ModelSummary:
                 f"{self.mean_observations_per_image:.1f} observations per image")
 
 
-def summarize_model(index: int, reconstruction: "pycolmap.Reconstruction",
+def summarize_model(index: int, reconstruction: pycolmap.Reconstruction,
                     num_images: int) -> ModelSummary:
     return ModelSummary(
         index=index,
@@ -53,9 +53,9 @@ def summarize_model(index: int, reconstruction: "pycolmap.Reconstruction",
 
 def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.PathLike,
                         output_path: str | os.PathLike,
-                        options: "pycolmap.IncrementalPipelineOptions | None" = None,
+                        options: pycolmap.IncrementalPipelineOptions | None = None,
                         *, progress: bool = True
-                        ) -> tuple[dict[int, "pycolmap.Reconstruction"], list[ModelSummary], float]:
+                        ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
     """pycolmap's incremental mapper on a matched database, with a progress bar.
 
     Returns

@@ -14,15 +14,20 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import _signals
+from . import _signals, game, geometry
 from . import database as db
-from . import game, geometry
 from .features import FeatureSet
 from .neighbors import knn_graph, set_num_threads
 from .options import Method, MultiMatchOptions
 from .quickmatch import quickmatch
-from .tracks import (check_tracks, drop_short_tracks, feature_pairs_to_pair_matches,
-                     length_histogram, track_feature_pairs, written_tracks)
+from .tracks import (
+    check_tracks,
+    drop_short_tracks,
+    feature_pairs_to_pair_matches,
+    length_histogram,
+    track_feature_pairs,
+    written_tracks,
+)
 
 logger = logging.getLogger(__name__)
 

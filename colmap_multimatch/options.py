@@ -115,7 +115,8 @@ class NeighborOptions(_Options):
                  "num_neighbors", self.num_neighbors, "an integer >= 1")
         _require(isinstance(self.backend, NeighborBackend), "backend", self.backend,
                  f"one of {[b.value for b in NeighborBackend]}")
-        _require(self.exact_max_features >= 0, "exact_max_features", self.exact_max_features, ">= 0")
+        _require(self.exact_max_features >= 0, "exact_max_features", self.exact_max_features,
+                 ">= 0")
         _require(self.ivf_lists_per_sqrt > 0, "ivf_lists_per_sqrt", self.ivf_lists_per_sqrt, "> 0")
         _require(self.ivf_assignments >= 1, "ivf_assignments", self.ivf_assignments, ">= 1")
 
@@ -282,7 +283,7 @@ class GameOptions(_Options):
         _require(self.max_iterations >= 1, "max_iterations", self.max_iterations, ">= 1")
         _require(self.batch_size >= 1, "batch_size", self.batch_size, ">= 1")
 
-    def effective(self) -> "GameOptions":
+    def effective(self) -> GameOptions:
         """The options the matcher plays with: these, or with ``preset="paper"`` the paper's."""
         if self.preset != GamePreset.PAPER:
             return self
@@ -330,7 +331,7 @@ class MultiMatchOptions(_Options):
         self.quickmatch.check()
         self.game.check()
 
-    def effective(self) -> "MultiMatchOptions":
+    def effective(self) -> MultiMatchOptions:
         """The options the matcher runs with: the game's preset applied (the paper's setting
         has no epipolar gate)."""
         game = self.game.effective()

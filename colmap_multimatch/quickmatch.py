@@ -170,7 +170,7 @@ def _break_tree(edge_order, child, parent, edge_length, image_index, distinctive
 
 def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.ndarray,
                distinctiveness: np.ndarray, *, rho_edge: float, num_images: int,
-               gate: "EpipolarGate | None" = None) -> np.ndarray:
+               gate: EpipolarGate | None = None) -> np.ndarray:
     """Break the tree into clusters under EC1 and EC2 (section 4.3), and with a ``gate``
     under EC3: no two features of the merged cluster break their images' epipolar geometry.
 

@@ -7,11 +7,9 @@ in the workspace (features, matches) is reused unless ``redo`` is asked for.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import platform
-import shutil
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -42,7 +40,7 @@ def list_images(image_path: str | os.PathLike) -> list[str]:
     return names
 
 
-def load_ground_truth(path: str | os.PathLike, image_names: list[str]) -> "pycolmap.Reconstruction":
+def load_ground_truth(path: str | os.PathLike, image_names: list[str]) -> pycolmap.Reconstruction:
     """A ground-truth COLMAP model whose image names match the folder's; ValueError if not."""
     path = Path(path)
     if not path.is_dir():
@@ -152,7 +150,8 @@ class ReconstructReport:
             lines.append("no model reconstructed")
         for model in self.models:
             lines.append(
-                f"model {model['index']}: {model['num_registered_images']}/{self.num_images} images "
+                f"model {model['index']}: {model['num_registered_images']}/{self.num_images} "
+                f"images "
                 f"registered, {model['num_points3D']} 3D points, mean track length "
                 f"{model['mean_track_length']:.2f}, mean reprojection error "
                 f"{model['mean_reprojection_error']:.3f} px")
@@ -278,9 +277,9 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
         report.models = [m.todict() for m in models]
         if not models:
             raise NoModelError(
-                f"incremental mapping built no model from the {report.match.get('num_verified_pairs', '?')} "
-                "verified image pairs; the previous model, if any, is kept in "
-                f"{str(sparse)!r}")
+                "incremental mapping built no model from the "
+                f"{report.match.get('num_verified_pairs', '?')} verified image pairs; the "
+                f"previous model, if any, is kept in {str(sparse)!r}")
         if truth is not None:
             report.auc = best_model_auc(list(reconstructions.values()), truth)
         logger.info("stage: swap")

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -26,11 +25,16 @@ import tempfile
 import time
 from pathlib import Path
 
-from colmap_multimatch import database as cmdb
 import pycolmap
-from colmap_multimatch.evaluate import (best_model_auc, component_labels,
-                                       pairwise_match_accuracy, track_accuracy,
-                                       track_consistency)
+
+from colmap_multimatch import database as cmdb
+from colmap_multimatch.evaluate import (
+    best_model_auc,
+    component_labels,
+    pairwise_match_accuracy,
+    track_accuracy,
+    track_consistency,
+)
 from colmap_multimatch.mapping import incremental_mapping
 from colmap_multimatch.reconstruct import extract_features
 
@@ -225,7 +229,8 @@ def cells(r: dict) -> list[str]:
     return [r["scene"], r["method"], f"{r['seconds_process']:.2f}",
             f"{r['time_ratio_to_first']:.2f}", share, f"{r['peak_memory_mib']:.0f}",
             str(r["pairs_written"]),
-            f"{r['verified_pairs']} ({100 * r['verified_pairs'] / max(r['pairs_written'], 1):.0f}%)",
+            f"{r['verified_pairs']} "
+            f"({100 * r['verified_pairs'] / max(r['pairs_written'], 1):.0f}%)",
             str(r["matches_written"]), f"{r['raw_precision']:.3f}", str(r["inlier_matches"]),
             str(r["conflicted_tracks"]), f"{r['registered']}/{r['images']}",
             f"{r['auc']['5']:.1f}", f"{r['raw_tracks']['correct_track_ratio']:.3f}"]

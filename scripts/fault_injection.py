@@ -215,7 +215,8 @@ def one_round(kind: str, target_stage: str, signum: int, delay: float, work: Pat
         failures.append(f"left after the rerun: {left}")
     shutil.rmtree(work / "round")
     return {"command": kind, "signal": signal.Signals(signum).name, "delay": round(delay, 2),
-            "target": target_stage, "stage": stage, "finished_before_signal": finished, "outcome": outcome,
+            "target": target_stage, "stage": stage, "finished_before_signal": finished,
+            "outcome": outcome,
             "previous_model": previous_model, "failures": failures}
 
 

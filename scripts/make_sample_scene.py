@@ -124,7 +124,8 @@ def main(argv=None) -> int:
     target = np.array([0.0, 0.0, 0.4])
     lines = []
     for i in range(args.num_images):
-        angle = np.radians(-args.arc_degrees / 2 + args.arc_degrees * i / max(1, args.num_images - 1))
+        angle = np.radians(-args.arc_degrees / 2
+                           + args.arc_degrees * i / max(1, args.num_images - 1))
         center = np.array([4.2 * np.cos(angle), 4.2 * np.sin(angle), 2.4 + 0.3 * np.sin(3 * angle)])
         rotation, translation = look_at(center, target)
         name = f"{i:04d}.png"
@@ -135,11 +136,13 @@ def main(argv=None) -> int:
                      f"{' '.join(f'{v:.12f}' for v in translation)} 1 {name}\n\n")
     gt = args.output / "gt_colmap"
     (gt / "cameras.txt").write_text(
-        "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+        "# Camera list with one line of data per camera:\n"
+        "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
         f"1 PINHOLE {WIDTH} {HEIGHT} {FOCAL} {FOCAL} {WIDTH / 2} {HEIGHT / 2}\n")
     (gt / "images.txt").write_text(
         "# Image list with two lines of data per image:\n"
-        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n"
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
         + "".join(lines))
     (gt / "points3D.txt").write_text("# 3D point list (empty: poses only)\n")
     print(f"wrote {args.num_images} images and gt_colmap/ to {args.output}")

@@ -195,7 +195,7 @@ def as_sets(raw: dict[tuple[int, int], np.ndarray]) -> dict[tuple[int, int], set
 
 def synthesize(database_path: Path, *, num_frames: int = 6, num_points3D: int = 120,
                num_points2D_without_point3D: int = 10, prior_focal_length: bool = False,
-               seed: int = 0) -> "pycolmap.Reconstruction":
+               seed: int = 0) -> pycolmap.Reconstruction:
     """pycolmap.synthesize_dataset into a new database: one rig, one camera, 640x480."""
     o = pycolmap.SyntheticDatasetOptions()
     o.num_rigs = 1
@@ -216,14 +216,14 @@ def synthesize(database_path: Path, *, num_frames: int = 6, num_points3D: int = 
         database.close()
 
 
-def point3D_ids(image: "pycolmap.Image") -> np.ndarray:
+def point3D_ids(image: pycolmap.Image) -> np.ndarray:
     return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], np.int64)
 
 
 @dataclass
 class SyntheticScene:
     database_path: Path
-    reconstruction: "pycolmap.Reconstruction"
+    reconstruction: pycolmap.Reconstruction
     #: image id -> true 3D point id of every keypoint row in the database (-1: outlier).
     point_ids: dict[int, np.ndarray]
 
@@ -300,7 +300,7 @@ def track_precision_recall(labels: np.ndarray, truth: np.ndarray) -> tuple[float
 
 
 
-def verified_pairs(database: "pycolmap.Database") -> int:
+def verified_pairs(database: pycolmap.Database) -> int:
     """Image pairs whose two-view geometry holds inlier matches."""
     return sum(1 for g in database.read_two_view_geometries()[1] if len(g.inlier_matches))
 

@@ -12,13 +12,26 @@ from pathlib import Path
 import pycolmap
 import pytest
 
-from colmap_multimatch import (GameOptions, GeometryOptions, Method, MultiMatchOptions, NeighborBackend, NeighborOptions,
-                               QuickMatchOptions)
+from _helpers import (
+    SAMPLE_SCENE,
+    as_sets,
+    assert_written_matches_valid,
+    read_raw_pairs,
+    read_two_view_configs,
+    staged_leftovers,
+    verified_pairs,
+)
+from colmap_multimatch import (
+    GameOptions,
+    GeometryOptions,
+    Method,
+    MultiMatchOptions,
+    NeighborBackend,
+    NeighborOptions,
+    QuickMatchOptions,
+)
 from colmap_multimatch.cli import main, options_from_dict
 from colmap_multimatch.options import SelectionPayoff
-
-from _helpers import (verified_pairs, SAMPLE_SCENE, as_sets, assert_written_matches_valid, read_raw_pairs,
-                      read_two_view_configs, staged_leftovers)
 
 
 def executable() -> list[str]:
@@ -279,7 +292,6 @@ def test_track_accuracy_script_scores_the_written_tracks(tmp_path):
     import json
 
     from _helpers import make_synthetic_database
-
     from colmap_multimatch import match_features
     from colmap_multimatch.database import read_feature_set
     from colmap_multimatch.evaluate import track_accuracy

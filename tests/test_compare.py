@@ -9,9 +9,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_multimatch.cli import main
-
 from _helpers import verified_pairs
+from colmap_multimatch.cli import main
 from colmap_multimatch.compare import compare
 from colmap_multimatch.evaluate import pose_auc, relative_pose_errors
 

@@ -4,6 +4,7 @@ two-view geometries written without verification. Real pycolmap databases throug
 from __future__ import annotations
 
 import re
+import shutil
 import sqlite3
 
 import numpy as np
@@ -11,17 +12,26 @@ import pycolmap
 import pytest
 
 import colmap_multimatch
-import shutil
-
 import colmap_multimatch.database as cdb
+from _helpers import (
+    as_sets,
+    assert_track_invariants,
+    assert_written_matches_valid,
+    exact_options,
+    expected_pair_matches,
+    make_synthetic_database,
+    options,
+    read_raw_pairs,
+    read_table_dump,
+    read_two_view_configs,
+    sha256,
+    staged_leftovers,
+    synthesize,
+    verified_pairs,
+)
 from colmap_multimatch import DatabaseNotEmptyError, FeatureSet, match_database, match_features
 from colmap_multimatch.database import read_feature_set, write_matches
 from colmap_multimatch.tracks import tracks_to_pair_matches
-
-from _helpers import (verified_pairs, as_sets, assert_track_invariants, assert_written_matches_valid,
-                      exact_options, expected_pair_matches, make_synthetic_database, options,
-                      read_raw_pairs, read_table_dump, read_two_view_configs, sha256,
-                      staged_leftovers, synthesize)
 
 Config = pycolmap.TwoViewGeometryConfiguration
 

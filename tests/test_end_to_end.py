@@ -11,13 +11,20 @@ import numpy as np
 import pycolmap
 import pytest
 
+from _helpers import (
+    assert_summary_agrees_with_database,
+    assert_written_matches_valid,
+    keypoint_counts,
+    options,
+    read_raw_pairs,
+    read_two_view_configs,
+    staged_leftovers,
+    verified_pairs,
+)
 from colmap_multimatch import QuickMatchOptions, match_database
 from colmap_multimatch.database import read_verified_matches
 from colmap_multimatch.evaluate import pose_auc, relative_pose_errors, track_consistency
 from colmap_multimatch.reconstruct import list_images, load_ground_truth, reconstruct
-
-from _helpers import (assert_summary_agrees_with_database, verified_pairs, assert_written_matches_valid, keypoint_counts, options, read_raw_pairs,
-                      read_two_view_configs, staged_leftovers)
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,15 @@ import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
-from colmap_multimatch.evaluate import (best_model_auc, fundamental_from_ground_truth,
-                                        pose_auc, relative_pose_errors,
-                                        symmetric_epipolar_distance, track_consistency)
-
 from _helpers import SAMPLE_SCENE
+from colmap_multimatch.evaluate import (
+    best_model_auc,
+    fundamental_from_ground_truth,
+    pose_auc,
+    relative_pose_errors,
+    symmetric_epipolar_distance,
+    track_consistency,
+)
 
 GT = SAMPLE_SCENE / "gt_colmap"
 

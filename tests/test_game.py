@@ -8,16 +8,20 @@ import math
 import numpy as np
 import pytest
 
+from _helpers import assert_track_invariants, make_synthetic_database, track_precision_recall
 from colmap_multimatch import GameOptions, Method, MultiMatchOptions, match_features
 from colmap_multimatch.database import read_feature_set
-from colmap_multimatch.game import (disjoint_labels, labels_to_members, members_to_table,
-                                    multi_feature_variance, one_per_image, play_selection_games,
-                                    replicator_dynamics, selection_hypotheses)
-from colmap_multimatch.quickmatch import quickmatch
+from colmap_multimatch.game import (
+    disjoint_labels,
+    labels_to_members,
+    members_to_table,
+    multi_feature_variance,
+    one_per_image,
+    play_selection_games,
+    replicator_dynamics,
+    selection_hypotheses,
+)
 from colmap_multimatch.neighbors import knn_graph
-
-from _helpers import assert_track_invariants, make_synthetic_database, track_precision_recall
-
 
 # ----------------------------------------------------------------- replicator dynamics
 

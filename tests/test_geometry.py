@@ -7,8 +7,12 @@ import numpy as np
 
 from colmap_multimatch.evaluate import symmetric_epipolar_distance
 from colmap_multimatch.game import play_selection_games
-from colmap_multimatch.geometry import (PairGeometry, epipolar_gate, estimate_pair_geometry,
-                                        putative_matches)
+from colmap_multimatch.geometry import (
+    PairGeometry,
+    epipolar_gate,
+    estimate_pair_geometry,
+    putative_matches,
+)
 from colmap_multimatch.neighbors import knn_graph
 from colmap_multimatch.options import NeighborBackend, NeighborOptions
 
@@ -167,8 +171,14 @@ def test_without_any_two_view_geometry_the_game_warns_and_finds_nothing(caplog):
     no epipolar geometry; the gate then leaves no track and says how to match without it."""
     import logging
 
-    from colmap_multimatch import (FeatureSet, GameOptions, GeometryOptions, Method,
-                                   MultiMatchOptions, match_features)
+    from colmap_multimatch import (
+        FeatureSet,
+        GameOptions,
+        GeometryOptions,
+        Method,
+        MultiMatchOptions,
+        match_features,
+    )
 
     rng = np.random.default_rng(5)
     base = rng.normal(size=(60, 32))

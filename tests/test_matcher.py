@@ -7,14 +7,24 @@ import numpy as np
 import pycolmap
 import pytest
 
+from _helpers import (
+    as_sets,
+    assert_summary_agrees_with_database,
+    assert_track_invariants,
+    assert_written_matches_valid,
+    exact_options,
+    expected_pair_matches,
+    keypoint_counts,
+    make_synthetic_database,
+    options,
+    point3D_ids,
+    read_raw_pairs,
+    synthesize,
+    track_precision_recall,
+)
 from colmap_multimatch import MatchSummary, match_database, match_features
 from colmap_multimatch.database import read_feature_set, read_verified_matches
 from colmap_multimatch.evaluate import track_consistency
-
-from _helpers import (assert_summary_agrees_with_database, as_sets, assert_track_invariants, assert_written_matches_valid,
-                      exact_options, expected_pair_matches, keypoint_counts,
-                      make_synthetic_database, options, point3D_ids, read_raw_pairs,
-                      synthesize, track_precision_recall)
 
 
 def test_synthesized_views_of_a_point_have_identical_descriptors(tmp_path):

@@ -8,13 +8,16 @@ import math
 import numpy as np
 import pytest
 
-from colmap_multimatch import (FeatureSet, NeighborBackend, NeighborOptions,
-                               QuickMatchOptions, match_features)
-from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, NeighborGraph, knn_graph
-from colmap_multimatch.quickmatch import (break_tree, build_tree, density, density_rank,
-                                          quickmatch)
-
 from _helpers import assert_track_invariants, exact_options, options, track_precision_recall
+from colmap_multimatch import (
+    FeatureSet,
+    NeighborBackend,
+    NeighborOptions,
+    QuickMatchOptions,
+    match_features,
+)
+from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, NeighborGraph, knn_graph
+from colmap_multimatch.quickmatch import break_tree, build_tree, density, density_rank, quickmatch
 
 EXACT = NeighborOptions(backend=NeighborBackend.EXACT)
 

@@ -10,14 +10,16 @@ import numpy as np
 import pycolmap
 import pytest
 
+from _helpers import SHARED_DATASETS, assert_written_matches_valid, keypoint_counts, options
 from colmap_multimatch import GeometryOptions, Method, match_database, match_features
 from colmap_multimatch.database import read_feature_set
-from colmap_multimatch.evaluate import (fundamental_from_ground_truth,
-                                        symmetric_epipolar_distance, track_accuracy,
-                                        track_consistency)
+from colmap_multimatch.evaluate import (
+    fundamental_from_ground_truth,
+    symmetric_epipolar_distance,
+    track_accuracy,
+    track_consistency,
+)
 from colmap_multimatch.reconstruct import extract_features
-
-from _helpers import SHARED_DATASETS, assert_written_matches_valid, keypoint_counts, options
 
 TEMPLE = SHARED_DATASETS / "templeSparseRing"
 

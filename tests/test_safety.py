@@ -19,12 +19,20 @@ from pathlib import Path
 import pytest
 
 import colmap_multimatch.database as cdb
+from _helpers import (
+    REPO,
+    SAMPLE_SCENE,
+    as_sets,
+    exact_options,
+    options,
+    read_raw_pairs,
+    read_table_dump,
+    sha256,
+    staged_leftovers,
+)
 from colmap_multimatch import DatabaseNotEmptyError, match_database
 from colmap_multimatch.cli import main
 from colmap_multimatch.reconstruct import NoModelError, reconstruct
-
-from _helpers import (REPO, SAMPLE_SCENE, as_sets, exact_options, options, read_raw_pairs,
-                      read_table_dump, sha256, staged_leftovers)
 
 
 def _integrity(path: Path) -> str:
@@ -463,3 +471,32 @@ def test_a_kill_between_the_two_renames_of_the_swap_is_mended(built_workspace):
     assert (workspace / "sparse" / "0" / "points3D.bin").exists()
     assert not (workspace / ".sparse.previous").exists()
     assert len(points) > 0
+
+
+@pytest.mark.parametrize("sql", [
+    "UPDATE keypoints SET data = substr(data, 1, 100) WHERE image_id = 1",
+    "UPDATE descriptors SET data = substr(data, 1, 100) WHERE image_id = 2",
+    "UPDATE cameras SET params = substr(params, 1, 8)",
+], ids=["short-keypoints", "short-descriptors", "short-camera-params"])
+def test_a_malformed_database_is_a_one_line_error(box_db, capsys, sql):
+    other = sqlite3.connect(str(box_db))
+    other.execute(sql)
+    other.commit()
+    other.close()
+    before = sha256(box_db)
+    code = main(["matcher", "--database_path", str(box_db), "--no_progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and "malformed" in err and len(err.splitlines()) == 1, err
+    assert sha256(box_db) == before
+    assert staged_leftovers(box_db.parent) == []
+
+
+def test_mixed_image_sizes_say_so(box_scene, tmp_path):
+    from PIL import Image
+
+    images = shutil.copytree(box_scene / "images", tmp_path / "images")
+    first = sorted(images.iterdir())[0]
+    with Image.open(first) as image:
+        image.resize((image.width // 2, image.height // 2)).save(first)
+    with pytest.raises(ValueError, match="single_camera 0"):
+        reconstruct(images, tmp_path / "ws", options=options())

@@ -7,8 +7,13 @@ import itertools
 import numpy as np
 import pytest
 
-from colmap_multimatch.tracks import (check_tracks, drop_short_tracks, length_histogram,
-                                      track_lengths, tracks_to_pair_matches)
+from colmap_multimatch.tracks import (
+    check_tracks,
+    drop_short_tracks,
+    length_histogram,
+    track_lengths,
+    tracks_to_pair_matches,
+)
 
 
 def random_tracks(rng, num_images=5, per_image=18, num_tracks=15):

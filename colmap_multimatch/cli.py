@@ -20,42 +20,34 @@ import threading
 import traceback
 from pathlib import Path
 
-from .options import Method, MultiMatchOptions
+from .options import (  # noqa: F401
+    MOVED_FLAGS,
+    SECTIONS,
+    MultiMatchOptions,
+    options_from_dict,
+    parse_bool,
+    preset_conflicts,
+)
+from .options import coerce as _coerce
 
 logger = logging.getLogger("colmap_multimatch")
 
-#: Option sections: CLI name -> field of MultiMatchOptions.
-_SECTIONS = {"Neighbors": "neighbors", "Geometry": "geometry", "QuickMatch": "quickmatch",
-             "Game": "game"}
+#: Option sections and the 0.1 flags that moved live with the options (options.py).
+_SECTIONS, _MOVED = SECTIONS, MOVED_FLAGS
 #: COLMAP's names for the top-level options, accepted beside ours.
 _ALIASES = {"skip_geometric_verification": ["--FeatureMatching.skip_geometric_verification"],
             "num_threads": ["--FeatureMatching.num_threads"]}
-#: Flags of 0.1 that moved (Game -> Geometry), still accepted: new key -> old flags.
-_MOVED = {"geometry.epipolar_gate": ["--Game.epipolar_gate"],
-          "geometry.epipolar_max_error": ["--Game.epipolar_max_error"],
-          "geometry.max_ratio": ["--Game.geometry_max_ratio"],
-          "geometry.max_error": ["--Game.geometry_max_error"],
-          "geometry.min_num_inliers": ["--Game.geometry_min_num_inliers"]}
 #: TwoViewGeometryOptions fields taken from the command line (ransac ones flattened, as COLMAP).
 _TWO_VIEW_FIELDS = ["min_num_inliers", "min_E_F_inlier_ratio", "max_H_inlier_ratio",
                     "detect_watermark", "multiple_models", "force_H_use", "compute_relative_pose"]
 _RANSAC_FIELDS = ["max_error", "confidence", "min_num_trials", "max_num_trials"]
 
 
-def _parse_bool(text: str) -> bool:
-    lowered = str(text).strip().lower()
-    if lowered in ("1", "true", "yes", "on"):
-        return True
-    if lowered in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected 1/0 or true/false, got {text!r}")
-
-
 def _add_field(parser, flag: str, dest: str, default, help_text: str = "", aliases=()) -> None:
     metavar = flag.rsplit(".", 1)[-1].lstrip("-").upper()
     help_text = help_text.replace("%", "%%")  # argparse formats help with %
     if isinstance(default, bool):
-        parser.add_argument(flag, *aliases, dest=dest, type=_parse_bool, nargs="?", const=True,
+        parser.add_argument(flag, *aliases, dest=dest, type=parse_bool, nargs="?", const=True,
                             default=None, metavar="0|1",
                             help=f"{help_text} (default {int(default)})")
     elif isinstance(default, enum.Enum):
@@ -66,11 +58,17 @@ def _add_field(parser, flag: str, dest: str, default, help_text: str = "", alias
                             metavar=metavar, help=f"{help_text} (default {default})")
 
 
-def _add_matcher_options(parser: argparse.ArgumentParser) -> None:
+def _add_matcher_options(parser: argparse.ArgumentParser, exclude=("progress",)) -> None:
+    """The flags of MultiMatchOptions' fields; ``exclude`` those that would do nothing here
+    (progress has its one flag, --no_progress; reconstruct and compare manage overwrite)."""
     defaults = MultiMatchOptions()
     group = parser.add_argument_group("matcher options")
     for f in dataclasses.fields(defaults):
         value = getattr(defaults, f.name)
+        if f.name in exclude:  # accepted for a release, with a deprecation warning
+            parser.add_argument(f"--{f.name}", dest=f"deprecated:{f.name}", nargs="?",
+                                const="1", default=None, help=argparse.SUPPRESS)
+            continue
         if dataclasses.is_dataclass(value):
             continue
         _add_field(group, f"--{f.name}", f"opt:{f.name}", value, f.metadata.get("help", ""),
@@ -94,33 +92,6 @@ def _add_matcher_options(parser: argparse.ArgumentParser) -> None:
                    getattr(two_view.ransac, name))
 
 
-def _coerce(current, value):
-    if isinstance(current, bool):
-        return value if isinstance(value, bool) else _parse_bool(value)
-    if isinstance(current, enum.Enum):
-        return type(current)(value)
-    return type(current)(value)
-
-
-def options_from_dict(method: str, values: dict) -> MultiMatchOptions:
-    """MultiMatchOptions from ``{"Section.name" or "name": value}`` (strings allowed)."""
-    options = MultiMatchOptions(method=Method(method))
-    moved = {flag[2:]: new for new, flags in _MOVED.items() for flag in flags}
-    for key, value in values.items():
-        if key in moved:  # 0.1's name
-            section, name = moved[key].split(".")
-            key = f"{next(k for k, v in _SECTIONS.items() if v == section)}.{name}"
-        section, _, name = key.rpartition(".")
-        if section and section not in _SECTIONS:
-            raise ValueError(f"unknown matcher option {key!r}: sections are {sorted(_SECTIONS)}")
-        target = getattr(options, _SECTIONS[section]) if section else options
-        if not hasattr(target, name) or dataclasses.is_dataclass(getattr(target, name)):
-            raise ValueError(f"unknown matcher option {key!r}")
-        setattr(target, name, _coerce(getattr(target, name), value))
-    options.check()
-    return options
-
-
 def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
     import pycolmap
 
@@ -130,6 +101,12 @@ def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
         if value is None or ":" not in dest:
             continue
         kind, path = dest.split(":", 1)
+        if kind == "deprecated":
+            logger.warning("--%s does nothing for %s and will be removed in 0.3%s", path,
+                           args.command, {"progress": " (progress bars are on unless "
+                                          "--no_progress)", "overwrite": " (work is redone "
+                                          "when stale; --redo forces it)"}.get(path, ""))
+            continue
         target = options if kind == "opt" else two_view
         *parents, name = path.split(".")
         for parent in parents:
@@ -138,6 +115,8 @@ def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
     if args.no_progress:
         options.progress = False
     options.check()
+    preset_conflicts(options.game, {dest.split(".", 1)[1] for dest, value in vars(args).items()
+                                    if value is not None and dest.startswith("opt:game.")})
     return options, two_view
 
 
@@ -198,7 +177,7 @@ def _add_extraction_flags(parser) -> None:
     parser.add_argument("--ground_truth", type=Path, default=None,
                         help="COLMAP model with the same image names: adds relative-pose AUC")
     parser.add_argument("--ImageReader.camera_model", dest="camera_model", default="SIMPLE_RADIAL")
-    parser.add_argument("--ImageReader.single_camera", dest="single_camera", type=_parse_bool,
+    parser.add_argument("--ImageReader.single_camera", dest="single_camera", type=parse_bool,
                         nargs="?", const=True, default=True)
     parser.add_argument("--FeatureExtraction.max_image_size", dest="max_image_size", type=int,
                         default=3200)
@@ -243,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "incremental mapping; the workspace holds database.db, sparse/N/ and "
                     "report.json. Work already done in the workspace is reused.")
     _add_extraction_flags(rec)
-    _add_matcher_options(rec)
+    _add_matcher_options(rec, exclude=("progress", "overwrite"))
     rec.set_defaults(run=_cmd_reconstruct)
 
     cmp_parser = commands.add_parser(
@@ -254,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_extraction_flags(cmp_parser)
     cmp_parser.add_argument("--methods", default="exhaustive,quickmatch,game",
                             help="comma-separated: exhaustive, quickmatch, game")
-    _add_matcher_options(cmp_parser)
+    _add_matcher_options(cmp_parser, exclude=("progress", "overwrite"))
     cmp_parser.set_defaults(run=_cmd_compare)
     return parser
 

@@ -339,3 +339,73 @@ class MultiMatchOptions(_Options):
         if self.method == Method.GAME and self.game.preset == GamePreset.PAPER:
             geometry = dataclasses.replace(geometry, epipolar_gate=False)
         return dataclasses.replace(self, game=game, geometry=geometry)
+
+
+#: Option sections: the command line's and options_from_dict's name -> field of
+#: MultiMatchOptions (``--QuickMatch.rho_edge`` sets ``options.quickmatch.rho_edge``).
+SECTIONS = {"Neighbors": "neighbors", "Geometry": "geometry", "QuickMatch": "quickmatch",
+            "Game": "game"}
+#: Flags of 0.1 that moved (Game -> Geometry), still accepted: new key -> old flags.
+MOVED_FLAGS = {"geometry.epipolar_gate": ["--Game.epipolar_gate"],
+               "geometry.epipolar_max_error": ["--Game.epipolar_max_error"],
+               "geometry.max_ratio": ["--Game.geometry_max_ratio"],
+               "geometry.max_error": ["--Game.geometry_max_error"],
+               "geometry.min_num_inliers": ["--Game.geometry_min_num_inliers"]}
+
+
+def parse_bool(text) -> bool:
+    """1/0, true/false, yes/no, on/off (COLMAP's command line takes 1/0)."""
+    import argparse
+
+    if isinstance(text, bool):
+        return text
+    lowered = str(text).strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected 1/0 or true/false, got {text!r}")
+
+
+def coerce(current, value):
+    """``value`` (a string from a command line or a file) as the type of ``current``."""
+    if isinstance(current, bool):
+        return parse_bool(value)
+    return type(current)(value)
+
+
+def preset_conflicts(game: GameOptions, explicit: set[str]) -> None:
+    """ValueError if explicitly set Game fields are ones ``preset=paper`` fixes: the preset
+    would silently replace them."""
+    if game.preset != GamePreset.PAPER:
+        return
+    fixed = sorted(name for name in explicit if name in GameOptions.PAPER)
+    if fixed:
+        shown = ", ".join(f"--Game.{name}" for name in fixed)
+        raise ValueError(f"{shown} conflict(s) with --Game.preset paper, which fixes "
+                         f"{'it' if len(fixed) == 1 else 'them'} to the paper's value: drop "
+                         "one of the two (--Game.preset sfm keeps your values)")
+
+
+def options_from_dict(method: str, values: dict) -> MultiMatchOptions:
+    """MultiMatchOptions from ``{"Section.name" or "name": value}`` (strings allowed), as
+    the command line reads them; 0.1's moved names are accepted."""
+    options = MultiMatchOptions(method=Method(method))
+    moved = {flag[2:]: new for new, flags in MOVED_FLAGS.items() for flag in flags}
+    explicit_game = set()
+    for key, value in values.items():
+        if key in moved:  # 0.1's name
+            section, name = moved[key].split(".")
+            key = f"{next(k for k, v in SECTIONS.items() if v == section)}.{name}"
+        section, _, name = key.rpartition(".")
+        if section and section not in SECTIONS:
+            raise ValueError(f"unknown matcher option {key!r}: sections are {sorted(SECTIONS)}")
+        target = getattr(options, SECTIONS[section]) if section else options
+        if not hasattr(target, name) or dataclasses.is_dataclass(getattr(target, name)):
+            raise ValueError(f"unknown matcher option {key!r}")
+        setattr(target, name, coerce(getattr(target, name), value))
+        if section == "Game":
+            explicit_game.add(name)
+    options.check()
+    preset_conflicts(options.game, explicit_game)
+    return options

@@ -94,6 +94,10 @@ def extract_features(image_path: Path, database_path: Path, *, camera_model: str
         if unreadable:
             raise ValueError(_unreadable_message(image_path, names, unreadable, single_camera))
         db.checkpoint(staged)  # the rename below carries the file only, not its -wal
+        if database_path.exists():
+            # Fold and close the old file's log first: a -wal left beside the new file (by a
+            # killed reader) would otherwise be replayed into it.
+            db.checkpoint(database_path)
         os.replace(staged, database_path)
 
 

@@ -18,6 +18,7 @@ from _helpers import (
     assert_written_matches_valid,
     read_raw_pairs,
     read_two_view_configs,
+    sha256,
     staged_leftovers,
     verified_pairs,
 )
@@ -30,7 +31,7 @@ from colmap_multimatch import (
     NeighborOptions,
     QuickMatchOptions,
 )
-from colmap_multimatch.cli import main, options_from_dict
+from colmap_multimatch.cli import build_parser, main, options_from_dict
 from colmap_multimatch.options import SelectionPayoff
 
 
@@ -87,8 +88,12 @@ def test_command_help_exits_zero(command, capsys):
             for f in dataclasses.fields(cls):
                 assert f"--{section}.{f.name}" in out
         for f in dataclasses.fields(MultiMatchOptions):
-            if f.name not in ("neighbors", "quickmatch", "game", "geometry"):
+            if f.name not in ("neighbors", "quickmatch", "game", "geometry", "progress"):
                 assert f"--{f.name}" in out
+        # One progress flag: --no_progress (the field's own --progress would be a second).
+        assert "--no_progress" in out and "--progress " not in out
+    if command in ("reconstruct", "compare"):
+        assert "--overwrite" not in out  # it would do nothing there
 
 
 def test_bad_usage_exits_two(capsys):
@@ -346,3 +351,29 @@ def test_flags_that_moved_to_the_geometry_section_still_work():
     assert not options.geometry.epipolar_gate and options.geometry.min_num_inliers == 30
     options = options_from_dict("game", {"Game.geometry_max_ratio": "0.8"})
     assert options.geometry.max_ratio == 0.8
+
+
+def test_preset_paper_with_a_flag_it_fixes_is_a_conflict(synthetic, capsys):
+    before = sha256(synthetic.database_path)
+    code = main(["matcher", "--database_path", str(synthetic.database_path), "--method", "game",
+                 "--Game.preset", "paper", "--Game.sigma_a", "0.5", "--no_progress"])
+    err = capsys.readouterr().err
+    assert code == 1 and "--Game.sigma_a" in err and "preset paper" in err
+    assert sha256(synthetic.database_path) == before
+    # A field the preset leaves alone is fine with it.
+    options = options_from_dict("game", {"Game.preset": "paper", "Game.batch_size": "128"})
+    assert options.effective().game.batch_size == 128
+    assert options.effective().game.num_queries == 2000
+    with pytest.raises(ValueError, match="preset paper"):
+        options_from_dict("game", {"Game.preset": "paper", "Game.num_queries": "10"})
+
+
+def test_flags_that_do_nothing_warn_for_a_release(caplog):
+    parser = build_parser()
+    args = parser.parse_args(["reconstruct", "--image_path", "i", "--workspace_path", "w",
+                              "--overwrite"])
+    from colmap_multimatch.cli import _options_from_args
+
+    with caplog.at_level("WARNING"):
+        _options_from_args(args)
+    assert "--overwrite does nothing for reconstruct" in caplog.text

@@ -24,6 +24,7 @@ _EXPORTS = {
     "match_database": ".matcher",
     "match_features": ".matcher",
     "GameOptions": ".options",
+    "ExtractionOptions": ".options",
     "GamePreset": ".options",
     "GeometryOptions": ".options",
     "Method": ".options",

@@ -23,6 +23,7 @@ from pathlib import Path
 from .options import (  # noqa: F401
     MOVED_FLAGS,
     SECTIONS,
+    ExtractionOptions,
     MultiMatchOptions,
     options_from_dict,
     parse_bool,
@@ -101,6 +102,8 @@ def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
         if value is None or ":" not in dest:
             continue
         kind, path = dest.split(":", 1)
+        if kind == "ext":  # _extraction_from_args
+            continue
         if kind == "deprecated":
             logger.warning("--%s does nothing for %s and will be removed in 0.3%s", path,
                            args.command, {"progress": " (progress bars are on unless "
@@ -148,10 +151,8 @@ def _cmd_reconstruct(args) -> int:
 
     options, two_view = _options_from_args(args)
     report = reconstruct(args.image_path, args.workspace_path, options=options,
-                         verification_options=two_view, ground_truth=args.ground_truth,
-                         camera_model=args.camera_model, single_camera=args.single_camera,
-                         max_image_size=args.max_image_size, max_num_features=args.max_num_features,
-                         redo=args.redo)
+                         extraction=_extraction_from_args(args), verification_options=two_view,
+                         ground_truth=args.ground_truth, redo=args.redo)
     print(report.summary())
     return 0
 
@@ -163,9 +164,8 @@ def _cmd_compare(args) -> int:
     report = compare(args.image_path, args.workspace_path,
                      methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                      ground_truth=args.ground_truth, options=options,
-                     verification_options=two_view, camera_model=args.camera_model,
-                     single_camera=args.single_camera, max_image_size=args.max_image_size,
-                     max_num_features=args.max_num_features, redo=args.redo)
+                     verification_options=two_view, extraction=_extraction_from_args(args),
+                     redo=args.redo)
     print(report.summary())
     print(f"report: {Path(args.workspace_path) / 'report.md'}")
     return 0
@@ -176,16 +176,23 @@ def _add_extraction_flags(parser) -> None:
     parser.add_argument("--workspace_path", required=True, type=Path)
     parser.add_argument("--ground_truth", type=Path, default=None,
                         help="COLMAP model with the same image names: adds relative-pose AUC")
-    parser.add_argument("--ImageReader.camera_model", dest="camera_model", default="SIMPLE_RADIAL")
-    parser.add_argument("--ImageReader.single_camera", dest="single_camera", type=parse_bool,
-                        nargs="?", const=True, default=True)
-    parser.add_argument("--FeatureExtraction.max_image_size", dest="max_image_size", type=int,
-                        default=3200)
-    parser.add_argument("--SiftExtraction.max_num_features", dest="max_num_features", type=int,
-                        default=8192)
+    group = parser.add_argument_group("extraction options (COLMAP's names)")
+    for f in dataclasses.fields(ExtractionOptions):
+        _add_field(group, f"--{f.metadata['flag']}", f"ext:{f.name}", f.default,
+                   f.metadata.get("help", ""))
     parser.add_argument("--redo", action="store_true",
                         help="extract and match again even if the workspace has it")
     parser.add_argument("--no_progress", action="store_true", help="no progress bars")
+
+
+def _extraction_from_args(args) -> ExtractionOptions:
+    extraction = ExtractionOptions()
+    for dest, value in vars(args).items():
+        if value is not None and dest.startswith("ext:"):
+            name = dest[4:]
+            setattr(extraction, name, _coerce(getattr(extraction, name), value))
+    extraction.check()
+    return extraction
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -57,8 +57,8 @@ from .evaluate import (
 )
 from .mapping import incremental_mapping
 from .matcher import match_database
-from .options import Method, MultiMatchOptions
-from .reconstruct import extract_features, extraction_options, list_images, load_ground_truth
+from .options import ExtractionOptions, Method, MultiMatchOptions
+from .reconstruct import extract_features, list_images, load_ground_truth
 from .tracks import length_histogram
 
 logger = logging.getLogger(__name__)
@@ -157,10 +157,9 @@ def _aligned_points(reconstruction, ground_truth) -> np.ndarray | None:
 
 def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
             methods=METHODS, ground_truth: str | os.PathLike | None = None,
-            options: MultiMatchOptions | None = None, verification_options=None,
-            camera_model: str = "SIMPLE_RADIAL", single_camera: bool = True,
-            max_image_size: int = 3200, max_num_features: int = 8192,
-            redo: bool = False) -> CompareReport:
+            options: MultiMatchOptions | None = None,
+            extraction: ExtractionOptions | None = None, verification_options=None,
+            redo: bool = False, **legacy) -> CompareReport:
     """Extract once, then match, verify and map with every method; report side by side."""
     from . import __version__
 
@@ -169,6 +168,8 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
     threading.Thread(target=_import_plotting, daemon=True).start()
     options = options or MultiMatchOptions()
     options.check()
+    extraction = ExtractionOptions.from_legacy(extraction, legacy, "compare")
+    extraction.check()
     methods = list(methods)
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
@@ -187,40 +188,32 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
                   "python": platform.python_version()},
         options={"matcher": options.effective().todict(),
                  "verification": verification_options.todict(),
-                 "camera_model": camera_model, "single_camera": single_camera,
-                 "max_image_size": max_image_size, "max_num_features": max_num_features,
-                 "random_seed": options.random_seed,
+                 "extraction": extraction.todict(), "random_seed": options.random_seed,
                  "ground_truth": str(ground_truth) if ground_truth else None})
 
     with ws.open_workspace(workspace) as lock:
         _compare_in(lock, report, image_path, workspace, names, truth, methods, options,
-                    verification_options, camera_model=camera_model,
-                    single_camera=single_camera, max_image_size=max_image_size,
-                    max_num_features=max_num_features, redo=redo, total_start=total_start)
+                    verification_options, extraction, redo=redo, total_start=total_start)
     return report
 
 
 def _compare_in(lock, report, image_path, workspace, names, truth, methods, options,
-                verification_options, *, camera_model, single_camera, max_image_size,
-                max_num_features, redo, total_start) -> None:
+                verification_options, extraction, *, redo, total_start) -> None:
     """compare()'s work, in the workspace it has locked."""
     features_path = workspace / "features.db"
     start = time.perf_counter()
-    extraction = extraction_options(camera_model=camera_model, single_camera=single_camera,
-                                    max_image_size=max_image_size,
-                                    max_num_features=max_num_features)
     state = ws.read_state(workspace)
     records = ws.image_records(image_path, names, state.get("features", {}).get("images"))
     why = ("--redo" if redo else "no features in the workspace"
-           if not features_path.exists() else ws.features_stale(state, records, extraction))
+           if not features_path.exists()
+           else ws.features_stale(state, records, extraction.todict()))
     if why is not None:
         if features_path.exists():
             logger.warning("extracting features again: %s", why)
-        extract_features(image_path, features_path, camera_model=camera_model,
-                         single_camera=single_camera, max_image_size=max_image_size,
-                         max_num_features=max_num_features, num_threads=options.num_threads,
-                         progress=options.progress)
-        ws.write_state(workspace, {"features": {"options": extraction, "images": records}},
+        extract_features(image_path, features_path, extraction,
+                         num_threads=options.num_threads, progress=options.progress)
+        ws.write_state(workspace, {"features": {"options": extraction.todict(),
+                                                "images": records}},
                        lock)
     report.timings["extraction"] = time.perf_counter() - start
     feature_set = None

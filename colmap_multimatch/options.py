@@ -290,6 +290,69 @@ class GameOptions(_Options):
         return dataclasses.replace(self, **self.PAPER)
 
 
+def _flag(default, flag: str, help: str):
+    """A field with COLMAP's own flag name (``ImageReader.camera_model``) and help text."""
+    return field(default=default, metadata={"help": help, "flag": flag})
+
+
+@dataclass(kw_only=True)
+class ExtractionOptions(_Options):
+    """SIFT feature extraction for ``reconstruct`` and ``compare`` (pycolmap, CPU). The
+    command line's flags are COLMAP's (``--ImageReader.camera_model``)."""
+
+    camera_model: str = _flag("SIMPLE_RADIAL", "ImageReader.camera_model",
+                              "COLMAP camera model of the cameras made for the images.")
+    single_camera: bool = _flag(True, "ImageReader.single_camera",
+                                "One camera shared by all images (they must share one size).")
+    single_camera_per_folder: bool = _flag(False, "ImageReader.single_camera_per_folder",
+                                           "One camera per folder of images (a mixed "
+                                           "collection: images/<scene>/...); wins over "
+                                           "single_camera.")
+    max_image_size: int = _flag(3200, "FeatureExtraction.max_image_size",
+                                "Images are downscaled to at most this size; -1 = full size.")
+    max_num_features: int = _flag(8192, "SiftExtraction.max_num_features",
+                                  "SIFT features per image at most.")
+    peak_threshold: float = _flag(0.02 / 3, "SiftExtraction.peak_threshold",
+                                  "SIFT's peak threshold (lower finds more features).")
+
+    def check(self) -> None:
+        import pycolmap
+
+        models = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+        _require(self.camera_model in models, "camera_model", self.camera_model,
+                 f"one of {models}")
+        _require(self.max_image_size == -1 or self.max_image_size > 0, "max_image_size",
+                 self.max_image_size, "-1 (full size) or > 0")
+        _require(self.max_num_features >= 1, "max_num_features", self.max_num_features, ">= 1")
+        _require(self.peak_threshold > 0, "peak_threshold", self.peak_threshold, "> 0")
+
+    @property
+    def camera_mode(self):
+        import pycolmap
+
+        if self.single_camera_per_folder:
+            return pycolmap.CameraMode.PER_FOLDER
+        return pycolmap.CameraMode.SINGLE if self.single_camera else pycolmap.CameraMode.AUTO
+
+    @classmethod
+    def from_legacy(cls, base: ExtractionOptions | None, legacy: dict,
+                    caller: str) -> ExtractionOptions:
+        """``base`` with 0.2's keyword arguments (camera_model=..., ...) applied, warning
+        that they move into ExtractionOptions."""
+        import warnings
+
+        options = dataclasses.replace(base) if base is not None else cls()
+        unknown = [k for k in legacy if k not in {f.name for f in dataclasses.fields(cls)}]
+        if unknown:
+            raise TypeError(f"{caller}() got unexpected keyword argument(s) {unknown}")
+        legacy = {k: v for k, v in legacy.items() if v is not None}
+        if legacy:
+            warnings.warn(f"{caller}({', '.join(f'{k}=' for k in legacy)}) is deprecated: pass "
+                          f"extraction=ExtractionOptions(...)", DeprecationWarning, stacklevel=3)
+            options = dataclasses.replace(options, **legacy)
+        return options
+
+
 @dataclass(kw_only=True)
 class MultiMatchOptions(_Options):
     """Options of :func:`colmap_multimatch.match_database`."""

@@ -18,7 +18,7 @@ import pycolmap
 
 from . import database as db
 from .matcher import MatchSummary, match_database
-from .options import MultiMatchOptions
+from .options import ExtractionOptions, MultiMatchOptions
 
 logger = logging.getLogger(__name__)
 
@@ -58,41 +58,44 @@ def load_ground_truth(path: str | os.PathLike, image_names: list[str]) -> pycolm
     return model
 
 
-def extract_features(image_path: Path, database_path: Path, *, camera_model: str = "SIMPLE_RADIAL",
-                     single_camera: bool = True, max_image_size: int = 3200,
-                     max_num_features: int = 8192, peak_threshold: float | None = None,
-                     num_threads: int = -1, progress: bool = True) -> None:
+def extract_features(image_path: Path, database_path: Path,
+                     extraction: ExtractionOptions | None = None, *, num_threads: int = -1,
+                     progress: bool = True, **legacy) -> None:
     """pycolmap SIFT extraction (CPU) into a new database, staged then renamed into place.
 
-    ``max_image_size`` -1 keeps images at full size; ``peak_threshold`` None keeps SIFT's
-    default (0.0067; lower finds more features).
+    ``extraction`` holds COLMAP's extraction options (:class:`ExtractionOptions`); 0.2's
+    keyword arguments (``camera_model=``, ``max_image_size=``, ...) still work, with a
+    DeprecationWarning.
 
     Raises ValueError, leaving ``database_path`` as it was, if some image cannot be read.
     """
+    extraction = ExtractionOptions.from_legacy(extraction, legacy, "extract_features")
+    extraction.check()
     names = list_images(image_path)
     database_path = Path(database_path)
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera_model
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = max_image_size
-    extraction.num_threads = num_threads
-    extraction.use_gpu = False
-    extraction.sift.max_num_features = max_num_features
-    if peak_threshold is not None:
-        extraction.sift.peak_threshold = peak_threshold
-    mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.AUTO
+    reader.camera_model = extraction.camera_model
+    options = pycolmap.FeatureExtractionOptions()
+    options.max_image_size = extraction.max_image_size
+    options.num_threads = num_threads
+    options.use_gpu = False
+    options.sift.max_num_features = extraction.max_num_features
+    options.sift.peak_threshold = extraction.peak_threshold
+    mode = extraction.camera_mode
     # The database's own run lock: one writer, and a dead run's staged file is removed.
     with db.RunLock(database_path) as lock:
         staged = lock.staged("extracting")
         db.run_with_progress(
             lambda: pycolmap.extract_features(str(staged), str(image_path), camera_mode=mode,
                                               reader_options=reader,
-                                              extraction_options=extraction,
+                                              extraction_options=options,
                                               device=pycolmap.Device.cpu),
             total=len(names), desc="feature extraction", unit="images", progress=progress)
         unreadable = sorted(set(names) - set(db.image_names(staged)))
         if unreadable:
-            raise ValueError(_unreadable_message(image_path, names, unreadable, single_camera))
+            raise ValueError(_unreadable_message(image_path, names, unreadable,
+                                                 extraction.camera_mode
+                                                 == pycolmap.CameraMode.SINGLE))
         db.checkpoint(staged)  # the rename below carries the file only, not its -wal
         if database_path.exists():
             # Fold and close the old file's log first: a -wal left beside the new file (by a
@@ -166,13 +169,6 @@ class ReconstructReport:
         return "\n".join(lines)
 
 
-def extraction_options(*, camera_model: str, single_camera: bool, max_image_size: int,
-                       max_num_features: int) -> dict:
-    """The options that make the features, as the workspace records them."""
-    return {"camera_model": camera_model, "single_camera": single_camera,
-            "max_image_size": max_image_size, "max_num_features": max_num_features}
-
-
 def matcher_record(options: MultiMatchOptions, verification_options) -> dict:
     """The options that make the matches, as the workspace records them (effective ones:
     presets applied; what does not change the matches left out)."""
@@ -184,10 +180,10 @@ def matcher_record(options: MultiMatchOptions, verification_options) -> dict:
 
 
 def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
-                options: MultiMatchOptions | None = None, verification_options=None,
-                ground_truth: str | os.PathLike | None = None, camera_model: str = "SIMPLE_RADIAL",
-                single_camera: bool = True, max_image_size: int = 3200,
-                max_num_features: int = 8192, redo: bool = False) -> ReconstructReport:
+                options: MultiMatchOptions | None = None,
+                extraction: ExtractionOptions | None = None, verification_options=None,
+                ground_truth: str | os.PathLike | None = None, redo: bool = False,
+                **legacy) -> ReconstructReport:
     """Image folder -> features -> multi-image matching -> incremental mapping -> report.
 
     Features and matches already in the workspace are reused only when what made them still
@@ -207,13 +203,12 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
 
     options = options or MultiMatchOptions()
     options.check()
+    extraction = ExtractionOptions.from_legacy(extraction, legacy, "reconstruct")
+    extraction.check()
     db.check_verification_options(verification_options)
     image_path, workspace = Path(image_path), Path(workspace_path)
     names = list_images(image_path)
     truth = load_ground_truth(ground_truth, names) if ground_truth is not None else None
-    extraction = extraction_options(camera_model=camera_model, single_camera=single_camera,
-                                    max_image_size=max_image_size,
-                                    max_num_features=max_num_features)
     record = matcher_record(options, verification_options)
     with ws.open_workspace(workspace) as lock:
         database_path = workspace / "database.db"
@@ -225,13 +220,14 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
             versions={"colmap_multimatch": __version__, "pycolmap": pycolmap.__version__,
                       "python": platform.python_version()},
             options={"matcher": record["matcher"], "verification": record["verification"],
-                     **extraction, "random_seed": options.random_seed})
+                     "extraction": extraction.todict(), "random_seed": options.random_seed})
 
         start = time.perf_counter()
         records = ws.image_records(image_path, names,
                                    state.get("features", {}).get("images"))
         why = ("--redo" if redo else "no database in the workspace"
-               if not database_path.exists() else ws.features_stale(state, records, extraction))
+               if not database_path.exists()
+               else ws.features_stale(state, records, extraction.todict()))
         if why is None:
             report.reused.append("features")
         else:
@@ -239,12 +235,10 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
                 logger.warning("extracting features again: %s", why)
                 report.redone["features"] = why
             logger.info("stage: extraction")
-            extract_features(image_path, database_path, camera_model=camera_model,
-                             single_camera=single_camera, max_image_size=max_image_size,
-                             max_num_features=max_num_features, num_threads=options.num_threads,
-                             progress=options.progress)
+            extract_features(image_path, database_path, extraction,
+                             num_threads=options.num_threads, progress=options.progress)
             # Recorded once the new database is in place (a failed extraction keeps the old).
-            state = {"features": {"options": extraction, "images": records}}
+            state = {"features": {"options": extraction.todict(), "images": records}}
             ws.write_state(workspace, state, lock)
         report.timings["extraction"] = time.perf_counter() - start
 

@@ -36,6 +36,7 @@ from colmap_multimatch.evaluate import (
     track_consistency,
 )
 from colmap_multimatch.mapping import incremental_mapping
+from colmap_multimatch.options import ExtractionOptions
 from colmap_multimatch.reconstruct import extract_features
 
 SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing", "scan37"]
@@ -95,8 +96,10 @@ def extract(scene_dir: Path, cache: Path, peak_threshold: float | None = None) -
     features = cache / scene_dir.name / "features.db"
     if not features.exists():
         features.parent.mkdir(parents=True, exist_ok=True)
-        extract_features(scene_dir / "images", features, max_image_size=-1,
-                         peak_threshold=peak_threshold, progress=False)
+        extraction = ExtractionOptions(max_image_size=-1)
+        if peak_threshold is not None:
+            extraction.peak_threshold = peak_threshold
+        extract_features(scene_dir / "images", features, extraction, progress=False)
     return features
 
 
@@ -112,6 +115,37 @@ def stage_seconds(stdout: str) -> dict[str, float]:
     """The matcher's own per-stage seconds from its summary's ``time:`` line."""
     line = next((line for line in stdout.splitlines() if line.startswith("time: ")), "")
     return {name: float(value) for name, value in re.findall(r"(\w+) ([0-9.]+) s", line)}
+
+
+def warm_up(args, options: dict) -> dict:
+    """Run each of our methods once, untimed in the table, on the first scene: numba compiles
+    its kernels on the first run after an install or a code change and caches them; the
+    table's runs are what a user waits for from then on. Returns the first runs' seconds
+    (the compile cost, reported beside the table)."""
+    scene = args.scenes[0]
+    features = extract(args.datasets / scene, args.cache_dir or args.work_dir,
+                       args.sift_peak_threshold)
+    first = {"scene": scene}
+    for method in args.methods:
+        if method == "exhaustive":
+            continue
+        folder = args.work_dir / "warm_up" / method
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        shutil.copyfile(features, folder / "database.db")
+        first[method] = timed_process(matcher_command(method, folder / "database.db",
+                                                      options))[0]
+        shutil.rmtree(folder)
+        print(f"first run of {method} on {scene} (numba compiling or loading its cache): "
+              f"{first[method]:.1f} s", flush=True)
+    return first
+
+
+def first_runs_line(first: dict) -> str:
+    runs = ", ".join(f"{m} {s:.1f} s" for m, s in first.items() if m != "scene")
+    return (f"\nFirst run on {first['scene']} before the table's (numba compiles its kernels "
+            f"once per install and caches them; an already warm cache loads in about a "
+            f"second): {runs}.\n")
 
 
 def run_method(method: str, features: Path, work: Path, image_path: Path, ground_truth,
@@ -187,6 +221,7 @@ def main(argv=None) -> int:
     pycolmap.logging.minloglevel = 2
     options = dict(item.split("=", 1) for item in args.option)
     results = []
+    first_runs = warm_up(args, options)
     print(ROW.format(*COLUMNS))
     for scene in args.scenes:
         scene_dir = args.datasets / scene
@@ -210,9 +245,10 @@ def main(argv=None) -> int:
         print(line)
     if args.output:
         args.output.write_text(json.dumps({"results": results, "imports": imports,
-                                           "criteria": verdicts}, indent=2))
+                                           "first_runs": first_runs, "criteria": verdicts},
+                                          indent=2))
     if args.markdown:
-        args.markdown.write_text(markdown_table(results, imports))
+        args.markdown.write_text(markdown_table(results, imports) + first_runs_line(first_runs))
     return 0
 
 

@@ -23,6 +23,7 @@ from _helpers import (
     verified_pairs,
 )
 from colmap_multimatch import (
+    ExtractionOptions,
     GameOptions,
     GeometryOptions,
     Method,
@@ -377,3 +378,32 @@ def test_flags_that_do_nothing_warn_for_a_release(caplog):
     with caplog.at_level("WARNING"):
         _options_from_args(args)
     assert "--overwrite does nothing for reconstruct" in caplog.text
+
+
+def test_extraction_flags_are_generated_from_the_options():
+    parser = build_parser()
+    args = parser.parse_args(["reconstruct", "--image_path", "i", "--workspace_path", "w",
+                              "--ImageReader.single_camera_per_folder", "1",
+                              "--SiftExtraction.max_num_features", "500",
+                              "--FeatureExtraction.max_image_size", "-1"])
+    from colmap_multimatch.cli import _extraction_from_args, _options_from_args
+
+    extraction = _extraction_from_args(args)
+    assert extraction.single_camera_per_folder and extraction.max_num_features == 500
+    assert extraction.max_image_size == -1
+    import pycolmap
+
+    assert extraction.camera_mode == pycolmap.CameraMode.PER_FOLDER
+    _options_from_args(args)  # the extraction flags are not matcher options
+    with pytest.raises(ValueError, match="camera_model"):
+        ExtractionOptions(camera_model="NO_SUCH_MODEL").check()
+
+
+def test_the_old_extraction_keywords_still_work_with_a_warning(tmp_path):
+    from colmap_multimatch.options import ExtractionOptions as E
+
+    with pytest.warns(DeprecationWarning, match="extraction=ExtractionOptions"):
+        options = E.from_legacy(None, {"max_num_features": 100}, "reconstruct")
+    assert options.max_num_features == 100
+    with pytest.raises(TypeError, match="no_such"):
+        E.from_legacy(None, {"no_such": 1}, "reconstruct")

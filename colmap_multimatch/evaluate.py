@@ -20,12 +20,14 @@ import numpy as np
 from .tracks import match_components
 
 
-def _poses_by_name(reconstruction) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def _poses_by_name(reconstruction, prefix: str = "") -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Posed images by name; with ``prefix``, only those named ``prefix...``, without it."""
     poses = {}
     for image in reconstruction.images.values():
-        if image.has_pose:
+        if image.has_pose and image.name.startswith(prefix):
             pose = image.cam_from_world()
-            poses[image.name] = (np.asarray(pose.rotation.matrix()), np.asarray(pose.translation))
+            poses[image.name[len(prefix):]] = (np.asarray(pose.rotation.matrix()),
+                                               np.asarray(pose.translation))
     return poses
 
 
@@ -33,20 +35,23 @@ def _angle_deg(cos: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def relative_pose_errors(reconstruction, ground_truth) -> np.ndarray:
+def relative_pose_errors(reconstruction, ground_truth, prefix: str = "") -> np.ndarray:
     """Errors (degrees) of all image pairs of ``ground_truth``; inf where unregistered.
 
     Parameters
     ----------
     reconstruction, ground_truth : pycolmap.Reconstruction
         Images are matched by name. ``reconstruction`` may be None (nothing registered).
+    prefix : str
+        The folder of the scene in a mixed collection (``"scan37/"``): the reconstruction's
+        images named ``prefix + name`` are matched to the ground truth's ``name``.
 
     Returns
     -------
     (P,) float64, P = n (n - 1) / 2 for the n posed ground-truth images.
     """
     truth = _poses_by_name(ground_truth)
-    estimate = _poses_by_name(reconstruction) if reconstruction is not None else {}
+    estimate = _poses_by_name(reconstruction, prefix) if reconstruction is not None else {}
     names = sorted(truth)
     errors = []
     for a, b in itertools.combinations(names, 2):
@@ -88,6 +93,34 @@ def best_model_auc(reconstructions, ground_truth, thresholds=(1, 3, 5, 10)) -> d
     """AUC of the model with the most registered images (None if there is none)."""
     best = max(reconstructions, key=lambda r: r.num_reg_images(), default=None)
     return pose_auc(relative_pose_errors(best, ground_truth), thresholds)
+
+
+def collection_scores(reconstructions, ground_truths: dict, thresholds=(1, 3, 5, 10)) -> dict:
+    """A mixed collection scored scene by scene: ``ground_truths`` maps each scene's folder
+    (``"scan37"``) to its own model (image names without the folder).
+
+    Returns ``{"scenes": {scene: {"registered", "num_images", "auc"}}, "mixed_models": n}``:
+    per scene the model holding most of its images (registered = its images there, AUC of
+    all the scene's image pairs against that model), and how many models hold images of more
+    than one scene.
+    """
+    models = list(reconstructions)
+    scenes = {}
+    for scene, truth in ground_truths.items():
+        prefix = f"{scene}/"
+        counts = [sum(1 for image in model.images.values()
+                      if image.has_pose and image.name.startswith(prefix)) for model in models]
+        best = models[int(np.argmax(counts))] if models and max(counts) > 0 else None
+        scenes[scene] = {"registered": max(counts, default=0),
+                         "num_images": sum(1 for image in truth.images.values()
+                                           if image.has_pose),
+                         "auc": pose_auc(relative_pose_errors(best, truth, prefix), thresholds)}
+    mixed = 0
+    for model in models:
+        folders = {image.name.split("/", 1)[0] for image in model.images.values()
+                   if image.has_pose}
+        mixed += len(folders) > 1
+    return {"scenes": scenes, "mixed_models": mixed}
 
 
 @dataclass

@@ -1,69 +1,136 @@
 #!/usr/bin/env python
-"""How matching time grows with the number of images, on synthetic scenes.
+"""How the whole matcher process grows with the collection, against the exhaustive matcher.
 
-pycolmap.synthesize_dataset writes a database of N images of one rigid scene (descriptors of
-all views of a 3D point identical: noise is added here); every method matches it (no I/O in
-the timed part, no verification) and the time is printed per method and image count.
+For each image count, a synthetic collection (colmap_multimatch.synthetic: scenes of
+--images_per_scene images along trajectories, each 3D point in a handful of views, SIFT-like
+descriptors with view-to-view noise, repeated structure, clutter) is written once into
+--work_dir; then each matcher runs as a child process on its own copy, as a user runs it
+(``python -m colmap_multimatch matcher``, seeded ``pycolmap.match_exhaustive``): wall time
+from start to exit (COLMAP's verification included), peak memory, and the precision and
+recall of the written and of the verified matches against the ground truth. The exhaustive
+matcher runs only up to --exhaustive_max_images (its cost is quadratic). At the end, the
+growth exponent of our time in the number of features (least squares on log-log).
 
-    python scripts/scaling.py --num_images 10 20 30 40 50
+    python scripts/scaling.py --num_images 100 300 1000 3000 --work_dir scaling_work
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
-import time
+import json
+import math
+import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 
-from colmap_multimatch import Method, MultiMatchOptions, match_features
-from colmap_multimatch.database import read_feature_set
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmark import _EXHAUSTIVE, matcher_command, timed_process  # noqa: E402
+
+from colmap_multimatch import database as cmdb  # noqa: E402
+from colmap_multimatch.synthetic import (  # noqa: E402
+    load_point_ids,
+    match_precision_recall,
+    synthesize_collection,
+)
 
 
-def synthetic_features(folder: Path, num_images: int, num_points: int, noise: float, seed: int):
-    options = pycolmap.SyntheticDatasetOptions()
-    options.num_rigs = 1
-    options.num_cameras_per_rig = 1
-    options.num_frames_per_rig = num_images
-    options.num_points3D = num_points
-    options.num_points2D_without_point3D = num_points // 10
-    path = folder / f"synthetic_{num_images}.db"
-    database = pycolmap.Database.open(str(path))
-    pycolmap.synthesize_dataset(options, database)
-    database.close()
-    features = read_feature_set(path)
-    rng = np.random.default_rng(seed)
-    noisy = features.descriptors + rng.normal(0, noise, features.descriptors.shape)
-    noisy = np.clip(noisy, 0, None).astype(np.float32)
-    noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
-    object.__setattr__(features, "descriptors", noisy)
-    return features
+def collection(work: Path, num_images: int, args) -> Path:
+    folder = work / f"synthetic_{num_images}_{args.features_per_image}_{args.seed}"
+    database = folder / "database.db"
+    if not database.exists():
+        shutil.rmtree(folder, ignore_errors=True)
+        synthesize_collection(folder / ".database.db.partial", num_images=num_images,
+                              features_per_image=args.features_per_image,
+                              images_per_scene=args.images_per_scene, seed=args.seed,
+                              progress=True)
+        (folder / ".database.db.partial").rename(database)
+    return database
+
+
+def cross_scene_pairs(database: Path, inliers: dict) -> int:
+    """Verified image pairs whose images belong to different scenes (folders)."""
+    import sqlite3
+
+    connection = sqlite3.connect(f"file:{database}?mode=ro", uri=True)
+    try:
+        scene = {i: name.split("/")[0]
+                 for i, name in connection.execute("SELECT image_id, name FROM images")}
+    finally:
+        connection.close()
+    return sum(1 for (i1, i2) in inliers if scene[i1] != scene[i2])
+
+
+def run(method: str, source: Path, work: Path, point_ids: dict, options: dict) -> dict:
+    folder = work / method
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    database = folder / "database.db"
+    shutil.copyfile(source, database)
+    if method == "exhaustive":
+        command = [sys.executable, "-c", _EXHAUSTIVE, str(database)]
+    else:
+        command = matcher_command(method, database, options)
+    seconds, peak, _ = timed_process(command)
+    raw = cmdb.read_raw_matches(database)
+    _, inliers = cmdb.read_verified_matches(database)
+    precision, recall, written = match_precision_recall(point_ids, raw)
+    v_precision, v_recall, verified = match_precision_recall(point_ids, inliers)
+    row = {"method": method, "seconds": seconds, "peak_mib": peak, "matches_written": written,
+           "precision_written": precision, "recall_written": recall,
+           "inlier_matches": verified, "precision_verified": v_precision,
+           "recall_verified": v_recall, "verified_pairs": len(inliers),
+           "cross_scene_verified_pairs": cross_scene_pairs(database, inliers)}
+    shutil.rmtree(folder)
+    return row
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
-    parser.add_argument("--num_images", type=int, nargs="+", default=[10, 20, 30, 40, 50])
-    parser.add_argument("--num_points", type=int, default=1000)
-    parser.add_argument("--noise", type=float, default=0.05)
-    parser.add_argument("--methods", nargs="+", default=["quickmatch", "game"])
+    parser.add_argument("--num_images", type=int, nargs="+", default=[100, 300, 1000])
+    parser.add_argument("--features_per_image", type=int, default=8000)
+    parser.add_argument("--images_per_scene", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--methods", nargs="+", default=["quickmatch"])
+    parser.add_argument("--exhaustive_max_images", type=int, default=300)
+    parser.add_argument("--work_dir", type=Path, default=Path("scaling_work"))
+    parser.add_argument("--option", action="append", default=[],
+                        help="matcher option as Section.name=value")
+    parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args(argv)
-    pycolmap.logging.minloglevel = 2
-    print(f"{'images':>6s} {'features':>8s} " + " ".join(f"{m + ' s':>12s}" for m in args.methods))
-    with tempfile.TemporaryDirectory() as folder:
-        for n in args.num_images:
-            features = synthetic_features(Path(folder), n, args.num_points, args.noise, seed=n)
-            times = []
-            for method in args.methods:
-                options = MultiMatchOptions(method=Method(method), progress=False)
-                start = time.perf_counter()
-                match_features(features, options)
-                times.append(time.perf_counter() - start)
-            print(f"{n:6d} {features.num_features:8d} " + " ".join(f"{t:12.2f}" for t in times),
-                  flush=True)
+    options = dict(item.split("=", 1) for item in args.option)
+    rows = []
+    header = ("images", "features", "method", "process s", "peak MiB", "precision", "recall",
+              "verified precision", "verified recall", "cross-scene pairs")
+    print(" | ".join(header), flush=True)
+    for n in args.num_images:
+        source = collection(args.work_dir, n, args)
+        point_ids = load_point_ids(source.parent)
+        features = int(sum(len(v) for v in point_ids.values()))
+        methods = list(args.methods)
+        if n <= args.exhaustive_max_images:
+            methods.append("exhaustive")
+        for method in methods:
+            row = run(method, source, args.work_dir / f"run_{n}", point_ids, options)
+            row.update(images=n, features=features)
+            rows.append(row)
+            print(f"{n} | {features} | {method} | {row['seconds']:.1f} | {row['peak_mib']:.0f} | "
+                  f"{row['precision_written']:.3f} | {row['recall_written']:.3f} | "
+                  f"{row['precision_verified']:.3f} | {row['recall_verified']:.3f} | "
+                  f"{row['cross_scene_verified_pairs']}", flush=True)
+    fits = {}
+    for method in {r["method"] for r in rows}:
+        points = [(math.log(r["features"]), math.log(r["seconds"])) for r in rows
+                  if r["method"] == method]
+        if len(points) >= 2:
+            x, y = np.array(points).T
+            fits[method] = float(np.polyfit(x, y, 1)[0])
+            print(f"{method}: time grows as (features)^{fits[method]:.2f}")
+    if args.output:
+        args.output.write_text(json.dumps({"rows": rows, "exponents": fits}, indent=2))
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

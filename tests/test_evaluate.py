@@ -175,3 +175,28 @@ def test_track_consistency_without_conflict_and_empty():
     assert (empty.num_tracks, empty.num_conflicted_tracks, empty.conflicted_share) == (0, 0, 0.0)
     assert track_consistency({}, {}).num_tracks == 0
 
+
+
+def test_collection_scores_score_each_scene_against_its_own_truth(box_scene):
+    """A mixed collection's model: the sample scene's images under a folder prefix score as
+    the scene itself; a model holding two folders counts as mixed."""
+    import pycolmap
+
+    from colmap_multimatch.evaluate import collection_scores, pose_auc, relative_pose_errors
+
+    truth = pycolmap.Reconstruction(str(box_scene / "gt_colmap"))
+    prefixed = pycolmap.Reconstruction(str(box_scene / "gt_colmap"))
+    for image in prefixed.images.values():
+        image.name = f"box/{image.name}"
+    scores = collection_scores([prefixed], {"box": truth})
+    assert scores["scenes"]["box"]["registered"] == truth.num_reg_images()
+    assert scores["scenes"]["box"]["auc"] == pose_auc(relative_pose_errors(truth, truth))
+    assert scores["scenes"]["box"]["auc"][5] > 99
+    assert scores["mixed_models"] == 0
+    some = sorted(prefixed.images)[:3]
+    for image_id in some:
+        prefixed.images[image_id].name = prefixed.images[image_id].name.replace("box/", "other/")
+    mixed = collection_scores([prefixed], {"box": truth})
+    assert mixed["mixed_models"] == 1
+    assert mixed["scenes"]["box"]["registered"] == truth.num_reg_images() - 3
+    assert mixed["scenes"]["box"]["auc"][5] < scores["scenes"]["box"]["auc"][5]

@@ -1,0 +1,124 @@
+#!/usr/bin/env python
+"""All scenes of ../shared/datasets as one mixed collection, against the exhaustive matcher.
+
+The collection is ``<work>/images/<scene>/<image>`` (links to the shared files), extracted
+once with one camera per folder (``--ImageReader.single_camera_per_folder 1``, pycolmap's
+CameraMode.PER_FOLDER; full-size images as scripts/benchmark.py). Each matcher then runs on
+its own copy as a user runs it (a child process, whole wall time, peak memory), followed by
+pycolmap's incremental mapping (timed). Reported: verified image pairs that join two scenes,
+models that mix scenes, and per scene the images registered and the relative-pose AUC against
+its own gt_colmap (names prefixed by the folder), beside the figures of the scene matched
+alone when --alone names a benchmark JSON (scripts/benchmark.py --output).
+
+    python scripts/mixed_collection.py --datasets ../shared/datasets --work_dir mixed_work \
+        --alone benchmark.json --output mixed.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import pycolmap  # noqa: E402
+from benchmark import SCENES, matcher_command, timed_process  # noqa: E402
+
+from colmap_multimatch import database as cmdb  # noqa: E402
+from colmap_multimatch.evaluate import collection_scores  # noqa: E402
+from colmap_multimatch.mapping import incremental_mapping  # noqa: E402
+from colmap_multimatch.options import ExtractionOptions  # noqa: E402
+from colmap_multimatch.reconstruct import IMAGE_EXTENSIONS, extract_features  # noqa: E402
+
+
+def build(datasets: Path, work: Path, scenes: list[str]) -> Path:
+    images = work / "images"
+    for scene in scenes:
+        target = images / scene
+        target.mkdir(parents=True, exist_ok=True)
+        for source in sorted((datasets / scene / "images").iterdir()):
+            link = target / source.name
+            if source.suffix.lower() in IMAGE_EXTENSIONS and not link.exists():
+                link.symlink_to(source.resolve())
+    features = work / "features.db"
+    if not features.exists():
+        extract_features(images, features, ExtractionOptions(max_image_size=-1,
+                                                             single_camera_per_folder=True),
+                         progress=False)
+    return features
+
+
+def scene_of(database: Path) -> dict[int, str]:
+    with cmdb.open_database(database) as db:
+        return {image.image_id: image.name.split("/", 1)[0] for image in db.read_all_images()}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    parser.add_argument("--datasets", type=Path, default=Path(__file__).resolve().parents[2]
+                        / "shared" / "datasets")
+    parser.add_argument("--scenes", nargs="+", default=SCENES)
+    parser.add_argument("--methods", nargs="+", default=["exhaustive", "quickmatch"])
+    parser.add_argument("--work_dir", type=Path, default=Path("mixed_work"))
+    parser.add_argument("--alone", type=Path, default=None,
+                        help="a scripts/benchmark.py JSON: the scenes' figures when alone")
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args(argv)
+    if not args.datasets.is_dir():
+        print(f"datasets folder {args.datasets} not found: nothing to do", file=sys.stderr)
+        return 0
+    pycolmap.logging.minloglevel = 2
+    args.work_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    features = build(args.datasets, args.work_dir, args.scenes)
+    print(f"collection: {sum(1 for _ in (args.work_dir / 'images').rglob('*.*'))} images, "
+          f"features ready in {time.perf_counter() - start:.0f} s", flush=True)
+    truths = {scene: pycolmap.Reconstruction(str(args.datasets / scene / "gt_colmap"))
+              for scene in args.scenes}
+    alone = {}
+    if args.alone and args.alone.exists():
+        for row in json.loads(args.alone.read_text())["results"]:
+            alone[(row["scene"], row["method"])] = row
+    rows = []
+    for method in args.methods:
+        folder = args.work_dir / method
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        database = folder / "database.db"
+        shutil.copyfile(features, database)
+        seconds, peak, _ = timed_process(matcher_command(method, database, {}))
+        _, inliers = cmdb.read_verified_matches(database)
+        scene = scene_of(database)
+        cross = sum(1 for a, b in inliers if scene[a] != scene[b])
+        reconstructions, _, seconds_mapping = incremental_mapping(
+            database, args.work_dir / "images", folder / "sparse", progress=False)
+        scores = collection_scores(list(reconstructions.values()), truths)
+        row = {"method": method, "seconds_matching": seconds, "peak_mib": peak,
+               "seconds_mapping": seconds_mapping, "verified_pairs": len(inliers),
+               "cross_scene_verified_pairs": cross, **scores}
+        rows.append(row)
+        print(f"{method}: matching {seconds:.1f} s (peak {peak:.0f} MiB), mapping "
+              f"{seconds_mapping:.1f} s, {len(inliers)} verified pairs of which {cross} join "
+              f"two scenes, {scores['mixed_models']} models mix scenes", flush=True)
+        for name, s in scores["scenes"].items():
+            ref = alone.get((name, method))
+            note = (f" (alone: {ref['registered']} registered, AUC@5 {ref['auc']['5']:.1f})"
+                    if ref else "")
+            print(f"  {name}: {s['registered']}/{s['num_images']} registered, AUC@5 "
+                  f"{s['auc'][5]:.1f}{note}", flush=True)
+    if len(rows) >= 2 and rows[0]["method"] == "exhaustive":
+        base = rows[0]
+        for row in rows[1:]:
+            print(f"{row['method']} / exhaustive: matching "
+                  f"{row['seconds_matching'] / base['seconds_matching']:.2f}x, mapping "
+                  f"{row['seconds_mapping'] / base['seconds_mapping']:.2f}x")
+    if args.output:
+        args.output.write_text(json.dumps({"rows": rows}, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

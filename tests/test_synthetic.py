@@ -1,0 +1,104 @@
+"""The synthetic collection generator (issue 11): real-capture layout and exact ground truth,
+and our matcher scored against it, with real pycolmap databases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+
+from _helpers import options
+from colmap_multimatch import match_database
+from colmap_multimatch.database import read_raw_matches, read_verified_matches
+from colmap_multimatch.synthetic import (
+    load_point_ids,
+    match_precision_recall,
+    synthesize_collection,
+)
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("synthetic")
+    return synthesize_collection(folder / "database.db", num_images=24, features_per_image=1500,
+                                 images_per_scene=12, seed=3)
+
+
+def test_each_point_is_seen_by_a_handful_of_neighbouring_views(collection):
+    ids = np.concatenate([v[v >= 0] for v in collection.point_ids.values()])
+    _, views = np.unique(ids, return_counts=True)
+    assert 3 <= views.mean() <= 9  # as in real captures, not all points in all images
+    assert views.max() < 12  # no point in every image of its 12-image scene
+    per_image = [len(v) for v in collection.point_ids.values()]
+    assert abs(np.mean(per_image) - 1500) < 150
+    clutter = np.mean(np.concatenate(list(collection.point_ids.values())) < 0)
+    assert 0.1 < clutter < 0.2
+
+
+def test_ground_truth_files_describe_the_database(collection):
+    model = pycolmap.Reconstruction(str(collection.ground_truth_path))
+    database = pycolmap.Database.open(str(collection.database_path))
+    try:
+        names = {image.name for image in database.read_all_images()}
+        for image in database.read_all_images():
+            assert database.num_keypoints_for_image(image.image_id) == len(
+                collection.point_ids[image.image_id])
+    finally:
+        database.close()
+    assert {image.name for image in model.images.values()} == names
+    assert len({name.split("/")[0] for name in names}) == 2
+    stored = load_point_ids(collection.database_path.parent)
+    assert all(np.array_equal(stored[i], v) for i, v in collection.point_ids.items())
+
+
+def test_repeated_structure_is_there(collection, tmp_path):
+    """Some distinct 3D points share a base descriptor: descriptors alone confuse them."""
+    from colmap_multimatch.database import read_feature_set
+
+    features = read_feature_set(collection.database_path)
+    truth = np.concatenate([collection.point_ids[int(i)] for i in features.image_ids])
+    first = features.image_index == 0
+    d, t = features.descriptors[first], truth[first]
+    keep = t >= 0
+    d, t = d[keep], t[keep]
+    gram = d @ d.T
+    np.fill_diagonal(gram, -1)
+    nearest = gram.argmax(axis=1)
+    close = gram.max(axis=1) > 0.85  # random SIFT-like pairs sit near 0.6
+    assert close.mean() > 0.02  # near-copies of other points exist
+    assert (t[nearest][close] != t[close]).all()  # and they are other points
+
+
+def test_the_matcher_scored_against_the_ground_truth(collection, tmp_path):
+    import shutil
+
+    database = tmp_path / "database.db"
+    shutil.copyfile(collection.database_path, database)
+    summary = match_database(database, options())
+    assert summary.num_verified_pairs > 0
+    precision, recall, written = match_precision_recall(collection.point_ids,
+                                                        read_raw_matches(database))
+    assert written == summary.num_matches_written
+    assert precision >= 0.95 and recall >= 0.5, (precision, recall)
+    _, inliers = read_verified_matches(database)
+    scene = {}
+    db = pycolmap.Database.open(str(database))
+    try:
+        for image in db.read_all_images():
+            scene[image.image_id] = image.name.split("/")[0]
+    finally:
+        db.close()
+    assert all(scene[a] == scene[b] for a, b in inliers)  # no pair joins two scenes
+
+
+def test_precision_recall_definition_on_a_hand_made_case():
+    ids = {1: np.array([0, 1, 2, -1]), 2: np.array([1, 0, 5, 2]), 3: np.array([7, 8, 9, 0])}
+    # Correspondences: point 0 in images 1, 2, 3 (3 pairs), 1 in 1-2, 2 in 1-2: 5 in all.
+    matches = {(1, 2): np.array([[0, 1], [1, 0], [3, 2]]), (1, 3): np.array([[0, 3]])}
+    precision, recall, total = match_precision_recall(ids, matches)
+    assert total == 4 and precision == 3 / 4 and recall == 3 / 5
+
+
+def test_an_existing_database_is_not_overwritten(collection):
+    with pytest.raises(FileExistsError):
+        synthesize_collection(collection.database_path, num_images=4)

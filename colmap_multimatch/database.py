@@ -678,6 +678,11 @@ def check_verification_options(verification_options=None) -> None:
             value = getattr(options.ransac, name) if value is None else value
             raise ValueError(f"--TwoViewGeometry.{name}={value!r} is invalid: it must be "
                              f"{allowed}")
+    defaults = pycolmap.TwoViewGeometryOptions().todict()
+    asked = options.todict()
+    asked["ransac"] = {**asked["ransac"], "random_seed": defaults["ransac"]["random_seed"]}
+    if asked == defaults:
+        return  # COLMAP's own defaults pass its check: no probe needed
     with tempfile.TemporaryDirectory(prefix="colmap-multimatch-probe-") as folder:
         probe = os.path.join(folder, "probe.db")
         database = pycolmap.Database.open(probe)

@@ -267,3 +267,31 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
         distinctiveness[rows] = dist.min(axis=1)
     np.minimum(distinctiveness, MAX_DISTINCTIVENESS, out=distinctiveness)
     return NeighborGraph(indices, distances, distinctiveness)
+
+
+@numba.njit(cache=True)
+def scan_neighbours(graph_indices, graph_distances, image_index, feature, first, first_d,
+                    second_d, touched):
+    """Per image, the nearest and second-nearest distance in ``feature``'s k-NN list.
+
+    Fills ``first[j]`` (nearest neighbour in image j), ``first_d[j]`` and ``second_d[j]``
+    (inf where the list holds one) for the images j it meets, listed in ``touched[:count]``;
+    the caller resets ``first`` to -1 and ``second_d`` to inf there afterwards. Returns
+    (count, last), last = the list's largest distance, a lower bound of any distance beyond it.
+    """
+    count = 0
+    last = 0.0
+    for t in range(graph_indices.shape[1]):
+        nb = graph_indices[feature, t]
+        if nb < 0:
+            continue
+        last = max(last, graph_distances[feature, t])
+        image = image_index[nb]
+        if first[image] == -1:
+            first[image] = nb
+            first_d[image] = graph_distances[feature, t]
+            touched[count] = image
+            count += 1
+        elif second_d[image] == np.inf:
+            second_d[image] = graph_distances[feature, t]
+    return count, last

@@ -222,3 +222,75 @@ def written_tracks(pair_matches: PairMatches, offsets: np.ndarray) -> np.ndarray
     second = (np.repeat(offsets[pair_matches.image_pairs[:, 1]], counts)
               + pair_matches.matches[:, 1].astype(np.int64))
     return match_components(first, second, int(offsets[-1]))
+
+
+# ------------------------------------------------------- tracks from the game's multi-features
+
+
+def labels_to_members(labels: np.ndarray) -> np.ndarray:
+    """Track labels (N,) -> (T, L) padded member lists (-1), track t in row t."""
+    labels = np.asarray(labels)
+    in_track = np.flatnonzero(labels >= 0)
+    if in_track.size == 0:
+        return np.zeros((0, 1), np.int64)
+    order = in_track[np.argsort(labels[in_track], kind="stable")]
+    lab = labels[order]
+    num_tracks = int(lab.max()) + 1
+    starts = np.searchsorted(lab, np.arange(num_tracks + 1))
+    lengths = np.diff(starts)
+    members = np.full((num_tracks, int(lengths.max())), -1, np.int64)
+    column = np.arange(order.size) - np.repeat(starts[:-1], lengths)
+    members[lab, column] = order
+    return members
+
+
+def disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int,
+                    min_length: int = 2) -> np.ndarray:
+    """Labels from possibly overlapping multi-features: a feature stays in the strongest one.
+
+    Multi-features are taken strongest first (ties: lower row); each keeps the features no
+    stronger one has taken, and becomes a track if ``min_length`` of them remain.
+    """
+    labels = np.full(num_features, -1, np.int64)
+    order = np.lexsort((np.arange(members.shape[0]), -np.asarray(strength, np.float64)))
+    next_label = 0
+    for m in order:
+        row = members[m]
+        row = row[row >= 0]
+        free = row[labels[row] < 0]
+        if free.size >= min_length:
+            labels[free] = next_label
+            next_label += 1
+    return labels
+
+
+def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.ndarray,
+                  num_images: int, gate=None) -> np.ndarray:
+    """Labels from possibly overlapping multi-features: overlapping ones are joined.
+
+    Multi-features are taken strongest first (ties: lower row); each joins the tracks of its
+    features, as a pairwise pipeline chains its matches into tracks, as long as the joined
+    track keeps at most one feature per image (QuickMatch's EC2): a member whose union would
+    put two features of one image in a track is left out of it. Two multi-features sharing a
+    feature see one point, so chaining them recovers tracks longer than one game's clique.
+    With a ``gate`` (:class:`~colmap_multimatch.geometry.EpipolarGate`) a union must also
+    keep every pair of the joined track within its images' epipolar geometry (EC3).
+    """
+    from .quickmatch import merge_edges
+
+    num_features = image_index.shape[0]
+    if num_features == 0 or members.shape[0] == 0:
+        return np.full(num_features, -1, np.int64)
+    order = np.lexsort((np.arange(members.shape[0]), -np.asarray(strength, np.float64)))
+    rows = members[order]
+    # A star of edges per multi-feature (first member to each other), in order of strength.
+    first = np.take_along_axis(rows, np.argmax(rows >= 0, axis=1)[:, None], axis=1)
+    child = np.repeat(first, rows.shape[1], axis=1).ravel()
+    parent = rows.ravel()
+    keep = (child >= 0) & (parent >= 0) & (child != parent)
+    roots, size = merge_edges(child[keep], parent[keep], image_index, num_images=num_images,
+                              gate=gate)
+    in_track = size[roots] >= 2
+    labels = np.full(num_features, -1, np.int64)
+    _, labels[in_track] = np.unique(roots[in_track], return_inverse=True)
+    return labels

@@ -81,8 +81,20 @@ def _wait_for_stage(child: subprocess.Popen, stage: str, timeout: float = 120) -
     return lines
 
 
+@pytest.fixture
+def slow_db(tmp_path):
+    """A synthetic collection whose verification lasts a few seconds (about 250 pairs), so
+    that a signal sent on its log line lands inside it even on a loaded machine."""
+    from colmap_multimatch.synthetic import synthesize_collection
+
+    return synthesize_collection(tmp_path / "slow" / "database.db", num_images=40,
+                                 features_per_image=3000, images_per_scene=20,
+                                 views_per_point=10, seed=5).database_path
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
-def test_a_signal_during_verification_cleans_up_and_exits_128_plus_n(box_db, signum):
+def test_a_signal_during_verification_cleans_up_and_exits_128_plus_n(slow_db, signum):
+    box_db = slow_db
     before = sha256(box_db)
     child = _start_matcher(box_db)
     lines = _wait_for_stage(child, "verification")

@@ -241,7 +241,7 @@ def main(argv=None) -> int:
                 order[kind] = rng.sample(STAGES[kind], len(STAGES[kind]))
             target_stage = order[kind].pop()
             signum = SIGNALS[(k // 2) % len(SIGNALS)]
-            delay = rng.uniform(0.0, 1.2 if target_stage == "start-up" else 0.3)
+            delay = rng.uniform(0.0, 0.6 if target_stage == "start-up" else 0.3)
             result = one_round(kind, target_stage, signum, delay, work, ref,
                                previous_model=(k // 2) % 2 == 1)
             rounds.append(result)

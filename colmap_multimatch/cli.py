@@ -308,6 +308,8 @@ def run() -> None:
     if status >= 128:
         sys.stdout.flush()
         sys.stderr.flush()
+        if "colmap_multimatch.database" in sys.modules:
+            sys.modules["colmap_multimatch.database"].sweep_owned()
         os._exit(status)
     sys.exit(status)
 

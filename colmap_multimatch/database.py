@@ -304,6 +304,24 @@ def check_writable(database_path: str | os.PathLike, *, overwrite: bool,
     return path
 
 
+#: (folder, prefix) of every RunLock this process took: its staged files are
+#: ``<folder>/<prefix>-<pid>.*`` (see :func:`sweep_owned`).
+_OWNED: set[tuple[Path, str]] = set()
+
+
+def sweep_owned() -> None:
+    """Remove this process's staged files again, right before an interrupted run exits: a
+    COLMAP pipeline still running in a worker thread may have reopened its database (a new
+    -wal) after the run's clean-up removed it."""
+    for folder, prefix in list(_OWNED):
+        for leftover in folder.glob(f"{glob.escape(prefix)}-{os.getpid()}.*"):
+            if leftover.is_dir():
+                shutil.rmtree(leftover, ignore_errors=True)
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(leftover)
+
+
 class RunLock:
     """One matcher run per database, and the cleaning up of dead runs' leftovers.
 
@@ -350,6 +368,7 @@ class RunLock:
                 break
             os.close(fd)
         self._fd = fd
+        _OWNED.add((self.folder, self.prefix))
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         for leftover in self.leftovers():  # of runs that died: no live run holds the lock

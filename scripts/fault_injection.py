@@ -189,10 +189,12 @@ def one_round(kind: str, target_stage: str, signum: int, delay: float, work: Pat
                 failures.append(f"changed but not completely matched: {matches} pairs, "
                                 f"{geometries} geometries (expected {ref['matched']})")
                 outcome = "damaged"
-        elif (kind == "reconstruct" and matches
-              and (matches, geometries) != tuple(ref["workspace_matched"])):
-            failures.append(f"workspace database half-matched: {matches}/{geometries} (expected "
-                            f"{ref['workspace_matched']})")
+        elif kind == "reconstruct" and matches != geometries:
+            # reconstruct --redo extracts again (SIFT's threads may change a few features, so
+            # the pair count can differ by one from the reference): complete means every
+            # matched pair has its two-view geometry, as the one write-back transaction makes.
+            failures.append(f"workspace database half-matched: {matches} matched pairs, "
+                            f"{geometries} two-view geometries")
     if kind == "reconstruct":
         sparse = target / "sparse"
         if sparse.exists():

@@ -102,8 +102,7 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: 
                                             num_threads=options.num_threads)
     if options.method == Method.QUICKMATCH:
         labels = quickmatch(graph, features.image_index, num_images=features.num_images,
-                            rho_den=options.quickmatch.rho_den,
-                            rho_edge=options.quickmatch.rho_edge, gate=gate)
+                            options=options.quickmatch, gate=gate)
     elif options.method == Method.GAME:
         game_options = options.game
         counts = np.diff(features.offsets)

@@ -23,6 +23,7 @@ import numpy as np
 
 from .geometry import EpipolarGate, gate_neighbours, pair_row, symmetric_epipolar_distance
 from .neighbors import NeighborGraph
+from .options import QuickMatchOptions
 
 #: Floor of the kernel bandwidth, so that zero distinctiveness does not divide by zero.
 _MIN_BANDWIDTH = 1e-6
@@ -238,8 +239,8 @@ def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, 
 
 
 def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int,
-               rho_den: float = 0.25, rho_edge: float = 0.9,
-               gate: EpipolarGate | None = None) -> np.ndarray:
+               options: QuickMatchOptions | None = None, gate: EpipolarGate | None = None,
+               rho_den: float | None = None, rho_edge: float | None = None) -> np.ndarray:
     """QuickMatch on a k-NN graph: track label of every feature.
 
     With a ``gate`` the density stays that of the descriptors, but a feature's parent is its
@@ -254,15 +255,28 @@ def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int
     image_index : (N,) int
         Image of every feature.
     num_images : int
-    rho_den, rho_edge : float
-        See :class:`colmap_multimatch.options.QuickMatchOptions`.
+    options : QuickMatchOptions
+        rho_den and rho_edge (the defaults if None).
     gate : EpipolarGate, optional
+    rho_den, rho_edge : float, deprecated
+        0.2's keywords: they override ``options``, with a DeprecationWarning.
 
     Returns
     -------
     labels : (N,) int64
         -1 for features in no track. At most one feature per image per track.
     """
+    options = options or QuickMatchOptions()
+    legacy = {k: v for k, v in (("rho_den", rho_den), ("rho_edge", rho_edge)) if v is not None}
+    if legacy:
+        import dataclasses
+        import warnings
+
+        warnings.warn(f"quickmatch({', '.join(f'{k}=' for k in legacy)}) is deprecated: pass "
+                      "options=QuickMatchOptions(...)", DeprecationWarning, stacklevel=2)
+        options = dataclasses.replace(options, **legacy)
+    options.check()
+    rho_den, rho_edge = options.rho_den, options.rho_edge
     image_index = np.asarray(image_index)
     values = density(graph, rho_den=rho_den)
     tree_graph = graph

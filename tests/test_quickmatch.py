@@ -43,7 +43,8 @@ def partition(labels, features):
 
 def run_graph_quickmatch(fs, **kwargs):
     graph = knn_graph(fs.descriptors, fs.offsets, EXACT)
-    labels = quickmatch(graph, fs.image_index, num_images=fs.num_images, **kwargs)
+    labels = quickmatch(graph, fs.image_index, num_images=fs.num_images,
+                        options=QuickMatchOptions(**kwargs))
     assert_track_invariants(labels, fs.image_index)
     return labels
 
@@ -350,3 +351,18 @@ def test_quickmatch_on_graph_with_all_distinctiveness_maximal():
     assert np.allclose(graph.distinctiveness, MAX_DISTINCTIVENESS)
     labels = quickmatch(graph, fs.image_index, num_images=5)
     assert labels.tolist() == [0] * 5
+
+
+def test_quickmatch_takes_its_typed_options_and_warns_on_the_old_keywords():
+    rng = np.random.default_rng(0)
+    descriptors = rng.normal(size=(40, 8)).astype(np.float32)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    offsets = np.arange(0, 41, 10)
+    graph = knn_graph(descriptors, offsets, NeighborOptions(num_neighbors=8))
+    images = np.repeat(np.arange(4), 10)
+    typed = quickmatch(graph, images, num_images=4, options=QuickMatchOptions(rho_edge=0.5))
+    with pytest.warns(DeprecationWarning, match="options=QuickMatchOptions"):
+        old = quickmatch(graph, images, num_images=4, rho_edge=0.5)
+    np.testing.assert_array_equal(typed, old)
+    with pytest.raises(ValueError, match="rho_den"):
+        quickmatch(graph, images, num_images=4, options=QuickMatchOptions(rho_den=2.0))

@@ -10,9 +10,9 @@ import math
 import numba
 import numpy as np
 
-from ..geometry import epipolar_gate, gate_neighbours
-from ..neighbors import scan_neighbours
-from ..options import SelectionPayoff
+from ..geometry import EpipolarGate, epipolar_gate, gate_neighbours
+from ..neighbors import NeighborGraph, scan_neighbours
+from ..options import GameOptions, SelectionPayoff
 from .dynamics import _replicator_batch, gaussian_payoff, replicator_dynamics  # noqa: F401
 
 logger = logging.getLogger(__name__)
@@ -201,7 +201,7 @@ def _one_per_image(population, support, images):
     return keep
 
 
-def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
+def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options: GameOptions) -> np.ndarray:
     """Games whose evolved population agrees closely enough to be kept.
 
     For m members at mutual distance d (in the payoff's units), x^T Pi x = (1 - 1/m) payoff(d);
@@ -223,7 +223,8 @@ def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options) -> np.ndarray:
 
 
 def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, counts: np.ndarray,
-                          graph, options, *, progress=None, gate=None
+                          graph: NeighborGraph, options: GameOptions, *, progress=None,
+                          gate: EpipolarGate | None = None
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Multi-feature selection games (section III-A) for the least dense queries.
 

@@ -9,6 +9,7 @@ import math
 import numba
 import numpy as np
 
+from ..options import GameOptions
 from .dynamics import gaussian_payoff, replicator_dynamics
 
 logger = logging.getLogger(__name__)
@@ -231,7 +232,7 @@ def validation_partners(table: np.ndarray, count: int, *, min_shared: int, seed:
 
 
 def validate_multi_features(members: np.ndarray, image_index: np.ndarray, num_images: int,
-                            coords: np.ndarray, scales: np.ndarray, options,
+                            coords: np.ndarray, scales: np.ndarray, options: GameOptions,
                             *, seed: int = 0, progress=None) -> tuple[np.ndarray, np.ndarray]:
     """The multi-feature validation game (section III-B).
 

@@ -58,7 +58,7 @@ from .evaluate import (
 from .mapping import incremental_mapping
 from .matcher import match_database
 from .options import ExtractionOptions, Method, MultiMatchOptions
-from .reconstruct import extract_features, list_images, load_ground_truth
+from .reconstruct import ensure_features, list_images, load_ground_truth
 from .tracks import length_histogram
 
 logger = logging.getLogger(__name__)
@@ -202,19 +202,9 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
     """compare()'s work, in the workspace it has locked."""
     features_path = workspace / "features.db"
     start = time.perf_counter()
-    state = ws.read_state(workspace)
-    records = ws.image_records(image_path, names, state.get("features", {}).get("images"))
-    why = ("--redo" if redo else "no features in the workspace"
-           if not features_path.exists()
-           else ws.features_stale(state, records, extraction.todict()))
-    if why is not None:
-        if features_path.exists():
-            logger.warning("extracting features again: %s", why)
-        extract_features(image_path, features_path, extraction,
-                         num_threads=options.num_threads, progress=options.progress)
-        ws.write_state(workspace, {"features": {"options": extraction.todict(),
-                                                "images": records}},
-                       lock)
+    ensure_features(lock, image_path, names, features_path, extraction,
+                    ws.read_state(workspace), redo=redo, num_threads=options.num_threads,
+                    progress=options.progress)
     report.timings["extraction"] = time.perf_counter() - start
     feature_set = None
 

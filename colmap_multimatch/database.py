@@ -189,17 +189,15 @@ def _connect(path: Path, *, timeout: float) -> sqlite3.Connection:
     return connection
 
 
-def _query_without_writing(database_path: str | os.PathLike, sql: str,
-                           timeout: float = DEFAULT_BUSY_TIMEOUT) -> list[tuple]:
-    """Rows of one query on a database, through a connection that honours locks and reads
-    through the write-ahead log (rows a running writer committed but has not checkpointed
-    are only in the -wal file); the database file itself is never written."""
-    path = check_database_path(database_path)
+@contextlib.contextmanager
+def _reading(path: Path, timeout: float):
+    """A query-only connection to a user's database (:func:`_connect`), closed afterwards;
+    SQLite's errors become DatabaseBusyError, OSError(ENOSPC) or a ValueError naming it."""
     try:
         connection = _connect(path, timeout=timeout)
         try:
             connection.execute("PRAGMA query_only = 1")
-            return connection.execute(sql).fetchall()
+            yield connection
         finally:
             connection.close()
     except sqlite3.OperationalError as error:
@@ -207,6 +205,16 @@ def _query_without_writing(database_path: str | os.PathLike, sql: str,
         raise ValueError(f"{str(path)!r} is not a usable COLMAP database: {error}") from error
     except sqlite3.DatabaseError as error:
         raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
+
+
+def _query_without_writing(database_path: str | os.PathLike, sql: str,
+                           timeout: float = DEFAULT_BUSY_TIMEOUT) -> list[tuple]:
+    """Rows of one query on a database, through a connection that honours locks and reads
+    through the write-ahead log (rows a running writer committed but has not checkpointed
+    are only in the -wal file); the database file itself is never written."""
+    path = check_database_path(database_path)
+    with _reading(path, timeout) as connection:
+        return connection.execute(sql).fetchall()
 
 
 def _raise_busy(error: sqlite3.Error, path: Path, timeout: float) -> None:
@@ -282,26 +290,31 @@ def check_writable(database_path: str | os.PathLike, *, overwrite: bool,
     if not os.access(path.parent, os.W_OK) or not os.access(path, os.W_OK):
         raise PermissionError(f"cannot write {str(path)!r} or its folder: check its "
                               "permissions")
-    try:
-        connection = _connect(path, timeout=busy_timeout)
-        try:
-            connection.execute("PRAGMA query_only = 1")
-            _check_schema(connection, path)
-            ((pairs, geometries),) = connection.execute(
-                "SELECT (SELECT COUNT(*) FROM matches), "
-                "(SELECT COUNT(*) FROM two_view_geometries)").fetchall()
-        finally:
-            connection.close()
-    except sqlite3.OperationalError as error:
-        _raise_busy(error, path, busy_timeout)
-        raise ValueError(f"{str(path)!r} is not a usable COLMAP database: {error}") from error
-    except sqlite3.DatabaseError as error:
-        raise ValueError(f"{str(path)!r} is not a COLMAP database: {error}") from error
+    with _reading(path, busy_timeout) as connection:
+        _check_schema(connection, path)
+        ((pairs, geometries),) = connection.execute(
+            "SELECT (SELECT COUNT(*) FROM matches), "
+            "(SELECT COUNT(*) FROM two_view_geometries)").fetchall()
     if (pairs or geometries) and not overwrite:
         raise DatabaseNotEmptyError(
             f"{str(path)!r} already holds matches for {pairs} image pairs and {geometries} "
             "two-view geometries; pass --overwrite (options.overwrite=True) to replace them")
     return path
+
+
+def _remove(path: Path) -> None:
+    """Delete a file or folder, if it is still there."""
+    if path.is_dir():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(path)
+
+
+def _remove_own(folder: Path, prefix: str) -> None:
+    """Delete this process's ``<folder>/<prefix>-<pid>.*`` files."""
+    for leftover in folder.glob(f"{glob.escape(prefix)}-{os.getpid()}.*"):
+        _remove(leftover)
 
 
 #: (folder, prefix) of every RunLock this process took: its staged files are
@@ -314,12 +327,7 @@ def sweep_owned() -> None:
     COLMAP pipeline still running in a worker thread may have reopened its database (a new
     -wal) after the run's clean-up removed it."""
     for folder, prefix in list(_OWNED):
-        for leftover in folder.glob(f"{glob.escape(prefix)}-{os.getpid()}.*"):
-            if leftover.is_dir():
-                shutil.rmtree(leftover, ignore_errors=True)
-            else:
-                with contextlib.suppress(FileNotFoundError):
-                    os.remove(leftover)
+        _remove_own(folder, prefix)
 
 
 class RunLock:
@@ -373,22 +381,11 @@ class RunLock:
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         for leftover in self.leftovers():  # of runs that died: no live run holds the lock
             logger.info("removing %s, left by a run that did not finish", leftover)
-            with contextlib.suppress(FileNotFoundError, IsADirectoryError):
-                if leftover.is_dir():
-                    shutil.rmtree(leftover, ignore_errors=True)
-                else:
-                    os.remove(leftover)
+            _remove(leftover)
         return self
 
     def __exit__(self, *exc) -> None:
-        mine = f"{self.prefix}-{os.getpid()}."
-        for leftover in self.leftovers():
-            if leftover.name.startswith(mine):
-                if leftover.is_dir():
-                    shutil.rmtree(leftover, ignore_errors=True)
-                else:
-                    with contextlib.suppress(FileNotFoundError):
-                        os.remove(leftover)
+        _remove_own(self.folder, self.prefix)
         if self._fd is not None:
             with contextlib.suppress(FileNotFoundError):
                 os.remove(self.lock_path)

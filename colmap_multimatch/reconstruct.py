@@ -169,6 +169,32 @@ class ReconstructReport:
         return "\n".join(lines)
 
 
+def ensure_features(lock: db.RunLock, image_path: Path, names: list[str], database_path: Path,
+                    extraction: ExtractionOptions, state: dict, *, redo: bool,
+                    num_threads: int = -1, progress: bool = True) -> tuple[dict, str | None]:
+    """The workspace's features database, reused while what made it still holds (every
+    image's size, mtime and SHA-256, the extraction options: ``state["features"]``), else
+    extracted again. Returns the workspace state (after an extraction: the new record, the
+    matches' gone) and why the features were made again (None: reused)."""
+    from . import workspace as ws
+
+    records = ws.image_records(image_path, names, state.get("features", {}).get("images"))
+    existed = database_path.exists()
+    why = ("--redo" if redo else ws.features_stale(state, records, extraction.todict())
+           if existed else f"no {database_path.name} in the workspace")
+    if why is None:
+        return state, None
+    if existed:
+        logger.warning("extracting features again: %s", why)
+    logger.info("stage: extraction")
+    extract_features(image_path, database_path, extraction, num_threads=num_threads,
+                     progress=progress)
+    # Recorded once the new database is in place (a failed extraction keeps the old).
+    state = {"features": {"options": extraction.todict(), "images": records}}
+    ws.write_state(lock.folder, state, lock)
+    return state, why
+
+
 def matcher_record(options: MultiMatchOptions, verification_options) -> dict:
     """The options that make the matches, as the workspace records them (effective ones:
     presets applied; what does not change the matches left out)."""
@@ -223,23 +249,14 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
                      "extraction": extraction.todict(), "random_seed": options.random_seed})
 
         start = time.perf_counter()
-        records = ws.image_records(image_path, names,
-                                   state.get("features", {}).get("images"))
-        why = ("--redo" if redo else "no database in the workspace"
-               if not database_path.exists()
-               else ws.features_stale(state, records, extraction.todict()))
+        existed = database_path.exists()
+        state, why = ensure_features(lock, image_path, names, database_path, extraction, state,
+                                     redo=redo, num_threads=options.num_threads,
+                                     progress=options.progress)
         if why is None:
             report.reused.append("features")
-        else:
-            if database_path.exists():
-                logger.warning("extracting features again: %s", why)
-                report.redone["features"] = why
-            logger.info("stage: extraction")
-            extract_features(image_path, database_path, extraction,
-                             num_threads=options.num_threads, progress=options.progress)
-            # Recorded once the new database is in place (a failed extraction keeps the old).
-            state = {"features": {"options": extraction.todict(), "images": records}}
-            ws.write_state(workspace, state, lock)
+        elif existed:
+            report.redone["features"] = why
         report.timings["extraction"] = time.perf_counter() - start
 
         start = time.perf_counter()

@@ -44,11 +44,6 @@ class SyntheticCollection:
     #: image id -> 3D point id of every keypoint row (-1: clutter)
     point_ids: dict[int, np.ndarray]
 
-    def true_matches(self, image_id1: int, image_id2: int) -> int:
-        """Correspondences between two images (observations of one 3D point)."""
-        a, b = self.point_ids[image_id1], self.point_ids[image_id2]
-        return int(np.intersect1d(a[a >= 0], b[b >= 0]).size)
-
 
 def _rotation_y(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark import _EXHAUSTIVE, matcher_command, timed_process  # noqa: E402
+from benchmark import matcher_command, timed_process  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.synthetic import (  # noqa: E402
@@ -68,11 +68,7 @@ def run(method: str, source: Path, work: Path, point_ids: dict, options: dict) -
     folder.mkdir(parents=True)
     database = folder / "database.db"
     shutil.copyfile(source, database)
-    if method == "exhaustive":
-        command = [sys.executable, "-c", _EXHAUSTIVE, str(database)]
-    else:
-        command = matcher_command(method, database, options)
-    seconds, peak, _ = timed_process(command)
+    seconds, peak, _ = timed_process(matcher_command(method, database, options))
     raw = cmdb.read_raw_matches(database)
     _, inliers = cmdb.read_verified_matches(database)
     precision, recall, written = match_precision_recall(point_ids, raw)

@@ -23,6 +23,7 @@ _EXPORTS = {
     "MatchSummary": ".matcher",
     "match_database": ".matcher",
     "match_features": ".matcher",
+    "DaskOptions": ".options",
     "GameOptions": ".options",
     "ExtractionOptions": ".options",
     "GamePreset": ".options",

@@ -151,10 +151,31 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
     return a[keep], b[keep]
 
 
+def _fundamental(points_a, points_b, max_error, confidence, max_iterations, min_num_inliers):
+    """(F, inlier count) of one image pair's matches by OpenCV's USAC MAGSAC, or None."""
+    import cv2
+
+    matrix, mask = cv2.findFundamentalMat(points_a, points_b, cv2.USAC_MAGSAC, float(max_error),
+                                          float(confidence), int(max_iterations))
+    if matrix is None or matrix.shape != (3, 3) or mask is None:
+        return None
+    count = int(mask.sum())
+    return (matrix, count) if count >= min_num_inliers else None
+
+
+def _fundamentals(points_a, points_b, bounds, max_error, confidence, max_iterations,
+                  min_num_inliers):
+    """:func:`_fundamental` of a batch of image pairs (rows ``bounds[i]:bounds[i + 1]``);
+    a Dask task."""
+    return [_fundamental(points_a[s:e], points_b[s:e], max_error, confidence, max_iterations,
+                         min_num_inliers) for s, e in zip(bounds[:-1], bounds[1:])]
+
+
 def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_images: int,
                            a: np.ndarray, b: np.ndarray, *, max_error: float,
                            min_num_inliers: int, confidence: float = 0.9999,
-                           max_iterations: int = 2000, num_threads: int = -1) -> PairGeometry:
+                           max_iterations: int = 2000, num_threads: int = -1,
+                           client=None) -> PairGeometry:
     """Fundamental matrix of every image pair with at least ``min_num_inliers`` inliers.
 
     Parameters
@@ -171,12 +192,13 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
         scenes at a fifth of the time, docs/experiments.md).
     num_threads : int
         Image pairs estimated at once (OpenCV releases the GIL); -1 = all cores.
+    client : distributed.Client, optional
+        Estimate the pairs as Dask tasks there, in batches (the same geometries).
 
     OpenCV's USAC keeps its own fixed-seed generator: the same input gives the same
     geometries whatever the state of cv2's global RNG or the thread schedule (tested), so
     nothing is seeded here.
     """
-    import cv2
 
     points = np.asarray(points, np.float64)
     image_index = np.asarray(image_index, np.int64)
@@ -191,16 +213,37 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
 
     def estimate(run):
         start, end = run
-        matrix, mask = cv2.findFundamentalMat(
-            points[a[start:end]], points[b[start:end]], cv2.USAC_MAGSAC, float(max_error),
-            float(confidence), int(max_iterations))
-        if matrix is None or matrix.shape != (3, 3) or mask is None:
-            return None
-        count = int(mask.sum())
-        return (matrix, count) if count >= min_num_inliers else None
+        return _fundamental(points[a[start:end]], points[b[start:end]], max_error, confidence,
+                            max_iterations, min_num_inliers)
 
     workers = num_threads if num_threads and num_threads > 0 else (os.cpu_count() or 1)
-    if workers > 1 and len(runs) > 1:
+    if client is not None and runs:
+        from .cluster import map_tasks, num_workers
+
+        # Batches of at most 20 000 matches (a task's cost is RANSAC's, not the
+        # scheduler's), at least four per worker where there are enough pairs.
+        total = sum(end - start for start, end in runs)
+        target = min(20_000, -(-total // (4 * num_workers(client))))
+        batches, batch, size = [], [], 0
+        for run in runs:
+            batch.append(run)
+            size += run[1] - run[0]
+            if size >= target:
+                batches.append(batch)
+                batch, size = [], 0
+        if batch:
+            batches.append(batch)
+
+        def arguments(batch):
+            rows_a = np.concatenate([a[s:e] for s, e in batch])
+            rows_b = np.concatenate([b[s:e] for s, e in batch])
+            bounds = np.cumsum([0] + [e - s for s, e in batch])
+            return (points[rows_a], points[rows_b], bounds, max_error, confidence,
+                    max_iterations, min_num_inliers)
+
+        estimates = [found for result in map_tasks(_fundamentals, map(arguments, batches),
+                                                   client) for found in result]
+    elif workers > 1 and len(runs) > 1:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             estimates = []
             try:
@@ -352,7 +395,8 @@ def feature_points(features) -> np.ndarray:
     return features.normalized_coords * features.focal_lengths[features.image_index, None]
 
 
-def estimate_view_graph(features, graph, options, *, num_threads: int = -1) -> EpipolarGate:
+def estimate_view_graph(features, graph, options, *, num_threads: int = -1,
+                        client=None) -> EpipolarGate:
     """Two-view geometries of a FeatureSet's view graph: RANSAC on the k-NN ``graph``'s
     putative matches, with ``options`` a :class:`~colmap_multimatch.options.GeometryOptions`.
     """
@@ -362,7 +406,7 @@ def estimate_view_graph(features, graph, options, *, num_threads: int = -1) -> E
                                     max_error=options.max_error,
                                     min_num_inliers=options.min_num_inliers,
                                     max_iterations=options.max_iterations,
-                                    num_threads=num_threads)
+                                    num_threads=num_threads, client=client)
     logger.info("two-view geometries: %d image pairs from %d putative matches",
                 result.num_pairs, a.size)
     if result.num_pairs == 0 and features.num_images > 1:
@@ -376,7 +420,7 @@ def estimate_view_graph(features, graph, options, *, num_threads: int = -1) -> E
 
 def complete_view_graph(gate: EpipolarGate, first: np.ndarray, second: np.ndarray,
                         image_index: np.ndarray, options, *, min_num_inliers: int,
-                        num_threads: int = -1) -> EpipolarGate:
+                        num_threads: int = -1, client=None) -> EpipolarGate:
     """The gate with geometries for the image pairs the tracks connect and it has none for.
 
     Tracks chain views: two images whose putative matches were too few for a geometry (wide
@@ -390,7 +434,7 @@ def complete_view_graph(gate: EpipolarGate, first: np.ndarray, second: np.ndarra
                                    first[missing], second[missing], max_error=options.max_error,
                                    min_num_inliers=min_num_inliers,
                                    max_iterations=options.max_iterations,
-                                   num_threads=num_threads)
+                                   num_threads=num_threads, client=client)
     logger.info("two-view geometries from the tracks: %d more image pairs", extra.num_pairs)
     return EpipolarGate(gate.points, gate.geometry.joined(extra), gate.max_error)
 

@@ -7,6 +7,7 @@ two-view geometries of the view graph from the k-NN graph before its games.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -14,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import _signals, game, geometry
+from . import _signals, cluster, game, geometry
 from . import database as db
 from .features import FeatureSet
 from .neighbors import knn_graph, set_num_threads
@@ -77,21 +78,26 @@ class MatchSummary:
 
 
 def match_features(features: FeatureSet, options: MultiMatchOptions | None = None,
-                   *, progress_bar=None) -> np.ndarray:
+                   *, progress_bar=None, client=None) -> np.ndarray:
     """Tracks of a FeatureSet: (N,) int64 label per feature, -1 for none. No I/O.
 
-    ``timings`` of the stages are not measured here; see :func:`match_database`.
+    ``timings`` of the stages are not measured here; see :func:`match_database`. The heavy
+    stages run as Dask tasks on ``client`` if given, else on the cluster ``options.dask``
+    names (or starts), else here.
     """
     options = options or MultiMatchOptions()
     options.check()
-    graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
-                      seed=options.random_seed, progress=progress_bar)
-    labels, _ = _cluster(features, graph, options)
+    with contextlib.ExitStack() as stack:
+        if client is None:
+            client = stack.enter_context(cluster.connect(options.dask))
+        graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
+                          seed=options.random_seed, progress=progress_bar, client=client)
+        labels, _ = _cluster(features, graph, options, client=client)
     return labels
 
 
-def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: bool = False
-             ) -> tuple[np.ndarray, geometry.EpipolarGate | None]:
+def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: bool = False,
+             client=None) -> tuple[np.ndarray, geometry.EpipolarGate | None]:
     """Track labels, and the epipolar gate they were made under (None without)."""
     from tqdm.auto import tqdm
 
@@ -99,7 +105,7 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: 
     gate = None
     if options.geometry.epipolar_gate:
         gate = geometry.estimate_view_graph(features, graph, options.geometry,
-                                            num_threads=options.num_threads)
+                                            num_threads=options.num_threads, client=client)
     if options.method == Method.QUICKMATCH:
         labels = quickmatch(graph, features.image_index, num_images=features.num_images,
                             options=options.quickmatch, gate=gate)
@@ -186,7 +192,8 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     # Everything from here on works on a private snapshot; its matches reach the user's
     # database in one SQLite transaction at the end (stage.commit): an error, a signal or a
     # kill anywhere before leaves the user's file as it was.
-    with db.staged_copy(path, busy_timeout=options.busy_timeout) as stage:
+    with db.staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
+            cluster.connect(options.dask) as client:
         staged = stage.path
         logger.info("stage: read")
         start = time.perf_counter()
@@ -200,13 +207,15 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         with tqdm(total=features.num_images + 1, desc="nearest neighbours", unit="image",
                   disable=not options.progress, leave=False) as bar, _signals.deferred():
             graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
-                              seed=options.random_seed, progress=_checked(bar.update))
+                              seed=options.random_seed, progress=_checked(bar.update),
+                              client=client)
         timings["neighbors"] = time.perf_counter() - start
 
         logger.info("stage: matching")
         start = time.perf_counter()
         with _signals.deferred():
-            labels, gate = _cluster(features, graph, options, progress=options.progress)
+            labels, gate = _cluster(features, graph, options, progress=options.progress,
+                                    client=client)
             first, second = track_feature_pairs(labels, features.image_index)
             min_matches = 1
             if gate is not None:
@@ -215,7 +224,8 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
                 min_matches = _min_num_inliers(verification_options)
                 gate = geometry.complete_view_graph(
                     gate, first, second, features.image_index, options.geometry,
-                    min_num_inliers=min_matches, num_threads=options.num_threads)
+                    min_num_inliers=min_matches, num_threads=options.num_threads,
+                    client=client)
                 admitted = gate.admits(first, second, features.image_index)
                 first, second = first[admitted], second[admitted]
             pair_matches = feature_pairs_to_pair_matches(first, second, features.image_index,

@@ -58,7 +58,7 @@ def _search(index, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndar
 
 
 def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions | None = None,
-              *, seed: int = 0, progress=None) -> NeighborGraph:
+              *, seed: int = 0, progress=None, client=None) -> NeighborGraph:
     """Build the k-NN graph and the distinctiveness of every descriptor.
 
     Parameters
@@ -72,6 +72,9 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
         Seed of the IVF quantiser's k-means (the exact backend needs none).
     progress : callable(int), optional
         Called with the number of images processed, for a progress bar.
+    client : distributed.Client, optional
+        Run the IVF self-join's partitions as Dask tasks there (same graph). The exact
+        backend, for collections of up to ``exact_max_features``, runs here.
 
     Returns
     -------
@@ -91,7 +94,8 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
         backend = (NeighborBackend.EXACT if num_points <= options.exact_max_features
                    else NeighborBackend.IVF)
     if backend == NeighborBackend.IVF:
-        return _ivf_graph(descriptors, offsets, options, seed=seed, progress=progress)
+        return _ivf_graph(descriptors, offsets, options, seed=seed, progress=progress,
+                          client=client)
 
     # Exact: distinctiveness image by image (each search is 1/I of the global one).
     distinctiveness = np.full(num_points, MAX_DISTINCTIVENESS, dtype=np.float32)
@@ -136,10 +140,12 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
 
 @numba.njit(cache=True, parallel=True)
 def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
-                      squared_norms, image_of, indices, distances, distinctiveness):
+                      squared_norms, image_of, member_ids, indices, distances, distinctiveness):
     """The k nearest listed descriptors of every query of a group of cells (sorted, itself
     left out), and its nearest listed descriptor of the same image, from each cell's Gram
-    matrix (``grams[gram_start[c]:]``, row-major queries x listed); one cell per thread."""
+    matrix (``grams[gram_start[c]:]``, row-major queries x listed); one cell per thread.
+    Queries and listed descriptors are rows of the group's block (``member_ids`` maps them
+    to the collection's); the results go to row ``query_start[c] + r`` of the outputs."""
     k = indices.shape[1]
     for c in numba.prange(query_start.shape[0] - 1):
         queries = cell_queries[query_start[c]:query_start[c + 1]]
@@ -152,6 +158,7 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
         for r in range(queries.shape[0]):
             query = queries[r]
             row = gram_start[c] + r * num_listed
+            out = query_start[c] + r
             norm, image = squared_norms[query], image_of[query]
             best_d[:] = np.inf
             best_i[:] = -1
@@ -173,13 +180,59 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
                     best_d[u] = d
                     best_i[u] = other
             for u in range(k):
-                distances[query, u] = math.sqrt(best_d[u]) if best_i[u] >= 0 else np.inf
-                indices[query, u] = best_i[u]
-            distinctiveness[query] = math.sqrt(own) if own < np.inf else np.inf
+                found = best_i[u] >= 0
+                distances[out, u] = math.sqrt(best_d[u]) if found else np.inf
+                indices[out, u] = member_ids[best_i[u]] if found else -1
+            distinctiveness[out] = math.sqrt(own) if own < np.inf else np.inf
+
+
+def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.ndarray,
+                     cell_queries: np.ndarray, query_start: np.ndarray,
+                     cell_listed: np.ndarray, listed_start: np.ndarray, k: int,
+                     norms: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One partition of the IVF self-join: a group of quantiser cells. Pure (a Dask task).
+
+    Parameters
+    ----------
+    block : (M, D) float32
+        Descriptors of the group's members (every descriptor listed in one of its cells).
+    member_ids : (M,) int64
+        Their rows in the collection; image_of : (M,) int64 their images.
+    cell_queries, query_start : the queries of cell c (descriptors whose nearest cell it is)
+        are block rows ``cell_queries[query_start[c]:query_start[c + 1]]``.
+    cell_listed, listed_start : likewise the descriptors listed in cell c.
+    norms : (M,) float32, optional
+        The block's squared row norms, if already known.
+
+    Returns
+    -------
+    indices (Q, k) int64, distances (Q, k) float32, distinctiveness (Q,) float32
+        For the queries in the order of ``cell_queries``; neighbours as collection rows;
+        inf where no neighbour (or no same-image descriptor) is listed.
+    """
+    sizes_q = np.diff(query_start)
+    sizes_l = np.diff(listed_start)
+    gram_start = np.r_[0, np.cumsum(sizes_q * sizes_l)].astype(np.int64)
+    grams = np.empty(int(gram_start[-1]), np.float32)
+    for c in range(sizes_q.size):
+        if sizes_q[c] and sizes_l[c]:
+            queries = cell_queries[query_start[c]:query_start[c + 1]]
+            listed = cell_listed[listed_start[c]:listed_start[c + 1]]
+            np.matmul(block[queries], block[listed].T,
+                      out=grams[gram_start[c]:gram_start[c + 1]].reshape(queries.size,
+                                                                         listed.size))
+    squared_norms = np.einsum("ij,ij->i", block, block) if norms is None else norms
+    num_queries = int(query_start[-1])
+    indices = np.full((num_queries, k), -1, np.int64)
+    distances = np.full((num_queries, k), np.inf, np.float32)
+    distinctiveness = np.full(num_queries, np.inf, np.float32)
+    _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
+                      squared_norms, image_of, member_ids, indices, distances, distinctiveness)
+    return indices, distances, distinctiveness
 
 
 def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
-               seed: int, progress=None) -> NeighborGraph:
+               seed: int, progress=None, client=None) -> NeighborGraph:
     """Approximate k-NN graph by an inverted-file self-join.
 
     A k-means quantiser (faiss) splits the space into cells; every descriptor is listed in
@@ -189,7 +242,13 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     faster than querying an IVF index point by point. Distinctiveness comes from the
     same distance matrices (nearest listed descriptor of the same image); where none is
     listed, it is searched exactly in the image.
+
+    The cells are joined in groups of about 16 M distances (:func:`group_neighbours`, one
+    partition each): here one after the other, or as Dask tasks on ``client``, with the
+    same result.
     """
+    from .cluster import map_tasks
+
     num_points, dim = descriptors.shape
     k = options.num_neighbors
     num_lists = int(max(1, min(num_points // 8, round(options.ivf_lists_per_sqrt
@@ -208,23 +267,21 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     listed_points = np.repeat(np.arange(num_points), assignments)
     order = np.argsort(listed_cells, kind="stable")
     listed_cells, listed_points = listed_cells[order], listed_points[order]
+    del order
     list_start = np.searchsorted(listed_cells, np.arange(num_lists + 1))
     home = cells[:, 0]
+    del cells, listed_cells
     query_order = np.argsort(home, kind="stable")
     query_start = np.searchsorted(home[query_order], np.arange(num_lists + 1))
-    image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
-    squared_norms = np.einsum("ij,ij->i", descriptors, descriptors)
+    image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)).astype(np.int64)
 
     indices = np.full((num_points, k), -1, np.int64)
     distances = np.full((num_points, k), np.inf, np.float32)
     distinctiveness = np.full(num_points, np.inf, np.float32)
-    image_of = image_of.astype(np.int64)
     sizes_q = np.diff(query_start)
     sizes_l = np.diff(list_start)
-    # Cells in groups of about 16 M Gram entries (64 MiB): one BLAS call per cell into the
-    # group's buffer, then one parallel pass over the group's cells.
-    num_images = len(offsets) - 1
-    reported = 0
+    # Cells in groups of about 16 M Gram entries (64 MiB).
+    groups = []
     group_end = 0
     while group_end < num_lists:
         group_start = group_end
@@ -233,22 +290,36 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
                                           * sizes_l[group_end] <= 16_000_000):
             budget += int(sizes_q[group_end] * sizes_l[group_end])
             group_end += 1
-        cells_of_group = range(group_start, group_end)
-        gram_start = np.r_[0, np.cumsum([sizes_q[c] * sizes_l[c] for c in cells_of_group])]
-        grams = np.empty(int(gram_start[-1]), np.float32)
-        for i, cell in enumerate(cells_of_group):
-            if sizes_q[cell] and sizes_l[cell]:
-                queries = query_order[query_start[cell]:query_start[cell + 1]]
-                listed = listed_points[list_start[cell]:list_start[cell + 1]]
-                np.matmul(descriptors[queries], descriptors[listed].T,
-                          out=grams[gram_start[i]:gram_start[i + 1]].reshape(queries.size,
-                                                                             listed.size))
-        _cells_neighbours(grams, gram_start.astype(np.int64), query_order,
-                          query_start[group_start:group_end + 1].astype(np.int64),
-                          listed_points, list_start[group_start:group_end + 1].astype(np.int64),
-                          squared_norms, image_of, indices, distances, distinctiveness)
+        groups.append((group_start, group_end))
+
+    all_rows = np.arange(num_points)
+    squared_norms = np.einsum("ij,ij->i", descriptors, descriptors)
+
+    def partition(group):
+        """The arguments of group_neighbours for the cells of ``group``. For a Dask task,
+        the block of its members with the cells' queries and listed descriptors as rows of
+        it; here, the whole collection as the block (no copy; the same distances)."""
+        first, last = group
+        listed = listed_points[list_start[first]:list_start[last]]
+        queries = query_order[query_start[first]:query_start[last]]
+        cells = (query_start[first:last + 1] - query_start[first],
+                 list_start[first:last + 1] - list_start[first])
+        if client is None:
+            return (descriptors, all_rows, image_of, queries, cells[0], listed, cells[1], k,
+                    squared_norms)
+        members = np.unique(listed)  # every query is listed in its own (nearest) cell
+        return (descriptors[members], members, image_of[members],
+                np.searchsorted(members, queries), cells[0], np.searchsorted(members, listed),
+                cells[1], k)
+
+    num_images = len(offsets) - 1
+    reported = 0
+    results = map_tasks(group_neighbours, (partition(g) for g in groups), client)
+    for (first, last), (found_i, found_d, found_s) in zip(groups, results):
+        rows = query_order[query_start[first]:query_start[last]]
+        indices[rows], distances[rows], distinctiveness[rows] = found_i, found_d, found_s
         if progress:  # the bar counts images: the share of cells done, in images
-            units = round(group_end / num_lists * num_images) - reported
+            units = round(last / num_lists * num_images) - reported
             reported += units
             progress(units)
     indices[~np.isfinite(distances)] = -1

@@ -290,6 +290,29 @@ class GameOptions(_Options):
         return dataclasses.replace(self, **self.PAPER)
 
 
+@dataclass(kw_only=True)
+class DaskOptions(_Options):
+    """Where the heavy stages run: in this process (the default), or as Dask tasks
+    (``dask.distributed``) on a local cluster or on the cluster a scheduler address names.
+    Dask runs the IVF k-NN graph (one task per group of quantiser cells) and the two-view
+    geometries (one task per batch of image pairs); the tracks are the same as in-process."""
+
+    scheduler_address: str = _opt("", "Address of a running Dask scheduler "
+                                  "(tcp://host:8786): the heavy stages run on its workers.")
+    num_workers: int = _opt(0, "Start a local Dask cluster of this many worker processes "
+                            "for the heavy stages; 0 = no Dask (run in this process).")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.scheduler_address) or self.num_workers > 0
+
+    def check(self) -> None:
+        _require(isinstance(self.num_workers, int) and self.num_workers >= 0, "num_workers",
+                 self.num_workers, "an integer >= 0")
+        _require(not (self.scheduler_address and self.num_workers), "num_workers",
+                 self.num_workers, "0 when scheduler_address names a cluster (one or the other)")
+
+
 def _flag(default, flag: str, help: str):
     """A field with COLMAP's own flag name (``ImageReader.camera_model``) and help text."""
     return field(default=default, metadata={"help": help, "flag": flag})
@@ -362,6 +385,7 @@ class MultiMatchOptions(_Options):
     geometry: GeometryOptions = field(default_factory=GeometryOptions)
     quickmatch: QuickMatchOptions = field(default_factory=QuickMatchOptions)
     game: GameOptions = field(default_factory=GameOptions)
+    dask: DaskOptions = field(default_factory=DaskOptions)
     min_track_length: int = _opt(2,
         "Tracks shorter than this are dropped (2 keeps every pairwise match).")
     skip_geometric_verification: bool = _opt(False,
@@ -393,6 +417,7 @@ class MultiMatchOptions(_Options):
         self.geometry.check()
         self.quickmatch.check()
         self.game.check()
+        self.dask.check()
 
     def effective(self) -> MultiMatchOptions:
         """The options the matcher runs with: the game's preset applied (the paper's setting
@@ -407,7 +432,7 @@ class MultiMatchOptions(_Options):
 #: Option sections: the command line's and options_from_dict's name -> field of
 #: MultiMatchOptions (``--QuickMatch.rho_edge`` sets ``options.quickmatch.rho_edge``).
 SECTIONS = {"Neighbors": "neighbors", "Geometry": "geometry", "QuickMatch": "quickmatch",
-            "Game": "game"}
+            "Game": "game", "Dask": "dask"}
 #: Flags of 0.1 that moved (Game -> Geometry), still accepted: new key -> old flags.
 MOVED_FLAGS = {"geometry.epipolar_gate": ["--Game.epipolar_gate"],
                "geometry.epipolar_max_error": ["--Game.epipolar_max_error"],

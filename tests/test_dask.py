@@ -1,0 +1,98 @@
+"""The heavy stages on Dask (colmap_multimatch.cluster): a LocalCluster of 2 worker
+processes computes exactly what this process computes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_geometry import _two_views
+from test_neighbors import clustered
+
+from _helpers import copy_database, exact_options, read_raw_pairs, read_two_view_configs
+from colmap_multimatch import DaskOptions, NeighborBackend, NeighborOptions, cluster, match_database
+from colmap_multimatch.geometry import estimate_pair_geometry
+from colmap_multimatch.neighbors import knn_graph
+
+pytest.importorskip("distributed")
+
+
+@pytest.fixture(scope="module")
+def client():
+    with cluster.connect(DaskOptions(num_workers=2)) as client:
+        yield client
+
+
+def test_local_cluster_has_the_workers_asked_for(client):
+    assert cluster.num_workers(client) == 2
+    assert cluster.num_workers(None) == 1
+
+
+def test_map_tasks_keeps_the_order_and_runs_on_the_workers(client):
+    import os
+
+    values = [(np.full(20_000, i, np.float64), i) for i in range(9)]  # scattered arrays
+    results = list(cluster.map_tasks(lambda x, i: (float(x.sum()), i, os.getpid()), values,
+                                     client, window=3))
+    assert [r[1] for r in results] == list(range(9))
+    assert [r[0] for r in results] == [20_000.0 * i for i in range(9)]
+    assert os.getpid() not in {r[2] for r in results}
+    assert list(cluster.map_tasks(lambda i: i * i, [(i,) for i in range(4)])) == [0, 1, 4, 9]
+
+
+def test_ivf_graph_on_dask_is_the_in_process_graph(client):
+    rng = np.random.default_rng(4)
+    fs = clustered(rng, num_images=8, num_clusters=3000, dim=32, noise=0.03)
+    ivf = NeighborOptions(num_neighbors=10, backend=NeighborBackend.IVF, ivf_lists_per_sqrt=1.0)
+    here = knn_graph(fs.descriptors, fs.offsets, ivf, seed=3)
+    there = knn_graph(fs.descriptors, fs.offsets, ivf, seed=3, client=client)
+    # 24 000 points in ~155 cells: several partitions (groups of cells), so the tasks'
+    # blocks of member rows are really mapped back.
+    assert (here.indices >= 0).mean() > 0.99
+    np.testing.assert_array_equal(there.indices, here.indices)
+    np.testing.assert_array_equal(there.distances, here.distances)
+    np.testing.assert_array_equal(there.distinctiveness, here.distinctiveness)
+
+
+def test_pair_geometry_on_dask_is_the_in_process_geometry(client):
+    rng = np.random.default_rng(5)
+    views = [_two_views(rng, 150 + 40 * i)[:2] for i in range(4)]  # four image pairs
+    points = np.vstack([p for pair in views for p in pair])
+    sizes = [p.shape[0] for pair in views for p in pair]
+    image_index = np.repeat(np.arange(8), sizes)
+    start = np.r_[0, np.cumsum(sizes)]
+    a = np.concatenate([start[2 * i] + np.arange(sizes[2 * i]) for i in range(4)])
+    b = np.concatenate([start[2 * i + 1] + np.arange(sizes[2 * i]) for i in range(4)])
+    here = estimate_pair_geometry(points, image_index, 8, a, b, max_error=1.5,
+                                  min_num_inliers=20)
+    there = estimate_pair_geometry(points, image_index, 8, a, b, max_error=1.5,
+                                   min_num_inliers=20, client=client)
+    assert here.num_pairs == 4
+    np.testing.assert_array_equal(there.keys, here.keys)
+    np.testing.assert_array_equal(there.fundamentals, here.fundamentals)
+    np.testing.assert_array_equal(there.num_inliers, here.num_inliers)
+
+
+def test_match_database_on_a_local_cluster_writes_the_same_matches(box_db, tmp_path):
+    other = copy_database(box_db, tmp_path / "dask.db")
+    ivf = NeighborOptions(backend=NeighborBackend.IVF)  # the partitioned k-NN graph
+    here = match_database(box_db, exact_options(neighbors=ivf))
+    there = match_database(other, exact_options(neighbors=ivf,
+                                                dask=DaskOptions(num_workers=2)))
+    assert here.num_matches_written > 1000
+    assert there.num_matches_written == here.num_matches_written
+    raw_here, raw_there = read_raw_pairs(box_db), read_raw_pairs(other)
+    assert raw_here.keys() == raw_there.keys()
+    for pair in raw_here:
+        np.testing.assert_array_equal(raw_there[pair], raw_here[pair])
+    assert read_two_view_configs(other) == read_two_view_configs(box_db)
+    assert not list(tmp_path.glob("*dask*scratch*"))
+
+
+def test_dask_options_are_checked():
+    with pytest.raises(ValueError, match="num_workers"):
+        DaskOptions(num_workers=-1).check()
+    with pytest.raises(ValueError, match="one or the other"):
+        DaskOptions(num_workers=2, scheduler_address="tcp://127.0.0.1:1").check()
+    with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
+        with cluster.connect(DaskOptions(scheduler_address="tcp://127.0.0.1:9")):
+            pass

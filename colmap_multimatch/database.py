@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .features import FeatureSet, keypoints_from_colmap
+from .features import FeatureSet
 from .tracks import PairMatches
 
 logger = logging.getLogger(__name__)
@@ -69,11 +69,16 @@ def open_database(database_path: str | os.PathLike):
         database.close()
 
 
-def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLike | None = None
-                     ) -> FeatureSet:
+def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLike | None = None,
+                     memmap_path: str | os.PathLike | None = None,
+                     max_memory_bytes: int = 0) -> FeatureSet:
     """All keypoints and descriptors of a COLMAP database.
 
     ``label`` names the database in messages (the user's path when reading a staged copy).
+    The features are read image by image into arrays allocated once for the whole
+    collection (never a list of per-image arrays and a stacked copy beside it). With
+    ``max_memory_bytes`` > 0, descriptors that would take more than half of it go to a
+    memory-mapped file at ``memmap_path`` instead (the caller removes it).
 
     Images without keypoints or descriptors (or with differing counts) are skipped with a
     warning and listed in ``FeatureSet.skipped_images``.
@@ -87,7 +92,7 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
     """
     name = str(label if label is not None else database_path)
     try:
-        return _read_feature_set(database_path, name)
+        return _read_feature_set(database_path, name, memmap_path, max_memory_bytes)
     except (RuntimeError, ValueError) as error:
         if "Check failed" not in str(error):
             raise
@@ -95,64 +100,72 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
                          "features again (colmap feature_extractor)") from error
 
 
-def _read_feature_set(database_path: str | os.PathLike, name: str) -> FeatureSet:
+def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
+                      max_memory_bytes: int) -> FeatureSet:
     with open_database(database_path) as database:
         images = sorted(database.read_all_images(), key=lambda image: image.image_id)
         if not images:
             raise ValueError(f"the database {name!r} holds no images: "
                              "run feature extraction first (colmap feature_extractor)")
         cameras = {camera.camera_id: camera for camera in database.read_all_cameras()}
-        kept, descriptors, keypoints, skipped = [], [], [], []
+        # First the counts (no feature is read): which images are kept, and the sizes.
+        kept, counts, skipped = [], [], []
         for image in images:
             reason = None
             if not database.exists_descriptors(image.image_id):
                 reason = "no descriptors"
             elif not database.exists_keypoints(image.image_id):
                 reason = "no keypoints"
-            if reason is None:
-                image_descriptors = np.asarray(database.read_descriptors(image.image_id).data)
-                image_keypoints = np.asarray(database.read_keypoints(image.image_id))
-                if image_descriptors.shape[0] == 0:
+            else:
+                num_descriptors = database.num_descriptors_for_image(image.image_id)
+                num_keypoints = database.num_keypoints_for_image(image.image_id)
+                if num_descriptors == 0:
                     reason = "no descriptors"
-                elif image_keypoints.shape[0] != image_descriptors.shape[0]:
-                    reason = (f"{image_keypoints.shape[0]} keypoints but "
-                              f"{image_descriptors.shape[0]} descriptors")
+                elif num_keypoints != num_descriptors:
+                    reason = f"{num_keypoints} keypoints but {num_descriptors} descriptors"
             if reason is not None:
                 logger.warning("skipping image %r: %s", image.name, reason)
                 skipped.append(image.name)
                 continue
             kept.append(image)
-            descriptors.append(image_descriptors)
-            keypoints.append(keypoints_from_colmap(image_keypoints))
-    if not kept:
-        raise ValueError(f"none of the {len(images)} images in {name!r} has "
-                         "descriptors: run feature extraction first (colmap feature_extractor)")
+            counts.append(num_descriptors)
+        if not kept:
+            raise ValueError(f"none of the {len(images)} images in {name!r} has "
+                             "descriptors: run feature extraction first (colmap feature_extractor)")
+        builder = None
+        focal_lengths = []
+        for index, image in enumerate(kept):
+            image_descriptors = np.asarray(database.read_descriptors(image.image_id).data)
+            if builder is None:
+                builder = FeatureSet.builder(counts, image_descriptors.shape[1],
+                                             memmap_path=memmap_path,
+                                             max_memory_bytes=max_memory_bytes)
+            elif image_descriptors.shape[1] != builder.dim:
+                _raise_mixed_dimensions(database, kept, name)
+            image_keypoints = np.asarray(database.read_keypoints(image.image_id))
+            camera = cameras.get(image.camera_id)
+            if camera is None:
+                normalized = image_keypoints[:, :2].astype(np.float64)
+                focal_lengths.append(1.0)
+            else:
+                normalized = np.asarray(camera.cam_from_img(
+                    image_keypoints[:, :2].astype(np.float64)), dtype=np.float64)
+                focal_lengths.append(float(camera.mean_focal_length()))
+            builder.add(index, image_descriptors, image_keypoints, normalized)
+    return builder.build(image_ids=[image.image_id for image in kept],
+                         camera_ids=[image.camera_id for image in kept],
+                         image_names=[image.name for image in kept], skipped_images=skipped,
+                         focal_lengths=focal_lengths)
+
+
+def _raise_mixed_dimensions(database, kept, name: str):
     dims: dict[int, list[str]] = {}
-    for image, d in zip(kept, descriptors):
-        dims.setdefault(int(d.shape[1]), []).append(image.name)
-    if len(dims) > 1:
-        found = "; ".join(f"{dim}-D in {len(names)} images (e.g. {names[0]!r})"
-                          for dim, names in sorted(dims.items()))
-        raise ValueError(f"descriptors of mixed dimensions in {name!r}: {found}")
-    normalized, focal_lengths = [], []
-    for image, image_keypoints in zip(kept, keypoints):
-        camera = cameras.get(image.camera_id)
-        if camera is None:
-            normalized.append(image_keypoints[:, :2].astype(np.float64))
-            focal_lengths.append(1.0)
-        else:
-            normalized.append(np.asarray(camera.cam_from_img(
-                image_keypoints[:, :2].astype(np.float64)), dtype=np.float64))
-            focal_lengths.append(float(camera.mean_focal_length()))
-    return FeatureSet.from_arrays(
-        descriptors, keypoints,
-        image_ids=[image.image_id for image in kept],
-        camera_ids=[image.camera_id for image in kept],
-        image_names=[image.name for image in kept],
-        skipped_images=skipped,
-        normalized_coords_per_image=normalized,
-        focal_lengths=focal_lengths,
-    )
+    for image in kept:
+        dim = int(np.asarray(database.read_descriptors(image.image_id).data).shape[1])
+        dims.setdefault(dim, []).append(image.name)
+    found = "; ".join(f"{dim}-D in {len(names)} images (e.g. {names[0]!r})"
+                      for dim, names in sorted(dims.items()))
+    raise ValueError(f"descriptors of mixed dimensions in {name!r}: {found}")
 
 
 #: Seconds a run waits for another program's lock on the user's database before it refuses.

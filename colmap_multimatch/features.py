@@ -5,9 +5,12 @@ The database module fills it from a COLMAP database; the matchers only see its a
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -91,44 +94,91 @@ class FeatureSet:
         dims = {np.asarray(d).shape[1] for d in descriptors_per_image if np.asarray(d).ndim == 2}
         if len(dims) > 1:
             raise ValueError(f"descriptors of mixed dimensions: {sorted(dims)}")
-        dim = dims.pop() if dims else 128
-        counts = np.array([len(d) for d in descriptors_per_image], dtype=np.int64)
-        offsets = np.zeros(num_images + 1, dtype=np.int64)
-        np.cumsum(counts, out=offsets[1:])
-        if num_images and offsets[-1]:
-            descriptors = np.concatenate(
-                [np.asarray(d, dtype=np.float32).reshape(-1, dim) for d in descriptors_per_image])
+        counts = [len(d) for d in descriptors_per_image]
+        if keypoints_per_image is not None and [len(k) for k in keypoints_per_image] != counts:
+            raise ValueError("keypoints and descriptors differ in count")
+        builder = cls.builder(counts, dims.pop() if dims else 128,
+                              with_coords=normalized_coords_per_image is not None)
+        for i in range(num_images):
+            builder.add(i, descriptors_per_image[i],
+                        None if keypoints_per_image is None else keypoints_per_image[i],
+                        None if normalized_coords_per_image is None
+                        else normalized_coords_per_image[i])
+        return builder.build(image_ids=image_ids, camera_ids=camera_ids,
+                             image_names=image_names, skipped_images=skipped_images,
+                             focal_lengths=focal_lengths)
+
+    @classmethod
+    def builder(cls, counts, dim: int, *, memmap_path=None, max_memory_bytes: int = 0,
+                with_coords: bool = True) -> FeatureSetBuilder:
+        """A :class:`FeatureSetBuilder` for images of ``counts`` features of ``dim``-D."""
+        return FeatureSetBuilder(counts, dim, memmap_path=memmap_path,
+                                 max_memory_bytes=max_memory_bytes, with_coords=with_coords)
+
+
+class FeatureSetBuilder:
+    """A FeatureSet filled image by image into arrays allocated once for the collection.
+
+    The descriptors (the bulk: 4 D bytes per feature) go to a memory-mapped file at
+    ``memmap_path`` when they would take more than half of ``max_memory_bytes`` (> 0);
+    the page cache then holds what the machine has room for.
+    """
+
+    def __init__(self, counts, dim: int, *, memmap_path=None, max_memory_bytes: int = 0,
+                 with_coords: bool = True) -> None:
+        counts = np.asarray(counts, dtype=np.int64)
+        self.dim = int(dim)
+        self.offsets = np.zeros(counts.size + 1, dtype=np.int64)
+        np.cumsum(counts, out=self.offsets[1:])
+        total = int(self.offsets[-1])
+        size = total * self.dim * 4
+        if max_memory_bytes > 0 and size > max_memory_bytes // 2 and memmap_path is not None:
+            logger.info("descriptors (%.1f GiB) memory-mapped at %s", size / 2**30, memmap_path)
+            self.descriptors = np.lib.format.open_memmap(
+                memmap_path, mode="w+", dtype=np.float32, shape=(total, self.dim))
         else:
-            descriptors = np.zeros((0, dim), dtype=np.float32)
-        norms = np.linalg.norm(descriptors, axis=1, keepdims=True)
-        descriptors = descriptors / np.where(norms > 0, norms, 1.0)
-        if keypoints_per_image is None:
-            keypoints = np.zeros((int(offsets[-1]), 4), dtype=np.float32)
-        else:
-            keypoints = np.concatenate(
-                [keypoints_from_colmap(k) for k in keypoints_per_image]
-                + [np.zeros((0, 4), np.float32)])
-            if len(keypoints) != offsets[-1]:
-                raise ValueError("keypoints and descriptors differ in count")
+            self.descriptors = np.empty((total, self.dim), dtype=np.float32)
+        self.keypoints = np.zeros((total, 4), dtype=np.float32)
+        self.normalized = np.empty((total, 2), dtype=np.float64) if with_coords else None
+
+    def add(self, index: int, descriptors, keypoints=None, normalized_coords=None) -> None:
+        """Image ``index``'s rows: descriptors of any real dtype, L2-normalised here
+        (all-zero rows stay zero); COLMAP keypoint rows (2, 4 or 6 columns; zeros if None);
+        keypoints in normalised camera coordinates (the pixels if None)."""
+        start, stop = self.offsets[index], self.offsets[index + 1]
+        block = self.descriptors[start:stop]
+        block[:] = np.asarray(descriptors, dtype=np.float32).reshape(-1, self.dim)
+        norms = np.linalg.norm(block, axis=1, keepdims=True)
+        block /= np.where(norms > 0, norms, np.float32(1.0))
+        if keypoints is not None:
+            self.keypoints[start:stop] = keypoints_from_colmap(keypoints)
+        if self.normalized is not None:
+            self.normalized[start:stop] = (self.keypoints[start:stop, :2]
+                                           if normalized_coords is None else
+                                           np.asarray(normalized_coords,
+                                                      np.float64).reshape(-1, 2))
+
+    def build(self, *, image_ids=None, camera_ids=None, image_names=None, skipped_images=(),
+              focal_lengths=None) -> FeatureSet:
+        num_images = self.offsets.size - 1
+        counts = np.diff(self.offsets)
         image_index = np.repeat(np.arange(num_images, dtype=np.int32), counts)
-        keypoint_index = (np.arange(int(offsets[-1]), dtype=np.int64)
-                          - np.repeat(offsets[:-1], counts)).astype(np.int32)
+        keypoint_index = (np.arange(int(self.offsets[-1]), dtype=np.int64)
+                          - np.repeat(self.offsets[:-1], counts)).astype(np.int32)
         ids = np.arange(1, num_images + 1) if image_ids is None else np.asarray(image_ids)
-        return cls(
-            descriptors=np.ascontiguousarray(descriptors, dtype=np.float32),
+        return FeatureSet(
+            descriptors=self.descriptors,
             image_index=image_index,
             keypoint_index=keypoint_index,
-            keypoints=keypoints,
-            offsets=offsets,
+            keypoints=self.keypoints,
+            offsets=self.offsets,
             image_ids=ids.astype(np.int64),
             camera_ids=(np.ones(num_images) if camera_ids is None
                         else np.asarray(camera_ids)).astype(np.int64),
             image_names=(list(image_names) if image_names is not None
                          else [f"image{i}" for i in range(num_images)]),
             skipped_images=list(skipped_images),
-            normalized_coords=(None if normalized_coords_per_image is None else np.concatenate(
-                [np.asarray(c, np.float64).reshape(-1, 2) for c in normalized_coords_per_image]
-                + [np.zeros((0, 2))])),
+            normalized_coords=self.normalized,
             focal_lengths=None if focal_lengths is None else np.asarray(focal_lengths, np.float64),
         )
 

@@ -197,7 +197,9 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         staged = stage.path
         logger.info("stage: read")
         start = time.perf_counter()
-        features = db.read_feature_set(staged, label=path)
+        features = db.read_feature_set(staged, label=path,
+                                       memmap_path=staged.with_suffix(".descriptors"),
+                                       max_memory_bytes=int(options.max_memory_gb * 2**30))
         timings["read"] = time.perf_counter() - start
         logger.info("read %d features from %d images", features.num_features,
                     features.num_images)

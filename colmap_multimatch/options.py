@@ -397,6 +397,9 @@ class MultiMatchOptions(_Options):
     busy_timeout: float = _opt(60.0, "Seconds to wait for another program's lock on the "
                                "database (COLMAP's GUI, a pipeline still writing) before "
                                "refusing; nothing is written then.")
+    max_memory_gb: float = _opt(0.0, "Memory budget (GiB): descriptors that would take more "
+                                "than half of it are memory-mapped to a file beside the "
+                                "database (removed at exit); 0 = no budget, all in memory.")
     random_seed: int = _opt(0, "Seed of every random choice: IVF k-means, and COLMAP's RANSAC "
                             "unless the verification options seed it; same seed, same result")
     progress: bool = _opt(True,
@@ -412,6 +415,7 @@ class MultiMatchOptions(_Options):
                  self.num_threads, "below 32768")
         _require(isinstance(self.random_seed, int) and 0 <= self.random_seed < 2**31,
                  "random_seed", self.random_seed, "an integer in [0, 2^31) (COLMAP's int)")
+        _require(self.max_memory_gb >= 0, "max_memory_gb", self.max_memory_gb, ">= 0 GiB")
         _require(self.busy_timeout >= 0, "busy_timeout", self.busy_timeout, ">= 0 seconds")
         self.neighbors.check()
         self.geometry.check()

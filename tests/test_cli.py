@@ -23,6 +23,7 @@ from _helpers import (
     verified_pairs,
 )
 from colmap_multimatch import (
+    DaskOptions,
     ExtractionOptions,
     GameOptions,
     GeometryOptions,
@@ -33,7 +34,7 @@ from colmap_multimatch import (
     QuickMatchOptions,
 )
 from colmap_multimatch.cli import build_parser, main, options_from_dict
-from colmap_multimatch.options import SelectionPayoff
+from colmap_multimatch.options import SECTIONS, SelectionPayoff
 
 
 def executable() -> list[str]:
@@ -84,12 +85,16 @@ def test_command_help_exits_zero(command, capsys):
                      "--TwoViewGeometry.min_num_inliers"):
             assert flag in out
         # Every option field has its flag.
-        for section, cls in (("Neighbors", NeighborOptions), ("QuickMatch", QuickMatchOptions),
-                             ("Game", GameOptions), ("Geometry", GeometryOptions)):
+        defaults = MultiMatchOptions()
+        sections = {"Neighbors": NeighborOptions, "QuickMatch": QuickMatchOptions,
+                    "Game": GameOptions, "Geometry": GeometryOptions, "Dask": DaskOptions}
+        assert {name: type(getattr(defaults, attribute)) for name, attribute
+                in SECTIONS.items()} == sections
+        for section, cls in sections.items():
             for f in dataclasses.fields(cls):
                 assert f"--{section}.{f.name}" in out
         for f in dataclasses.fields(MultiMatchOptions):
-            if f.name not in ("neighbors", "quickmatch", "game", "geometry", "progress"):
+            if f.name not in (*SECTIONS.values(), "progress"):
                 assert f"--{f.name}" in out
         # One progress flag: --no_progress (the field's own --progress would be a second).
         assert "--no_progress" in out and "--progress " not in out

@@ -477,3 +477,29 @@ def test_progress_bar_never_opens_the_database_while_pycolmap_writes(monkeypatch
     assert ran == [True] and opened == []
     with pytest.raises(ZeroDivisionError):  # errors of the call reach the caller
         database.run_with_progress(lambda: 1 / 0, total=1, desc="test", unit="rows")
+
+
+def test_descriptors_past_the_memory_budget_are_memory_mapped_and_the_file_removed(box_db,
+                                                                                    tmp_path):
+    in_memory = read_feature_set(box_db)
+    assert not isinstance(in_memory.descriptors, np.memmap)
+    mapped_path = tmp_path / "descriptors.npy"
+    budget = in_memory.descriptors.nbytes  # the descriptors take all of it: past half
+    mapped = read_feature_set(box_db, memmap_path=mapped_path, max_memory_bytes=budget)
+    assert isinstance(mapped.descriptors, np.memmap) and mapped_path.exists()
+    np.testing.assert_array_equal(mapped.descriptors, in_memory.descriptors)
+    np.testing.assert_array_equal(mapped.keypoints, in_memory.keypoints)
+    np.testing.assert_array_equal(mapped.normalized_coords, in_memory.normalized_coords)
+    # Twice the size: in memory again.
+    roomy = read_feature_set(box_db, memmap_path=tmp_path / "unused.npy",
+                             max_memory_bytes=4 * budget)
+    assert not isinstance(roomy.descriptors, np.memmap)
+    assert not (tmp_path / "unused.npy").exists()
+
+    other = tmp_path / "budget.db"
+    shutil.copy(box_db, other)
+    plain = match_database(box_db, exact_options())
+    budgeted = match_database(other, exact_options(max_memory_gb=budget / 2**30))
+    assert budgeted.num_matches_written == plain.num_matches_written > 0
+    assert read_raw_pairs(other).keys() == read_raw_pairs(box_db).keys()
+    assert staged_leftovers(tmp_path) == []

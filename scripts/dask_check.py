@@ -1,0 +1,100 @@
+#!/usr/bin/env python
+"""The matcher on Dask against the matcher in one process: same matches, and the time.
+
+For each database (the shared scenes' cached features, or any COLMAP database given), the
+default matcher runs as a user runs it (a child process, whole wall time) three ways: in
+this process's way (no Dask), on a local Dask cluster of 1 worker process, and of 2. The
+written matches and two-view geometries are compared byte for byte (SHA-256 over the rows);
+the scheduler overhead is the 1-worker time minus the in-process time (cluster start,
+sending the partitions, collecting the results).
+
+    python scripts/dask_check.py --datasets ../shared/datasets --cache_dir cache \
+        [--database DB ...] [--repeats 2] --output dask.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import sqlite3
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmark import SCENES, extract, matcher_command, timed_process  # noqa: E402
+
+RUNS = {"in-process": {}, "dask 1 worker": {"Dask.num_workers": 1},
+        "dask 2 workers": {"Dask.num_workers": 2}}
+
+
+def digest(database: Path) -> str:
+    """SHA-256 of the matches and two-view geometries, in pair order."""
+    sha = hashlib.sha256()
+    connection = sqlite3.connect(f"file:{database}?mode=ro", uri=True)
+    try:
+        for table, columns in (("matches", "pair_id, rows, cols, data"),
+                               ("two_view_geometries", "pair_id, rows, cols, data, config")):
+            for row in connection.execute(f"SELECT {columns} FROM {table} ORDER BY pair_id"):
+                sha.update(repr(row).encode())
+    finally:
+        connection.close()
+    return sha.hexdigest()
+
+
+def check(name: str, features: Path, work: Path, repeats: int) -> dict:
+    row: dict = {"scene": name}
+    for run, options in RUNS.items():
+        seconds = []
+        for _ in range(repeats):
+            database = work / f"{name}.db"
+            shutil.copy(features, database)
+            wall, _, _ = timed_process(matcher_command("quickmatch", database, options))
+            seconds.append(wall)
+        row[run] = {"seconds": statistics.median(seconds), "digest": digest(database)}
+        print(f"  {name}: {run} {row[run]['seconds']:.2f} s", flush=True)
+    row["same_matches"] = len({row[run]["digest"] for run in RUNS}) == 1
+    row["overhead_s"] = row["dask 1 worker"]["seconds"] - row["in-process"]["seconds"]
+    row["speedup_2_vs_1"] = row["dask 1 worker"]["seconds"] / row["dask 2 workers"]["seconds"]
+    return row
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    parser.add_argument("--datasets", type=Path, help="../shared/datasets (skipped if absent)")
+    parser.add_argument("--cache_dir", type=Path, default=Path("cache"))
+    parser.add_argument("--database", type=Path, action="append", default=[],
+                        help="a COLMAP database with features (repeatable)")
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--output", type=Path)
+    args = parser.parse_args(argv)
+    inputs = []
+    if args.datasets and args.datasets.is_dir():
+        inputs += [(scene, extract(args.datasets / scene, args.cache_dir))
+                   for scene in SCENES if (args.datasets / scene).is_dir()]
+    inputs += [(path.parent.name or path.stem, path) for path in args.database]
+    if not inputs:
+        print("nothing to check: no --datasets folder and no --database", file=sys.stderr)
+        return 0
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dask-check-") as work:
+        for name, features in inputs:
+            rows.append(check(name, features, Path(work), args.repeats))
+    print("| database | in-process s | Dask 1 worker s | Dask 2 workers s | overhead s | "
+          "2 vs 1 workers | same matches |")
+    print("|---|---|---|---|---|---|---|")
+    for row in rows:
+        print(f"| {row['scene']} | {row['in-process']['seconds']:.2f} | "
+              f"{row['dask 1 worker']['seconds']:.2f} | {row['dask 2 workers']['seconds']:.2f} | "
+              f"{row['overhead_s']:+.2f} | {row['speedup_2_vs_1']:.2f}x | "
+              f"{'yes' if row['same_matches'] else 'NO'} |")
+    if args.output:
+        args.output.write_text(json.dumps(rows, indent=2))
+    return 0 if all(row["same_matches"] for row in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -47,19 +47,10 @@ import pycolmap
 
 from . import database as db
 from . import workspace as ws
-from .evaluate import (
-    component_labels,
-    pairwise_match_accuracy,
-    pose_auc,
-    relative_pose_errors,
-    track_accuracy,
-    track_consistency,
-)
-from .mapping import incremental_mapping
+from .evaluate import evaluate_matches
 from .matcher import match_database
 from .options import ExtractionOptions, Method, MultiMatchOptions
 from .reconstruct import ensure_features, list_images, load_ground_truth
-from .tracks import length_histogram
 
 logger = logging.getLogger(__name__)
 
@@ -103,7 +94,8 @@ class CompareReport:
                ("obs/image", "observations_per_image", ".0f"), ("AUC@1", "auc1", ".1f"),
                ("AUC@3", "auc3", ".1f"), ("AUC@5", "auc5", ".1f"), ("AUC@10", "auc10", ".1f"),
                ("rot err deg", "rotation_error_deg", ".3f"), ("center err", "center_error", ".4f"),
-               ("precision", "match_precision", ".3f"), ("correct", "correct_matches", "d"),
+               ("raw precision", "raw_precision", ".3f"),
+               ("inlier precision", "inlier_precision", ".3f"),
                ("track ratio", "correct_track_ratio", ".3f")]
 
     @classmethod
@@ -220,32 +212,12 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
         start = time.perf_counter()
         _match(method, database_path, options, verification_options)
         seconds_matching = time.perf_counter() - start
-        num_keypoints, inliers = db.read_verified_matches(database_path)
-        consistency = track_consistency(num_keypoints, inliers)
-        reconstructions, models, seconds_mapping = incremental_mapping(
-            database_path, image_path, folder / "sparse", progress=options.progress)
-        row = {"seconds_matching": seconds_matching, "seconds_mapping": seconds_mapping,
-               "verified_pairs": len(inliers),
-               "inlier_matches": int(sum(len(m) for m in inliers.values())),
-               "tracks": consistency.num_tracks,
-               "mean_track_length": consistency.mean_track_length,
-               "conflicted_share": consistency.conflicted_share,
-               "models": [m.todict() for m in models]}
-        labels = component_labels(num_keypoints, inliers)
-        row["track_length_histogram"] = length_histogram(labels)
-        best = max(reconstructions.values(), key=lambda r: r.num_reg_images(), default=None)
-        if models:
-            row.update(registered=models[0].num_registered_images, points3D=models[0].num_points3D,
-                       reprojection_error=models[0].mean_reprojection_error,
-                       observations_per_image=models[0].mean_observations_per_image)
-        else:
-            row.update(registered=0, points3D=0)
+        row, best = evaluate_matches(database_path, image_path, folder / "sparse", truth,
+                                     features=feature_set, progress=options.progress)
+        row["seconds_matching"] = seconds_matching
         if truth is not None:
-            errors = relative_pose_errors(best, truth)
-            row["auc"] = {str(t): v for t, v in pose_auc(errors).items()}
             for threshold in ("1", "3", "5", "10"):
                 row[f"auc{threshold}"] = row["auc"][threshold]
-            row["pose_errors_deg"] = [float(e) for e in errors]
             if best is not None:
                 with _quiet_stdout():
                     comparison = pycolmap.compare_reconstructions(
@@ -255,14 +227,6 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
                         [e.rotation_error_deg for e in comparison["errors"]]))
                     row["center_error"] = float(np.mean(
                         [e.proj_center_error for e in comparison["errors"]]))
-            accuracy = track_accuracy(labels, feature_set.image_index,
-                                      feature_set.keypoints[:, :2], feature_set.image_names, truth)
-            # Precision of the verified pairwise matches themselves; the correct-track ratio
-            # of the tracks they form (connected components).
-            total, correct = pairwise_match_accuracy(feature_set, inliers, truth)
-            row.update(match_precision=correct / total if total else 0.0,
-                       correct_matches=correct,
-                       correct_track_ratio=accuracy.correct_track_ratio)
         if best is not None:
             points = _aligned_points(best, truth)
             if points is not None and len(points):

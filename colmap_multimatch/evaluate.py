@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .tracks import match_components
+from .tracks import length_histogram, match_components
 
 
 def _poses_by_name(reconstruction, prefix: str = "") -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -312,3 +312,81 @@ def pairwise_match_accuracy(features, pair_matches: dict[tuple[int, int], np.nda
         total += len(matches)
         correct += int((distance < threshold).sum())
     return total, correct
+
+
+def evaluate_matches(database_path, image_path, output_path, ground_truth=None, *,
+                     features=None, mapping_options=None, progress: bool = False) -> dict:
+    """One matcher's result on a matched database: the per-method row of ``compare`` and of
+    ``scripts/benchmark.py`` (which adds only what needs a child process: time, memory).
+
+    Runs pycolmap's incremental mapping into ``output_path`` and scores the database and
+    the largest model (most registered images; the one model every figure below refers to).
+    Every figure is defined once, here (docs/metrics.md):
+
+    - ``pairs_written`` / ``matches_written``: image pairs with matches, and the matches, as
+      the matcher wrote them (the ``matches`` table);
+    - ``verified_pairs`` / ``inlier_matches``: what COLMAP's verification kept
+      (``two_view_geometries``);
+    - ``tracks``, ``conflicted_tracks``, ``conflicted_share``, ``mean_track_length``,
+      ``track_length_histogram``: connected components of the inlier matches (the tracks the
+      mapper sees), conflicted = two features of one image;
+    - ``registered`` / ``images``, ``points3D``, ``model_mean_track_length``,
+      ``reprojection_error``, ``observations_per_image``: of the largest model; ``models``:
+      how many; ``seconds_mapping``;
+    - with a ground truth: ``raw_precision`` (written matches within 3 px of the true
+      epipolar lines) and ``correct_matches``, ``inlier_precision`` (the same of the inlier
+      matches), ``correct_track_ratio`` (Eq. 9 of the game-theoretic paper on the written
+      tracks: components of the written matches), ``auc`` {"1","3","5","10"} and
+      ``pose_errors_deg`` (relative-pose errors of the largest model, see pose_auc).
+
+    ``features`` is the database's FeatureSet if already read.
+
+    Returns
+    -------
+    (row, model) : the figures (dict), and the largest pycolmap.Reconstruction (or None).
+    """
+    from . import database as db
+    from .mapping import incremental_mapping
+
+    num_keypoints, inliers = db.read_verified_matches(database_path)
+    raw = db.read_raw_matches(database_path)
+    consistency = track_consistency(num_keypoints, inliers)
+    verified_labels = component_labels(num_keypoints, inliers)
+    histogram = length_histogram(verified_labels)
+    row = {"pairs_written": len(raw),
+           "matches_written": int(sum(len(m) for m in raw.values())),
+           "verified_pairs": len(inliers),
+           "inlier_matches": int(sum(len(m) for m in inliers.values())),
+           "tracks": consistency.num_tracks,
+           "conflicted_tracks": consistency.num_conflicted_tracks,
+           "conflicted_share": consistency.conflicted_share,
+           "mean_track_length": consistency.mean_track_length,
+           "track_length_histogram": histogram}
+    reconstructions, models, seconds = incremental_mapping(
+        database_path, image_path, output_path, options=mapping_options, progress=progress)
+    best_model = models[0] if models else None
+    best = reconstructions[best_model.index] if best_model else None
+    row.update(models=len(models), seconds_mapping=seconds,
+               registered=best_model.num_registered_images if best_model else 0,
+               images=best_model.num_images if best_model else len(num_keypoints),
+               points3D=best_model.num_points3D if best_model else 0,
+               model_mean_track_length=best_model.mean_track_length if best_model else 0.0,
+               reprojection_error=best_model.mean_reprojection_error if best_model else None,
+               observations_per_image=(best_model.mean_observations_per_image
+                                       if best_model else None),
+               model_summaries=[m.todict() for m in models])
+    if ground_truth is not None:
+        if features is None:
+            features = db.read_feature_set(database_path)
+        written, correct = pairwise_match_accuracy(features, raw, ground_truth)
+        total_inliers, correct_inliers = pairwise_match_accuracy(features, inliers, ground_truth)
+        tracks = track_accuracy(component_labels(num_keypoints, raw), features.image_index,
+                                features.keypoints[:, :2], features.image_names, ground_truth)
+        errors = relative_pose_errors(best, ground_truth)
+        row.update(raw_precision=correct / written if written else 0.0,
+                   correct_matches=correct,
+                   inlier_precision=correct_inliers / total_inliers if total_inliers else 0.0,
+                   correct_track_ratio=tracks.correct_track_ratio,
+                   auc={str(t): v for t, v in pose_auc(errors).items()},
+                   pose_errors_deg=[float(e) for e in errors])
+    return row, best

@@ -27,15 +27,7 @@ from pathlib import Path
 
 import pycolmap
 
-from colmap_multimatch import database as cmdb
-from colmap_multimatch.evaluate import (
-    best_model_auc,
-    component_labels,
-    pairwise_match_accuracy,
-    track_accuracy,
-    track_consistency,
-)
-from colmap_multimatch.mapping import incremental_mapping
+from colmap_multimatch.evaluate import evaluate_matches
 from colmap_multimatch.options import ExtractionOptions
 from colmap_multimatch.reconstruct import extract_features
 
@@ -103,14 +95,6 @@ def extract(scene_dir: Path, cache: Path, peak_threshold: float | None = None) -
     return features
 
 
-def accuracy(labels, feature_set, ground_truth) -> dict:
-    result = track_accuracy(labels, feature_set.image_index, feature_set.keypoints[:, :2],
-                            feature_set.image_names, ground_truth)
-    return {"tracks": result.num_tracks, "correct_track_ratio": result.correct_track_ratio,
-            "matches": result.num_matches, "correct_matches": result.num_correct_matches,
-            "match_precision": result.match_precision}
-
-
 def stage_seconds(stdout: str) -> dict[str, float]:
     """The matcher's own per-stage seconds from its summary's ``time:`` line."""
     line = next((line for line in stdout.splitlines() if line.startswith("time: ")), "")
@@ -157,43 +141,12 @@ def run_method(method: str, features: Path, work: Path, image_path: Path, ground
     shutil.copyfile(features, database)
     seconds, peak_mib, stdout = timed_process(matcher_command(method, database, options))
     stages = stage_seconds(stdout)
-    num_keypoints, inliers = cmdb.read_verified_matches(database)
-    raw_matches = cmdb.read_raw_matches(database)
-    consistency = track_consistency(num_keypoints, inliers)
-    feature_set = cmdb.read_feature_set(database)
-    written, written_correct = pairwise_match_accuracy(feature_set, raw_matches, ground_truth)
-    # Tracks as written (for a pairwise matcher: components of its raw matches) and as left
-    # by COLMAP's verification (components of the inlier matches), against the ground truth.
-    raw = accuracy(component_labels(num_keypoints, raw_matches), feature_set, ground_truth)
-    verified = accuracy(component_labels(num_keypoints, inliers), feature_set, ground_truth)
-    reconstructions, models, mapping_seconds = incremental_mapping(
-        database, image_path, run_dir / "sparse", progress=False)
-    auc = best_model_auc(list(reconstructions.values()), ground_truth)
-    best = models[0] if models else None
-    return {
-        "method": method,
-        "seconds_process": seconds,
-        "seconds_verification": stages.get("verification"),
-        "stage_seconds": stages,
-        "peak_memory_mib": peak_mib,
-        "pairs_written": len(raw_matches),
-        "verified_pairs": len(inliers),
-        "matches_written": written,
-        "raw_precision": written_correct / written if written else 0.0,
-        "inlier_matches": int(sum(len(m) for m in inliers.values())),
-        "tracks": consistency.num_tracks,
-        "conflicted_tracks": consistency.num_conflicted_tracks,
-        "models": len(models),
-        "registered": best.num_registered_images if best else 0,
-        "images": best.num_images if best else len(num_keypoints),
-        "points3D": best.num_points3D if best else 0,
-        "mean_track_length": best.mean_track_length if best else 0.0,
-        "reprojection_error": best.mean_reprojection_error if best else 0.0,
-        "mapping_seconds": mapping_seconds,
-        "auc": {str(t): value for t, value in auc.items()},
-        "raw_tracks": raw,
-        "verified_tracks": verified,
-    }
+    # Everything but the time and memory: the same evaluation as `compare` (evaluate.py).
+    row, _ = evaluate_matches(database, image_path, run_dir / "sparse", ground_truth)
+    row.update(method=method, seconds_process=seconds,
+               seconds_verification=stages.get("verification"), stage_seconds=stages,
+               peak_memory_mib=peak_mib)
+    return row
 
 
 def main(argv=None) -> int:
@@ -269,7 +222,7 @@ def cells(r: dict) -> list[str]:
             f"({100 * r['verified_pairs'] / max(r['pairs_written'], 1):.0f}%)",
             str(r["matches_written"]), f"{r['raw_precision']:.3f}", str(r["inlier_matches"]),
             str(r["conflicted_tracks"]), f"{r['registered']}/{r['images']}",
-            f"{r['auc']['5']:.1f}", f"{r['raw_tracks']['correct_track_ratio']:.3f}"]
+            f"{r['auc']['5']:.1f}", f"{r['correct_track_ratio']:.3f}"]
 
 
 def import_seconds(runs: int = 5) -> dict[str, float]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -45,20 +46,33 @@ def test_report_files_hold_the_figures(compared, box_scene):
         try:
             assert row["verified_pairs"] == verified_pairs(database)
             assert row["inlier_matches"] == database.num_inlier_matches()
+            assert row["matches_written"] == database.num_matches()
         finally:
             database.close()
-        assert 0.9 <= row["correct_track_ratio"] <= 1.0
-        assert 0.9 <= row["match_precision"] <= 1.0
-        assert 0 < row["correct_matches"] <= row["inlier_matches"]
-    # Our tracks are consistent by construction; every method saw the same features.
-    assert data["results"]["quickmatch"]["conflicted_share"] == 0.0
+        assert row["models"] == len(row["model_summaries"]) >= 1
+        assert 0.8 <= row["correct_track_ratio"] <= 1.0
+        assert 0.9 <= row["inlier_precision"] <= 1.0 and 0.5 <= row["raw_precision"] <= 1.0
+        assert row["raw_precision"] == row["correct_matches"] / row["matches_written"]
+    # Our tracks are consistent by construction; what we write is what COLMAP keeps (the
+    # exhaustive matcher writes its outliers too).
+    ours, theirs = data["results"]["quickmatch"], data["results"]["exhaustive"]
+    assert ours["conflicted_share"] == 0.0
+    assert ours["raw_precision"] >= theirs["raw_precision"]
+    assert ours["correct_track_ratio"] >= max(theirs["correct_track_ratio"], 0.9)
     assert set(data["cloud_distances"]) == {"exhaustive->quickmatch", "quickmatch->exhaustive"}
     assert all(np.isfinite(v) and v >= 0 for v in data["cloud_distances"].values())
     assert "| quickmatch |" in (workspace / "report.md").read_text()
 
 
-def test_compare_reuses_the_features(compared, box_scene):
-    workspace, _ = compared
+def _own_copy(compared, tmp_path) -> Path:
+    """A copy of the compared workspace for a test that runs compare in it again."""
+    workspace = tmp_path / "workspace"
+    shutil.copytree(compared[0], workspace)
+    return workspace
+
+
+def test_compare_reuses_the_features(compared, box_scene, tmp_path):
+    workspace = _own_copy(compared, tmp_path)
     features = workspace / "features.db"
     before = features.stat().st_mtime_ns  # extraction would write a new file
     report = compare(box_scene / "images", workspace, methods=["quickmatch"])
@@ -68,7 +82,7 @@ def test_compare_reuses_the_features(compared, box_scene):
 
 
 def test_bad_ground_truth_and_methods_leave_the_workspace_usable(compared, box_scene, tmp_path):
-    workspace, _ = compared
+    workspace = _own_copy(compared, tmp_path)
     wrong = tmp_path / "gt"
     shutil.copytree(box_scene / "gt_colmap", wrong)
     text = (wrong / "images.txt").read_text().replace(".png", ".jpg")

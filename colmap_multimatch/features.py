@@ -70,7 +70,7 @@ class FeatureSet:
 
     @property
     def num_features(self) -> int:
-        return int(self.descriptors.shape[0])
+        return int(self.offsets[-1])
 
     @property
     def num_images(self) -> int:

@@ -8,6 +8,7 @@ two-view geometries of the view graph from the k-NN graph before its games.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
 import time
@@ -212,12 +213,18 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
                               seed=options.random_seed, progress=_checked(bar.update),
                               client=client)
         timings["neighbors"] = time.perf_counter() - start
+        if options.method == Method.QUICKMATCH:
+            # QuickMatch needs the graph, not the descriptors (the bulk of the features'
+            # memory): free them before the tracks are made.
+            features = dataclasses.replace(features, descriptors=np.zeros(
+                (0, features.descriptors.shape[1]), np.float32))
 
         logger.info("stage: matching")
         start = time.perf_counter()
         with _signals.deferred():
             labels, gate = _cluster(features, graph, options, progress=options.progress,
                                     client=client)
+            del graph  # the tracks are made: the k-NN graph's memory goes back
             first, second = track_feature_pairs(labels, features.image_index)
             min_matches = 1
             if gate is not None:

@@ -21,12 +21,14 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .geometry import EpipolarGate, gate_neighbours, pair_row, symmetric_epipolar_distance
+from .geometry import EpipolarGate, pair_row, symmetric_epipolar_distance
 from .neighbors import NeighborGraph
 from .options import QuickMatchOptions
 
 #: Floor of the kernel bandwidth, so that zero distinctiveness does not divide by zero.
 _MIN_BANDWIDTH = 1e-6
+#: Rows of the k-NN graph per block of the vectorised stages (bounded temporaries).
+_ROWS_PER_BLOCK = 1 << 18
 
 
 def density(graph: NeighborGraph, *, rho_den: float = 0.25) -> np.ndarray:
@@ -46,13 +48,19 @@ def density(graph: NeighborGraph, *, rho_den: float = 0.25) -> np.ndarray:
     d = graph.distinctiveness.astype(np.float64)
     amplification = np.log1p(d)
     sigma = np.maximum(rho_den * d, _MIN_BANDWIDTH)
-    valid = graph.indices >= 0
-    neighbor = np.where(valid, graph.indices, 0)
-    squared = np.where(valid, graph.distances.astype(np.float64), np.inf) ** 2
-    # Kernel of x_i (the neighbour) evaluated at x_j (the row): bandwidth from i.
-    kernel = np.exp(-squared / (2.0 * sigma[neighbor] ** 2))
-    contributions = np.where(valid, amplification[neighbor] * kernel, 0.0)
-    return amplification + contributions.sum(axis=1)
+    out = amplification.copy()
+    # In blocks of rows: the (rows, k) float64 temporaries stay bounded at any N (each row's
+    # sum is the same whatever the block).
+    for start in range(0, d.shape[0], _ROWS_PER_BLOCK):
+        rows = slice(start, start + _ROWS_PER_BLOCK)
+        indices = graph.indices[rows]
+        valid = indices >= 0
+        neighbor = np.where(valid, indices, 0)
+        squared = np.where(valid, graph.distances[rows].astype(np.float64), np.inf) ** 2
+        kernel = np.exp(-squared / (2.0 * sigma[neighbor] ** 2))
+        contributions = np.where(valid, amplification[neighbor] * kernel, 0.0)
+        out[rows] += contributions.sum(axis=1)
+    return out
 
 
 def density_rank(values: np.ndarray) -> np.ndarray:
@@ -77,16 +85,59 @@ def build_tree(graph: NeighborGraph, image_index: np.ndarray, rank: np.ndarray
     num_points = image_index.shape[0]
     if num_points == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.float32)
-    valid = graph.indices >= 0
-    neighbor = np.where(valid, graph.indices, 0)
-    candidate = (valid & (image_index[neighbor] != image_index[:, None])
-                 & (rank[neighbor] > rank[:, None]))
-    # Neighbours are sorted nearest first: the first candidate is the parent.
-    first = np.argmax(candidate, axis=1)
-    has_parent = candidate[np.arange(num_points), first]
-    parent = np.where(has_parent, neighbor[np.arange(num_points), first], -1).astype(np.int64)
-    parent_distance = np.where(has_parent, graph.distances[np.arange(num_points), first],
-                               np.inf).astype(np.float32)
+    parent = np.full(num_points, -1, np.int64)
+    parent_distance = np.full(num_points, np.inf, np.float32)
+    for start in range(0, num_points, _ROWS_PER_BLOCK):  # bounded temporaries, as density()
+        rows = np.arange(start, min(start + _ROWS_PER_BLOCK, num_points))
+        indices = graph.indices[rows]
+        valid = indices >= 0
+        neighbor = np.where(valid, indices, 0)
+        candidate = (valid & (image_index[neighbor] != image_index[rows, None])
+                     & (rank[neighbor] > rank[rows, None]))
+        first = np.argmax(candidate, axis=1)
+        local = np.arange(rows.size)
+        has_parent = candidate[local, first]
+        parent[rows] = np.where(has_parent, neighbor[local, first], -1)
+        parent_distance[rows] = np.where(has_parent, graph.distances[rows][local, first],
+                                         np.inf)
+    return parent, parent_distance
+
+
+@numba.njit(cache=True, parallel=True)
+def _gated_parents(indices, distances, image_index, rank, points, num_images, keys,
+                   fundamentals, max_error, parent, parent_distance):
+    for a in numba.prange(indices.shape[0]):
+        for t in range(indices.shape[1]):
+            b = indices[a, t]
+            if b < 0:
+                continue
+            ia, ib = image_index[a], image_index[b]
+            if ia == ib or rank[b] <= rank[a]:
+                continue
+            row = pair_row(keys, num_images, ia, ib)
+            if row >= 0 and symmetric_epipolar_distance(points, fundamentals, row, a, b, ia,
+                                                        ib) > max_error:
+                continue
+            parent[a] = b
+            parent_distance[a] = distances[a, t]
+            break
+
+
+def gated_tree(graph: NeighborGraph, image_index: np.ndarray, rank: np.ndarray,
+               gate: EpipolarGate) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`build_tree` on the k-NN lists within the epipolar gate
+    (:func:`~colmap_multimatch.geometry.gate_neighbours`, neighbours between images without
+    a geometry kept): the parent is the nearest neighbour of higher density in another image
+    that the gate admits. One pass over the lists; the gated lists are never made."""
+    num_points = image_index.shape[0]
+    parent = np.full(num_points, -1, np.int64)
+    parent_distance = np.full(num_points, np.inf, np.float32)
+    if num_points:
+        _gated_parents(graph.indices, graph.distances, np.asarray(image_index, np.int64),
+                       np.asarray(rank, np.int64), np.asarray(gate.points, np.float64),
+                       np.int64(gate.geometry.num_images), gate.geometry.keys,
+                       gate.geometry.fundamentals, float(gate.max_error), parent,
+                       parent_distance)
     return parent, parent_distance
 
 
@@ -278,12 +329,10 @@ def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int
     options.check()
     rho_den, rho_edge = options.rho_den, options.rho_edge
     image_index = np.asarray(image_index)
-    values = density(graph, rho_den=rho_den)
-    tree_graph = graph
-    if gate is not None:
-        indices, distances = gate_neighbours(graph.indices, graph.distances, image_index,
-                                             gate.points, gate.geometry, gate.max_error)
-        tree_graph = NeighborGraph(indices, distances, graph.distinctiveness)
-    parent, parent_distance = build_tree(tree_graph, image_index, density_rank(values))
+    rank = density_rank(density(graph, rho_den=rho_den))
+    if gate is None:
+        parent, parent_distance = build_tree(graph, image_index, rank)
+    else:  # build_tree on gate_neighbours' lists, without making them (N x k less memory)
+        parent, parent_distance = gated_tree(graph, image_index, rank, gate)
     return break_tree(parent, parent_distance, image_index, graph.distinctiveness,
                       rho_edge=rho_edge, num_images=num_images, gate=gate)

@@ -299,3 +299,30 @@ def test_written_tracks_are_the_components_of_the_written_matches():
     labels = written_tracks(pairs, np.array([0, 2, 4, 6]))
     assert labels[0] == labels[3] == labels[4] >= 0
     assert (labels[[1, 2, 5]] == -1).all()
+
+
+def test_gated_tree_is_build_tree_on_the_gated_lists():
+    """quickmatch's one-pass gated tree is the tree of gate_neighbours' lists."""
+    from colmap_multimatch.geometry import gate_neighbours
+    from colmap_multimatch.neighbors import NeighborGraph
+    from colmap_multimatch.quickmatch import build_tree, gated_tree
+
+    rng = np.random.default_rng(9)
+    points, image_index, gate, _ = _gate_of_two_views(rng, 10)
+    n, k = image_index.size, 6
+    indices = rng.integers(-1, n, (n, k))  # random lists: same-image, gated, -1 entries
+    distances = np.sort(rng.random((n, k)).astype(np.float32), axis=1)
+    distances[indices < 0] = np.inf
+    rank = rng.permutation(n)
+    gated_lists = gate_neighbours(indices, distances, image_index, points, gate.geometry,
+                                  gate.max_error)
+    expected = build_tree(NeighborGraph(*gated_lists, np.ones(n, np.float32)), image_index, rank)
+    found = gated_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
+                       rank, gate)
+    assert (expected[0] >= 0).sum() >= 5 and (expected[0] == -1).sum() >= 1
+    np.testing.assert_array_equal(found[0], expected[0])
+    np.testing.assert_array_equal(found[1], expected[1])
+    # The gate made a difference: without it some parents differ.
+    plain = build_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
+                       rank)
+    assert not np.array_equal(plain[0], found[0])

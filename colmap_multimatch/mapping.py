@@ -51,6 +51,21 @@ def summarize_model(index: int, reconstruction: pycolmap.Reconstruction,
     )
 
 
+def collection_mapping_options(image_names) -> pycolmap.IncrementalPipelineOptions:
+    """pycolmap's mapping options for a collection of several scenes, one folder each
+    (``scene/image.jpg``): a model is kept from the size of the smallest folder up, not from
+    COLMAP's 10 images (``min_model_size``), so that a scene of 8 images that is kept when
+    reconstructed alone is kept inside the collection too. One folder: COLMAP's defaults."""
+    options = pycolmap.IncrementalPipelineOptions()
+    sizes: dict[str, int] = {}
+    for name in image_names:
+        folder = str(name).rsplit("/", 1)[0] if "/" in str(name) else ""
+        sizes[folder] = sizes.get(folder, 0) + 1
+    if len(sizes) > 1:
+        options.min_model_size = max(2, min(options.min_model_size, min(sizes.values())))
+    return options
+
+
 def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.PathLike,
                         output_path: str | os.PathLike,
                         options: pycolmap.IncrementalPipelineOptions | None = None,

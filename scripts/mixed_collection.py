@@ -5,10 +5,12 @@ The collection is ``<work>/images/<scene>/<image>`` (links to the shared files),
 once with one camera per folder (``--ImageReader.single_camera_per_folder 1``, pycolmap's
 CameraMode.PER_FOLDER; full-size images as scripts/benchmark.py). Each matcher then runs on
 its own copy as a user runs it (a child process, whole wall time, peak memory), followed by
-pycolmap's incremental mapping (timed). Reported: verified image pairs that join two scenes,
-models that mix scenes, and per scene the images registered and the relative-pose AUC against
-its own gt_colmap (names prefixed by the folder), beside the figures of the scene matched
-alone when --alone names a benchmark JSON (scripts/benchmark.py --output).
+pycolmap's incremental mapping (timed; models kept from the smallest scene's size up,
+mapping.collection_mapping_options, as ``reconstruct`` does for a folder of scenes).
+Reported: verified image pairs that join two scenes, models that mix scenes, and per scene
+the images registered and the relative-pose AUC against its own gt_colmap (names prefixed by
+the folder), beside the figures of the scene matched alone when --alone names a benchmark
+JSON (scripts/benchmark.py --output).
 
     python scripts/mixed_collection.py --datasets ../shared/datasets --work_dir mixed_work \
         --alone benchmark.json --output mixed.json
@@ -29,7 +31,10 @@ from benchmark import SCENES, matcher_command, timed_process  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.evaluate import collection_scores  # noqa: E402
-from colmap_multimatch.mapping import incremental_mapping  # noqa: E402
+from colmap_multimatch.mapping import (  # noqa: E402
+    collection_mapping_options,
+    incremental_mapping,
+)
 from colmap_multimatch.options import ExtractionOptions  # noqa: E402
 from colmap_multimatch.reconstruct import IMAGE_EXTENSIONS, extract_features  # noqa: E402
 
@@ -49,6 +54,11 @@ def build(datasets: Path, work: Path, scenes: list[str]) -> Path:
                                                              single_camera_per_folder=True),
                          progress=False)
     return features
+
+
+def scene_names(database: Path) -> list[str]:
+    with cmdb.open_database(database) as db:
+        return [image.name for image in db.read_all_images()]
 
 
 def scene_of(database: Path) -> dict[int, str]:
@@ -93,8 +103,10 @@ def main(argv=None) -> int:
         _, inliers = cmdb.read_verified_matches(database)
         scene = scene_of(database)
         cross = sum(1 for a, b in inliers if scene[a] != scene[b])
+        names = scene_names(database)
         reconstructions, _, seconds_mapping = incremental_mapping(
-            database, args.work_dir / "images", folder / "sparse", progress=False)
+            database, args.work_dir / "images", folder / "sparse",
+            collection_mapping_options(names), progress=False)
         scores = collection_scores(list(reconstructions.values()), truths)
         row = {"method": method, "seconds_matching": seconds, "peak_mib": peak,
                "seconds_mapping": seconds_mapping, "verified_pairs": len(inliers),

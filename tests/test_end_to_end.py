@@ -207,3 +207,15 @@ def test_game_method_reconstructs_the_sample_scene(box_db, box_scene, tmp_path):
     best = max(reconstructions.values(), key=lambda r: r.num_reg_images())
     errors = relative_pose_errors(best, pycolmap.Reconstruction(str(box_scene / "gt_colmap")))
     assert pose_auc(errors)[5] > 80.0
+
+
+def test_models_of_a_folder_of_scenes_are_kept_from_the_smallest_scene_up():
+    from colmap_multimatch.mapping import collection_mapping_options
+
+    default = pycolmap.IncrementalPipelineOptions().min_model_size
+    one_scene = [f"img{i}.jpg" for i in range(5)]
+    assert collection_mapping_options(one_scene).min_model_size == default
+    scenes = [f"a/{i}.jpg" for i in range(8)] + [f"b/{i}.jpg" for i in range(40)]
+    assert collection_mapping_options(scenes).min_model_size == min(default, 8)
+    large = [f"a/{i}.jpg" for i in range(30)] + [f"b/{i}.jpg" for i in range(40)]
+    assert collection_mapping_options(large).min_model_size == default

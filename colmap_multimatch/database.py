@@ -137,11 +137,17 @@ def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
         for index, image in enumerate(kept):
             image_descriptors = np.asarray(database.read_descriptors(image.image_id).data)
             if builder is None:
-                builder = FeatureSet.builder(counts, image_descriptors.shape[1],
-                                             memmap_path=memmap_path,
-                                             max_memory_bytes=max_memory_bytes)
+                # SIFT's uint8 rows stay uint8 (a quarter of float32), normalised on use.
+                builder = FeatureSet.builder(
+                    counts, image_descriptors.shape[1], memmap_path=memmap_path,
+                    max_memory_bytes=max_memory_bytes,
+                    raw_dtype=np.uint8 if image_descriptors.dtype == np.uint8 else None)
             elif image_descriptors.shape[1] != builder.dim:
                 _raise_mixed_dimensions(database, kept, name)
+            elif builder.norms is not None and image_descriptors.dtype != np.uint8:
+                raise ValueError(f"descriptors of mixed types in {name!r}: uint8 and "
+                                 f"{image_descriptors.dtype} (image {image.name!r}); extract "
+                                 "all images' features with one extractor")
             image_keypoints = np.asarray(database.read_keypoints(image.image_id))
             camera = cameras.get(image.camera_id)
             if camera is None:

@@ -13,15 +13,59 @@ import numpy as np
 logger = logging.getLogger(__name__)
 
 
+class UnitRows:
+    """Descriptors kept as COLMAP stores them (SIFT: uint8, 128 bytes a row instead of 512)
+    with their L2 norms; rows come out as float32 unit vectors, the very values of
+    normalising a float32 copy (the same conversion and division, row by row).
+
+    Indexing with rows (an integer, a slice, an index array) gives those rows;
+    ``np.asarray`` gives the whole (N, D) float32 array (made on demand: the game and the
+    exact search take it); any other indexing works on that array.
+    """
+
+    dtype = np.dtype(np.float32)
+    ndim = 2
+
+    def __init__(self, raw: np.ndarray, norms: np.ndarray) -> None:
+        self.raw = raw  # (N, D) as stored
+        self.norms = norms  # (N, 1) float32, 1 where a row is all zeros
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.raw.shape
+
+    @property
+    def nbytes(self) -> int:
+        return self.raw.nbytes + self.norms.nbytes
+
+    def __len__(self) -> int:
+        return self.raw.shape[0]
+
+    def rows(self, index) -> np.ndarray:
+        block = np.asarray(self.raw[index], dtype=np.float32)
+        block /= self.norms[index]
+        return block
+
+    def __getitem__(self, index):
+        if isinstance(index, (slice, list, np.ndarray, int, np.integer)):
+            return self.rows(index)
+        return np.asarray(self)[index]
+
+    def __array__(self, dtype=None, copy=None):
+        full = self.rows(slice(None))
+        return full if dtype is None else full.astype(dtype, copy=False)
+
+
 @dataclass(frozen=True)
 class FeatureSet:
     """All features of a collection of images.
 
     Attributes
     ----------
-    descriptors : (N, D) float32
+    descriptors : (N, D) float32, or UnitRows
         Descriptors, rows L2-normalised (SIFT uint8 rows have norm ~512; after
-        normalisation descriptor distances lie in [0, sqrt(2)]).
+        normalisation descriptor distances lie in [0, sqrt(2)]). Read from a database,
+        SIFT's uint8 rows stay uint8 (:class:`UnitRows`) and come out normalised.
     image_index : (N,) int32
         Index into ``image_ids`` of the image each feature belongs to.
     keypoint_index : (N,) int32
@@ -110,10 +154,11 @@ class FeatureSet:
 
     @classmethod
     def builder(cls, counts, dim: int, *, memmap_path=None, max_memory_bytes: int = 0,
-                with_coords: bool = True) -> FeatureSetBuilder:
+                with_coords: bool = True, raw_dtype=None) -> FeatureSetBuilder:
         """A :class:`FeatureSetBuilder` for images of ``counts`` features of ``dim``-D."""
         return FeatureSetBuilder(counts, dim, memmap_path=memmap_path,
-                                 max_memory_bytes=max_memory_bytes, with_coords=with_coords)
+                                 max_memory_bytes=max_memory_bytes, with_coords=with_coords,
+                                 raw_dtype=raw_dtype)
 
 
 class FeatureSetBuilder:
@@ -125,31 +170,45 @@ class FeatureSetBuilder:
     """
 
     def __init__(self, counts, dim: int, *, memmap_path=None, max_memory_bytes: int = 0,
-                 with_coords: bool = True) -> None:
+                 with_coords: bool = True, raw_dtype=None) -> None:
         counts = np.asarray(counts, dtype=np.int64)
         self.dim = int(dim)
         self.offsets = np.zeros(counts.size + 1, dtype=np.int64)
         np.cumsum(counts, out=self.offsets[1:])
         total = int(self.offsets[-1])
-        size = total * self.dim * 4
+        # raw_dtype (uint8 for SIFT): rows kept as given, with their norms (UnitRows);
+        # else float32 unit rows.
+        dtype = np.dtype(raw_dtype if raw_dtype is not None else np.float32)
+        size = total * self.dim * dtype.itemsize
         if max_memory_bytes > 0 and size > max_memory_bytes // 2 and memmap_path is not None:
             logger.info("descriptors (%.1f GiB) memory-mapped at %s", size / 2**30, memmap_path)
-            self.descriptors = np.lib.format.open_memmap(
-                memmap_path, mode="w+", dtype=np.float32, shape=(total, self.dim))
+            self.values = np.lib.format.open_memmap(memmap_path, mode="w+", dtype=dtype,
+                                                    shape=(total, self.dim))
         else:
-            self.descriptors = np.empty((total, self.dim), dtype=np.float32)
+            self.values = np.empty((total, self.dim), dtype=dtype)
+        self.norms = np.ones((total, 1), np.float32) if raw_dtype is not None else None
         self.keypoints = np.zeros((total, 4), dtype=np.float32)
         self.normalized = np.empty((total, 2), dtype=np.float64) if with_coords else None
+
+    @property
+    def descriptors(self):
+        return self.values if self.norms is None else UnitRows(self.values, self.norms)
 
     def add(self, index: int, descriptors, keypoints=None, normalized_coords=None) -> None:
         """Image ``index``'s rows: descriptors of any real dtype, L2-normalised here
         (all-zero rows stay zero); COLMAP keypoint rows (2, 4 or 6 columns; zeros if None);
         keypoints in normalised camera coordinates (the pixels if None)."""
         start, stop = self.offsets[index], self.offsets[index + 1]
-        block = self.descriptors[start:stop]
-        block[:] = np.asarray(descriptors, dtype=np.float32).reshape(-1, self.dim)
+        given = np.asarray(descriptors).reshape(-1, self.dim)
+        block = given.astype(np.float32)
         norms = np.linalg.norm(block, axis=1, keepdims=True)
-        block /= np.where(norms > 0, norms, np.float32(1.0))
+        norms = np.where(norms > 0, norms, np.float32(1.0))
+        if self.norms is None:
+            block /= norms
+            self.values[start:stop] = block
+        else:
+            self.values[start:stop] = given
+            self.norms[start:stop] = norms
         if keypoints is not None:
             self.keypoints[start:stop] = keypoints_from_colmap(keypoints)
         if self.normalized is not None:

@@ -16,9 +16,13 @@ import faiss
 import numba
 import numpy as np
 
+from .features import UnitRows
 from .options import NeighborBackend, NeighborOptions
 
 logger = logging.getLogger(__name__)
+
+#: Rows per faiss search of the quantiser (a multiple of faiss's 4096-query blocks).
+_SEARCH_ROWS = 1 << 18
 
 #: Distinctiveness of a feature alone in its image: the largest distance two unit vectors
 #: with non-negative entries (SIFT) can have.
@@ -82,7 +86,8 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     """
     options = options or NeighborOptions()
     options.check()
-    descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
+    if not isinstance(descriptors, UnitRows):
+        descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
     num_points, dim = descriptors.shape
     k = options.num_neighbors
     if num_points == 0:
@@ -96,6 +101,7 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     if backend == NeighborBackend.IVF:
         return _ivf_graph(descriptors, offsets, options, seed=seed, progress=progress,
                           client=client)
+    descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)  # faiss takes it whole
 
     # Exact: distinctiveness image by image (each search is 1/I of the global one).
     distinctiveness = np.full(num_points, MAX_DISTINCTIVENESS, dtype=np.float32)
@@ -260,7 +266,15 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
                           max_points_per_centroid=16, min_points_per_centroid=1)
     kmeans.train(sample)
     assignments = min(options.ivf_assignments, num_lists)
-    _, cells = kmeans.index.search(descriptors, assignments)  # (N, m) nearest cells
+    # (N, m) nearest cells, in blocks of rows (whole multiples of faiss's 4096-query
+    # blocks, no short tail: the same cells as one search of all rows).
+    cells = np.empty((num_points, assignments), np.int64)
+    bounds = list(range(0, num_points, _SEARCH_ROWS))[1:]
+    if bounds and num_points - bounds[-1] < 4096:
+        bounds.pop()
+    for start, stop in zip([0, *bounds], [*bounds, num_points]):
+        _, cells[start:stop] = kmeans.index.search(
+            np.ascontiguousarray(descriptors[start:stop], dtype=np.float32), assignments)
     if progress:
         progress(1)
     listed_cells = cells.ravel()
@@ -292,8 +306,11 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
             group_end += 1
         groups.append((group_start, group_end))
 
+    # In-process on a float32 array, every group reads it whole (no copy); on Dask, or on
+    # UnitRows (uint8 kept), a group gets the block of its members, normalised on the way.
+    whole = client is None and isinstance(descriptors, np.ndarray)
     all_rows = np.arange(num_points)
-    squared_norms = np.einsum("ij,ij->i", descriptors, descriptors)
+    squared_norms = np.einsum("ij,ij->i", descriptors, descriptors) if whole else None
 
     def partition(group):
         """The arguments of group_neighbours for the cells of ``group``. For a Dask task,
@@ -304,7 +321,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
         queries = query_order[query_start[first]:query_start[last]]
         cells = (query_start[first:last + 1] - query_start[first],
                  list_start[first:last + 1] - list_start[first])
-        if client is None:
+        if whole:
             return (descriptors, all_rows, image_of, queries, cells[0], listed, cells[1], k,
                     squared_norms)
         members = np.unique(listed)  # every query is listed in its own (nearest) cell

@@ -481,19 +481,29 @@ def test_progress_bar_never_opens_the_database_while_pycolmap_writes(monkeypatch
 
 def test_descriptors_past_the_memory_budget_are_memory_mapped_and_the_file_removed(box_db,
                                                                                     tmp_path):
+    from colmap_multimatch.features import UnitRows
+
     in_memory = read_feature_set(box_db)
-    assert not isinstance(in_memory.descriptors, np.memmap)
+    # SIFT's uint8 rows are kept as stored, normalised on use: the float32 unit rows.
+    assert isinstance(in_memory.descriptors, UnitRows)
+    assert in_memory.descriptors.raw.dtype == np.uint8
+    assert not isinstance(in_memory.descriptors.raw, np.memmap)
+    unit = np.asarray(in_memory.descriptors)
+    assert unit.dtype == np.float32 and unit.shape == in_memory.descriptors.shape
+    np.testing.assert_allclose(np.linalg.norm(unit, axis=1), 1.0, atol=1e-5)
+    rows = np.array([5, 0, 17])
+    np.testing.assert_array_equal(in_memory.descriptors[rows], unit[rows])
     mapped_path = tmp_path / "descriptors.npy"
-    budget = in_memory.descriptors.nbytes  # the descriptors take all of it: past half
+    budget = in_memory.descriptors.raw.nbytes  # the descriptors take all of it: past half
     mapped = read_feature_set(box_db, memmap_path=mapped_path, max_memory_bytes=budget)
-    assert isinstance(mapped.descriptors, np.memmap) and mapped_path.exists()
-    np.testing.assert_array_equal(mapped.descriptors, in_memory.descriptors)
+    assert isinstance(mapped.descriptors.raw, np.memmap) and mapped_path.exists()
+    np.testing.assert_array_equal(np.asarray(mapped.descriptors), unit)
     np.testing.assert_array_equal(mapped.keypoints, in_memory.keypoints)
     np.testing.assert_array_equal(mapped.normalized_coords, in_memory.normalized_coords)
     # Twice the size: in memory again.
     roomy = read_feature_set(box_db, memmap_path=tmp_path / "unused.npy",
                              max_memory_bytes=4 * budget)
-    assert not isinstance(roomy.descriptors, np.memmap)
+    assert not isinstance(roomy.descriptors.raw, np.memmap)
     assert not (tmp_path / "unused.npy").exists()
 
     other = tmp_path / "budget.db"
@@ -503,3 +513,29 @@ def test_descriptors_past_the_memory_budget_are_memory_mapped_and_the_file_remov
     assert budgeted.num_matches_written == plain.num_matches_written > 0
     assert read_raw_pairs(other).keys() == read_raw_pairs(box_db).keys()
     assert staged_leftovers(tmp_path) == []
+
+
+def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
+    """UnitRows (uint8 kept) and the float32 unit rows give the same values and the same
+    k-NN graph, in blocks of rows as in one."""
+    from colmap_multimatch import NeighborBackend, NeighborOptions
+    from colmap_multimatch.features import FeatureSet
+    from colmap_multimatch.neighbors import knn_graph
+
+    rng = np.random.default_rng(11)
+    centres = rng.integers(0, 120, (2000, 128))
+    per_image = [np.clip(centres[rng.permutation(2000)] + rng.integers(-6, 7, (2000, 128)),
+                         0, 255).astype(np.uint8) for _ in range(5)]
+    per_image[2][7] = 0  # an all-zero row stays zero
+    as_float = FeatureSet.from_arrays([d.astype(np.float32) for d in per_image])
+    builder = FeatureSet.builder([2000] * 5, 128, raw_dtype=np.uint8)
+    for i, d in enumerate(per_image):
+        builder.add(i, d)
+    as_raw = builder.build()
+    np.testing.assert_array_equal(np.asarray(as_raw.descriptors), as_float.descriptors)
+    ivf = NeighborOptions(num_neighbors=8, backend=NeighborBackend.IVF)
+    here = knn_graph(as_float.descriptors, as_float.offsets, ivf, seed=2)
+    raw = knn_graph(as_raw.descriptors, as_raw.offsets, ivf, seed=2)
+    np.testing.assert_array_equal(raw.indices, here.indices)
+    np.testing.assert_array_equal(raw.distances, here.distances)
+    np.testing.assert_array_equal(raw.distinctiveness, here.distinctiveness)

@@ -513,29 +513,3 @@ def test_descriptors_past_the_memory_budget_are_memory_mapped_and_the_file_remov
     assert budgeted.num_matches_written == plain.num_matches_written > 0
     assert read_raw_pairs(other).keys() == read_raw_pairs(box_db).keys()
     assert staged_leftovers(tmp_path) == []
-
-
-def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
-    """UnitRows (uint8 kept) and the float32 unit rows give the same values and the same
-    k-NN graph, in blocks of rows as in one."""
-    from colmap_multimatch import NeighborBackend, NeighborOptions
-    from colmap_multimatch.features import FeatureSet
-    from colmap_multimatch.neighbors import knn_graph
-
-    rng = np.random.default_rng(11)
-    centres = rng.integers(0, 120, (2000, 128))
-    per_image = [np.clip(centres[rng.permutation(2000)] + rng.integers(-6, 7, (2000, 128)),
-                         0, 255).astype(np.uint8) for _ in range(5)]
-    per_image[2][7] = 0  # an all-zero row stays zero
-    as_float = FeatureSet.from_arrays([d.astype(np.float32) for d in per_image])
-    builder = FeatureSet.builder([2000] * 5, 128, raw_dtype=np.uint8)
-    for i, d in enumerate(per_image):
-        builder.add(i, d)
-    as_raw = builder.build()
-    np.testing.assert_array_equal(np.asarray(as_raw.descriptors), as_float.descriptors)
-    ivf = NeighborOptions(num_neighbors=8, backend=NeighborBackend.IVF)
-    here = knn_graph(as_float.descriptors, as_float.offsets, ivf, seed=2)
-    raw = knn_graph(as_raw.descriptors, as_raw.offsets, ivf, seed=2)
-    np.testing.assert_array_equal(raw.indices, here.indices)
-    np.testing.assert_array_equal(raw.distances, here.distances)
-    np.testing.assert_array_equal(raw.distinctiveness, here.distinctiveness)

@@ -235,33 +235,6 @@ def test_gate_neighbours_drops_only_neighbours_that_break_a_geometry():
     assert admitted.tolist() == [True, False, False]  # no geometry: not written
 
 
-def test_tree_breaking_keeps_clusters_apart_that_break_a_geometry():
-    """EC3: a chain 0 - 20 - wrong (image 2 without geometry) would put 0 and its wrong match
-    in one track; with the gate, the merge that does so is refused."""
-    from colmap_multimatch.quickmatch import break_tree
-
-    rng = np.random.default_rng(8)
-    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
-    true = 10 if wrong != 10 else 11
-    parent = np.full(30, -1)
-    distance = np.full(30, np.inf, np.float32)
-    parent[20], distance[20] = 0, 0.1  # 20 -> 0
-    parent[wrong], distance[wrong] = 20, 0.2  # wrong -> 20
-    distinctiveness = np.ones(30, np.float32)
-    plain = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
-                       num_images=3)
-    assert plain[0] == plain[20] == plain[wrong] >= 0
-    gated = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
-                       num_images=3, gate=gate)
-    assert gated[0] == gated[20] >= 0 and gated[wrong] != gated[0]
-    # The true match may join instead: it agrees with the geometry.
-    parent[wrong], distance[wrong] = -1, np.inf
-    parent[true], distance[true] = 20, 0.2
-    gated = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
-                       num_images=3, gate=gate)
-    assert gated[0] == gated[20] == gated[true] >= 0
-
-
 def test_tracks_complete_the_view_graph_and_only_admitted_pairs_are_written():
     """Image pair (1, 2) has no geometry from putative matches; 40 tracks through it that
     agree with one F give it one; the unrelated pair (0, 3) gets none from random tracks."""
@@ -299,30 +272,3 @@ def test_written_tracks_are_the_components_of_the_written_matches():
     labels = written_tracks(pairs, np.array([0, 2, 4, 6]))
     assert labels[0] == labels[3] == labels[4] >= 0
     assert (labels[[1, 2, 5]] == -1).all()
-
-
-def test_gated_tree_is_build_tree_on_the_gated_lists():
-    """quickmatch's one-pass gated tree is the tree of gate_neighbours' lists."""
-    from colmap_multimatch.geometry import gate_neighbours
-    from colmap_multimatch.neighbors import NeighborGraph
-    from colmap_multimatch.quickmatch import build_tree, gated_tree
-
-    rng = np.random.default_rng(9)
-    points, image_index, gate, _ = _gate_of_two_views(rng, 10)
-    n, k = image_index.size, 6
-    indices = rng.integers(-1, n, (n, k))  # random lists: same-image, gated, -1 entries
-    distances = np.sort(rng.random((n, k)).astype(np.float32), axis=1)
-    distances[indices < 0] = np.inf
-    rank = rng.permutation(n)
-    gated_lists = gate_neighbours(indices, distances, image_index, points, gate.geometry,
-                                  gate.max_error)
-    expected = build_tree(NeighborGraph(*gated_lists, np.ones(n, np.float32)), image_index, rank)
-    found = gated_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
-                       rank, gate)
-    assert (expected[0] >= 0).sum() >= 5 and (expected[0] == -1).sum() >= 1
-    np.testing.assert_array_equal(found[0], expected[0])
-    np.testing.assert_array_equal(found[1], expected[1])
-    # The gate made a difference: without it some parents differ.
-    plain = build_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
-                       rank)
-    assert not np.array_equal(plain[0], found[0])

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -38,8 +36,17 @@ def brute_force(descriptors, offsets):
     return d, own
 
 
-def test_max_distinctiveness_is_sqrt2():
-    assert MAX_DISTINCTIVENESS == pytest.approx(math.sqrt(2.0))
+def test_max_distinctiveness_bounds_every_distance_of_sift_like_rows():
+    """No two non-negative unit rows are further apart than MAX_DISTINCTIVENESS, and two
+    with disjoint support are exactly that far: the bound is the tightest."""
+    rng = np.random.default_rng(1)
+    rows = random_unit(rng, 300, dim=16)
+    gaps = np.linalg.norm(rows[:, None] - rows[None], axis=2)
+    assert gaps.max() <= MAX_DISTINCTIVENESS + 1e-6
+    disjoint = np.zeros((2, 16), np.float32)
+    disjoint[0, :8], disjoint[1, 8:] = rng.random(8), rng.random(8)
+    disjoint /= np.linalg.norm(disjoint, axis=1, keepdims=True)
+    assert np.linalg.norm(disjoint[0] - disjoint[1]) == pytest.approx(MAX_DISTINCTIVENESS)
 
 
 def test_exact_graph_equals_brute_force():
@@ -194,3 +201,29 @@ def test_keypoints_from_colmap():
     assert out.shape == (1, 4) and out[0, :2].tolist() == [1.0, 2.0]
     with pytest.raises(ValueError):
         keypoints_from_colmap(np.zeros((2, 3)))
+
+
+def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
+    """UnitRows (uint8 kept) and the float32 unit rows give the same values and the same
+    k-NN graph, in blocks of rows as in one."""
+    from colmap_multimatch import NeighborBackend, NeighborOptions
+    from colmap_multimatch.features import FeatureSet
+    from colmap_multimatch.neighbors import knn_graph
+
+    rng = np.random.default_rng(11)
+    centres = rng.integers(0, 120, (2000, 128))
+    per_image = [np.clip(centres[rng.permutation(2000)] + rng.integers(-6, 7, (2000, 128)),
+                         0, 255).astype(np.uint8) for _ in range(5)]
+    per_image[2][7] = 0  # an all-zero row stays zero
+    as_float = FeatureSet.from_arrays([d.astype(np.float32) for d in per_image])
+    builder = FeatureSet.builder([2000] * 5, 128, raw_dtype=np.uint8)
+    for i, d in enumerate(per_image):
+        builder.add(i, d)
+    as_raw = builder.build()
+    np.testing.assert_array_equal(np.asarray(as_raw.descriptors), as_float.descriptors)
+    ivf = NeighborOptions(num_neighbors=8, backend=NeighborBackend.IVF)
+    here = knn_graph(as_float.descriptors, as_float.offsets, ivf, seed=2)
+    raw = knn_graph(as_raw.descriptors, as_raw.offsets, ivf, seed=2)
+    np.testing.assert_array_equal(raw.indices, here.indices)
+    np.testing.assert_array_equal(raw.distances, here.distances)
+    np.testing.assert_array_equal(raw.distinctiveness, here.distinctiveness)

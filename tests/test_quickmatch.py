@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from test_geometry import _gate_of_two_views
 
 from _helpers import assert_track_invariants, exact_options, options, track_precision_recall
 from colmap_multimatch import (
@@ -180,11 +181,11 @@ def test_density_matches_hand_computation():
     graph = NeighborGraph(indices=np.array([[1, -1], [0, -1]]),
                           distances=np.array([[0.2, np.inf], [0.2, np.inf]], np.float32),
                           distinctiveness=np.array([1.0, 0.5], np.float32))
-    rho = 0.25
-    d0, d1 = 1.0, 0.5
-    expected0 = math.log1p(d0) + math.log1p(d1) * math.exp(-0.2 ** 2 / (2 * (rho * d1) ** 2))
-    expected1 = math.log1p(d1) + math.log1p(d0) * math.exp(-0.2 ** 2 / (2 * (rho * d0) ** 2))
-    np.testing.assert_allclose(density(graph, rho_den=rho), [expected0, expected1], rtol=1e-6)
+    # By hand (Eq. 3-4, a(d) = log(1 + d), sigma = 0.25 d): point 0 gets log 2 = 0.693147
+    # plus log 1.5 = 0.405465 times exp(-0.04 / (2 * 0.125^2)) = exp(-1.28) = 0.278037;
+    # point 1 gets 0.405465 plus 0.693147 times exp(-0.04 / (2 * 0.25^2)) = exp(-0.32) =
+    # 0.726149.
+    np.testing.assert_allclose(density(graph, rho_den=0.25), [0.805882, 0.908794], rtol=2e-6)
 
 
 def test_density_rank_breaks_ties_by_index():
@@ -366,3 +367,60 @@ def test_quickmatch_takes_its_typed_options_and_warns_on_the_old_keywords():
     np.testing.assert_array_equal(typed, old)
     with pytest.raises(ValueError, match="rho_den"):
         quickmatch(graph, images, num_images=4, options=QuickMatchOptions(rho_den=2.0))
+
+
+# ------------------------------------------------------------------- within the epipolar gate
+
+
+def test_tree_breaking_keeps_clusters_apart_that_break_a_geometry():
+    """EC3: a chain 0 - 20 - wrong (image 2 without geometry) would put 0 and its wrong match
+    in one track; with the gate, the merge that does so is refused."""
+    from colmap_multimatch.quickmatch import break_tree
+
+    rng = np.random.default_rng(8)
+    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    true = 10 if wrong != 10 else 11
+    parent = np.full(30, -1)
+    distance = np.full(30, np.inf, np.float32)
+    parent[20], distance[20] = 0, 0.1  # 20 -> 0
+    parent[wrong], distance[wrong] = 20, 0.2  # wrong -> 20
+    distinctiveness = np.ones(30, np.float32)
+    plain = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                       num_images=3)
+    assert plain[0] == plain[20] == plain[wrong] >= 0
+    gated = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                       num_images=3, gate=gate)
+    assert gated[0] == gated[20] >= 0 and gated[wrong] != gated[0]
+    # The true match may join instead: it agrees with the geometry.
+    parent[wrong], distance[wrong] = -1, np.inf
+    parent[true], distance[true] = 20, 0.2
+    gated = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                       num_images=3, gate=gate)
+    assert gated[0] == gated[20] == gated[true] >= 0
+
+
+def test_gated_tree_is_build_tree_on_the_gated_lists():
+    """quickmatch's one-pass gated tree is the tree of gate_neighbours' lists."""
+    from colmap_multimatch.geometry import gate_neighbours
+    from colmap_multimatch.neighbors import NeighborGraph
+    from colmap_multimatch.quickmatch import build_tree, gated_tree
+
+    rng = np.random.default_rng(9)
+    points, image_index, gate, _ = _gate_of_two_views(rng, 10)
+    n, k = image_index.size, 6
+    indices = rng.integers(-1, n, (n, k))  # random lists: same-image, gated, -1 entries
+    distances = np.sort(rng.random((n, k)).astype(np.float32), axis=1)
+    distances[indices < 0] = np.inf
+    rank = rng.permutation(n)
+    gated_lists = gate_neighbours(indices, distances, image_index, points, gate.geometry,
+                                  gate.max_error)
+    expected = build_tree(NeighborGraph(*gated_lists, np.ones(n, np.float32)), image_index, rank)
+    found = gated_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
+                       rank, gate)
+    assert (expected[0] >= 0).sum() >= 5 and (expected[0] == -1).sum() >= 1
+    np.testing.assert_array_equal(found[0], expected[0])
+    np.testing.assert_array_equal(found[1], expected[1])
+    # The gate made a difference: without it some parents differ.
+    plain = build_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
+                       rank)
+    assert not np.array_equal(plain[0], found[0])

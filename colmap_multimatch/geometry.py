@@ -299,6 +299,16 @@ def symmetric_epipolar_distance(points, fundamentals, row, fa, fb, image_a, imag
                   + residual / max(math.hypot(m0, m1), 1e-12))
 
 
+@numba.njit(cache=True)
+def epipolar_error(points, keys, fundamentals, num_images, fa, fb, image_a, image_b):
+    """The epipolar gate's measure of features fa (image_a) and fb (image_b != image_a):
+    their symmetric epipolar distance under the pair's F, or -1 where the pair has none."""
+    row = pair_row(keys, num_images, image_a, image_b)
+    if row < 0:
+        return -1.0
+    return symmetric_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b)
+
+
 @numba.njit(cache=True, parallel=True)
 def _gate_neighbours(indices, distances, image_index, points, num_images, keys, fundamentals,
                      max_error, keep_without_geometry):
@@ -313,12 +323,8 @@ def _gate_neighbours(indices, distances, image_index, points, num_images, keys, 
                 continue
             ia, ib = image_index[a], image_index[b]
             if ia != ib:
-                row = pair_row(keys, num_images, ia, ib)
-                if row < 0:
-                    if not keep_without_geometry:
-                        continue
-                elif symmetric_epipolar_distance(points, fundamentals, row, a, b, ia,
-                                                 ib) > max_error:
+                error = epipolar_error(points, keys, fundamentals, num_images, a, b, ia, ib)
+                if (error < 0 and not keep_without_geometry) or error > max_error:
                     continue
             out_indices[a, kept] = b
             out_distances[a, kept] = distances[a, t]
@@ -356,9 +362,8 @@ def _admits(a, b, image_index, points, num_images, keys, fundamentals, max_error
         ia, ib = image_index[a[m]], image_index[b[m]]
         if ia == ib:
             continue
-        row = pair_row(keys, num_images, ia, ib)
-        out[m] = row >= 0 and symmetric_epipolar_distance(
-            points, fundamentals, row, a[m], b[m], ia, ib) <= max_error
+        error = epipolar_error(points, keys, fundamentals, num_images, a[m], b[m], ia, ib)
+        out[m] = error >= 0 and error <= max_error
     return out
 
 
@@ -450,9 +455,8 @@ def _epipolar_gate(payoff, hypotheses, image_index, points, num_images, keys, fu
                 if fa < 0 or fb < 0 or image_index[fa] == image_index[fb]:
                     continue
                 ia, ib = image_index[fa], image_index[fb]
-                row = pair_row(keys, num_images, ia, ib)
-                if row < 0 or symmetric_epipolar_distance(
-                        points, fundamentals, row, fa, fb, ia, ib) > max_error:
+                error = epipolar_error(points, keys, fundamentals, num_images, fa, fb, ia, ib)
+                if error < 0 or error > max_error:
                     payoff[q, s, t] = 0.0
                     payoff[q, t, s] = 0.0
 

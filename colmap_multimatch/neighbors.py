@@ -283,7 +283,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     listed_cells, listed_points = listed_cells[order], listed_points[order]
     del order
     list_start = np.searchsorted(listed_cells, np.arange(num_lists + 1))
-    home = cells[:, 0]
+    home = cells[:, 0].copy()  # not a view: the (N, m) cells are freed below
     del cells, listed_cells
     query_order = np.argsort(home, kind="stable")
     query_start = np.searchsorted(home[query_order], np.arange(num_lists + 1))

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .geometry import EpipolarGate, pair_row, symmetric_epipolar_distance
+from .geometry import EpipolarGate, epipolar_error
 from .neighbors import NeighborGraph
 from .options import QuickMatchOptions
 
@@ -114,9 +114,8 @@ def _gated_parents(indices, distances, image_index, rank, points, num_images, ke
             ia, ib = image_index[a], image_index[b]
             if ia == ib or rank[b] <= rank[a]:
                 continue
-            row = pair_row(keys, num_images, ia, ib)
-            if row >= 0 and symmetric_epipolar_distance(points, fundamentals, row, a, b, ia,
-                                                        ib) > max_error:
+            if epipolar_error(points, keys, fundamentals, num_images, a, b, ia,
+                              ib) > max_error:  # no geometry (-1): kept, as gate_neighbours
                 continue
             parent[a] = b
             parent_distance[a] = distances[a, t]
@@ -158,9 +157,8 @@ def _consistent(head_a, head_b, next_member, image_index, points, num_images, ke
     while m != -1:
         n = head_b
         while n != -1:
-            row = pair_row(keys, num_images, image_index[m], image_index[n])
-            if row >= 0 and symmetric_epipolar_distance(
-                    points, fundamentals, row, m, n, image_index[m], image_index[n]) > max_error:
+            if epipolar_error(points, keys, fundamentals, num_images, m, n, image_index[m],
+                              image_index[n]) > max_error:
                 return False
             n = next_member[n]
         m = next_member[m]

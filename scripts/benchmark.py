@@ -132,14 +132,38 @@ def first_runs_line(first: dict) -> str:
             f"second): {runs}.\n")
 
 
+def match_copy(method: str, features: Path, folder: Path, options: dict
+               ) -> tuple[Path, float, float, str]:
+    """A matcher run as a user runs it, on a fresh copy of ``features`` in an emptied
+    ``folder``: (the copy, wall seconds, peak MiB, stdout) of :func:`timed_process`."""
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    database = folder / "database.db"
+    shutil.copyfile(features, database)
+    return (database, *timed_process(matcher_command(method, database, options)))
+
+
+def image_names(database: Path) -> dict[int, str]:
+    """{image id: name} of a database."""
+    import sqlite3
+
+    connection = sqlite3.connect(f"file:{database}?mode=ro", uri=True)
+    try:
+        return dict(connection.execute("SELECT image_id, name FROM images"))
+    finally:
+        connection.close()
+
+
+def cross_scene_pairs(names: dict[int, str], pairs) -> int:
+    """Image pairs ``(id1, id2)`` whose images lie in different scenes (the names' folders)."""
+    scene = {i: name.split("/", 1)[0] for i, name in names.items()}
+    return sum(1 for i1, i2 in pairs if scene[i1] != scene[i2])
+
+
 def run_method(method: str, features: Path, work: Path, image_path: Path, ground_truth,
                options: dict) -> dict:
     run_dir = work / method
-    shutil.rmtree(run_dir, ignore_errors=True)
-    run_dir.mkdir(parents=True)
-    database = run_dir / "database.db"
-    shutil.copyfile(features, database)
-    seconds, peak_mib, stdout = timed_process(matcher_command(method, database, options))
+    database, seconds, peak_mib, stdout = match_copy(method, features, run_dir, options)
     stages = stage_seconds(stdout)
     # Everything but the time and memory: the same evaluation as `compare` (evaluate.py).
     row, _ = evaluate_matches(database, image_path, run_dir / "sparse", ground_truth)

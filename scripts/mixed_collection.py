@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pycolmap  # noqa: E402
-from benchmark import SCENES, matcher_command, timed_process  # noqa: E402
+from benchmark import SCENES, cross_scene_pairs, image_names, match_copy  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.evaluate import collection_scores  # noqa: E402
@@ -54,16 +53,6 @@ def build(datasets: Path, work: Path, scenes: list[str]) -> Path:
                                                              single_camera_per_folder=True),
                          progress=False)
     return features
-
-
-def scene_names(database: Path) -> list[str]:
-    with cmdb.open_database(database) as db:
-        return [image.name for image in db.read_all_images()]
-
-
-def scene_of(database: Path) -> dict[int, str]:
-    with cmdb.open_database(database) as db:
-        return {image.image_id: image.name.split("/", 1)[0] for image in db.read_all_images()}
 
 
 def main(argv=None) -> int:
@@ -95,18 +84,13 @@ def main(argv=None) -> int:
     rows = []
     for method in args.methods:
         folder = args.work_dir / method
-        shutil.rmtree(folder, ignore_errors=True)
-        folder.mkdir(parents=True)
-        database = folder / "database.db"
-        shutil.copyfile(features, database)
-        seconds, peak, _ = timed_process(matcher_command(method, database, {}))
+        database, seconds, peak, _ = match_copy(method, features, folder, {})
         _, inliers = cmdb.read_verified_matches(database)
-        scene = scene_of(database)
-        cross = sum(1 for a, b in inliers if scene[a] != scene[b])
-        names = scene_names(database)
+        names = image_names(database)
+        cross = cross_scene_pairs(names, inliers)
         reconstructions, _, seconds_mapping = incremental_mapping(
             database, args.work_dir / "images", folder / "sparse",
-            collection_mapping_options(names), progress=False)
+            collection_mapping_options(names.values()), progress=False)
         scores = collection_scores(list(reconstructions.values()), truths)
         row = {"method": method, "seconds_matching": seconds, "peak_mib": peak,
                "seconds_mapping": seconds_mapping, "verified_pairs": len(inliers),

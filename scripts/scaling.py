@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark import matcher_command, timed_process  # noqa: E402
+from benchmark import cross_scene_pairs, image_names, match_copy  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.synthetic import (  # noqa: E402
@@ -49,26 +49,9 @@ def collection(work: Path, num_images: int, args) -> Path:
     return database
 
 
-def cross_scene_pairs(database: Path, inliers: dict) -> int:
-    """Verified image pairs whose images belong to different scenes (folders)."""
-    import sqlite3
-
-    connection = sqlite3.connect(f"file:{database}?mode=ro", uri=True)
-    try:
-        scene = {i: name.split("/")[0]
-                 for i, name in connection.execute("SELECT image_id, name FROM images")}
-    finally:
-        connection.close()
-    return sum(1 for (i1, i2) in inliers if scene[i1] != scene[i2])
-
-
 def run(method: str, source: Path, work: Path, point_ids: dict, options: dict) -> dict:
     folder = work / method
-    shutil.rmtree(folder, ignore_errors=True)
-    folder.mkdir(parents=True)
-    database = folder / "database.db"
-    shutil.copyfile(source, database)
-    seconds, peak, _ = timed_process(matcher_command(method, database, options))
+    database, seconds, peak, _ = match_copy(method, source, folder, options)
     raw = cmdb.read_raw_matches(database)
     _, inliers = cmdb.read_verified_matches(database)
     precision, recall, written = match_precision_recall(point_ids, raw)
@@ -77,7 +60,7 @@ def run(method: str, source: Path, work: Path, point_ids: dict, options: dict) -
            "precision_written": precision, "recall_written": recall,
            "inlier_matches": verified, "precision_verified": v_precision,
            "recall_verified": v_recall, "verified_pairs": len(inliers),
-           "cross_scene_verified_pairs": cross_scene_pairs(database, inliers)}
+           "cross_scene_verified_pairs": cross_scene_pairs(image_names(database), inliers)}
     shutil.rmtree(folder)
     return row
 

@@ -208,7 +208,8 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
         folder.mkdir(parents=True)
         database_path = folder / "database.db"
         shutil.copyfile(features_path, database_path)
-        if feature_set is None:  # from a copy: opening a database with pycolmap writes to it
+        if feature_set is None and truth is not None:  # only the ground-truth figures use it
+            # From a copy: opening a database with pycolmap writes to it.
             feature_set = db.read_feature_set(database_path)
         start = time.perf_counter()
         _match(method, database_path, options, verification_options)

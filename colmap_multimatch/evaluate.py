@@ -135,15 +135,19 @@ class TrackConsistency:
 
 
 def track_consistency(num_keypoints: dict[int, int],
-                      pair_matches: dict[tuple[int, int], np.ndarray]) -> TrackConsistency:
+                      pair_matches: dict[tuple[int, int], np.ndarray], *,
+                      labels: np.ndarray | None = None) -> TrackConsistency:
     """Tracks as connected components of a match graph, and how many are conflicted.
 
     Parameters
     ----------
     num_keypoints : {image_id: number of keypoints}
     pair_matches : {(image_id1, image_id2): (M, 2) keypoint indices}
+    labels : (N,) int, optional
+        Their :func:`component_labels`, if already computed.
     """
-    labels = component_labels(num_keypoints, pair_matches)
+    if labels is None:
+        labels = component_labels(num_keypoints, pair_matches)
     in_track = labels >= 0
     if not in_track.any():
         return TrackConsistency(0, 0, 0.0)
@@ -350,8 +354,8 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
 
     num_keypoints, inliers = db.read_verified_matches(database_path)
     raw = db.read_raw_matches(database_path)
-    consistency = track_consistency(num_keypoints, inliers)
     verified_labels = component_labels(num_keypoints, inliers)
+    consistency = track_consistency(num_keypoints, inliers, labels=verified_labels)
     histogram = length_histogram(verified_labels)
     row = {"pairs_written": len(raw),
            "matches_written": int(sum(len(m) for m in raw.values())),

@@ -102,6 +102,7 @@ def _nearest_per_image(graph_indices, graph_distances, image_index, num_images, 
     k = graph_indices.shape[1]
     out_a = np.empty((end - begin) * k, np.int64)
     out_b = np.empty((end - begin) * k, np.int64)
+    out_d = np.empty((end - begin) * k, np.float32)
     first = np.full(num_images, -1, np.int64)
     first_d = np.zeros(num_images)
     second_d = np.full(num_images, np.inf)
@@ -116,14 +117,15 @@ def _nearest_per_image(graph_indices, graph_distances, image_index, num_images, 
             if image != image_index[a] and first_d[image] < max_ratio * max(bound, 1e-12):
                 out_a[count] = a
                 out_b[count] = first[image]
+                out_d[count] = first_d[image]
                 count += 1
             first[image] = -1
             second_d[image] = np.inf
-    return out_a[:count], out_b[:count]
+    return out_a[:count], out_b[:count], out_d[:count]
 
 
 def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
-                     chunk: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
+                     chunk: int = 100_000, return_distances: bool = False):
     """Cross-image mutual nearest neighbours that pass Lowe's ratio test, from the k-NN graph.
 
     What COLMAP's exhaustive matcher keeps before verification (cross-check, ``max_ratio``),
@@ -133,21 +135,23 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
     -------
     a, b : (M,) int64
         Feature pairs with image_index[a] < image_index[b].
+    distances : (M,) float32
+        Their descriptor distances, with ``return_distances``.
     """
     image_index = np.asarray(image_index, np.int64)
     num_images = int(image_index.max()) + 1 if image_index.size else 1
-    parts_a, parts_b = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))]
     for begin in range(0, image_index.shape[0], chunk):  # bounded scratch memory
         end = min(begin + chunk, image_index.shape[0])
-        part_a, part_b = _nearest_per_image(graph.indices, graph.distances, image_index,
-                                            num_images, float(max_ratio), begin, end)
-        parts_a.append(part_a)
-        parts_b.append(part_b)
-    a, b = np.concatenate(parts_a), np.concatenate(parts_b)
+        parts.append(_nearest_per_image(graph.indices, graph.distances, image_index,
+                                        num_images, float(max_ratio), begin, end))
+    a, b, d = (np.concatenate(column) for column in zip(*parts))
     n = np.int64(max(image_index.shape[0], 1))
     forward = a * n + b
     mutual = np.isin(b * n + a, forward)
     keep = mutual & (image_index[a] < image_index[b])
+    if return_distances:
+        return a[keep], b[keep], d[keep]
     return a[keep], b[keep]
 
 
@@ -378,11 +382,25 @@ class EpipolarGate:
     geometry : PairGeometry
     max_error : float
         Largest symmetric epipolar distance, in pixels, of two features that may match.
+    putative : (a, b, distances), optional
+        The putative matches the geometries were estimated from (:func:`putative_matches`).
     """
 
     points: np.ndarray
     geometry: PairGeometry
     max_error: float
+    putative: tuple | None = None
+
+    def verified_matches(self, image_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The putative matches within the gate of a pair with a geometry, nearest in
+        descriptor space first (ties in feature order): (a, b) feature arrays."""
+        if self.putative is None:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        a, b, distances = self.putative
+        kept = self.admits(a, b, image_index)
+        a, b, distances = a[kept], b[kept], distances[kept]
+        order = np.lexsort((b, a, distances))
+        return a[order], b[order]
 
     def admits(self, a: np.ndarray, b: np.ndarray, image_index: np.ndarray) -> np.ndarray:
         """(M,) bool: feature pairs (a, b) of two images with a geometry, within the gate."""
@@ -406,7 +424,8 @@ def estimate_view_graph(features, graph, options, *, num_threads: int = -1,
     putative matches, with ``options`` a :class:`~colmap_multimatch.options.GeometryOptions`.
     """
     points = feature_points(features)
-    a, b = putative_matches(graph, features.image_index, max_ratio=options.max_ratio)
+    a, b, distances = putative_matches(graph, features.image_index, max_ratio=options.max_ratio,
+                                       return_distances=True)
     result = estimate_pair_geometry(points, features.image_index, features.num_images, a, b,
                                     max_error=options.max_error,
                                     min_num_inliers=options.min_num_inliers,
@@ -420,7 +439,7 @@ def estimate_view_graph(features, graph, options, *, num_threads: int = -1,
             "(Geometry.min_num_inliers): with the epipolar gate only the image pairs whose "
             "tracks give them a geometry are matched (the game finds no tracks); "
             "--Geometry.epipolar_gate 0 matches on descriptors alone", options.min_num_inliers)
-    return EpipolarGate(points, result, float(options.epipolar_max_error))
+    return EpipolarGate(points, result, float(options.epipolar_max_error), (a, b, distances))
 
 
 def complete_view_graph(gate: EpipolarGate, first: np.ndarray, second: np.ndarray,
@@ -441,7 +460,7 @@ def complete_view_graph(gate: EpipolarGate, first: np.ndarray, second: np.ndarra
                                    max_iterations=options.max_iterations,
                                    num_threads=num_threads, client=client)
     logger.info("two-view geometries from the tracks: %d more image pairs", extra.num_pairs)
-    return EpipolarGate(gate.points, gate.geometry.joined(extra), gate.max_error)
+    return EpipolarGate(gate.points, gate.geometry.joined(extra), gate.max_error, gate.putative)
 
 
 @numba.njit(cache=True, parallel=True)

@@ -23,6 +23,9 @@ logger = logging.getLogger(__name__)
 
 #: Rows per faiss search of the quantiser (a multiple of faiss's 4096-query blocks).
 _SEARCH_ROWS = 1 << 18
+#: Largest float32 copy of uint8 descriptors the in-process IVF join makes (512 MiB: one
+#: million SIFT rows); larger collections normalise each group's members as it is joined.
+_WHOLE_MAX_BYTES = 1 << 29
 
 #: Distinctiveness of a feature alone in its image: the largest distance two unit vectors
 #: with non-negative entries (SIFT) can have.
@@ -256,6 +259,13 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     from .cluster import map_tasks
 
     num_points, dim = descriptors.shape
+    if (client is None and isinstance(descriptors, UnitRows)
+            and not isinstance(descriptors.raw, np.memmap)
+            and num_points * dim * 4 <= _WHOLE_MAX_BYTES):
+        # Small enough to normalise once (the same float32 values): every group then reads
+        # the whole array, instead of normalising its members again (each row is listed in
+        # ivf_assignments cells).
+        descriptors = np.asarray(descriptors)
     k = options.num_neighbors
     num_lists = int(max(1, min(num_points // 8, round(options.ivf_lists_per_sqrt
                                                         * math.sqrt(num_points)))))
@@ -311,6 +321,8 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     whole = client is None and isinstance(descriptors, np.ndarray)
     all_rows = np.arange(num_points)
     squared_norms = np.einsum("ij,ij->i", descriptors, descriptors) if whole else None
+    marked = None if whole else np.zeros(num_points, bool)
+    position = None if whole else np.empty(num_points, np.int64)
 
     def partition(group):
         """The arguments of group_neighbours for the cells of ``group``. For a Dask task,
@@ -324,10 +336,14 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
         if whole:
             return (descriptors, all_rows, image_of, queries, cells[0], listed, cells[1], k,
                     squared_norms)
-        members = np.unique(listed)  # every query is listed in its own (nearest) cell
-        return (descriptors[members], members, image_of[members],
-                np.searchsorted(members, queries), cells[0], np.searchsorted(members, listed),
-                cells[1], k)
+        # Every query is listed in its own (nearest) cell, so the members are the listed
+        # rows: marked in a scratch array rather than sorted (np.unique), in row order.
+        marked[listed] = True
+        members = np.flatnonzero(marked)
+        marked[members] = False
+        position[members] = np.arange(members.size)
+        return (descriptors[members], members, image_of[members], position[queries],
+                cells[0], position[listed], cells[1], k)
 
     num_images = len(offsets) - 1
     reported = 0

@@ -131,6 +131,11 @@ class QuickMatchOptions(_Options):
         "Edge test EC1: d(x, x') <= rho_edge * min(mDist(C), mDist(C')). Chosen by "
         "measurement (README): the paper's 0.7 (Graffiti) loses the wide-baseline pairs of "
         "SfM scenes.")
+    complete_tracks: bool = _opt(True,
+        "With the epipolar gate: after the tree is broken, merge the view graph's putative "
+        "matches that lie within their pair's geometry (RANSAC-verified, ratio test), nearest "
+        "first, under EC2 and EC3 but not EC1: the matches wide baselines or repeated texture "
+        "cut from the tree. 0 = the tree's clusters alone.")
 
     def check(self) -> None:
         _require(0 < self.rho_den < 1, "rho_den", self.rho_den, "in (0, 1)")

@@ -220,9 +220,13 @@ def _break_tree(edge_order, child, parent, edge_length, image_index, distinctive
 
 def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.ndarray,
                distinctiveness: np.ndarray, *, rho_edge: float, num_images: int,
-               gate: EpipolarGate | None = None) -> np.ndarray:
+               gate: EpipolarGate | None = None, extra_edges=None) -> np.ndarray:
     """Break the tree into clusters under EC1 and EC2 (section 4.3), and with a ``gate``
     under EC3: no two features of the merged cluster break their images' epipolar geometry.
+
+    ``extra_edges`` (a, b), optional, are merged after the tree's edges, in their order,
+    under EC2 and EC3 but not EC1 (they carry no descriptor distance to test): the
+    geometrically verified matches that complete the tracks (see :func:`quickmatch`).
 
     Returns
     -------
@@ -237,8 +241,15 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
     # Shortest first; equal lengths in feature order, so the result is deterministic.
     edge_order = edges[np.lexsort((edges, parent_distance[edges]))].astype(np.int64)
     child = np.arange(num_points, dtype=np.int64)
-    roots, size = _break_tree(edge_order, child, parent.astype(np.int64),
-                              parent_distance.astype(np.float64),
+    parent = parent.astype(np.int64)
+    edge_length = parent_distance.astype(np.float64)
+    if extra_edges is not None and len(extra_edges[0]):
+        extra_a, extra_b = (np.asarray(x, np.int64) for x in extra_edges)
+        edge_order = np.concatenate([edge_order, num_points + np.arange(extra_a.size)])
+        child = np.concatenate([child, extra_a])
+        parent = np.concatenate([parent, extra_b])
+        edge_length = np.concatenate([edge_length, np.zeros(extra_a.size)])  # EC1 passes
+    roots, size = _break_tree(edge_order, child, parent, edge_length,
                               image_index.astype(np.int64),
                               distinctiveness.astype(np.float64),
                               float(rho_edge), int(max(num_images, 1)),
@@ -332,5 +343,8 @@ def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int
         parent, parent_distance = build_tree(graph, image_index, rank)
     else:  # build_tree on gate_neighbours' lists, without making them (N x k less memory)
         parent, parent_distance = gated_tree(graph, image_index, rank, gate)
+    extra = None
+    if gate is not None and options.complete_tracks:
+        extra = gate.verified_matches(image_index)
     return break_tree(parent, parent_distance, image_index, graph.distinctiveness,
-                      rho_edge=rho_edge, num_images=num_images, gate=gate)
+                      rho_edge=rho_edge, num_images=num_images, gate=gate, extra_edges=extra)

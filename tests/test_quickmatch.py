@@ -424,3 +424,67 @@ def test_gated_tree_is_build_tree_on_the_gated_lists():
     plain = build_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
                        rank)
     assert not np.array_equal(plain[0], found[0])
+
+
+def test_extra_edges_merge_after_the_tree_under_ec2_and_ec3_but_not_ec1():
+    """The completion edges join what EC1 cut, but never two features of one image, nor a
+    feature that breaks a geometry."""
+    rng = np.random.default_rng(8)
+    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    true = 10 if wrong != 10 else 11
+    parent = np.full(30, -1)
+    distance = np.full(30, np.inf, np.float32)
+    parent[20], distance[20] = 0, 0.5  # 20 -> 0, far longer than EC1 allows
+    distinctiveness = np.full(30, 0.1, np.float32)
+    alone = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                       num_images=3, gate=gate)
+    assert alone[0] == -1 and alone[20] == -1  # EC1 cut it
+    extra = (np.array([0, 0, 1, 0]), np.array([20, true, 20, wrong]))
+    # 0-20 and 0-true join (no EC1); 1-20 would give image 0 two features (EC2); 0-wrong
+    # breaks the (0, 1) geometry (EC3).
+    merged = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                        num_images=3, gate=gate, extra_edges=extra)
+    assert merged[0] == merged[20] == merged[true] >= 0
+    assert merged[1] == -1 and merged[wrong] == -1
+    assert_track_invariants(merged, image_index)
+
+
+def test_verified_matches_are_the_putative_matches_within_a_geometry_nearest_first():
+    from colmap_multimatch.geometry import EpipolarGate
+
+    rng = np.random.default_rng(7)
+    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    true = 10 if wrong != 10 else 11
+    putative = (np.array([0, 0, 0, 1]), np.array([wrong, 20, true, 11 if true == 10 else 10]),
+                np.array([0.1, 0.2, 0.4, 0.3], np.float32))
+    gate = EpipolarGate(gate.points, gate.geometry, gate.max_error, putative)
+    a, b = gate.verified_matches(image_index)
+    admitted = gate.admits(putative[0], putative[1], image_index)
+    assert not admitted[0] and not admitted[1]  # breaks the geometry / no geometry
+    expected = sorted((d, x, y) for x, y, d, ok in zip(*putative, admitted) if ok)
+    assert list(zip(a.tolist(), b.tolist())) == [(x, y) for _, x, y in expected]
+    no_putative = EpipolarGate(gate.points, gate.geometry, gate.max_error)
+    assert no_putative.verified_matches(image_index)[0].size == 0
+
+
+def test_completion_raises_recall_and_keeps_tracks_true(tmp_path):
+    """A synthetic scene with true tracks and strong descriptor noise (EC1 cuts many tree
+    edges): completing the tracks with the verified putative matches recovers more of
+    the true tracks, and the tracks stay as pure."""
+    from _helpers import make_synthetic_database
+    from colmap_multimatch.database import read_feature_set
+
+    scene = make_synthetic_database(tmp_path / "s.db", num_frames=8, num_points3D=300,
+                                    noise=90.0, seed=5)
+    features = read_feature_set(scene.database_path)
+    truth = scene.labels_of(features)
+    found = {}
+    for complete in (False, True):
+        chosen = exact_options()
+        chosen.quickmatch = QuickMatchOptions(complete_tracks=complete)
+        labels = match_features(features, chosen)
+        assert_track_invariants(labels, features.image_index)
+        found[complete] = track_precision_recall(labels, truth)
+    (plain_precision, plain_recall), (precision, recall) = found[False], found[True]
+    assert recall > plain_recall
+    assert precision >= min(plain_precision, 0.95)

@@ -10,6 +10,12 @@ Clustering", ICCV 2017, section 4, on a k-nearest-neighbour graph (section 4.4, 
   (EC1) the edge is at most rho_edge * min(mDist(C), mDist(C')), mDist being the smallest
   distinctiveness in a cluster, and (EC2) the clusters cover disjoint sets of images.
 
+With the epipolar gate (ours, not the paper's): the tree runs along neighbours within the
+gate, merges also obey EC3 (every two features of a track agree with their pair's geometry),
+and after the tree the view graph's putative matches within their pair's geometry are merged,
+nearest first, under EC2 and EC3 (``QuickMatchOptions.complete_tracks``): they carry what EC1
+cuts on wide baselines (templeSparseRing: 13 -> 16 of 16 images registered).
+
 Choices where the paper is silent: density ties are broken by feature index, so the tree is
 acyclic even for identical descriptors; a feature whose own image holds an identical
 descriptor has distinctiveness 0 and matches nothing (EC1 with a zero bound is taken as

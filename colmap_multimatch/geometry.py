@@ -67,7 +67,10 @@ class PairGeometry:
         """(M,) bool: which image pairs (images_a[m], images_b[m]) have a geometry."""
         images_a, images_b = np.asarray(images_a, np.int64), np.asarray(images_b, np.int64)
         keys = np.minimum(images_a, images_b) * self.num_images + np.maximum(images_a, images_b)
-        return np.isin(keys, self.keys)
+        if self.keys.size == 0:
+            return np.zeros(keys.shape, bool)
+        found = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)  # keys sorted
+        return self.keys[found] == keys
 
     def joined(self, other: PairGeometry) -> PairGeometry:
         """The geometries of both (of pairs in both: this one's)."""
@@ -147,8 +150,10 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
                                         num_images, float(max_ratio), begin, end))
     a, b, d = (np.concatenate(column) for column in zip(*parts))
     n = np.int64(max(image_index.shape[0], 1))
-    forward = a * n + b
-    mutual = np.isin(b * n + a, forward)
+    forward = np.sort(a * n + b)  # the membership test by binary search: several times
+    reverse = b * n + a            # faster than np.isin's hashing on these sizes
+    found = np.minimum(np.searchsorted(forward, reverse), max(forward.size - 1, 0))
+    mutual = (forward[found] == reverse) if forward.size else np.zeros(0, bool)
     keep = mutual & (image_index[a] < image_index[b])
     if return_distances:
         return a[keep], b[keep], d[keep]

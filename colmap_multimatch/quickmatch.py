@@ -37,6 +37,47 @@ _MIN_BANDWIDTH = 1e-6
 _ROWS_PER_BLOCK = 1 << 18
 
 
+@numba.njit(cache=True, parallel=True)
+def _kernel_exponents(indices, distances, sigma, begin, out):
+    """out[r, t] = -|x_i - x_j|^2 / (2 sigma_j^2) for row i = begin + r and its t-th
+    neighbour j (-inf where none: its kernel is 0)."""
+    for r in numba.prange(out.shape[0]):
+        i = begin + r
+        for t in range(out.shape[1]):
+            j = indices[i, t]
+            if j >= 0:
+                d = np.float64(distances[i, t])
+                out[r, t] = -(d * d) / (2.0 * sigma[j] ** 2)
+            else:
+                out[r, t] = -np.inf
+
+
+@numba.njit(cache=True, parallel=True)
+def _add_kernel_sums(indices, kernels, amplification, begin, out):
+    """out[begin + r] += sum_t a(d_j) kernels[r, t], summed in numpy's pairwise order of a
+    row of k <= 128 terms (eight interleaved partial sums, then the tail)."""
+    k = kernels.shape[1]
+    tail = k - k % 8 if k >= 8 else 0
+    for r in numba.prange(kernels.shape[0]):
+        i = begin + r
+        partial = np.zeros(8)
+        total = 0.0
+        for t in range(k):
+            j = indices[i, t]
+            term = amplification[j] * kernels[r, t] if j >= 0 else 0.0
+            if t < tail:
+                partial[t % 8] += term
+            else:
+                if t == tail and tail > 0:
+                    total = ((partial[0] + partial[1]) + (partial[2] + partial[3])) + (
+                        (partial[4] + partial[5]) + (partial[6] + partial[7]))
+                total += term
+        if tail == k and k > 0:
+            total = ((partial[0] + partial[1]) + (partial[2] + partial[3])) + (
+                (partial[4] + partial[5]) + (partial[6] + partial[7]))
+        out[i] += total
+
+
 def density(graph: NeighborGraph, *, rho_den: float = 0.25) -> np.ndarray:
     """Kernel density at every descriptor (Eq. 3-4), on the k-NN graph.
 
@@ -55,17 +96,15 @@ def density(graph: NeighborGraph, *, rho_den: float = 0.25) -> np.ndarray:
     amplification = np.log1p(d)
     sigma = np.maximum(rho_den * d, _MIN_BANDWIDTH)
     out = amplification.copy()
-    # In blocks of rows: the (rows, k) float64 temporaries stay bounded at any N (each row's
-    # sum is the same whatever the block).
+    indices, distances = np.asarray(graph.indices), np.asarray(graph.distances)
+    # In blocks of rows (one bounded (rows, k) scratch at any N); the exponential is numpy's,
+    # so the values are those of the vectorised formula to the last bit.
     for start in range(0, d.shape[0], _ROWS_PER_BLOCK):
-        rows = slice(start, start + _ROWS_PER_BLOCK)
-        indices = graph.indices[rows]
-        valid = indices >= 0
-        neighbor = np.where(valid, indices, 0)
-        squared = np.where(valid, graph.distances[rows].astype(np.float64), np.inf) ** 2
-        kernel = np.exp(-squared / (2.0 * sigma[neighbor] ** 2))
-        contributions = np.where(valid, amplification[neighbor] * kernel, 0.0)
-        out[rows] += contributions.sum(axis=1)
+        stop = min(start + _ROWS_PER_BLOCK, d.shape[0])
+        kernels = np.empty((stop - start, indices.shape[1]))
+        _kernel_exponents(indices, distances, sigma, start, kernels)
+        np.exp(kernels, out=kernels)
+        _add_kernel_sums(indices, kernels, amplification, start, out)
     return out
 
 

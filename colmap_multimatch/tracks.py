@@ -63,8 +63,12 @@ def check_tracks(labels: np.ndarray, image_index: np.ndarray) -> None:
     if labels.min() < -1:
         raise ValueError(f"labels must be >= -1, got {labels.min()}")
     in_track = labels >= 0
-    key = np.stack([labels[in_track], image_index[in_track]], axis=1)
-    if np.unique(key, axis=0).shape[0] != key.shape[0]:
+    images = image_index[in_track].astype(np.int64)
+    if images.size and images.min() < 0:
+        raise ValueError(f"image_index must be >= 0, got {images.min()}")
+    # One int64 key per (track, image); sorted, a repeat sits next to its twin.
+    key = np.sort(labels[in_track].astype(np.int64) * (int(images.max(initial=0)) + 1) + images)
+    if np.any(key[1:] == key[:-1]):
         raise ValueError("a track holds two features of one image")
 
 

@@ -26,13 +26,6 @@ _SEARCH_ROWS = 1 << 18
 #: Largest float32 copy of uint8 descriptors the in-process IVF join makes (512 MiB: one
 #: million SIFT rows); larger collections normalise each group's members as it is joined.
 _WHOLE_MAX_BYTES = 1 << 29
-#: The IVF join assigns descriptors to their nearest cells exactly while that costs at most
-#: this many distances (number of descriptors x cells; every shared scene and the 100-image
-#: mixed collection), and on an HNSW graph of the centroids above.
-_EXACT_ASSIGNMENT_MAX = 4_000_000_000
-#: Links per centroid and search breadth of that graph.
-_HNSW_M = 32
-_HNSW_EF = 64
 
 #: Distinctiveness of a feature alone in its image: the largest distance two unit vectors
 #: with non-negative entries (SIFT) can have.
@@ -283,21 +276,6 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
                           max_points_per_centroid=16, min_points_per_centroid=1)
     kmeans.train(sample)
     assignments = min(options.ivf_assignments, num_lists)
-    quantiser = kmeans.index
-    if num_points * num_lists > _EXACT_ASSIGNMENT_MAX:
-        # Past a few 1e9 distances the exact assignment (BLAS, N x cells) outgrows the join
-        # itself (N^1.5 both, but 3x the constant): a graph over the centroids (faiss HNSW,
-        # built on one thread so that it is the same graph every run) finds the nearest
-        # cells in about log(cells) distances per descriptor.
-        quantiser = faiss.IndexHNSWFlat(dim, _HNSW_M)
-        quantiser.hnsw.efConstruction = _HNSW_EF
-        threads = faiss.omp_get_max_threads()
-        faiss.omp_set_num_threads(1)
-        try:
-            quantiser.add(kmeans.centroids)
-        finally:
-            faiss.omp_set_num_threads(threads)
-        quantiser.hnsw.efSearch = _HNSW_EF
     # (N, m) nearest cells, in blocks of rows (whole multiples of faiss's 4096-query
     # blocks, no short tail: the same cells as one search of all rows).
     cells = np.empty((num_points, assignments), np.int64)
@@ -305,7 +283,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     if bounds and num_points - bounds[-1] < 4096:
         bounds.pop()
     for start, stop in zip([0, *bounds], [*bounds, num_points]):
-        _, cells[start:stop] = quantiser.search(
+        _, cells[start:stop] = kmeans.index.search(
             np.ascontiguousarray(descriptors[start:stop], dtype=np.float32), assignments)
     if progress:
         progress(1)

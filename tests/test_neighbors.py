@@ -153,28 +153,6 @@ def test_ivf_graph_is_a_valid_approximation_and_deterministic():
     assert recall >= 0.8, recall
 
 
-def test_ivf_graph_on_the_hnsw_quantiser_is_deterministic_and_close_to_exact(monkeypatch):
-    """Past _EXACT_ASSIGNMENT_MAX the cells come from an HNSW graph of the centroids: the
-    same graph every run, and (on separated clusters) about the exact assignment's recall."""
-    import colmap_multimatch.neighbors as neighbors
-
-    rng = np.random.default_rng(3)
-    fs = clustered(rng, num_images=6, num_clusters=400)
-    k = 8
-    ivf = NeighborOptions(num_neighbors=k, backend=NeighborBackend.IVF)
-    exact = knn_graph(fs.descriptors, fs.offsets,
-                      NeighborOptions(num_neighbors=k, backend=NeighborBackend.EXACT))
-    exact_cells = knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
-    monkeypatch.setattr(neighbors, "_EXACT_ASSIGNMENT_MAX", 0)
-    graph = knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
-    again = knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
-    assert np.array_equal(graph.indices, again.indices)
-    assert np.array_equal(graph.distances, again.distances)
-    recall = np.mean(graph.indices[:, 0] == exact.indices[:, 0])
-    recall_exact_cells = np.mean(exact_cells.indices[:, 0] == exact.indices[:, 0])
-    assert recall >= recall_exact_cells - 0.02, (recall, recall_exact_cells)
-
-
 # --------------------------------------------------------------------------- FeatureSet
 
 

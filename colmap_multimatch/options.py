@@ -136,10 +136,17 @@ class QuickMatchOptions(_Options):
         "matches that lie within their pair's geometry (RANSAC-verified, ratio test), nearest "
         "first, under EC2 and EC3 but not EC1: the matches wide baselines or repeated texture "
         "cut from the tree. 0 = the tree's clusters alone.")
+    max_hops: int = _opt(4,
+        "With the epipolar gate: two images of one track whose pair has no geometry must be at "
+        "most this many image pairs with a geometry apart in the view graph (2: they share a "
+        "neighbour), so that a repeated texture does not chain distant places into one track "
+        "(whose pairs then fail RANSAC). 0 = no limit.")
 
     def check(self) -> None:
         _require(0 < self.rho_den < 1, "rho_den", self.rho_den, "in (0, 1)")
         _require(self.rho_edge > 0, "rho_edge", self.rho_edge, "> 0")
+        _require(isinstance(self.max_hops, int) and self.max_hops >= 0, "max_hops",
+                 self.max_hops, "an integer >= 0")
 
 
 @dataclass(kw_only=True)

@@ -195,15 +195,20 @@ def _find(root, x):
 
 @numba.njit(cache=True)
 def _consistent(head_a, head_b, next_member, image_index, points, num_images, keys,
-                fundamentals, max_error):
+                fundamentals, max_error, reach):
     """EC3: every cross pair of the two clusters whose images have a geometry is within
-    ``max_error`` px of its epipolar lines."""
+    ``max_error`` px of its epipolar lines, and (with a (I, I) ``reach``) every other cross
+    pair of images is near in the view graph."""
+    limited = reach.shape[0] > 0
     m = head_a
     while m != -1:
         n = head_b
         while n != -1:
-            if epipolar_error(points, keys, fundamentals, num_images, m, n, image_index[m],
-                              image_index[n]) > max_error:
+            error = epipolar_error(points, keys, fundamentals, num_images, m, n,
+                                   image_index[m], image_index[n])
+            if error > max_error:
+                return False
+            if error < 0.0 and limited and not reach[image_index[m], image_index[n]]:
                 return False
             n = next_member[n]
         m = next_member[m]
@@ -212,7 +217,7 @@ def _consistent(head_a, head_b, next_member, image_index, points, num_images, ke
 
 @numba.njit(cache=True)
 def _break_tree(edge_order, child, parent, edge_length, image_index, distinctiveness,
-                rho_edge, num_images, points, keys, fundamentals, max_error):
+                rho_edge, num_images, points, keys, fundamentals, max_error, reach):
     num_points = image_index.shape[0]
     root = np.arange(num_points)
     size = np.ones(num_points, np.int64)
@@ -250,7 +255,7 @@ def _break_tree(edge_order, child, parent, edge_length, image_index, distinctive
             continue
         if max_error >= 0.0 and not _consistent(head[a], head[b], next_member, image_index,
                                                 points, num_images, keys, fundamentals,
-                                                max_error):
+                                                max_error, reach):
             continue
         root[b] = a
         size[a] += size[b]
@@ -265,9 +270,12 @@ def _break_tree(edge_order, child, parent, edge_length, image_index, distinctive
 
 def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.ndarray,
                distinctiveness: np.ndarray, *, rho_edge: float, num_images: int,
-               gate: EpipolarGate | None = None, extra_edges=None) -> np.ndarray:
+               gate: EpipolarGate | None = None, extra_edges=None,
+               max_hops: int = 0) -> np.ndarray:
     """Break the tree into clusters under EC1 and EC2 (section 4.3), and with a ``gate``
-    under EC3: no two features of the merged cluster break their images' epipolar geometry.
+    under EC3: no two features of the merged cluster break their images' epipolar geometry,
+    and with ``max_hops`` >= 1 no two of its images without a geometry are more than
+    ``max_hops`` image pairs with a geometry apart (:func:`view_graph_reach`).
 
     ``extra_edges`` (a, b), optional, are merged after the tree's edges, in their order,
     under EC2 and EC3 but not EC1 (they carry no descriptor distance to test): the
@@ -298,7 +306,8 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
                               image_index.astype(np.int64),
                               distinctiveness.astype(np.float64),
                               float(rho_edge), int(max(num_images, 1)),
-                              *_gate_arrays(gate, int(max(num_images, 1))))
+                              *_gate_arrays(gate, int(max(num_images, 1))),
+                              view_graph_reach(gate, max_hops))
     in_track = size[roots] >= 2
     labels = np.full(num_points, -1, np.int64)
     unique_roots, first_seen = np.unique(roots[in_track], return_index=True)
@@ -308,6 +317,44 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
     relabel[order] = np.arange(unique_roots.shape[0])
     labels[in_track] = relabel[np.searchsorted(unique_roots, roots[in_track])]
     return labels
+
+
+#: No limit on how far apart in the view graph a track's images may be.
+_NO_REACH = np.zeros((0, 0), np.bool_)
+#: Above this many images the reach matrix (I x I bytes) is not made: no limit.
+_MAX_REACH_IMAGES = 20_000
+
+
+def view_graph_reach(gate: EpipolarGate | None, max_hops: int) -> np.ndarray:
+    """(I, I) bool: image pairs at most ``max_hops`` pairs with a geometry apart in the
+    gate's view graph (an image reaches itself; an image without any geometry reaches
+    every image); empty (no limit) without a gate, with ``max_hops`` 0, or past
+    _MAX_REACH_IMAGES images.
+
+    A track that holds images i and j whose pair has no geometry is then still allowed
+    where i and j see a common neighbour (max_hops 2): a wide baseline of a ring or a
+    facade, rather than two places of a collection that share only a repeated texture.
+    """
+    if gate is None or max_hops < 1 or gate.geometry.num_images > _MAX_REACH_IMAGES:
+        return _NO_REACH
+    from scipy import sparse
+
+    n = gate.geometry.num_images
+    keys = gate.geometry.keys
+    adjacency = sparse.coo_matrix((np.ones(2 * keys.size, np.int32),
+                                   (np.r_[keys // n, keys % n], np.r_[keys % n, keys // n])),
+                                  shape=(n, n)).tocsr()
+    adjacency.data[:] = 1  # the pairs are unique; summed duplicates would not matter
+    reach = (sparse.identity(n, np.int32, format="csr") + adjacency).astype(bool)
+    step = reach.astype(np.int32)
+    for _ in range(max_hops - 1):
+        reach = ((reach.astype(np.int32) @ step) > 0).tocsr()
+    reach = np.asarray(reach.toarray(), np.bool_)
+    # An image without any geometry is not placed by the view graph: no limit for it.
+    unplaced = np.asarray(adjacency.sum(axis=1)).ravel() == 0
+    reach[unplaced, :] = True
+    reach[:, unplaced] = True
+    return reach
 
 
 def _gate_arrays(gate: EpipolarGate | None, num_images: int) -> tuple:
@@ -340,7 +387,7 @@ def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, 
     num_images = int(max(num_images, 1))
     return _break_tree(edges, child, np.asarray(parent, np.int64), np.zeros(child.size),
                        np.asarray(image_index, np.int64), np.ones(image_index.shape[0]), 1.0,
-                       num_images, *_gate_arrays(gate, num_images))
+                       num_images, *_gate_arrays(gate, num_images), _NO_REACH)
 
 
 def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int,
@@ -392,4 +439,5 @@ def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int
     if gate is not None and options.complete_tracks:
         extra = gate.verified_matches(image_index)
     return break_tree(parent, parent_distance, image_index, graph.distinctiveness,
-                      rho_edge=rho_edge, num_images=num_images, gate=gate, extra_edges=extra)
+                      rho_edge=rho_edge, num_images=num_images, gate=gate, extra_edges=extra,
+                      max_hops=options.max_hops)

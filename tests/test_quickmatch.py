@@ -488,3 +488,41 @@ def test_completion_raises_recall_and_keeps_tracks_true(tmp_path):
     (plain_precision, plain_recall), (precision, recall) = found[False], found[True]
     assert recall > plain_recall
     assert precision >= min(plain_precision, 0.95)
+
+
+def test_view_graph_reach_counts_pairs_with_a_geometry():
+    """A chain 0-1-2-3 of geometries and image 4 without any: reach within max_hops, and
+    an image the view graph does not place reaches every image."""
+    from colmap_multimatch.geometry import EpipolarGate, PairGeometry
+    from colmap_multimatch.quickmatch import view_graph_reach
+
+    eye = np.eye(3)
+    geometry = PairGeometry.from_pairs(5, [(0, 1), (1, 2), (2, 3)], [eye] * 3, [30] * 3)
+    gate = EpipolarGate(np.zeros((5, 2)), geometry, 3.0)
+    assert view_graph_reach(gate, 0).size == 0 and view_graph_reach(None, 2).size == 0
+    one = view_graph_reach(gate, 1)
+    assert one[0, 1] and one[1, 0] and one[2, 2] and not one[0, 2]
+    two = view_graph_reach(gate, 2)
+    assert two[0, 2] and two[1, 3] and not two[0, 3]
+    assert view_graph_reach(gate, 3)[0, 3]
+    assert two[4].all() and two[:, 4].all()
+
+
+def test_max_hops_keeps_images_far_apart_in_the_view_graph_out_of_one_track():
+    """Images 0-1-2-3 in a chain of geometries (F = 0: every point pair is within the gate,
+    so only the hop limit decides): a tree joining features of images 0 and 3 merges them
+    with max_hops 3 or no limit, not with max_hops 2."""
+    from colmap_multimatch.geometry import EpipolarGate, PairGeometry
+
+    geometry = PairGeometry.from_pairs(4, [(0, 1), (1, 2), (2, 3)],
+                                       [np.zeros((3, 3))] * 3, [30] * 3)  # F = 0: error 0
+    gate = EpipolarGate(np.zeros((4, 2)), geometry, 3.0)
+    image_index = np.arange(4)
+    parent = np.array([-1, 0, -1, 0])  # 1 -> 0 (pair with geometry), 3 -> 0 (3 hops)
+    distance = np.array([np.inf, 0.1, np.inf, 0.2], np.float32)
+    distinctiveness = np.ones(4, np.float32)
+    for hops, together in ((0, True), (3, True), (2, False)):
+        labels = break_tree(parent, distance, image_index, distinctiveness, rho_edge=1.0,
+                            num_images=4, gate=gate, max_hops=hops)
+        assert labels[0] == labels[1] >= 0
+        assert (labels[3] == labels[0]) == together, hops

@@ -9,7 +9,7 @@ the scheduler overhead is the 1-worker time minus the in-process time (cluster s
 sending the partitions, collecting the results).
 
     python scripts/dask_check.py --datasets ../shared/datasets --cache_dir cache \
-        [--database DB ...] [--repeats 2] --output dask.json
+        [--database DB ...] [--repeats 2] [--runs in-process "dask 2 workers"] --output dask.json
 """
 
 from __future__ import annotations
@@ -45,9 +45,10 @@ def digest(database: Path) -> str:
     return sha.hexdigest()
 
 
-def check(name: str, features: Path, work: Path, repeats: int) -> dict:
+def check(name: str, features: Path, work: Path, repeats: int, runs=tuple(RUNS)) -> dict:
     row: dict = {"scene": name}
-    for run, options in RUNS.items():
+    for run in runs:
+        options = RUNS[run]
         seconds = []
         for _ in range(repeats):
             database = work / f"{name}.db"
@@ -56,10 +57,20 @@ def check(name: str, features: Path, work: Path, repeats: int) -> dict:
             seconds.append(wall)
         row[run] = {"seconds": statistics.median(seconds), "digest": digest(database)}
         print(f"  {name}: {run} {row[run]['seconds']:.2f} s", flush=True)
-    row["same_matches"] = len({row[run]["digest"] for run in RUNS}) == 1
-    row["overhead_s"] = row["dask 1 worker"]["seconds"] - row["in-process"]["seconds"]
-    row["speedup_2_vs_1"] = row["dask 1 worker"]["seconds"] / row["dask 2 workers"]["seconds"]
+    row["same_matches"] = len({row[run]["digest"] for run in runs}) == 1
+    seconds = {run: row[run]["seconds"] for run in runs}
+    if {"in-process", "dask 1 worker"} <= seconds.keys():
+        row["overhead_s"] = seconds["dask 1 worker"] - seconds["in-process"]
+    if {"dask 1 worker", "dask 2 workers"} <= seconds.keys():
+        row["speedup_2_vs_1"] = seconds["dask 1 worker"] / seconds["dask 2 workers"]
     return row
+
+
+def _cell(row: dict, key: str, form: str) -> str:
+    value = row.get(key)
+    if isinstance(value, dict):
+        value = value["seconds"]
+    return "-" if value is None else format(value, form)
 
 
 def main(argv=None) -> int:
@@ -69,6 +80,8 @@ def main(argv=None) -> int:
     parser.add_argument("--database", type=Path, action="append", default=[],
                         help="a COLMAP database with features (repeatable)")
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--runs", nargs="+", choices=list(RUNS), default=list(RUNS),
+                        help="which of the runs (at least two to compare; default all)")
     parser.add_argument("--output", type=Path)
     args = parser.parse_args(argv)
     inputs = []
@@ -82,14 +95,14 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory(prefix="dask-check-") as work:
         for name, features in inputs:
-            rows.append(check(name, features, Path(work), args.repeats))
+            rows.append(check(name, features, Path(work), args.repeats, tuple(args.runs)))
     print("| database | in-process s | Dask 1 worker s | Dask 2 workers s | overhead s | "
           "2 vs 1 workers | same matches |")
     print("|---|---|---|---|---|---|---|")
     for row in rows:
-        print(f"| {row['scene']} | {row['in-process']['seconds']:.2f} | "
-              f"{row['dask 1 worker']['seconds']:.2f} | {row['dask 2 workers']['seconds']:.2f} | "
-              f"{row['overhead_s']:+.2f} | {row['speedup_2_vs_1']:.2f}x | "
+        print(f"| {row['scene']} | {_cell(row, 'in-process', '.2f')} | "
+              f"{_cell(row, 'dask 1 worker', '.2f')} | {_cell(row, 'dask 2 workers', '.2f')} | "
+              f"{_cell(row, 'overhead_s', '+.2f')} | {_cell(row, 'speedup_2_vs_1', '.2f')}x | "
               f"{'yes' if row['same_matches'] else 'NO'} |")
     if args.output:
         args.output.write_text(json.dumps(rows, indent=2))

@@ -64,8 +64,11 @@ def main(argv=None) -> int:
     parser.add_argument("--work_dir", type=Path, default=Path("mixed_work"))
     parser.add_argument("--alone", type=Path, default=None,
                         help="a scripts/benchmark.py JSON: the scenes' figures when alone")
+    parser.add_argument("--option", action="append", default=[],
+                        help="matcher option as Section.name=value, e.g. QuickMatch.max_hops=3")
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args(argv)
+    options = dict(item.split("=", 1) for item in args.option)
     if not args.datasets.is_dir():
         print(f"datasets folder {args.datasets} not found: nothing to do", file=sys.stderr)
         return 0
@@ -84,7 +87,8 @@ def main(argv=None) -> int:
     rows = []
     for method in args.methods:
         folder = args.work_dir / method
-        database, seconds, peak, _ = match_copy(method, features, folder, {})
+        database, seconds, peak, _ = match_copy(method, features, folder,
+                                                {} if method == "exhaustive" else options)
         _, inliers = cmdb.read_verified_matches(database)
         names = image_names(database)
         cross = cross_scene_pairs(names, inliers)

@@ -164,8 +164,20 @@ def _fundamental(points_a, points_b, max_error, confidence, max_iterations, min_
     """(F, inlier count) of one image pair's matches by OpenCV's USAC MAGSAC, or None."""
     import cv2
 
-    matrix, mask = cv2.findFundamentalMat(points_a, points_b, cv2.USAC_MAGSAC, float(max_error),
-                                          float(confidence), int(max_iterations))
+    for attempt in range(2):
+        try:
+            matrix, mask = cv2.findFundamentalMat(points_a, points_b, cv2.USAC_MAGSAC,
+                                                  float(max_error), float(confidence),
+                                                  int(max_iterations))
+            break
+        except cv2.error as error:
+            # OpenCV 5.1's USAC has been seen, rarely and not reproducibly (CI, under load),
+            # to fail an internal assertion ("!model.empty()") instead of returning: the
+            # same call is made once more, then the pair is left without a geometry.
+            logger.debug("RANSAC of a pair of %d matches failed (attempt %d): %s",
+                         len(points_a), attempt + 1, str(error).strip().splitlines()[-1])
+    else:
+        return None
     if matrix is None or matrix.shape != (3, 3) or mask is None:
         return None
     count = int(mask.sum())

@@ -272,3 +272,35 @@ def test_written_tracks_are_the_components_of_the_written_matches():
     labels = written_tracks(pairs, np.array([0, 2, 4, 6]))
     assert labels[0] == labels[3] == labels[4] >= 0
     assert (labels[[1, 2, 5]] == -1).all()
+
+
+def test_a_failed_ransac_call_is_retried_once_then_gives_no_geometry(monkeypatch):
+    """OpenCV's USAC may raise cv2.error instead of returning: once, the call is made
+    again (same geometry); every time, the pair has none and the run goes on."""
+    import cv2
+
+    from colmap_multimatch.geometry import _fundamental
+
+    rng = np.random.default_rng(4)
+    p0, p1, _ = _two_views(rng, 60)
+    expected = _fundamental(p0, p1, 1.5, 0.9999, 2000, 15)
+    assert expected is not None
+    real = cv2.findFundamentalMat
+    calls = []
+
+    def failing(times):
+        def find(*args):
+            calls.append(1)
+            if len(calls) <= times:
+                raise cv2.error("(-215:Assertion failed) !model.empty()")
+            return real(*args)
+        return find
+
+    monkeypatch.setattr(cv2, "findFundamentalMat", failing(1))
+    again = _fundamental(p0, p1, 1.5, 0.9999, 2000, 15)
+    assert len(calls) == 2 and again is not None
+    np.testing.assert_allclose(again[0], expected[0])
+    assert again[1] == expected[1]
+    calls.clear()
+    monkeypatch.setattr(cv2, "findFundamentalMat", failing(2))
+    assert _fundamental(p0, p1, 1.5, 0.9999, 2000, 15) is None and len(calls) == 2

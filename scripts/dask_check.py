@@ -97,12 +97,12 @@ def main(argv=None) -> int:
         for name, features in inputs:
             rows.append(check(name, features, Path(work), args.repeats, tuple(args.runs)))
     print("| database | in-process s | Dask 1 worker s | Dask 2 workers s | overhead s | "
-          "2 vs 1 workers | same matches |")
+          "2 vs 1 workers (x) | same matches |")
     print("|---|---|---|---|---|---|---|")
     for row in rows:
         print(f"| {row['scene']} | {_cell(row, 'in-process', '.2f')} | "
               f"{_cell(row, 'dask 1 worker', '.2f')} | {_cell(row, 'dask 2 workers', '.2f')} | "
-              f"{_cell(row, 'overhead_s', '+.2f')} | {_cell(row, 'speedup_2_vs_1', '.2f')}x | "
+              f"{_cell(row, 'overhead_s', '+.2f')} | {_cell(row, 'speedup_2_vs_1', '.2f')} | "
               f"{'yes' if row['same_matches'] else 'NO'} |")
     if args.output:
         args.output.write_text(json.dumps(rows, indent=2))

@@ -29,6 +29,16 @@ from .neighbors import scan_neighbours
 logger = logging.getLogger(__name__)
 
 
+def in_sorted(sorted_values: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(M,) bool: which ``values`` occur in the sorted 1-D array ``sorted_values``, by binary
+    search (several times faster than np.isin's hashing on millions of int64 keys)."""
+    values = np.asarray(values)
+    if sorted_values.size == 0:
+        return np.zeros(values.shape, bool)
+    found = np.minimum(np.searchsorted(sorted_values, values), sorted_values.size - 1)
+    return sorted_values[found] == values
+
+
 @dataclass(frozen=True)
 class PairGeometry:
     """Fundamental matrices of the image pairs that have one (memory linear in the pairs).
@@ -67,14 +77,11 @@ class PairGeometry:
         """(M,) bool: which image pairs (images_a[m], images_b[m]) have a geometry."""
         images_a, images_b = np.asarray(images_a, np.int64), np.asarray(images_b, np.int64)
         keys = np.minimum(images_a, images_b) * self.num_images + np.maximum(images_a, images_b)
-        if self.keys.size == 0:
-            return np.zeros(keys.shape, bool)
-        found = np.minimum(np.searchsorted(self.keys, keys), self.keys.size - 1)  # keys sorted
-        return self.keys[found] == keys
+        return in_sorted(self.keys, keys)
 
     def joined(self, other: PairGeometry) -> PairGeometry:
         """The geometries of both (of pairs in both: this one's)."""
-        new = ~np.isin(other.keys, self.keys)
+        new = ~in_sorted(self.keys, other.keys)
         keys = np.concatenate([self.keys, other.keys[new]])
         order = np.argsort(keys, kind="stable")
         return PairGeometry(self.num_images, keys[order],
@@ -150,10 +157,7 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
                                         num_images, float(max_ratio), begin, end))
     a, b, d = (np.concatenate(column) for column in zip(*parts))
     n = np.int64(max(image_index.shape[0], 1))
-    forward = np.sort(a * n + b)  # the membership test by binary search: several times
-    reverse = b * n + a            # faster than np.isin's hashing on these sizes
-    found = np.minimum(np.searchsorted(forward, reverse), max(forward.size - 1, 0))
-    mutual = (forward[found] == reverse) if forward.size else np.zeros(0, bool)
+    mutual = in_sorted(np.sort(a * n + b), b * n + a)
     keep = mutual & (image_index[a] < image_index[b])
     if return_distances:
         return a[keep], b[keep], d[keep]
@@ -477,7 +481,8 @@ def complete_view_graph(gate: EpipolarGate, first: np.ndarray, second: np.ndarra
                                    max_iterations=options.max_iterations,
                                    num_threads=num_threads, client=client)
     logger.info("two-view geometries from the tracks: %d more image pairs", extra.num_pairs)
-    return EpipolarGate(gate.points, gate.geometry.joined(extra), gate.max_error, gate.putative)
+    # Without the putative matches: they made the tracks, and are freed with the old gate.
+    return EpipolarGate(gate.points, gate.geometry.joined(extra), gate.max_error)
 
 
 @numba.njit(cache=True, parallel=True)

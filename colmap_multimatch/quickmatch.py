@@ -61,20 +61,16 @@ def _add_kernel_sums(indices, kernels, amplification, begin, out):
     for r in numba.prange(kernels.shape[0]):
         i = begin + r
         partial = np.zeros(8)
-        total = 0.0
-        for t in range(k):
+        for t in range(tail):
             j = indices[i, t]
-            term = amplification[j] * kernels[r, t] if j >= 0 else 0.0
-            if t < tail:
-                partial[t % 8] += term
-            else:
-                if t == tail and tail > 0:
-                    total = ((partial[0] + partial[1]) + (partial[2] + partial[3])) + (
-                        (partial[4] + partial[5]) + (partial[6] + partial[7]))
-                total += term
-        if tail == k and k > 0:
+            partial[t % 8] += amplification[j] * kernels[r, t] if j >= 0 else 0.0
+        total = 0.0
+        if tail > 0:
             total = ((partial[0] + partial[1]) + (partial[2] + partial[3])) + (
                 (partial[4] + partial[5]) + (partial[6] + partial[7]))
+        for t in range(tail, k):
+            j = indices[i, t]
+            total += amplification[j] * kernels[r, t] if j >= 0 else 0.0
         out[i] += total
 
 

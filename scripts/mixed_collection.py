@@ -87,8 +87,7 @@ def main(argv=None) -> int:
     rows = []
     for method in args.methods:
         folder = args.work_dir / method
-        database, seconds, peak, _ = match_copy(method, features, folder,
-                                                {} if method == "exhaustive" else options)
+        database, seconds, peak, _ = match_copy(method, features, folder, options)
         _, inliers = cmdb.read_verified_matches(database)
         names = image_names(database)
         cross = cross_scene_pairs(names, inliers)

@@ -16,12 +16,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import _signals, cluster, game, geometry
+from . import _signals, cluster, game, geometry, guided
 from . import database as db
 from .features import FeatureSet
 from .neighbors import knn_graph, set_num_threads
 from .options import Method, MultiMatchOptions
-from .quickmatch import quickmatch
+from .quickmatch import extend_tracks, quickmatch
 from .tracks import (
     check_tracks,
     drop_short_tracks,
@@ -93,8 +93,34 @@ def match_features(features: FeatureSet, options: MultiMatchOptions | None = Non
             client = stack.enter_context(cluster.connect(options.dask))
         graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
                           seed=options.random_seed, progress=progress_bar, client=client)
-        labels, _ = _cluster(features, graph, options, client=client)
+        labels, gate = _cluster(features, graph, options, client=client)
+        labels, *_ = _completed_tracks(features, labels, gate, options,
+                                       min_num_inliers=_min_num_inliers(None),
+                                       neighbours=graph.indices, client=client)
     return labels
+
+
+def _completed_tracks(features: FeatureSet, labels: np.ndarray,
+                      gate: geometry.EpipolarGate | None, options: MultiMatchOptions, *,
+                      min_num_inliers: int, neighbours=None, client=None) -> tuple:
+    """After the matcher's tracks, with the epipolar gate: the view graph completed with the
+    geometries the tracks give (:func:`~colmap_multimatch.geometry.complete_view_graph`),
+    then the tracks extended by guided matching (``Geometry.guided_matching``) where the
+    k-NN lists ``neighbours`` show the graph did not compare a feature with an image.
+
+    Returns labels, the completed gate (None without) and the tracks' feature pairs
+    (first, second).
+    """
+    first, second = track_feature_pairs(labels, features.image_index)
+    if gate is None:
+        return labels, gate, first, second
+    gate = geometry.complete_view_graph(gate, first, second, features.image_index,
+                                        options.geometry, min_num_inliers=min_num_inliers,
+                                        num_threads=options.num_threads, client=client)
+    if options.geometry.guided_matching:
+        labels = _guided_tracks(features, labels, gate, options, neighbours)
+        first, second = track_feature_pairs(labels, features.image_index)
+    return labels, gate, first, second
 
 
 def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: bool = False,
@@ -134,6 +160,30 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: 
     labels = drop_short_tracks(labels, options.min_track_length)
     check_tracks(labels, features.image_index)
     return labels, gate
+
+
+def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.EpipolarGate,
+                   options: MultiMatchOptions, neighbours) -> np.ndarray:
+    """The tracks extended by guided matching of the features in none (see
+    :mod:`colmap_multimatch.guided`), nearest matches first."""
+    from tqdm.auto import tqdm
+
+    with tqdm(total=gate.geometry.num_pairs, desc="guided matching", unit="pair",
+              disable=not options.progress, leave=False) as bar:
+        a, b, distances = guided.guided_matches(
+            gate.points, features.descriptors, features.offsets, labels < 0, gate.geometry,
+            max_error=gate.max_error, max_ratio=options.geometry.guided_max_ratio,
+            neighbours=neighbours, max_listed=options.geometry.guided_max_listed,
+            progress=_checked(bar.update))
+    order = np.lexsort((b, a, distances))
+    logger.info("guided matching: %d matches of %d features in no track", a.size,
+                int((labels < 0).sum()))
+    max_hops = options.quickmatch.max_hops if options.method == Method.QUICKMATCH else 0
+    return drop_short_tracks(
+        extend_tracks(labels, a[order], b[order], features.image_index,
+                      num_images=features.num_images, gate=gate, max_hops=max_hops,
+                      new_tracks=options.geometry.guided_new_tracks),
+        options.min_track_length)
 
 
 def _checked(update):
@@ -213,9 +263,10 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
                               seed=options.random_seed, progress=_checked(bar.update),
                               client=client)
         timings["neighbors"] = time.perf_counter() - start
-        if options.method == Method.QUICKMATCH:
+        guided = options.geometry.epipolar_gate and options.geometry.guided_matching
+        if options.method == Method.QUICKMATCH and not guided:
             # QuickMatch needs the graph, not the descriptors (the bulk of the features'
-            # memory): free them before the tracks are made.
+            # memory): free them before the tracks are made (guided matching needs them).
             features = dataclasses.replace(features, descriptors=np.zeros(
                 (0, features.descriptors.shape[1]), np.float32))
 
@@ -224,17 +275,18 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         with _signals.deferred():
             labels, gate = _cluster(features, graph, options, progress=options.progress,
                                     client=client)
-            del graph  # the tracks are made: the k-NN graph's memory goes back
-            first, second = track_feature_pairs(labels, features.image_index)
-            min_matches = 1
+            # The tracks are made: the k-NN graph's memory goes back (its lists stay for
+            # guided matching, which asks them which images a feature was compared with).
+            neighbours = graph.indices if guided else None
+            del graph
+            min_matches = 1 if gate is None else _min_num_inliers(verification_options)
+            labels, gate, first, second = _completed_tracks(
+                features, labels, gate, options, min_num_inliers=min_matches,
+                neighbours=neighbours, client=client)
+            del neighbours
             if gate is not None:
                 # Only what COLMAP's verification can keep is written: matches within the pair's
                 # geometry, pairs with at least its min_num_inliers of them.
-                min_matches = _min_num_inliers(verification_options)
-                gate = geometry.complete_view_graph(
-                    gate, first, second, features.image_index, options.geometry,
-                    min_num_inliers=min_matches, num_threads=options.num_threads,
-                    client=client)
                 admitted = gate.admits(first, second, features.image_index)
                 first, second = first[admitted], second[admitted]
             pair_matches = feature_pairs_to_pair_matches(first, second, features.image_index,

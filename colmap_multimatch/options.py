@@ -177,6 +177,22 @@ class GeometryOptions(_Options):
                                 "common).")
     max_iterations: int = _opt(2000, "RANSAC iterations per image pair at most (pairs that "
                                "share no scene run to the cap).")
+    guided_matching: bool = _opt(True, "After the tracks, match the features no track took "
+                                 "along the epipolar lines of every image pair with a "
+                                 "geometry (mutual nearest descriptor within "
+                                 "epipolar_max_error, guided_max_ratio), and extend the tracks "
+                                 "with those matches (as COLMAP's guided_matching); needs the "
+                                 "epipolar gate.")
+    guided_new_tracks: bool = _opt(True, "Guided matches of two features in no track make "
+                                   "new tracks; 0 = guided matches only extend tracks.")
+    guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
+                                  "image only where its k nearest neighbours hold at most this "
+                                  "many features of that image (0: the k-NN graph, diluted by "
+                                  "the rest of the collection, never compared the two); -1 = "
+                                  "everywhere.")
+    guided_max_ratio: float = _opt(0.8, "Lowe ratio of guided matching: nearest to second "
+                                   "nearest descriptor distance among the features within the "
+                                   "epipolar band (COLMAP's max_ratio for SIFT).")
 
     def check(self) -> None:
         _require(self.epipolar_max_error > 0, "epipolar_max_error", self.epipolar_max_error, "> 0")
@@ -185,6 +201,10 @@ class GeometryOptions(_Options):
         _require(self.min_num_inliers >= 8, "min_num_inliers", self.min_num_inliers,
                  ">= 8 (the 8-point fundamental matrix)")
         _require(self.max_iterations >= 1, "max_iterations", self.max_iterations, ">= 1")
+        _require(self.guided_max_listed >= -1, "guided_max_listed", self.guided_max_listed,
+                 ">= -1")
+        _require(0 < self.guided_max_ratio <= 1, "guided_max_ratio", self.guided_max_ratio,
+                 "in (0, 1]")
 
 
 @dataclass(kw_only=True)

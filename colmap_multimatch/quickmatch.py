@@ -212,16 +212,42 @@ def _consistent(head_a, head_b, next_member, image_index, points, num_images, ke
 
 
 @numba.njit(cache=True)
-def _break_tree(edge_order, child, parent, edge_length, image_index, distinctiveness,
-                rho_edge, num_images, points, keys, fundamentals, max_error, reach):
-    num_points = image_index.shape[0]
+def _clusters(labels):
+    """Union-find state of the clusters ``labels`` (-1: a feature alone): root, size, and
+    the members of each cluster as a linked list head[c] -> next_member[...] -> -1, tail[c]
+    its last member."""
+    num_points = labels.shape[0]
     root = np.arange(num_points)
     size = np.ones(num_points, np.int64)
-    # Members of each cluster as a linked list: head[c] -> next_member[...] -> -1.
     head = np.arange(num_points)
     tail = np.arange(num_points)
     next_member = np.full(num_points, -1, np.int64)
+    first = np.full(labels.max() + 2 if num_points else 1, -1, np.int64)
+    for x in range(num_points):
+        label = labels[x]
+        if label < 0:
+            continue
+        r = first[label]
+        if r < 0:
+            first[label] = x
+            continue
+        root[x] = r
+        size[r] += 1
+        next_member[tail[r]] = x
+        tail[r] = x
+    return root, size, head, tail, next_member
+
+
+@numba.njit(cache=True)
+def _break_tree(edge_order, child, parent, edge_length, image_index, distinctiveness,
+                rho_edge, num_images, points, keys, fundamentals, max_error, reach,
+                initial_labels, min_larger_size):
+    num_points = image_index.shape[0]
+    root, size, head, tail, next_member = _clusters(initial_labels)
     min_distinctiveness = distinctiveness.astype(np.float64).copy()
+    for x in range(num_points):
+        r = root[x]
+        min_distinctiveness[r] = min(min_distinctiveness[r], min_distinctiveness[x])
     stamp = np.zeros(num_images, np.int64)
     for step in range(edge_order.shape[0]):
         e = edge_order[step]
@@ -235,6 +261,8 @@ def _break_tree(edge_order, child, parent, edge_length, image_index, distinctive
         # EC2: images of the two clusters disjoint (clusters hold <= num_images members).
         if size[a] < size[b]:
             a, b = b, a
+        if size[a] < min_larger_size:  # (extend_tracks: a match of two features alone)
+            continue
         mark = step + 1
         m = head[a]
         while m != -1:
@@ -303,16 +331,50 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
                               distinctiveness.astype(np.float64),
                               float(rho_edge), int(max(num_images, 1)),
                               *_gate_arrays(gate, int(max(num_images, 1))),
-                              view_graph_reach(gate, max_hops))
+                              view_graph_reach(gate, max_hops),
+                              np.full(num_points, -1, np.int64), 1)
+    return _track_labels(roots, size)
+
+
+def _track_labels(roots: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Labels 0..T-1 of the clusters of two or more features, numbered in order of each
+    track's first feature; -1 for features alone."""
     in_track = size[roots] >= 2
-    labels = np.full(num_points, -1, np.int64)
+    labels = np.full(roots.shape[0], -1, np.int64)
     unique_roots, first_seen = np.unique(roots[in_track], return_index=True)
-    # Number tracks by their first feature.
     order = np.argsort(first_seen, kind="stable")
     relabel = np.empty(unique_roots.shape[0], np.int64)
     relabel[order] = np.arange(unique_roots.shape[0])
     labels[in_track] = relabel[np.searchsorted(unique_roots, roots[in_track])]
     return labels
+
+
+def extend_tracks(labels: np.ndarray, a: np.ndarray, b: np.ndarray, image_index: np.ndarray,
+                  *, num_images: int, gate: EpipolarGate, max_hops: int = 0,
+                  new_tracks: bool = True) -> np.ndarray:
+    """The tracks ``labels`` extended by the matches (a, b), in their order, under EC2 and
+    EC3 (and the ``max_hops`` reach, as :func:`break_tree`): a match joins its two tracks
+    (or features alone) only if the union still holds one feature per image and agrees with
+    every two-view geometry. The tracks themselves are kept whole. With ``new_tracks``
+    False a match of two features that are both in no track is skipped (a feature then
+    joins a track only where it agrees with all of the track's geometries).
+
+    Returns
+    -------
+    labels : (N,) int64, numbered as :func:`break_tree`'s.
+    """
+    num_points = image_index.shape[0]
+    labels = np.asarray(labels, np.int64)
+    if num_points == 0:
+        return labels.copy()
+    num_images = int(max(num_images, 1))
+    a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+    roots, size = _break_tree(np.arange(a.size, dtype=np.int64), a, b, np.zeros(a.size),
+                              np.asarray(image_index, np.int64), np.ones(num_points), 1.0,
+                              num_images, *_gate_arrays(gate, num_images),
+                              view_graph_reach(gate, max_hops), labels,
+                              1 if new_tracks else 2)
+    return _track_labels(roots, size)
 
 
 #: No limit on how far apart in the view graph a track's images may be.
@@ -383,7 +445,8 @@ def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, 
     num_images = int(max(num_images, 1))
     return _break_tree(edges, child, np.asarray(parent, np.int64), np.zeros(child.size),
                        np.asarray(image_index, np.int64), np.ones(image_index.shape[0]), 1.0,
-                       num_images, *_gate_arrays(gate, num_images), _NO_REACH)
+                       num_images, *_gate_arrays(gate, num_images), _NO_REACH,
+                       np.full(image_index.shape[0], -1, np.int64), 1)
 
 
 def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int,

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_geometry import _two_views
 from test_neighbors import clustered
 
-from _helpers import copy_database, exact_options, read_raw_pairs, read_two_view_configs
+from _helpers import copy_database, exact_options, read_raw_pairs, read_two_view_configs, two_views
 from colmap_multimatch import DaskOptions, NeighborBackend, NeighborOptions, cluster, match_database
 from colmap_multimatch.geometry import estimate_pair_geometry
 from colmap_multimatch.neighbors import knn_graph
@@ -55,7 +54,7 @@ def test_ivf_graph_on_dask_is_the_in_process_graph(client):
 
 def test_pair_geometry_on_dask_is_the_in_process_geometry(client):
     rng = np.random.default_rng(5)
-    views = [_two_views(rng, 150 + 40 * i)[:2] for i in range(4)]  # four image pairs
+    views = [two_views(rng, 150 + 40 * i)[:2] for i in range(4)]  # four image pairs
     points = np.vstack([p for pair in views for p in pair])
     sizes = [p.shape[0] for pair in views for p in pair]
     image_index = np.repeat(np.arange(8), sizes)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from _helpers import two_views
 from colmap_multimatch.evaluate import symmetric_epipolar_distance
 from colmap_multimatch.game import play_selection_games
 from colmap_multimatch.geometry import (
@@ -19,21 +20,6 @@ from colmap_multimatch.options import NeighborBackend, NeighborOptions
 
 def _unit(x):
     return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
-
-
-def _two_views(rng, n):
-    """n points in front of two 500 px cameras (640 x 480) and the true F of view 0 -> 1."""
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    X = np.c_[rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(4, 6, n)]
-    angle = 0.15
-    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
-    t = np.array([-0.8, 0.05, 0.1])
-    x0 = X @ K.T
-    x1 = (X @ R.T + t) @ K.T
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    Kinv = np.linalg.inv(K)
-    F = Kinv.T @ tx @ R @ Kinv
-    return x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:], F / np.linalg.norm(F)
 
 
 def test_putative_matches_are_mutual_ratio_test_matches():
@@ -73,10 +59,10 @@ def test_putative_matches_are_mutual_ratio_test_matches():
 
 def test_pair_geometry_recovers_the_fundamental_matrix_and_rejects_unrelated_pairs():
     rng = np.random.default_rng(1)
-    p0, p1, F_true = _two_views(rng, 120)
+    p0, p1, F_true = two_views(rng, 120)
     p1[:30] = rng.uniform([0, 0], [640, 480], (30, 2))  # 25% outliers
     unrelated = rng.uniform([0, 0], [640, 480], (2, 60, 2))  # images 2 and 3: no geometry
-    few0, few1, _ = _two_views(rng, 12)  # images 4 and 5: too few matches
+    few0, few1, _ = two_views(rng, 12)  # images 4 and 5: too few matches
     points = np.vstack([p0, p1, unrelated[0], unrelated[1], few0, few1])
     sizes = [120, 120, 60, 60, 12, 12]
     image_index = np.repeat(np.arange(6), sizes)
@@ -103,7 +89,7 @@ def test_pair_geometry_recovers_the_fundamental_matrix_and_rejects_unrelated_pai
 
 def test_epipolar_gate_zeroes_pairs_off_the_line_and_without_geometry():
     rng = np.random.default_rng(2)
-    p0, p1, F = _two_views(rng, 3)
+    p0, p1, F = two_views(rng, 3)
     # features: 0 = p0[0] (image 0); 1 = p1[0] on its line, 2 = p1[0] moved 10 px along the
     # normal of the line (image 1); 3 = anywhere in image 2 (no geometry with 0 or 1);
     # 4 = another feature of image 0.
@@ -133,7 +119,7 @@ def test_gate_picks_the_true_feature_among_repeated_structure():
     the query's epipolar line: descriptors alone tie (and the tie goes to the first, the
     wrong one); with the gate the game selects the true one."""
     rng = np.random.default_rng(3)
-    p0, p1, F = _two_views(rng, 2)
+    p0, p1, F = two_views(rng, 2)
     line = F @ np.r_[p0[0], 1.0]
     normal = line[:2] / np.linalg.norm(line[:2])
     descriptor = _unit(rng.normal(size=(1, 8)))[0]
@@ -204,7 +190,7 @@ def _gate_of_two_views(rng, n=60):
     the true geometry of (0, 1) only."""
     from colmap_multimatch.geometry import EpipolarGate
 
-    p0, p1, F = _two_views(rng, n)
+    p0, p1, F = two_views(rng, n)
     p2 = rng.uniform([0, 0], [640, 480], (n, 2))
     points = np.vstack([p0, p1, p2])
     image_index = np.repeat(np.arange(3), n)
@@ -243,7 +229,7 @@ def test_tracks_complete_the_view_graph_and_only_admitted_pairs_are_written():
     from colmap_multimatch.tracks import feature_pairs_to_pair_matches, track_feature_pairs
 
     rng = np.random.default_rng(9)
-    p0, p1, F = _two_views(rng, 40)
+    p0, p1, F = two_views(rng, 40)
     noise = rng.uniform([0, 0], [640, 480], (2, 40, 2))
     points = np.vstack([noise[0], p0, p1, noise[1]])
     image_index = np.repeat(np.arange(4), 40)
@@ -282,7 +268,7 @@ def test_a_failed_ransac_call_is_retried_once_then_gives_no_geometry(monkeypatch
     from colmap_multimatch.geometry import _fundamental
 
     rng = np.random.default_rng(4)
-    p0, p1, _ = _two_views(rng, 60)
+    p0, p1, _ = two_views(rng, 60)
     expected = _fundamental(p0, p1, 1.5, 0.9999, 2000, 15)
     assert expected is not None
     real = cv2.findFundamentalMat

@@ -1,0 +1,269 @@
+"""Guided matching: the features no track took, matched along the view graph's epipolar lines.
+
+The k-NN graph is global: a feature's k nearest descriptors are drawn from the whole
+collection, so a view far along a trajectory (its descriptor noisier) often has no true
+match among them and ends in no track, although its pair's geometry is known. Guided
+matching (Hartley and Zisserman, section 11.9; COLMAP's ``guided_matching``) looks for it
+where it must be: for every image pair (i, j) with a fundamental matrix and every feature of
+i in no track, the features of j within the gate's band around its epipolar line (found on a
+grid of cells, not by testing all of j), the nearest descriptor among them kept if it passes
+Lowe's ratio test against the second nearest in the band and is mutual (the nearest in the
+band of i back). Both directions of each pair; the matches then extend the tracks under the
+tree breaking's EC2 and EC3 (:func:`colmap_multimatch.quickmatch.extend_tracks`).
+
+Where a feature's k-NN list already holds features of image j (``max_listed``, default 0:
+any), the graph did compare it with j and the tree and track completion had their chance:
+j is not searched again. In a small collection that is most queries (fountain-P11: 0.24 s
+instead of 2.0 s); in a large or mixed one, where the lists are spread over the whole
+collection, it is few.
+
+    tracks + view graph (F per pair) -> guided_matches -> extend_tracks -> tracks
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .geometry import symmetric_epipolar_distance
+
+#: Mean number of features per grid cell the cell size is chosen for.
+_FEATURES_PER_CELL = 2.0
+#: Image pairs per kernel call (bounded per-call output: their queries).
+_PAIRS_PER_BATCH = 512
+
+
+@numba.njit(cache=True)
+def _build_grid(points, offsets, features_per_cell):
+    """Per image a grid of square cells over its keypoints' bounding box, features sorted by
+    cell: order (N,), cell_start (sum of cells + images,), and per image origin x, y, cell
+    size, columns, rows, first cell."""
+    num_images = offsets.shape[0] - 1
+    origin = np.zeros((num_images, 3))
+    shape = np.zeros((num_images, 3), np.int64)  # columns, rows, first cell
+    total = 0
+    for i in range(num_images):
+        lo, hi = offsets[i], offsets[i + 1]
+        n = hi - lo
+        if n == 0:
+            shape[i, 0], shape[i, 1], shape[i, 2] = 1, 1, total
+            total += 1
+            continue
+        x0, y0 = points[lo, 0], points[lo, 1]
+        x1, y1 = x0, y0
+        for f in range(lo, hi):
+            x0, x1 = min(x0, points[f, 0]), max(x1, points[f, 0])
+            y0, y1 = min(y0, points[f, 1]), max(y1, points[f, 1])
+        area = max((x1 - x0) * (y1 - y0), 1.0)
+        size = max(math.sqrt(area * features_per_cell / n), 1e-6)
+        columns = min(int((x1 - x0) / size) + 1, 4096)
+        rows = min(int((y1 - y0) / size) + 1, 4096)
+        size = max((x1 - x0) / columns, (y1 - y0) / rows, 1e-6) * (1 + 1e-9)
+        origin[i, 0], origin[i, 1], origin[i, 2] = x0, y0, size
+        shape[i, 0], shape[i, 1], shape[i, 2] = columns, rows, total
+        total += columns * rows
+    cell = np.empty(points.shape[0], np.int64)
+    for i in range(num_images):
+        for f in range(offsets[i], offsets[i + 1]):
+            cx = min(int((points[f, 0] - origin[i, 0]) / origin[i, 2]), shape[i, 0] - 1)
+            cy = min(int((points[f, 1] - origin[i, 1]) / origin[i, 2]), shape[i, 1] - 1)
+            cell[f] = shape[i, 2] + cy * shape[i, 0] + cx
+    order = np.argsort(cell, kind="mergesort")
+    cell_start = np.zeros(total + 1, np.int64)
+    for f in range(points.shape[0]):
+        cell_start[cell[f] + 1] += 1
+    for c in range(total):
+        cell_start[c + 1] += cell_start[c]
+    return order, cell_start, origin, shape
+
+
+@numba.njit(cache=True)
+def _dot(raw, a, b):
+    dot = raw[a, 0] * raw[b, 0] * 0  # the accumulator's type: int64 for uint8 rows (exact)
+    for d in range(raw.shape[1]):
+        dot += raw[a, d] * raw[b, d]
+    return dot
+
+
+@numba.njit(cache=True)
+def _descriptor_distance2(raw, norms, a, b):
+    return max(2.0 - 2.0 * np.float64(_dot(raw, a, b)) / (norms[a] * norms[b]), 0.0)
+
+
+@numba.njit(cache=True)
+def _nearest_in_band(a, image_a, image_b, row, lower_is_a, points, raw, norms, fundamentals,
+                     max_error, order, cell_start, origin, shape):
+    """Nearest and second nearest descriptor (squared distances) of feature a among the
+    features of image_b within max_error (symmetric epipolar distance) of a: (b, d1, d2)."""
+    f = fundamentals[row]
+    x, y = points[a, 0], points[a, 1]
+    if lower_is_a:  # line in b of a point of the lower image: F x
+        l0 = f[0, 0] * x + f[0, 1] * y + f[0, 2]
+        l1 = f[1, 0] * x + f[1, 1] * y + f[1, 2]
+        l2 = f[2, 0] * x + f[2, 1] * y + f[2, 2]
+    else:  # of a point of the higher image: F^T x
+        l0 = f[0, 0] * x + f[1, 0] * y + f[2, 0]
+        l1 = f[0, 1] * x + f[1, 1] * y + f[2, 1]
+        l2 = f[0, 2] * x + f[1, 2] * y + f[2, 2]
+    norm = math.hypot(l0, l1)
+    best, d1, d2 = -1, np.inf, np.inf
+    if norm < 1e-12:
+        return best, d1, d2
+    # The symmetric distance is the mean of both one-sided ones: the one in b is <= 2 max_error.
+    half = 2.0 * max_error
+    reach = half * norm
+    x0, y0, size = origin[image_b, 0], origin[image_b, 1], origin[image_b, 2]
+    columns, rows, first = shape[image_b, 0], shape[image_b, 1], shape[image_b, 2]
+    horizontal = abs(l1) >= abs(l0)
+    count = columns if horizontal else rows
+    for s in range(count):
+        # The band over this column (row): the other coordinate's range, then its cells.
+        if horizontal:
+            u0, u1 = x0 + s * size, x0 + (s + 1) * size
+            va, vb = -(l0 * u0 + l2) / l1, -(l0 * u1 + l2) / l1
+            slack = half * norm / abs(l1)
+            low, high, origin_v, limit = min(va, vb) - slack, max(va, vb) + slack, y0, rows
+        else:
+            u0, u1 = y0 + s * size, y0 + (s + 1) * size
+            va, vb = -(l1 * u0 + l2) / l0, -(l1 * u1 + l2) / l0
+            slack = half * norm / abs(l0)
+            low, high, origin_v, limit = min(va, vb) - slack, max(va, vb) + slack, x0, columns
+        c_low = int(math.floor((low - origin_v) / size))
+        c_high = int(math.floor((high - origin_v) / size))
+        if c_high < 0 or c_low >= limit:
+            continue
+        c_low, c_high = max(c_low, 0), min(c_high, limit - 1)
+        for t in range(c_low, c_high + 1):
+            c = first + (t * columns + s if horizontal else s * columns + t)
+            for k in range(cell_start[c], cell_start[c + 1]):
+                b = order[k]
+                # One-sided first (a's line, cheap), then the gate's own measure.
+                if abs(l0 * points[b, 0] + l1 * points[b, 1] + l2) > reach:
+                    continue
+                if symmetric_epipolar_distance(points, fundamentals, row, a, b, image_a,
+                                               image_b) > max_error:
+                    continue
+                d = _descriptor_distance2(raw, norms, a, b)
+                if d < d1 or (d == d1 and b < best):
+                    d2 = d1
+                    best, d1 = b, d
+                elif d < d2:
+                    d2 = d
+    return best, d1, d2
+
+
+@numba.njit(cache=True, parallel=True)
+def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
+                  query_offsets, query_features, max_error, max_ratio2, order, cell_start,
+                  origin, shape, neighbours, image_index, max_listed, out_offsets, out_a,
+                  out_b, out_d):
+    for p in numba.prange(pair_rows.shape[0]):
+        row = pair_rows[p]
+        lower, higher = keys[row] // num_images, keys[row] % num_images
+        slot = out_offsets[p]
+        for direction in range(2):
+            ia, ib = (lower, higher) if direction == 0 else (higher, lower)
+            for q in range(query_offsets[ia], query_offsets[ia + 1]):
+                a = query_features[q]
+                if max_listed >= 0:
+                    listed = 0
+                    for t in range(neighbours.shape[1]):
+                        c = neighbours[a, t]
+                        if c >= 0 and image_index[c] == ib:
+                            listed += 1
+                    if listed > max_listed:  # the k-NN graph saw image ib: not diluted
+                        out_a[slot] = -1
+                        slot += 1
+                        continue
+                b, d1, d2 = _nearest_in_band(a, ia, ib, row, direction == 0, points, raw,
+                                             norms, fundamentals, max_error, order,
+                                             cell_start, origin, shape)
+                # No second candidate in the band: nothing to test the ratio on, no match.
+                if b < 0 or not d1 <= max_ratio2 * d2 or d2 == np.inf:
+                    out_a[slot] = -1
+                    slot += 1
+                    continue
+                back, _, _ = _nearest_in_band(b, ib, ia, row, direction == 1, points, raw,
+                                              norms, fundamentals, max_error, order,
+                                              cell_start, origin, shape)
+                out_a[slot] = a if back == a else -1
+                out_b[slot] = b
+                out_d[slot] = math.sqrt(d1)
+                slot += 1
+
+
+def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,
+                   geometry, *, max_error: float, max_ratio: float, neighbours=None,
+                   max_listed: int = -1, progress=None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mutual, ratio-tested nearest descriptors within the epipolar band of every image pair
+    with a geometry, for the ``queries`` features (against all features of the other image).
+
+    Parameters
+    ----------
+    points : (N, 2) float64
+        Keypoints as the geometry's fundamental matrices take them
+        (:func:`colmap_multimatch.geometry.feature_points`).
+    descriptors : UnitRows or (N, D) array of unit rows
+    offsets : (I + 1,) int64
+        Features of image i are rows offsets[i]:offsets[i + 1].
+    queries : (N,) bool
+        The features to find matches for (those in no track).
+    geometry : PairGeometry
+    max_error : float
+        Largest symmetric epipolar distance, in pixels (the gate's).
+    max_ratio : float
+        Lowe's ratio of the nearest to the second nearest descriptor distance in the band
+        (no second feature in the band: no match).
+    neighbours : (N, k) int, optional
+        The k-NN graph's lists; with ``max_listed`` >= 0 a query looks into another image
+        only if its list holds at most ``max_listed`` features of that image.
+    progress : callable, optional
+        Called with the number of image pairs done after each batch.
+
+    Returns
+    -------
+    a, b : (M,) int64 features (a a query), distances : (M,) float32 descriptor distances
+    """
+    raw = getattr(descriptors, "raw", None)
+    if raw is None:
+        raw = np.ascontiguousarray(descriptors, dtype=np.float32)
+        norms = np.ones(raw.shape[0])
+    else:
+        norms = np.asarray(descriptors.norms, np.float64).ravel()
+    points = np.ascontiguousarray(points, np.float64)
+    offsets = np.asarray(offsets, np.int64)
+    query_features = np.flatnonzero(queries).astype(np.int64)
+    query_offsets = np.searchsorted(query_features, offsets).astype(np.int64)
+    order, cell_start, origin, shape = _build_grid(points, offsets, _FEATURES_PER_CELL)
+    image_index = np.repeat(np.arange(offsets.size - 1, dtype=np.int64), np.diff(offsets))
+    if neighbours is None:
+        neighbours, max_listed = np.zeros((0, 1), np.int64), -1
+    neighbours = np.asarray(neighbours)
+    keys = geometry.keys
+    n = np.int64(geometry.num_images)
+    per_image = np.diff(query_offsets)
+    found_a, found_b, found_d = [], [], []
+    for start in range(0, keys.size, _PAIRS_PER_BATCH):
+        rows = np.arange(start, min(start + _PAIRS_PER_BATCH, keys.size), dtype=np.int64)
+        sizes = per_image[keys[rows] // n] + per_image[keys[rows] % n]
+        out_offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
+        total = int(out_offsets[-1])
+        out_a = np.empty(total, np.int64)
+        out_b = np.empty(total, np.int64)
+        out_d = np.empty(total, np.float32)
+        _guided_batch(rows, keys, n, geometry.fundamentals, points, raw, norms, query_offsets,
+                      query_features, float(max_error), float(max_ratio) ** 2, order,
+                      cell_start, origin, shape, neighbours, image_index, int(max_listed),
+                      out_offsets, out_a, out_b, out_d)
+        kept = out_a >= 0
+        found_a.append(out_a[kept])
+        found_b.append(out_b[kept])
+        found_d.append(out_d[kept])
+        if progress is not None:
+            progress(rows.size)
+    if not found_a:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+    return np.concatenate(found_a), np.concatenate(found_b), np.concatenate(found_d)

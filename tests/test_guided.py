@@ -1,0 +1,179 @@
+"""Guided matching (features in no track, matched along the epipolar lines) and the track
+extension it feeds: against brute force, its ratio and mutual tests, the k-NN dilution
+rule, and on a database whose k-NN graph is too short to see every view."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+
+from _helpers import options, two_views
+from colmap_multimatch import match_database
+from colmap_multimatch.database import read_raw_matches
+from colmap_multimatch.geometry import EpipolarGate, PairGeometry
+from colmap_multimatch.guided import guided_matches
+from colmap_multimatch.options import GeometryOptions, NeighborOptions
+from colmap_multimatch.quickmatch import extend_tracks
+from colmap_multimatch.synthetic import match_precision_recall, synthesize_collection
+
+
+def _unit(x):
+    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+
+def _pair(rng, n=300):
+    """Two views of n points (true F), descriptors: a base per point, noise per view."""
+    p0, p1, F = two_views(rng, n)
+    base = rng.random((n, 32))
+    d0 = _unit(base + rng.normal(0, 0.05, base.shape))
+    d1 = _unit(base + rng.normal(0, 0.05, base.shape))
+    points = np.vstack([p0, p1])
+    descriptors = np.vstack([d0, d1])
+    offsets = np.array([0, n, 2 * n])
+    geometry = PairGeometry.from_pairs(2, [(0, 1)], [F], [n])
+    return points, descriptors, offsets, geometry
+
+
+def _brute_force(points, descriptors, offsets, queries, geometry, max_error, max_ratio):
+    """Every query against every feature of the other image, in plain numpy."""
+    f = geometry.fundamentals[0]
+    image = np.repeat(np.arange(2), np.diff(offsets))
+
+    def best_in_band(a):
+        other = np.flatnonzero(image != image[a])
+        alone = np.full(other.size, a)
+        lower, higher = (alone, other) if image[a] == 0 else (other, alone)
+        x1 = np.c_[points[lower], np.ones(other.size)]
+        x2 = np.c_[points[higher], np.ones(other.size)]
+        lines = x1 @ f.T
+        back = x2 @ f
+        residual = np.abs((x2 * lines).sum(1))
+        error = 0.5 * (residual / np.hypot(lines[:, 0], lines[:, 1])
+                       + residual / np.hypot(back[:, 0], back[:, 1]))
+        band = other[error <= max_error]
+        if band.size < 2:
+            return -1
+        d = ((descriptors[band] - descriptors[a]) ** 2).sum(1)
+        first, second = np.argsort(d, kind="stable")[:2]
+        return band[first] if d[first] <= max_ratio ** 2 * d[second] else -1
+
+    found = set()
+    for a in np.flatnonzero(queries):
+        b = best_in_band(a)
+        if b >= 0 and best_in_band(b) == a:
+            found.add((int(a), int(b)))
+    return found
+
+
+def test_guided_matches_are_the_mutual_ratio_tested_nearest_within_the_band():
+    rng = np.random.default_rng(0)
+    points, descriptors, offsets, geometry = _pair(rng)
+    queries = rng.random(points.shape[0]) < 0.5
+    a, b, distances = guided_matches(points, descriptors, offsets, queries, geometry,
+                                     max_error=3.0, max_ratio=0.8)
+    assert set(zip(a.tolist(), b.tolist())) == _brute_force(
+        points, descriptors, offsets, queries, geometry, 3.0, 0.8)
+    assert queries[a].all()
+    # Most are the true correspondences (feature i of view 0 is feature n + i of view 1).
+    n = offsets[1]
+    true = np.abs(a - b) == n
+    assert a.size > 0.3 * queries.sum() and true.mean() > 0.95
+    np.testing.assert_allclose(distances, np.linalg.norm(descriptors[a] - descriptors[b],
+                                                         axis=1), atol=1e-5)
+
+
+def test_repeated_structure_in_the_band_fails_the_ratio_test_and_no_band_no_match():
+    rng = np.random.default_rng(1)
+    points, descriptors, offsets, geometry = _pair(rng, n=200)
+    n = offsets[1]
+    queries = np.zeros(points.shape[0], bool)
+    queries[:n] = True
+    a, b, _ = guided_matches(points, descriptors, offsets, queries, geometry, max_error=3.0,
+                             max_ratio=0.8)
+    matched = set(a.tolist())
+    target = next(x for x in range(n) if x in matched)
+    # A twin of the true match, on the same epipolar line: the ratio test can't tell them.
+    twin_points = np.vstack([points, points[n + target] + [0.5, 0.0]])
+    line_twin = np.vstack([descriptors, descriptors[n + target]])
+    offsets_twin = np.array([0, n, 2 * n + 1])
+    a2, _, _ = guided_matches(twin_points, line_twin, offsets_twin,
+                              np.r_[queries, False], geometry, max_error=3.0, max_ratio=0.8)
+    assert target not in set(a2.tolist())
+    # A geometry that puts every epipolar line far from the other image's points: nothing.
+    far = PairGeometry.from_pairs(2, [(0, 1)], [np.array([[0, 0, 0], [0, 0, -1.0],
+                                                          [0, 1.0, 1e5]])], [n])
+    a3, _, _ = guided_matches(points, descriptors, offsets, queries, far, max_error=3.0,
+                              max_ratio=0.8)
+    assert a3.size == 0
+
+
+def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
+    rng = np.random.default_rng(2)
+    points, descriptors, offsets, geometry = _pair(rng, n=150)
+    n = offsets[1]
+    queries = np.zeros(points.shape[0], bool)
+    queries[:n] = True
+    everywhere, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
+                                      max_error=3.0, max_ratio=0.8)
+    assert everywhere.size > 0
+    # Lists: the first half of the queries list a feature of image 1, the rest only their own.
+    neighbours = np.full((points.shape[0], 3), -1, np.int64)
+    neighbours[: n // 2, 0] = n
+    neighbours[n // 2: n, 0] = 0
+    a, _, _ = guided_matches(points, descriptors, offsets, queries, geometry, max_error=3.0,
+                             max_ratio=0.8, neighbours=neighbours, max_listed=0)
+    assert set(a.tolist()) == {x for x in everywhere.tolist() if x >= n // 2}
+    a_one, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
+                                 max_error=3.0, max_ratio=0.8, neighbours=neighbours,
+                                 max_listed=1)
+    assert set(a_one.tolist()) == set(everywhere.tolist())
+
+
+def _three_views_gate():
+    """Features 0-3 in images 0, 1, 2, 1 on one point's epipolar lines (F of identity
+    rotation and x translation: lines are image rows), feature 3 a second one of image 1."""
+    F = np.array([[0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # x2^T F x1 = y1 - y2
+    geometry = PairGeometry.from_pairs(3, [(0, 1), (0, 2), (1, 2)], [F, F, F], [50, 50, 50])
+    points = np.array([[10.0, 100.0], [30.0, 100.5], [50.0, 99.5], [40.0, 100.0],
+                       [60.0, 300.0]])
+    image_index = np.array([0, 1, 2, 1, 2])
+    return EpipolarGate(points, geometry, 3.0), image_index
+
+
+def test_extend_tracks_keeps_tracks_whole_and_joins_only_consistent_features():
+    gate, image_index = _three_views_gate()
+    labels = np.array([0, 0, -1, -1, -1])
+    # Feature 2 agrees with both members; 3 is a second feature of image 1 (EC2); 4 lies on
+    # another row (EC3).
+    out = extend_tracks(labels, np.array([3, 4, 2]), np.array([0, 0, 1]), image_index,
+                        num_images=3, gate=gate)
+    assert out[0] == out[1] == out[2] >= 0
+    assert out[3] == -1 and out[4] == -1
+    # Two features alone make a new track, unless new_tracks is off.
+    labels = np.array([-1, -1, -1, -1, -1])
+    assert extend_tracks(labels, np.array([0]), np.array([2]), image_index, num_images=3,
+                         gate=gate)[[0, 2]].tolist() == [0, 0]
+    assert (extend_tracks(labels, np.array([0]), np.array([2]), image_index, num_images=3,
+                          gate=gate, new_tracks=False) == -1).all()
+
+
+def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
+    """5 neighbours per feature over 24 images: the k-NN lists miss views of many points
+    (as a large collection's lists do); guided matching writes more of the true
+    correspondences, as precisely."""
+    collection = synthesize_collection(tmp_path / "synthetic" / "database.db", num_images=24,
+                                       features_per_image=1500, images_per_scene=12, seed=3)
+
+    def run(guided):
+        database = tmp_path / f"guided_{guided}.db"
+        shutil.copyfile(collection.database_path, database)
+        match_database(database, options(neighbors=NeighborOptions(num_neighbors=5),
+                                          geometry=GeometryOptions(guided_matching=guided)))
+        precision, recall, _ = match_precision_recall(collection.point_ids,
+                                                      read_raw_matches(database))
+        return precision, recall
+
+    (_, r_off), (p_on, r_on) = run(False), run(True)
+    assert r_on > r_off + 0.03, (r_off, r_on)
+    assert p_on >= 0.995, p_on

@@ -167,31 +167,30 @@ def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
             ia, ib = (lower, higher) if direction == 0 else (higher, lower)
             for q in range(query_offsets[ia], query_offsets[ia + 1]):
                 a = query_features[q]
-                if max_listed >= 0:
-                    listed = 0
-                    for t in range(neighbours.shape[1]):
-                        c = neighbours[a, t]
-                        if c >= 0 and image_index[c] == ib:
-                            listed += 1
-                    if listed > max_listed:  # the k-NN graph saw image ib: not diluted
-                        out_a[slot] = -1
-                        slot += 1
-                        continue
-                b, d1, d2 = _nearest_in_band(a, ia, ib, row, direction == 0, points, raw,
-                                             norms, fundamentals, max_error, order,
-                                             cell_start, origin, shape)
-                # No second candidate in the band: nothing to test the ratio on, no match.
-                if b < 0 or not d1 <= max_ratio2 * d2 or d2 == np.inf:
-                    out_a[slot] = -1
-                    slot += 1
-                    continue
-                back, _, _ = _nearest_in_band(b, ib, ia, row, direction == 1, points, raw,
-                                              norms, fundamentals, max_error, order,
-                                              cell_start, origin, shape)
-                out_a[slot] = a if back == a else -1
-                out_b[slot] = b
-                out_d[slot] = math.sqrt(d1)
+                out_a[slot] = -1
+                if max_listed < 0 or _listed(neighbours, image_index, a, ib) <= max_listed:
+                    b, d1, d2 = _nearest_in_band(a, ia, ib, row, direction == 0, points, raw,
+                                                 norms, fundamentals, max_error, order,
+                                                 cell_start, origin, shape)
+                    # No second candidate in the band: nothing to test the ratio on.
+                    if b >= 0 and d2 < np.inf and d1 <= max_ratio2 * d2:
+                        back, _, _ = _nearest_in_band(b, ib, ia, row, direction == 1, points,
+                                                      raw, norms, fundamentals, max_error,
+                                                      order, cell_start, origin, shape)
+                        if back == a:
+                            out_a[slot], out_b[slot], out_d[slot] = a, b, math.sqrt(d1)
                 slot += 1
+
+
+@numba.njit(cache=True)
+def _listed(neighbours, image_index, a, image):
+    """How many of feature a's k nearest neighbours are in ``image``."""
+    count = 0
+    for t in range(neighbours.shape[1]):
+        c = neighbours[a, t]
+        if c >= 0 and image_index[c] == image:
+            count += 1
+    return count
 
 
 def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,

@@ -35,6 +35,12 @@ def _pair(rng, n=300):
     return points, descriptors, offsets, geometry
 
 
+def _queries_of_first_image(points, offsets):
+    queries = np.zeros(points.shape[0], bool)
+    queries[: offsets[1]] = True
+    return queries
+
+
 def _brute_force(points, descriptors, offsets, queries, geometry, max_error, max_ratio):
     """Every query against every feature of the other image, in plain numpy."""
     f = geometry.fundamentals[0]
@@ -87,8 +93,7 @@ def test_repeated_structure_in_the_band_fails_the_ratio_test_and_no_band_no_matc
     rng = np.random.default_rng(1)
     points, descriptors, offsets, geometry = _pair(rng, n=200)
     n = offsets[1]
-    queries = np.zeros(points.shape[0], bool)
-    queries[:n] = True
+    queries = _queries_of_first_image(points, offsets)
     a, b, _ = guided_matches(points, descriptors, offsets, queries, geometry, max_error=3.0,
                              max_ratio=0.8)
     matched = set(a.tolist())
@@ -112,8 +117,7 @@ def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
     rng = np.random.default_rng(2)
     points, descriptors, offsets, geometry = _pair(rng, n=150)
     n = offsets[1]
-    queries = np.zeros(points.shape[0], bool)
-    queries[:n] = True
+    queries = _queries_of_first_image(points, offsets)
     everywhere, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
                                       max_error=3.0, max_ratio=0.8)
     assert everywhere.size > 0

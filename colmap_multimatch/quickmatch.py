@@ -363,17 +363,12 @@ def extend_tracks(labels: np.ndarray, a: np.ndarray, b: np.ndarray, image_index:
     -------
     labels : (N,) int64, numbered as :func:`break_tree`'s.
     """
-    num_points = image_index.shape[0]
     labels = np.asarray(labels, np.int64)
-    if num_points == 0:
+    if image_index.shape[0] == 0:
         return labels.copy()
-    num_images = int(max(num_images, 1))
-    a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
-    roots, size = _break_tree(np.arange(a.size, dtype=np.int64), a, b, np.zeros(a.size),
-                              np.asarray(image_index, np.int64), np.ones(num_points), 1.0,
-                              num_images, *_gate_arrays(gate, num_images),
-                              view_graph_reach(gate, max_hops), labels,
-                              1 if new_tracks else 2)
+    roots, size = merge_edges(a, b, image_index, num_images=num_images, gate=gate,
+                              reach=view_graph_reach(gate, max_hops), initial_labels=labels,
+                              new_tracks=new_tracks)
     return _track_labels(roots, size)
 
 
@@ -427,11 +422,14 @@ def _gate_arrays(gate: EpipolarGate | None, num_images: int) -> tuple:
 
 
 def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, *,
-                num_images: int, gate: EpipolarGate | None = None
+                num_images: int, gate: EpipolarGate | None = None, reach=_NO_REACH,
+                initial_labels=None, new_tracks: bool = True
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Union-find over edges in the given order under EC2 (and EC3 with a ``gate``), without
-    EC1: the tree breaking's merge rule for edges that carry no descriptor distance (the
-    game's overlapping multi-features).
+    """Union-find over edges in the given order under EC2 (and EC3 with a ``gate``, the
+    ``reach`` of :func:`view_graph_reach`), without EC1: the tree breaking's merge rule for
+    edges that carry no descriptor distance (the game's overlapping multi-features, the
+    guided matches of :func:`extend_tracks`), from the clusters ``initial_labels`` (none:
+    every feature alone); with ``new_tracks`` False an edge of two features alone is skipped.
 
     Returns
     -------
@@ -443,10 +441,12 @@ def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, 
     child = np.asarray(child, np.int64)
     edges = np.arange(child.size, dtype=np.int64)
     num_images = int(max(num_images, 1))
+    if initial_labels is None:
+        initial_labels = np.full(image_index.shape[0], -1, np.int64)
     return _break_tree(edges, child, np.asarray(parent, np.int64), np.zeros(child.size),
                        np.asarray(image_index, np.int64), np.ones(image_index.shape[0]), 1.0,
-                       num_images, *_gate_arrays(gate, num_images), _NO_REACH,
-                       np.full(image_index.shape[0], -1, np.int64), 1)
+                       num_images, *_gate_arrays(gate, num_images), reach,
+                       np.asarray(initial_labels, np.int64), 1 if new_tracks else 2)
 
 
 def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int,

@@ -17,6 +17,12 @@ j is not searched again. In a small collection that is most queries (fountain-P1
 instead of 2.0 s); in a large or mixed one, where the lists are spread over the whole
 collection, it is few.
 
+Only each image's strongest pairs are searched (``max_pairs``, by RANSAC inliers,
+:func:`strongest_pairs`): in a dense view graph (scan37: 939 of 1 176 pairs, 12k features per
+image) searching every pair costs more than the rest of the matcher, and the weak,
+wide-baseline pairs, whose fundamental matrices are the least accurate, give most of the
+wrong guided matches (measured in docs/experiments.md).
+
     tracks + view graph (F per pair) -> guided_matches -> extend_tracks -> tracks
 """
 
@@ -193,9 +199,30 @@ def _listed(neighbours, image_index, a, image):
     return count
 
 
+def strongest_pairs(geometry, max_pairs: int) -> np.ndarray:
+    """Rows of the image pairs among the ``max_pairs`` with the most RANSAC inliers of
+    either of their images (ties: the lower row), sorted; all rows with ``max_pairs`` < 0.
+
+    Every image keeps its strongest pairs (min(max_pairs, its pairs) of them at least), and a
+    pair one image ranks low but the other ranks high is kept for both.
+    """
+    rows = np.arange(geometry.num_pairs, dtype=np.int64)
+    if max_pairs < 0 or rows.size == 0:
+        return rows
+    n = np.int64(geometry.num_images)
+    images = np.concatenate([geometry.keys // n, geometry.keys % n])
+    both = np.concatenate([rows, rows])
+    inliers = np.concatenate([geometry.num_inliers, geometry.num_inliers])
+    order = np.lexsort((both, -inliers, images))
+    images = images[order]
+    first = np.searchsorted(images, images, side="left")
+    rank = np.arange(images.size) - first
+    return np.unique(both[order][rank < max_pairs])
+
+
 def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,
                    geometry, *, max_error: float, max_ratio: float, neighbours=None,
-                   max_listed: int = -1, progress=None
+                   max_listed: int = -1, max_pairs: int = -1, progress=None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual, ratio-tested nearest descriptors within the epipolar band of every image pair
     with a geometry, for the ``queries`` features (against all features of the other image).
@@ -219,8 +246,11 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     neighbours : (N, k) int, optional
         The k-NN graph's lists; with ``max_listed`` >= 0 a query looks into another image
         only if its list holds at most ``max_listed`` features of that image.
+    max_pairs : int
+        Only the image pairs :func:`strongest_pairs` keeps are searched (< 0: all).
     progress : callable, optional
-        Called with the number of image pairs done after each batch.
+        Called with the number of image pairs done after each batch (all pairs, searched or
+        not, are counted).
 
     Returns
     -------
@@ -244,9 +274,12 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     keys = geometry.keys
     n = np.int64(geometry.num_images)
     per_image = np.diff(query_offsets)
+    searched = strongest_pairs(geometry, max_pairs)
+    if progress is not None and searched.size < keys.size:
+        progress(keys.size - searched.size)
     found_a, found_b, found_d = [], [], []
-    for start in range(0, keys.size, _PAIRS_PER_BATCH):
-        rows = np.arange(start, min(start + _PAIRS_PER_BATCH, keys.size), dtype=np.int64)
+    for start in range(0, searched.size, _PAIRS_PER_BATCH):
+        rows = searched[start:start + _PAIRS_PER_BATCH]
         sizes = per_image[keys[rows] // n] + per_image[keys[rows] % n]
         out_offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
         total = int(out_offsets[-1])

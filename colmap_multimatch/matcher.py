@@ -174,7 +174,7 @@ def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
             gate.points, features.descriptors, features.offsets, labels < 0, gate.geometry,
             max_error=gate.max_error, max_ratio=options.geometry.guided_max_ratio,
             neighbours=neighbours, max_listed=options.geometry.guided_max_listed,
-            progress=_checked(bar.update))
+            max_pairs=options.geometry.guided_max_num_pairs, progress=_checked(bar.update))
     order = np.lexsort((b, a, distances))
     logger.info("guided matching: %d matches of %d features in no track", a.size,
                 int((labels < 0).sum()))

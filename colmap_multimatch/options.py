@@ -190,6 +190,12 @@ class GeometryOptions(_Options):
                                   "many features of that image (0: the k-NN graph, diluted by "
                                   "the rest of the collection, never compared the two); -1 = "
                                   "everywhere.")
+    guided_max_num_pairs: int = _opt(8, "Guided matching searches only the image pairs "
+                                     "among the guided_max_num_pairs with the most RANSAC "
+                                     "inliers of either of their images (its cost then grows "
+                                     "with the images, not with a dense view graph's pairs; "
+                                     "weak pairs' lines also give most wrong guided matches); "
+                                     "-1 = all pairs.")
     guided_max_ratio: float = _opt(0.8, "Lowe ratio of guided matching: nearest to second "
                                    "nearest descriptor distance among the features within the "
                                    "epipolar band (COLMAP's max_ratio for SIFT).")
@@ -203,6 +209,8 @@ class GeometryOptions(_Options):
         _require(self.max_iterations >= 1, "max_iterations", self.max_iterations, ">= 1")
         _require(self.guided_max_listed >= -1, "guided_max_listed", self.guided_max_listed,
                  ">= -1")
+        _require(self.guided_max_num_pairs >= -1, "guided_max_num_pairs",
+                 self.guided_max_num_pairs, ">= -1")
         _require(0 < self.guided_max_ratio <= 1, "guided_max_ratio", self.guided_max_ratio,
                  "in (0, 1]")
 

@@ -12,7 +12,7 @@ from _helpers import options, two_views
 from colmap_multimatch import match_database
 from colmap_multimatch.database import read_raw_matches
 from colmap_multimatch.geometry import EpipolarGate, PairGeometry
-from colmap_multimatch.guided import guided_matches
+from colmap_multimatch.guided import guided_matches, strongest_pairs
 from colmap_multimatch.options import GeometryOptions, NeighborOptions
 from colmap_multimatch.quickmatch import extend_tracks
 from colmap_multimatch.synthetic import match_precision_recall, synthesize_collection
@@ -132,6 +132,53 @@ def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
                                  max_error=3.0, max_ratio=0.8, neighbours=neighbours,
                                  max_listed=1)
     assert set(a_one.tolist()) == set(everywhere.tolist())
+
+
+def test_strongest_pairs_keeps_each_images_best_pairs_by_inliers():
+    rng = np.random.default_rng(5)
+    num_images = 9
+    pairs = [(i, j) for i in range(num_images) for j in range(i + 1, num_images)
+             if rng.random() < 0.7]
+    inliers = rng.integers(15, 40, len(pairs))  # ties included
+    geometry = PairGeometry.from_pairs(num_images, pairs, np.tile(np.eye(3), (len(pairs), 1, 1)),
+                                       inliers)
+    assert strongest_pairs(geometry, -1).tolist() == list(range(len(pairs)))
+    n = geometry.num_images
+    lower, higher = geometry.keys // n, geometry.keys % n
+    for budget in (0, 1, 2, 4, 100):
+        expected = set()
+        for image in range(num_images):
+            rows = [r for r in range(geometry.num_pairs) if image in (lower[r], higher[r])]
+            rows.sort(key=lambda r: (-geometry.num_inliers[r], r))
+            expected.update(rows[:budget])
+        assert strongest_pairs(geometry, budget).tolist() == sorted(expected)
+
+
+def test_guided_matching_searches_only_the_strongest_pairs():
+    rng = np.random.default_rng(6)
+    points, descriptors, offsets, geometry = _pair(rng, n=150)
+    # A third image: a copy of image 1 (same points and descriptors) through a weaker pair.
+    n = offsets[1]
+    points = np.vstack([points, points[n:]])
+    descriptors = np.vstack([descriptors, descriptors[n:]])
+    offsets = np.r_[offsets, offsets[-1] + n]
+    f = geometry.fundamentals[0]
+    three = PairGeometry.from_pairs(3, [(0, 1), (0, 2)], [f, f], [100, 50])
+    queries = _queries_of_first_image(points, offsets)
+    a, b, _ = guided_matches(points, descriptors, offsets, queries, three, max_error=3.0,
+                             max_ratio=0.8)
+    image_of_b = np.searchsorted(offsets, b, side="right") - 1
+    assert set(image_of_b.tolist()) == {1, 2}
+    a, b, _ = guided_matches(points, descriptors, offsets, queries, three, max_error=3.0,
+                             max_ratio=0.8, max_pairs=1)
+    image_of_b = np.searchsorted(offsets, b, side="right") - 1
+    # Image 0 ranks (0, 2) second, but image 2 has no other pair: kept for its sake.
+    assert set(image_of_b.tolist()) == {1, 2}
+    four = PairGeometry.from_pairs(3, [(0, 1), (0, 2), (1, 2)], [f, f, np.eye(3)], [100, 50, 80])
+    a, b, _ = guided_matches(points, descriptors, offsets, queries, four, max_error=3.0,
+                             max_ratio=0.8, max_pairs=1)
+    image_of_b = np.searchsorted(offsets, b, side="right") - 1
+    assert a.size > 0 and set(image_of_b.tolist()) == {1}
 
 
 def _three_views_gate():

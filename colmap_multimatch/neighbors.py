@@ -149,18 +149,21 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
 
 @numba.njit(cache=True, parallel=True)
 def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
-                      squared_norms, image_of, member_ids, indices, distances, distinctiveness):
+                      squared_norms, scale, image_of, member_ids, indices, distances,
+                      distinctiveness):
     """The k nearest listed descriptors of every query of a group of cells (sorted, itself
     left out), and its nearest listed descriptor of the same image, from each cell's Gram
-    matrix (``grams[gram_start[c]:]``, row-major queries x listed); one cell per thread.
-    Queries and listed descriptors are rows of the group's block (``member_ids`` maps them
-    to the collection's); the results go to row ``query_start[c] + r`` of the outputs."""
+    matrix (``grams[gram_start[c]:]``, row-major queries x listed, each product times both
+    rows' ``scale``); one cell per thread. Queries and listed descriptors are rows of the
+    group's block (``member_ids`` maps them to the collection's); the results go to row
+    ``query_start[c] + r`` of the outputs."""
     k = indices.shape[1]
     for c in numba.prange(query_start.shape[0] - 1):
         queries = cell_queries[query_start[c]:query_start[c + 1]]
         listed = cell_listed[listed_start[c]:listed_start[c + 1]]
         num_listed = listed.shape[0]
         listed_norms = squared_norms[listed]  # gathered once per cell
+        listed_scale = scale[listed]
         listed_images = image_of[listed]
         best_d = np.empty(k, np.float32)
         best_i = np.empty(k, np.int64)
@@ -168,7 +171,7 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
             query = queries[r]
             row = gram_start[c] + r * num_listed
             out = query_start[c] + r
-            norm, image = squared_norms[query], image_of[query]
+            norm, image, query_scale = squared_norms[query], image_of[query], scale[query]
             best_d[:] = np.inf
             best_i[:] = -1
             own = np.float32(np.inf)
@@ -176,7 +179,8 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
                 other = listed[t]
                 if other == query:
                     continue
-                d = max(norm + listed_norms[t] - np.float32(2.0) * grams[row + t],
+                d = max(norm + listed_norms[t]
+                        - np.float32(2.0) * grams[row + t] * (query_scale * listed_scale[t]),
                         np.float32(0.0))
                 if listed_images[t] == image and d < own:
                     own = d
@@ -198,7 +202,8 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
 def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.ndarray,
                      cell_queries: np.ndarray, query_start: np.ndarray,
                      cell_listed: np.ndarray, listed_start: np.ndarray, k: int,
-                     norms: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     norms: np.ndarray | None = None, scale: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One partition of the IVF self-join: a group of quantiser cells. Pure (a Dask task).
 
     Parameters
@@ -211,7 +216,12 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
         are block rows ``cell_queries[query_start[c]:query_start[c + 1]]``.
     cell_listed, listed_start : likewise the descriptors listed in cell c.
     norms : (M,) float32, optional
-        The block's squared row norms, if already known.
+        The squared norms of the descriptors, if already known (default: the block's rows').
+    scale : (M,) float32, optional
+        Each row's factor to its descriptor: a block of uint8 rows as stored (float32 values:
+        every Gram entry is an integer below 2^24, exact whatever BLAS's summation order or
+        threads, so a Dask worker finds the very distances this process finds) with
+        1 / their norms. Default: ones (the block holds the descriptors).
 
     Returns
     -------
@@ -231,13 +241,30 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
                       out=grams[gram_start[c]:gram_start[c + 1]].reshape(queries.size,
                                                                          listed.size))
     squared_norms = np.einsum("ij,ij->i", block, block) if norms is None else norms
+    if scale is None:
+        scale = np.ones(block.shape[0], np.float32)
     num_queries = int(query_start[-1])
     indices = np.full((num_queries, k), -1, np.int64)
     distances = np.full((num_queries, k), np.inf, np.float32)
     distinctiveness = np.full(num_queries, np.inf, np.float32)
     _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
-                      squared_norms, image_of, member_ids, indices, distances, distinctiveness)
+                      squared_norms, scale, image_of, member_ids, indices, distances,
+                      distinctiveness)
     return indices, distances, distinctiveness
+
+
+def _exact_rows(descriptors) -> np.ndarray | None:
+    """For uint8 rows as stored (:class:`UnitRows`) short enough that a dot product of two
+    is an integer below 2^24 (exact in float32), their unit descriptors' squared norms
+    (1, or 0 for an all-zero row); None for any other descriptors."""
+    raw = getattr(descriptors, "raw", None)
+    if raw is None or raw.dtype != np.uint8 or raw.shape[1] * 255 ** 2 >= 1 << 24:
+        return None
+    squared = np.ones(raw.shape[0], np.float32)
+    norms = np.asarray(descriptors.norms).ravel()
+    maybe_zero = np.flatnonzero(norms == 1)  # UnitRows gives an all-zero row norm 1
+    squared[maybe_zero[~np.asarray(raw[maybe_zero]).any(axis=1)]] = 0.0
+    return squared
 
 
 def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
@@ -259,13 +286,24 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     from .cluster import map_tasks
 
     num_points, dim = descriptors.shape
+    # uint8 rows (SIFT as stored): Gram matrices of the stored values, exact, each product
+    # scaled by both rows' 1 / norm; any other descriptors: their float32 unit rows.
+    squared_all = _exact_rows(descriptors)
+    exact = squared_all is not None
+    scale_all = (1.0 / np.asarray(descriptors.norms, np.float32).ravel()).astype(np.float32) \
+        if exact else None
+    whole_block = None  # in-process and small enough: one float32 array every group reads
     if (client is None and isinstance(descriptors, UnitRows)
             and not isinstance(descriptors.raw, np.memmap)
             and num_points * dim * 4 <= _WHOLE_MAX_BYTES):
-        # Small enough to normalise once (the same float32 values): every group then reads
-        # the whole array, instead of normalising its members again (each row is listed in
-        # ivf_assignments cells).
-        descriptors = np.asarray(descriptors)
+        # Converted once, instead of each group converting its members again (each row is
+        # listed in ivf_assignments cells).
+        if exact:
+            whole_block = descriptors.raw.astype(np.float32)
+        else:
+            descriptors = whole_block = np.asarray(descriptors)
+    elif client is None and isinstance(descriptors, np.ndarray):
+        whole_block = descriptors
     k = options.num_neighbors
     num_lists = int(max(1, min(num_points // 8, round(options.ivf_lists_per_sqrt
                                                         * math.sqrt(num_points)))))
@@ -316,11 +354,14 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
             group_end += 1
         groups.append((group_start, group_end))
 
-    # In-process on a float32 array, every group reads it whole (no copy); on Dask, or on
-    # UnitRows (uint8 kept), a group gets the block of its members, normalised on the way.
-    whole = client is None and isinstance(descriptors, np.ndarray)
+    # With whole_block every group reads it (no copy); otherwise (on Dask, or rows kept as
+    # stored past _WHOLE_MAX_BYTES) a group gets the block of its members, converted.
+    whole = whole_block is not None
+    if exact:
+        squared_norms = squared_all
+    else:
+        squared_norms = np.einsum("ij,ij->i", whole_block, whole_block) if whole else None
     all_rows = np.arange(num_points)
-    squared_norms = np.einsum("ij,ij->i", descriptors, descriptors) if whole else None
     marked = None if whole else np.zeros(num_points, bool)
     position = None if whole else np.empty(num_points, np.int64)
 
@@ -334,14 +375,18 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
         cells = (query_start[first:last + 1] - query_start[first],
                  list_start[first:last + 1] - list_start[first])
         if whole:
-            return (descriptors, all_rows, image_of, queries, cells[0], listed, cells[1], k,
-                    squared_norms)
+            return (whole_block, all_rows, image_of, queries, cells[0], listed, cells[1], k,
+                    squared_norms, scale_all)
         # Every query is listed in its own (nearest) cell, so the members are the listed
         # rows: marked in a scratch array rather than sorted (np.unique), in row order.
         marked[listed] = True
         members = np.flatnonzero(marked)
         marked[members] = False
         position[members] = np.arange(members.size)
+        if exact:
+            return (descriptors.raw[members].astype(np.float32), members, image_of[members],
+                    position[queries], cells[0], position[listed], cells[1], k,
+                    squared_all[members], scale_all[members])
         return (descriptors[members], members, image_of[members], position[queries],
                 cells[0], position[listed], cells[1], k)
 

@@ -204,8 +204,9 @@ def test_keypoints_from_colmap():
 
 
 def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
-    """UnitRows (uint8 kept) and the float32 unit rows give the same values and the same
-    k-NN graph, in blocks of rows as in one."""
+    """UnitRows (uint8 kept) and the float32 unit rows give the same values, and the same
+    k-NN graph up to rounding: uint8 rows are joined on exact Gram matrices of the stored
+    values (the same on any BLAS, any threads), scaled by the norms."""
     from colmap_multimatch import NeighborBackend, NeighborOptions
     from colmap_multimatch.features import FeatureSet
     from colmap_multimatch.neighbors import knn_graph
@@ -224,6 +225,14 @@ def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
     ivf = NeighborOptions(num_neighbors=8, backend=NeighborBackend.IVF)
     here = knn_graph(as_float.descriptors, as_float.offsets, ivf, seed=2)
     raw = knn_graph(as_raw.descriptors, as_raw.offsets, ivf, seed=2)
-    np.testing.assert_array_equal(raw.indices, here.indices)
-    np.testing.assert_array_equal(raw.distances, here.distances)
-    np.testing.assert_array_equal(raw.distinctiveness, here.distinctiveness)
+    same = raw.indices == here.indices
+    assert same.mean() > 0.99  # near-ties may swap
+    np.testing.assert_allclose(raw.distances[same], here.distances[same], atol=1e-4)
+    np.testing.assert_allclose(raw.distinctiveness, here.distinctiveness, atol=1e-4)
+    # Against the brute force on the unit rows (the graph's distances, IVF recall aside).
+    d, _ = brute_force(as_float.descriptors, as_float.offsets)
+    found = raw.indices >= 0
+    rows = np.broadcast_to(np.arange(d.shape[0])[:, None], raw.indices.shape)
+    np.testing.assert_allclose(raw.distances[found], d[rows[found], raw.indices[found]],
+                               atol=1e-4)
+

@@ -4,8 +4,9 @@
 cluster a scheduler address names) or None; :func:`map_tasks` runs a pure function over a
 sequence of argument tuples, on that client or here, and yields the results in order. The
 stages that use it (``neighbors._ivf_graph``: one task per group of quantiser cells;
-``geometry.estimate_pair_geometry``: one task per batch of image pairs) compute exactly what
-they compute in-process, so the tracks do not depend on where they ran.
+``geometry.estimate_pair_geometry`` and ``guided.guided_matches``: one task per batch of
+image pairs) compute exactly what they compute in-process, so the tracks do not depend on
+where they ran.
 
 What stays on this process: reading and writing the database, the tracks (QuickMatch's tree
 is a union-find over the globally sorted edges; the game's selection reads the whole k-NN

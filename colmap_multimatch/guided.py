@@ -222,7 +222,7 @@ def strongest_pairs(geometry, max_pairs: int) -> np.ndarray:
 
 def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,
                    geometry, *, max_error: float, max_ratio: float, neighbours=None,
-                   max_listed: int = -1, max_pairs: int = -1, progress=None
+                   max_listed: int = -1, max_pairs: int = -1, progress=None, client=None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual, ratio-tested nearest descriptors within the epipolar band of every image pair
     with a geometry, for the ``queries`` features (against all features of the other image).
@@ -251,6 +251,9 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     progress : callable, optional
         Called with the number of image pairs done after each batch (all pairs, searched or
         not, are counted).
+    client : distributed.Client, optional
+        Search the batches of image pairs as Dask tasks there (:func:`guided_pairs`, each
+        with the features of its images only); the same matches.
 
     Returns
     -------
@@ -264,38 +267,104 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
         norms = np.asarray(descriptors.norms, np.float64).ravel()
     points = np.ascontiguousarray(points, np.float64)
     offsets = np.asarray(offsets, np.int64)
-    query_features = np.flatnonzero(queries).astype(np.int64)
-    query_offsets = np.searchsorted(query_features, offsets).astype(np.int64)
-    order, cell_start, origin, shape = _build_grid(points, offsets, _FEATURES_PER_CELL)
+    queries = np.asarray(queries, bool)
     image_index = np.repeat(np.arange(offsets.size - 1, dtype=np.int64), np.diff(offsets))
     if neighbours is None:
         neighbours, max_listed = np.zeros((0, 1), np.int64), -1
     neighbours = np.asarray(neighbours)
     keys = geometry.keys
     n = np.int64(geometry.num_images)
-    per_image = np.diff(query_offsets)
     searched = strongest_pairs(geometry, max_pairs)
     if progress is not None and searched.size < keys.size:
         progress(keys.size - searched.size)
+    batches = [searched[start:start + _PAIRS_PER_BATCH]
+               for start in range(0, searched.size, _PAIRS_PER_BATCH)]
+    settings = (float(max_error), float(max_ratio) ** 2, int(max_listed))
+    if client is None:
+        context = _Context(points, raw, norms, offsets, queries, neighbours, image_index)
+        results = (context.search(keys, rows, n, geometry.fundamentals, *settings)
+                   for rows in batches)
+    else:
+        from .cluster import map_tasks
+
+        results = map_tasks(guided_pairs, (_partition(rows, keys, n, geometry.fundamentals,
+                                                      points, raw, norms, offsets, queries,
+                                                      neighbours, image_index, settings)
+                                           for rows in batches), client)
     found_a, found_b, found_d = [], [], []
-    for start in range(0, searched.size, _PAIRS_PER_BATCH):
-        rows = searched[start:start + _PAIRS_PER_BATCH]
-        sizes = per_image[keys[rows] // n] + per_image[keys[rows] % n]
-        out_offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
-        total = int(out_offsets[-1])
-        out_a = np.empty(total, np.int64)
-        out_b = np.empty(total, np.int64)
-        out_d = np.empty(total, np.float32)
-        _guided_batch(rows, keys, n, geometry.fundamentals, points, raw, norms, query_offsets,
-                      query_features, float(max_error), float(max_ratio) ** 2, order,
-                      cell_start, origin, shape, neighbours, image_index, int(max_listed),
-                      out_offsets, out_a, out_b, out_d)
-        kept = out_a >= 0
-        found_a.append(out_a[kept])
-        found_b.append(out_b[kept])
-        found_d.append(out_d[kept])
+    for rows, (a, b, d) in zip(batches, results):
+        found_a.append(a)
+        found_b.append(b)
+        found_d.append(d)
         if progress is not None:
             progress(rows.size)
     if not found_a:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
     return np.concatenate(found_a), np.concatenate(found_b), np.concatenate(found_d)
+
+
+class _Context:
+    """The features of a set of images, their queries and their grids, searched pair by
+    pair (:meth:`search`): the whole collection in this process, or a Dask task's images."""
+
+    def __init__(self, points, raw, norms, offsets, queries, neighbours, image_index):
+        self.points, self.raw, self.norms, self.offsets = points, raw, norms, offsets
+        self.neighbours, self.image_index = neighbours, image_index
+        self.query_features = np.flatnonzero(queries).astype(np.int64)
+        self.query_offsets = np.searchsorted(self.query_features, offsets).astype(np.int64)
+        self.grid = _build_grid(points, offsets, _FEATURES_PER_CELL)
+
+    def search(self, keys, rows, num_images, fundamentals, max_error, max_ratio2, max_listed):
+        """Guided matches (a, b, distance) of the pairs ``keys[rows]`` (images as here)."""
+        per_image = np.diff(self.query_offsets)
+        sizes = per_image[keys[rows] // num_images] + per_image[keys[rows] % num_images]
+        out_offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
+        total = int(out_offsets[-1])
+        out_a = np.empty(total, np.int64)
+        out_b = np.empty(total, np.int64)
+        out_d = np.empty(total, np.float32)
+        order, cell_start, origin, shape = self.grid
+        _guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
+                      self.query_offsets, self.query_features, max_error, max_ratio2, order,
+                      cell_start, origin, shape, self.neighbours, self.image_index, max_listed,
+                      out_offsets, out_a, out_b, out_d)
+        kept = out_a >= 0
+        return out_a[kept], out_b[kept], out_d[kept]
+
+
+def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbour_images,
+                 members, max_error, max_ratio2, max_listed):
+    """One Dask task of guided matching: a batch of image pairs over the features of their
+    images only (rows ``members`` of the collection, images renumbered in order). Pure.
+
+    ``keys`` are the pairs as local images (lower * L + higher), ``neighbour_images`` the
+    local image of each feature's k-NN list entries (-1 elsewhere). Returns the matches as
+    collection rows, exactly those the in-process search finds for these pairs.
+    """
+    num_images = np.int64(offsets.size - 1)
+    local_index = np.arange(num_images, dtype=np.int64)  # neighbour_images holds images
+    context = _Context(points, raw, norms, offsets, queries, neighbour_images, local_index)
+    a, b, d = context.search(keys, np.arange(keys.size, dtype=np.int64), num_images,
+                             fundamentals, max_error, max_ratio2, max_listed)
+    return members[a], members[b], d
+
+
+def _partition(rows, keys, n, fundamentals, points, raw, norms, offsets, queries, neighbours,
+               image_index, settings) -> tuple:
+    """The arguments of :func:`guided_pairs` for the pairs ``rows``: their images' features
+    (in the collection's order, so ties break as in-process), pairs as local images."""
+    images = np.unique(np.concatenate([keys[rows] // n, keys[rows] % n]))
+    local = np.full(int(n), -1, np.int64)
+    local[images] = np.arange(images.size)
+    counts = offsets[images + 1] - offsets[images]
+    members = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in images])
+    local_offsets = np.r_[0, np.cumsum(counts)].astype(np.int64)
+    local_keys = local[keys[rows] // n] * images.size + local[keys[rows] % n]
+    if neighbours.shape[0]:
+        listed = neighbours[members]
+        neighbour_images = np.where(listed >= 0, local[image_index[np.maximum(listed, 0)]], -1)
+    else:
+        neighbour_images = np.zeros((0, 1), np.int64)
+    return (local_keys, np.ascontiguousarray(fundamentals[rows]), points[members],
+            raw[members], norms[members], local_offsets, queries[members], neighbour_images,
+            members, *settings)

@@ -118,7 +118,7 @@ def _completed_tracks(features: FeatureSet, labels: np.ndarray,
                                         options.geometry, min_num_inliers=min_num_inliers,
                                         num_threads=options.num_threads, client=client)
     if options.geometry.guided_matching:
-        labels = _guided_tracks(features, labels, gate, options, neighbours)
+        labels = _guided_tracks(features, labels, gate, options, neighbours, client)
         first, second = track_feature_pairs(labels, features.image_index)
     return labels, gate, first, second
 
@@ -163,7 +163,7 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: 
 
 
 def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.EpipolarGate,
-                   options: MultiMatchOptions, neighbours) -> np.ndarray:
+                   options: MultiMatchOptions, neighbours, client=None) -> np.ndarray:
     """The tracks extended by guided matching of the features in none (see
     :mod:`colmap_multimatch.guided`), nearest matches first."""
     from tqdm.auto import tqdm
@@ -174,7 +174,8 @@ def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
             gate.points, features.descriptors, features.offsets, labels < 0, gate.geometry,
             max_error=gate.max_error, max_ratio=options.geometry.guided_max_ratio,
             neighbours=neighbours, max_listed=options.geometry.guided_max_listed,
-            max_pairs=options.geometry.guided_max_num_pairs, progress=_checked(bar.update))
+            max_pairs=options.geometry.guided_max_num_pairs, progress=_checked(bar.update),
+            client=client)
     order = np.lexsort((b, a, distances))
     logger.info("guided matching: %d matches of %d features in no track", a.size,
                 int((labels < 0).sum()))

@@ -8,8 +8,16 @@ import pytest
 from test_neighbors import clustered
 
 from _helpers import copy_database, exact_options, read_raw_pairs, read_two_view_configs, two_views
-from colmap_multimatch import DaskOptions, NeighborBackend, NeighborOptions, cluster, match_database
-from colmap_multimatch.geometry import estimate_pair_geometry
+from colmap_multimatch import (
+    DaskOptions,
+    NeighborBackend,
+    NeighborOptions,
+    cluster,
+    guided,
+    match_database,
+)
+from colmap_multimatch.features import UnitRows
+from colmap_multimatch.geometry import PairGeometry, estimate_pair_geometry
 from colmap_multimatch.neighbors import knn_graph
 
 pytest.importorskip("distributed")
@@ -38,12 +46,23 @@ def test_map_tasks_keeps_the_order_and_runs_on_the_workers(client):
     assert list(cluster.map_tasks(lambda i: i * i, [(i,) for i in range(4)])) == [0, 1, 4, 9]
 
 
+def _stored_rows(descriptors):
+    """Unit rows as COLMAP stores SIFT: uint8 values, with their norms."""
+    x = np.asarray(descriptors, np.float64)
+    raw = np.round((x - x.min()) / (x.max() - x.min()) * 255).astype(np.uint8)
+    return UnitRows(raw, np.linalg.norm(raw.astype(np.float64), axis=1)
+                    .astype(np.float32)[:, None])
+
+
 def test_ivf_graph_on_dask_is_the_in_process_graph(client):
     rng = np.random.default_rng(4)
     fs = clustered(rng, num_images=8, num_clusters=3000, dim=32, noise=0.03)
     ivf = NeighborOptions(num_neighbors=10, backend=NeighborBackend.IVF, ivf_lists_per_sqrt=1.0)
-    here = knn_graph(fs.descriptors, fs.offsets, ivf, seed=3)
-    there = knn_graph(fs.descriptors, fs.offsets, ivf, seed=3, client=client)
+    # uint8 rows (as read from a database): exact Gram matrices, so the worker's BLAS (one
+    # thread there, two here: other summation orders) finds the very same distances.
+    descriptors = _stored_rows(fs.descriptors)
+    here = knn_graph(descriptors, fs.offsets, ivf, seed=3)
+    there = knn_graph(descriptors, fs.offsets, ivf, seed=3, client=client)
     # 24 000 points in ~155 cells: several partitions (groups of cells), so the tasks'
     # blocks of member rows are really mapped back.
     assert (here.indices >= 0).mean() > 0.99
@@ -69,6 +88,33 @@ def test_pair_geometry_on_dask_is_the_in_process_geometry(client):
     np.testing.assert_array_equal(there.keys, here.keys)
     np.testing.assert_array_equal(there.fundamentals, here.fundamentals)
     np.testing.assert_array_equal(there.num_inliers, here.num_inliers)
+
+
+def test_guided_matching_on_dask_is_the_in_process_search(client, monkeypatch):
+    rng = np.random.default_rng(8)
+    n = 200
+    p0, p1, f = two_views(rng, n)
+    base = rng.random((n, 64))
+    views = [np.clip(base + rng.normal(0, 0.03, base.shape), 0, 1) for _ in range(4)]
+    raw = np.vstack([np.round(v * 255).astype(np.uint8) for v in views])
+    descriptors = UnitRows(raw, np.linalg.norm(raw.astype(np.float64), axis=1)[:, None])
+    # Images 0 and 3 at the first camera, 1 and 2 at the second: every pair but (0, 3) and
+    # (1, 2) has a geometry, with its own inlier count (the pair budget has a choice).
+    points = np.vstack([p0, p1, p1, p0])
+    offsets = np.arange(5) * n
+    geometry = PairGeometry.from_pairs(4, [(0, 1), (0, 2), (3, 1), (3, 2)], [f, f, f, f],
+                                       [90, 60, 80, 70])
+    queries = rng.random(4 * n) < 0.6
+    neighbours = rng.integers(-1, 4 * n, (4 * n, 6))
+    monkeypatch.setattr(guided, "_PAIRS_PER_BATCH", 1)  # one task per image pair
+    for settings in ({}, {"neighbours": neighbours, "max_listed": 0}, {"max_pairs": 1}):
+        here = guided.guided_matches(points, descriptors, offsets, queries, geometry,
+                                     max_error=3.0, max_ratio=0.8, **settings)
+        there = guided.guided_matches(points, descriptors, offsets, queries, geometry,
+                                      max_error=3.0, max_ratio=0.8, client=client, **settings)
+        assert here[0].size > 50
+        for mine, theirs in zip(here, there):
+            np.testing.assert_array_equal(theirs, mine)
 
 
 def test_match_database_on_a_local_cluster_writes_the_same_matches(box_db, tmp_path):

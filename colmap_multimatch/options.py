@@ -334,8 +334,9 @@ class GameOptions(_Options):
 class DaskOptions(_Options):
     """Where the heavy stages run: in this process (the default), or as Dask tasks
     (``dask.distributed``) on a local cluster or on the cluster a scheduler address names.
-    Dask runs the IVF k-NN graph (one task per group of quantiser cells) and the two-view
-    geometries (one task per batch of image pairs); the tracks are the same as in-process."""
+    Dask runs the IVF k-NN graph (one task per group of quantiser cells), the two-view
+    geometries and guided matching (one task per batch of image pairs); the tracks are the
+    same as in-process."""
 
     scheduler_address: str = _opt("", "Address of a running Dask scheduler "
                                   "(tcp://host:8786): the heavy stages run on its workers.")

@@ -354,13 +354,13 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
             group_end += 1
         groups.append((group_start, group_end))
 
-    # With whole_block every group reads it (no copy); otherwise (on Dask, or rows kept as
-    # stored past _WHOLE_MAX_BYTES) a group gets the block of its members, converted.
+    # With whole_block every group reads it (no copy), its norms and scales made once;
+    # otherwise (on Dask, or rows kept as stored past _WHOLE_MAX_BYTES) a group gets the
+    # block of its members, converted.
     whole = whole_block is not None
-    if exact:
-        squared_norms = squared_all
-    else:
-        squared_norms = np.einsum("ij,ij->i", whole_block, whole_block) if whole else None
+    if whole and not exact:
+        squared_all = np.einsum("ij,ij->i", whole_block, whole_block)
+        scale_all = np.ones(num_points, np.float32)
     all_rows = np.arange(num_points)
     marked = None if whole else np.zeros(num_points, bool)
     position = None if whole else np.empty(num_points, np.int64)
@@ -376,19 +376,17 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
                  list_start[first:last + 1] - list_start[first])
         if whole:
             return (whole_block, all_rows, image_of, queries, cells[0], listed, cells[1], k,
-                    squared_norms, scale_all)
+                    squared_all, scale_all)
         # Every query is listed in its own (nearest) cell, so the members are the listed
         # rows: marked in a scratch array rather than sorted (np.unique), in row order.
         marked[listed] = True
         members = np.flatnonzero(marked)
         marked[members] = False
         position[members] = np.arange(members.size)
-        if exact:
-            return (descriptors.raw[members].astype(np.float32), members, image_of[members],
-                    position[queries], cells[0], position[listed], cells[1], k,
-                    squared_all[members], scale_all[members])
-        return (descriptors[members], members, image_of[members], position[queries],
-                cells[0], position[listed], cells[1], k)
+        block = descriptors.raw[members].astype(np.float32) if exact else descriptors[members]
+        known = (squared_all[members], scale_all[members]) if exact else ()  # else: the block's
+        return (block, members, image_of[members], position[queries], cells[0],
+                position[listed], cells[1], k, *known)
 
     num_images = len(offsets) - 1
     reported = 0

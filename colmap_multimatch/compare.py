@@ -48,7 +48,6 @@ import pycolmap
 from . import database as db
 from . import workspace as ws
 from .evaluate import evaluate_matches
-from .mapping import collection_mapping_options
 from .matcher import match_database
 from .options import ExtractionOptions, Method, MultiMatchOptions
 from .reconstruct import ensure_features, list_images, load_ground_truth
@@ -216,7 +215,6 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
         seconds_matching = time.perf_counter() - start
         row, best = evaluate_matches(database_path, image_path, folder / "sparse", truth,
                                      features=feature_set,
-                                     mapping_options=collection_mapping_options(names),
                                      progress=options.progress)
         row["seconds_matching"] = seconds_matching
         if truth is not None:

@@ -265,6 +265,25 @@ def image_names(database_path: str | os.PathLike) -> list[str]:
     return [name for (name,) in _query_without_writing(database_path, "SELECT name FROM images")]
 
 
+def image_ids_and_names(database_path: str | os.PathLike) -> list[tuple[int, str]]:
+    """(image_id, name) of every image of a database, read without writing to it."""
+    return [(int(i), name) for i, name in
+            _query_without_writing(database_path, "SELECT image_id, name FROM images")]
+
+
+def verified_image_pairs(database_path: str | os.PathLike, min_num_inliers: int = 1
+                         ) -> np.ndarray:
+    """(P, 2) image ids of the pairs whose two-view geometry holds at least
+    ``min_num_inliers`` inlier matches, read without writing to the database."""
+    rows = _query_without_writing(
+        database_path, "SELECT pair_id FROM two_view_geometries WHERE rows >= "
+        f"{max(1, int(min_num_inliers))}")
+    pair_ids = np.array([pair_id for (pair_id,) in rows], dtype=np.int64)
+    # COLMAP's pair id: image_id1 * kMaxNumImages + image_id2, kMaxNumImages = 2^31 - 1.
+    second = pair_ids % 2147483647
+    return np.stack([(pair_ids - second) // 2147483647, second], axis=1)
+
+
 #: The tables a matcher run reads (and COLMAP's verification needs), and the ones it writes.
 _REQUIRED_TABLES = ("cameras", "images", "keypoints", "descriptors", "matches",
                     "two_view_geometries")

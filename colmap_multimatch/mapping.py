@@ -4,13 +4,23 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
+import tempfile
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
-from .database import count_verified_pairs, open_database, run_in_thread
+from .database import (
+    count_verified_pairs,
+    image_ids_and_names,
+    open_database,
+    run_in_thread,
+    verified_image_pairs,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -51,19 +61,59 @@ def summarize_model(index: int, reconstruction: pycolmap.Reconstruction,
     )
 
 
-def collection_mapping_options(image_names) -> pycolmap.IncrementalPipelineOptions:
-    """pycolmap's mapping options for a collection of several scenes, one folder each
-    (``scene/image.jpg``): a model is kept from the size of the smallest folder up, not from
-    COLMAP's 10 images (``min_model_size``), so that a scene of 8 images that is kept when
-    reconstructed alone is kept inside the collection too. One folder: COLMAP's defaults."""
-    options = pycolmap.IncrementalPipelineOptions()
-    sizes: dict[str, int] = {}
-    for name in image_names:
-        folder = str(name).rsplit("/", 1)[0] if "/" in str(name) else ""
-        sizes[folder] = sizes.get(folder, 0) + 1
-    if len(sizes) > 1:
-        options.min_model_size = max(2, min(options.min_model_size, min(sizes.values())))
-    return options
+def folder_of(name: str) -> str:
+    """The folder of an image name (``scene/image.jpg`` -> ``scene``; no folder: "")."""
+    return name.rsplit("/", 1)[0] if "/" in name else ""
+
+
+def view_graph_components(database_path: str | os.PathLike, min_num_matches: int
+                          ) -> list[list[str]]:
+    """Image names of each connected component of the verified view graph, largest first.
+
+    An edge is an image pair with at least ``min_num_matches`` inlier matches, as the
+    mapper's database cache loads them; images of no such pair are left out. Read without
+    writing to the database.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    images = image_ids_and_names(database_path)
+    pairs = verified_image_pairs(database_path, min_num_matches)
+    if not images or not len(pairs):
+        return []
+    ids = np.array([image_id for image_id, _ in images], dtype=np.int64)
+    names = [name for _, name in images]
+    order = np.argsort(ids)
+    first, second = pairs[:, 0], pairs[:, 1]
+    rows = order[np.searchsorted(ids, first, sorter=order)]
+    cols = order[np.searchsorted(ids, second, sorter=order)]
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(ids), len(ids)))
+    _, labels = connected_components(graph, directed=False)
+    degree = np.bincount(np.concatenate([rows, cols]), minlength=len(ids))
+    components: dict[int, list[str]] = {}
+    for index in np.flatnonzero(degree):
+        components.setdefault(int(labels[index]), []).append(names[index])
+    return sorted((sorted(c) for c in components.values()), key=lambda c: (-len(c), c[0]))
+
+
+def kept_models(models: list[list[str]], num_images: int, min_model_size: int) -> list[int]:
+    """Which models of a collection to keep: COLMAP's rule over the whole collection (a model
+    of at least ``min(min_model_size, 0.8 * num_images)`` registered images), and besides it
+    each folder's largest model (most registered images of that folder), as COLMAP keeps a
+    scene's first model when the scene is mapped alone, whatever its size.
+
+    ``models`` holds each model's registered image names, largest model first. Returns the
+    kept models' positions, in order.
+    """
+    threshold = min(min_model_size, 0.8 * num_images)
+    keep = {i for i, names in enumerate(models) if len(names) >= threshold}
+    best: dict[str, tuple[int, int]] = {}
+    for i, names in enumerate(models):
+        for folder, count in Counter(folder_of(n) for n in names).items():
+            if count > best.get(folder, (0, -1))[0]:
+                best[folder] = (count, i)
+    keep.update(i for _, i in best.values())
+    return sorted(keep)
 
 
 def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.PathLike,
@@ -73,9 +123,17 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
                         ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
     """pycolmap's incremental mapper on a matched database, with a progress bar.
 
+    When the verified view graph falls apart into several connected components (a folder
+    of unrelated scenes), each component is mapped on its own, as if it were the whole
+    database (``IncrementalPipelineOptions.image_names``): no component waits on another's
+    bundle adjustments, and COLMAP's model-size rule does not discard a small scene's only
+    model because a larger scene shares the folder. The models kept are ``kept_models``'s.
+    One component, ``image_names`` given, or ``multiple_models`` off: COLMAP's own run.
+
     Returns
     -------
-    reconstructions : {index: pycolmap.Reconstruction}, written to ``output_path/<index>``
+    reconstructions : {index: pycolmap.Reconstruction}, written to ``output_path/<index>``,
+        index 0 the largest
     summaries : list of ModelSummary, largest model first
     seconds : float
     """
@@ -90,20 +148,63 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
     output = Path(output_path)
     output.mkdir(parents=True, exist_ok=True)
     options = options or pycolmap.IncrementalPipelineOptions()
+    components = ([] if options.image_names or not options.multiple_models else
+                  [c for c in view_graph_components(database_path, options.min_num_matches)
+                   if len(c) >= 2])
     start = time.perf_counter()
-    result: list = []
     with tqdm(total=num_images, desc="incremental mapping", unit="image",
               disable=not progress, leave=False) as bar:
-        def next_image() -> None:
-            bar.update(1)
         callbacks = ({"initial_image_pair_callback": lambda: bar.update(2),
-                      "next_image_callback": next_image} if progress else {})
-        # In a worker thread, so that Ctrl-C and SIGTERM reach the main thread at once (the
-        # callbacks run in the worker, never raising into COLMAP).
-        run_in_thread(lambda: result.append(pycolmap.incremental_mapping(
-            str(database_path), str(image_path), str(output), options=options, **callbacks)))
-    reconstructions = result[0]
+                      "next_image_callback": lambda: bar.update(1)} if progress else {})
+        if len(components) <= 1:
+            reconstructions = _map(database_path, image_path, output, options, callbacks)
+        else:
+            reconstructions = _map_components(database_path, image_path, output, options,
+                                              callbacks, components, num_images)
     seconds = time.perf_counter() - start
     summaries = [summarize_model(index, rec, num_images) for index, rec in reconstructions.items()]
     summaries.sort(key=lambda s: (-s.num_registered_images, -s.num_points3D))
     return reconstructions, summaries, seconds
+
+
+def _map(database_path, image_path, output: Path, options, callbacks
+         ) -> dict[int, pycolmap.Reconstruction]:
+    result: list = []
+    # In a worker thread, so that Ctrl-C and SIGTERM reach the main thread at once (the
+    # callbacks run in the worker, never raising into COLMAP).
+    run_in_thread(lambda: result.append(pycolmap.incremental_mapping(
+        str(database_path), str(image_path), str(output), options=options, **callbacks)))
+    return result[0]
+
+
+def _map_components(database_path, image_path, output: Path, options, callbacks,
+                    components: list[list[str]], num_images: int
+                    ) -> dict[int, pycolmap.Reconstruction]:
+    """Each component mapped alone into a hidden folder of ``output`` (removed on any exit),
+    then the kept models written to ``output/<index>``, largest first."""
+    models: list[pycolmap.Reconstruction] = []
+    with tempfile.TemporaryDirectory(dir=output, prefix=".components-") as scratch:
+        for k, names in enumerate(components):
+            component_options = pycolmap.IncrementalPipelineOptions(options.todict())
+            component_options.image_names = names
+            folder = Path(scratch) / str(k)
+            folder.mkdir()
+            start = time.perf_counter()
+            models.extend(_map(database_path, image_path, folder, component_options,
+                               callbacks).values())
+            logger.info("view-graph component %d (%d images): mapped in %.1f s", k, len(names),
+                        time.perf_counter() - start)
+            shutil.rmtree(folder)  # written by pycolmap; only the returned models are kept
+    models = [m for m in models if m.num_reg_images()]
+    models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
+    registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
+    kept = kept_models(registered, num_images, options.min_model_size)
+    logger.info("mapped %d view-graph components into %d models; kept %d", len(components),
+                len(models), len(kept))
+    reconstructions = {}
+    for index, position in enumerate(kept):
+        folder = output / str(index)
+        folder.mkdir(parents=True, exist_ok=True)
+        models[position].write(str(folder))
+        reconstructions[index] = models[position]
+    return reconstructions

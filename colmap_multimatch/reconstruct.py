@@ -225,7 +225,7 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
     from . import __version__
     from . import workspace as ws
     from .evaluate import best_model_auc
-    from .mapping import collection_mapping_options, incremental_mapping
+    from .mapping import incremental_mapping
 
     options = options or MultiMatchOptions()
     options.check()
@@ -287,8 +287,7 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
         staging = lock.staged("sparse")
         logger.info("stage: mapping")
         reconstructions, models, seconds = incremental_mapping(
-            database_path, image_path, staging, collection_mapping_options(names),
-            progress=options.progress)
+            database_path, image_path, staging, progress=options.progress)
         report.timings["mapping"] = seconds
         report.models = [m.todict() for m in models]
         if not models:

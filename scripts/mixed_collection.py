@@ -5,8 +5,9 @@ The collection is ``<work>/images/<scene>/<image>`` (links to the shared files),
 once with one camera per folder (``--ImageReader.single_camera_per_folder 1``, pycolmap's
 CameraMode.PER_FOLDER; full-size images as scripts/benchmark.py). Each matcher then runs on
 its own copy as a user runs it (a child process, whole wall time, peak memory), followed by
-pycolmap's incremental mapping (timed; models kept from the smallest scene's size up,
-mapping.collection_mapping_options, as ``reconstruct`` does for a folder of scenes).
+pycolmap's incremental mapping (timed; as ``reconstruct`` maps: each connected component
+of the verified view graph alone, each folder keeping at least its largest model,
+mapping.incremental_mapping).
 Reported: verified image pairs that join two scenes, models that mix scenes, and per scene
 the images registered and the relative-pose AUC against its own gt_colmap (names prefixed by
 the folder), beside the figures of the scene matched alone when --alone names a benchmark
@@ -30,10 +31,7 @@ from benchmark import SCENES, cross_scene_pairs, image_names, match_copy  # noqa
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.evaluate import collection_scores  # noqa: E402
-from colmap_multimatch.mapping import (  # noqa: E402
-    collection_mapping_options,
-    incremental_mapping,
-)
+from colmap_multimatch.mapping import incremental_mapping  # noqa: E402
 from colmap_multimatch.options import ExtractionOptions  # noqa: E402
 from colmap_multimatch.reconstruct import IMAGE_EXTENSIONS, extract_features  # noqa: E402
 
@@ -92,8 +90,7 @@ def main(argv=None) -> int:
         names = image_names(database)
         cross = cross_scene_pairs(names, inliers)
         reconstructions, _, seconds_mapping = incremental_mapping(
-            database, args.work_dir / "images", folder / "sparse",
-            collection_mapping_options(names.values()), progress=False)
+            database, args.work_dir / "images", folder / "sparse", progress=False)
         scores = collection_scores(list(reconstructions.values()), truths)
         row = {"method": method, "seconds_matching": seconds, "peak_mib": peak,
                "seconds_mapping": seconds_mapping, "verified_pairs": len(inliers),

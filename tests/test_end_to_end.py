@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -209,13 +210,71 @@ def test_game_method_reconstructs_the_sample_scene(box_db, box_scene, tmp_path):
     assert pose_auc(errors)[5] > 80.0
 
 
-def test_models_of_a_folder_of_scenes_are_kept_from_the_smallest_scene_up():
-    from colmap_multimatch.mapping import collection_mapping_options
+def test_kept_models_are_colmaps_rule_plus_each_folders_largest():
+    from colmap_multimatch.mapping import kept_models
 
-    default = pycolmap.IncrementalPipelineOptions().min_model_size
-    one_scene = [f"img{i}.jpg" for i in range(5)]
-    assert collection_mapping_options(one_scene).min_model_size == default
-    scenes = [f"a/{i}.jpg" for i in range(8)] + [f"b/{i}.jpg" for i in range(40)]
-    assert collection_mapping_options(scenes).min_model_size == min(default, 8)
-    large = [f"a/{i}.jpg" for i in range(30)] + [f"b/{i}.jpg" for i in range(40)]
-    assert collection_mapping_options(large).min_model_size == default
+    big = [f"a/{i}" for i in range(12)]
+    # One folder: COLMAP's rule (>= min(10, 0.8 N)); the largest model is kept whatever its size.
+    assert kept_models([big, big[:3]], 40, 10) == [0]
+    assert kept_models([big[:4], big[4:7]], 40, 10) == [0]
+    assert kept_models([big, big[:10], big[:9]], 40, 10) == [0, 1]
+    # Small collections: 0.8 N below min_model_size.
+    assert kept_models([big[:6], big[6:11]], 6, 10) == [0, 1]
+    # Several folders: each keeps its largest model; the second-largest of b is dropped.
+    b = [f"b/{i}" for i in range(5)]
+    assert kept_models([big, b[:3], b[3:], ["c/0", "c/1"]], 40, 10) == [0, 1, 3]
+    # A model counts for the folder it holds most images of.
+    mixed = big[:2] + b
+    assert kept_models([big, mixed], 40, 10) == [0, 1]
+
+
+def _split_box(database: Path, images: Path, tmp_path: Path, *, folders: bool) -> Path:
+    """The matched sample scene cut into two unrelated halves (no geometry between images
+    1-5 and 6-10), the halves in folders a/ and b/ if ``folders``."""
+    import sqlite3
+
+    from colmap_multimatch.database import image_ids_and_names
+
+    halves = {i: "a" if k < 5 else "b"
+              for k, (i, _) in enumerate(sorted(image_ids_and_names(database),
+                                                key=lambda item: item[1]))}
+    linked = tmp_path / "linked"
+    with sqlite3.connect(database) as connection:
+        for pair_id, in connection.execute("SELECT pair_id FROM two_view_geometries").fetchall():
+            first, second = pycolmap.pair_id_to_image_pair(pair_id)
+            if halves[first] != halves[second]:
+                connection.execute("DELETE FROM two_view_geometries WHERE pair_id = ?",
+                                   (pair_id,))
+        for image_id, name in connection.execute("SELECT image_id, name FROM images").fetchall():
+            new = f"{halves[image_id]}/{name}" if folders else name
+            connection.execute("UPDATE images SET name = ? WHERE image_id = ?", (new, image_id))
+            (linked / new).parent.mkdir(parents=True, exist_ok=True)
+            (linked / new).symlink_to((images / name).resolve())
+    return linked
+
+
+@pytest.mark.parametrize("folders", [True, False])
+def test_unrelated_components_are_mapped_alone_and_each_folder_keeps_its_model(
+        box_db, box_scene, tmp_path, folders):
+    """Two view-graph components of 5 images: each is mapped on its own; in folders a/ and b/
+    each folder keeps its model (COLMAP alone keeps a scene's only model), in one folder the
+    second 5-image model falls under COLMAP's min(10, 0.8 * 10) and is dropped."""
+    from colmap_multimatch.mapping import incremental_mapping, view_graph_components
+
+    match_database(box_db, options())
+    images = _split_box(box_db, box_scene / "images", tmp_path, folders=folders)
+    components = view_graph_components(box_db, 15)
+    assert [len(c) for c in components] == [5, 5]
+    assert len({n.split("/")[0] for n in components[0]}) == 1 or not folders
+    output = tmp_path / "sparse"
+    reconstructions, models, _ = incremental_mapping(box_db, images, output, progress=False)
+    registered = [sorted(reconstructions[m.index].images[i].name
+                         for i in reconstructions[m.index].reg_image_ids()) for m in models]
+    assert len(models) == (2 if folders else 1)
+    assert all(len(names) == 5 for names in registered)
+    if folders:
+        assert sorted({n.split("/")[0] for n in names}.pop() for names in registered) == ["a", "b"]
+    assert sorted(p.name for p in output.iterdir()) == [str(i) for i in range(len(models))]
+    for index in reconstructions:
+        assert pycolmap.Reconstruction(str(output / str(index))).num_reg_images() == 5
+

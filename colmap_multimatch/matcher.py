@@ -114,9 +114,13 @@ def _completed_tracks(features: FeatureSet, labels: np.ndarray,
     first, second = track_feature_pairs(labels, features.image_index)
     if gate is None:
         return labels, gate, first, second
+    putative = gate.putative
     gate = geometry.complete_view_graph(gate, first, second, features.image_index,
                                         options.geometry, min_num_inliers=min_num_inliers,
                                         num_threads=options.num_threads, client=client)
+    if options.geometry.merge_tracks and putative is not None:
+        labels = _merged_tracks(features, labels, gate, putative, options)
+        first, second = track_feature_pairs(labels, features.image_index)
     if options.geometry.guided_matching:
         labels = _guided_tracks(features, labels, gate, options, neighbours, client)
         first, second = track_feature_pairs(labels, features.image_index)
@@ -160,6 +164,29 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: 
     labels = drop_short_tracks(labels, options.min_track_length)
     check_tracks(labels, features.image_index)
     return labels, gate
+
+
+def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.EpipolarGate,
+                   putative: tuple, options: MultiMatchOptions) -> np.ndarray:
+    """Tracks of one 3D point that the clustering left apart, joined: a putative match (a
+    cross-image mutual nearest neighbour under Lowe's ratio, what the geometries were
+    estimated from) of two features of two tracks, within a geometry of the completed view
+    graph, joins the tracks where the union still holds one feature per image and agrees
+    with every geometry between its images (EC2, EC3); nearest matches first."""
+    a, b, distances = putative
+    keep = (labels[a] >= 0) & (labels[b] >= 0) & (labels[a] != labels[b])
+    a, b, distances = a[keep], b[keep], distances[keep]
+    keep = gate.admits(a, b, features.image_index)
+    a, b, distances = a[keep], b[keep], distances[keep]
+    order = np.lexsort((b, a, distances))
+    max_hops = options.quickmatch.max_hops if options.method == Method.QUICKMATCH else 0
+    merged = extend_tracks(labels, a[order], b[order], features.image_index,
+                           num_images=features.num_images, gate=gate, max_hops=max_hops,
+                           new_tracks=False,
+                           min_agreement=options.geometry.merge_min_agreement)
+    logger.info("track merging: %d candidate matches; %d tracks -> %d", a.size,
+                np.unique(labels[labels >= 0]).size, np.unique(merged[merged >= 0]).size)
+    return merged
 
 
 def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.EpipolarGate,

@@ -183,6 +183,14 @@ class GeometryOptions(_Options):
                                  "epipolar_max_error, guided_max_ratio), and extend the tracks "
                                  "with those matches (as COLMAP's guided_matching); needs the "
                                  "epipolar gate.")
+    merge_tracks: bool = _opt(True, "Join two tracks that a putative match (a cross-image "
+                              "mutual nearest neighbour under max_ratio) within a geometry "
+                              "links, where the union keeps one feature per image and agrees "
+                              "with every geometry between its images: one 3D point the "
+                              "clustering split; needs the epipolar gate.")
+    merge_min_agreement: float = _opt(0.5, "Track merging: the share of the two tracks' "
+                                      "cross pairs with a geometry that must agree with it "
+                                      "(1 = all, as the clustering's EC3).")
     guided_new_tracks: bool = _opt(True, "Guided matches of two features in no track make "
                                    "new tracks; 0 = guided matches only extend tracks.")
     guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
@@ -211,6 +219,8 @@ class GeometryOptions(_Options):
                  ">= -1")
         _require(self.guided_max_num_pairs >= -1, "guided_max_num_pairs",
                  self.guided_max_num_pairs, ">= -1")
+        _require(0 < self.merge_min_agreement <= 1, "merge_min_agreement",
+                 self.merge_min_agreement, "in (0, 1]")
         _require(0 < self.guided_max_ratio <= 1, "guided_max_ratio", self.guided_max_ratio,
                  "in (0, 1]")
 

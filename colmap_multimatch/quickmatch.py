@@ -191,11 +191,15 @@ def _find(root, x):
 
 @numba.njit(cache=True)
 def _consistent(head_a, head_b, next_member, image_index, points, num_images, keys,
-                fundamentals, max_error, reach):
+                fundamentals, max_error, reach, min_agreement):
     """EC3: every cross pair of the two clusters whose images have a geometry is within
     ``max_error`` px of its epipolar lines, and (with a (I, I) ``reach``) every other cross
-    pair of images is near in the view graph."""
+    pair of images is near in the view graph. With ``min_agreement`` below 1, that share of
+    the cross pairs with a geometry (at least one) suffices."""
     limited = reach.shape[0] > 0
+    strict = min_agreement >= 1.0
+    agree = 0
+    disagree = 0
     m = head_a
     while m != -1:
         n = head_b
@@ -203,12 +207,16 @@ def _consistent(head_a, head_b, next_member, image_index, points, num_images, ke
             error = epipolar_error(points, keys, fundamentals, num_images, m, n,
                                    image_index[m], image_index[n])
             if error > max_error:
-                return False
-            if error < 0.0 and limited and not reach[image_index[m], image_index[n]]:
+                if strict:
+                    return False
+                disagree += 1
+            elif error >= 0.0:
+                agree += 1
+            elif limited and not reach[image_index[m], image_index[n]]:
                 return False
             n = next_member[n]
         m = next_member[m]
-    return True
+    return strict or (agree >= 1 and agree >= min_agreement * (agree + disagree))
 
 
 @numba.njit(cache=True)
@@ -241,7 +249,7 @@ def _clusters(labels):
 @numba.njit(cache=True)
 def _break_tree(edge_order, child, parent, edge_length, image_index, distinctiveness,
                 rho_edge, num_images, points, keys, fundamentals, max_error, reach,
-                initial_labels, min_larger_size):
+                initial_labels, min_larger_size, min_agreement):
     num_points = image_index.shape[0]
     root, size, head, tail, next_member = _clusters(initial_labels)
     min_distinctiveness = distinctiveness.astype(np.float64).copy()
@@ -279,7 +287,7 @@ def _break_tree(edge_order, child, parent, edge_length, image_index, distinctive
             continue
         if max_error >= 0.0 and not _consistent(head[a], head[b], next_member, image_index,
                                                 points, num_images, keys, fundamentals,
-                                                max_error, reach):
+                                                max_error, reach, min_agreement):
             continue
         root[b] = a
         size[a] += size[b]
@@ -332,7 +340,7 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
                               float(rho_edge), int(max(num_images, 1)),
                               *_gate_arrays(gate, int(max(num_images, 1))),
                               view_graph_reach(gate, max_hops),
-                              np.full(num_points, -1, np.int64), 1)
+                              np.full(num_points, -1, np.int64), 1, 1.0)
     return _track_labels(roots, size)
 
 
@@ -351,13 +359,15 @@ def _track_labels(roots: np.ndarray, size: np.ndarray) -> np.ndarray:
 
 def extend_tracks(labels: np.ndarray, a: np.ndarray, b: np.ndarray, image_index: np.ndarray,
                   *, num_images: int, gate: EpipolarGate, max_hops: int = 0,
-                  new_tracks: bool = True) -> np.ndarray:
+                  new_tracks: bool = True, min_agreement: float = 1.0) -> np.ndarray:
     """The tracks ``labels`` extended by the matches (a, b), in their order, under EC2 and
     EC3 (and the ``max_hops`` reach, as :func:`break_tree`): a match joins its two tracks
     (or features alone) only if the union still holds one feature per image and agrees with
     every two-view geometry. The tracks themselves are kept whole. With ``new_tracks``
     False a match of two features that are both in no track is skipped (a feature then
-    joins a track only where it agrees with all of the track's geometries).
+    joins a track only where it agrees with all of the track's geometries). With
+    ``min_agreement`` below 1, two tracks join where that share of their cross pairs with a
+    geometry agree with it (see ``merge_edges``).
 
     Returns
     -------
@@ -368,7 +378,7 @@ def extend_tracks(labels: np.ndarray, a: np.ndarray, b: np.ndarray, image_index:
         return labels.copy()
     roots, size = merge_edges(a, b, image_index, num_images=num_images, gate=gate,
                               reach=view_graph_reach(gate, max_hops), initial_labels=labels,
-                              new_tracks=new_tracks)
+                              new_tracks=new_tracks, min_agreement=min_agreement)
     return _track_labels(roots, size)
 
 
@@ -423,13 +433,15 @@ def _gate_arrays(gate: EpipolarGate | None, num_images: int) -> tuple:
 
 def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, *,
                 num_images: int, gate: EpipolarGate | None = None, reach=_NO_REACH,
-                initial_labels=None, new_tracks: bool = True
+                initial_labels=None, new_tracks: bool = True, min_agreement: float = 1.0
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Union-find over edges in the given order under EC2 (and EC3 with a ``gate``, the
     ``reach`` of :func:`view_graph_reach`), without EC1: the tree breaking's merge rule for
     edges that carry no descriptor distance (the game's overlapping multi-features, the
     guided matches of :func:`extend_tracks`), from the clusters ``initial_labels`` (none:
     every feature alone); with ``new_tracks`` False an edge of two features alone is skipped.
+    With ``min_agreement`` m < 1, EC3 asks only that a share m of the cross pairs with a
+    geometry (at least one) be within it (EC2 and the reach still hold for all).
 
     Returns
     -------
@@ -446,7 +458,8 @@ def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, 
     return _break_tree(edges, child, np.asarray(parent, np.int64), np.zeros(child.size),
                        np.asarray(image_index, np.int64), np.ones(image_index.shape[0]), 1.0,
                        num_images, *_gate_arrays(gate, num_images), reach,
-                       np.asarray(initial_labels, np.int64), 1 if new_tracks else 2)
+                       np.asarray(initial_labels, np.int64), 1 if new_tracks else 2,
+                       float(min_agreement))
 
 
 def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int,

@@ -209,6 +209,32 @@ def test_extend_tracks_keeps_tracks_whole_and_joins_only_consistent_features():
                           gate=gate, new_tracks=False) == -1).all()
 
 
+
+def test_two_tracks_join_where_the_share_of_agreeing_cross_pairs_suffices():
+    """Track {0, 1} (images 0, 1, row 100) and track {2, 3} (image 2 on row 110, image 3 on
+    row 100): of the four cross pairs with a geometry, two agree. All must agree by default;
+    half suffices with min_agreement 0.5; a track holding a second feature of image 1 never
+    joins (EC2)."""
+    F = np.array([[0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # lines are image rows
+    pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
+    geometry = PairGeometry.from_pairs(4, pairs, [F] * len(pairs), [50] * len(pairs))
+    points = np.array([[10.0, 100.0], [30.0, 100.5], [50.0, 110.0], [70.0, 100.0],
+                       [40.0, 100.0]])
+    image_index = np.array([0, 1, 2, 3, 1])
+    gate = EpipolarGate(points, geometry, 3.0)
+    labels = np.array([0, 0, 1, 1, -1])
+    a, b = np.array([0]), np.array([3])
+
+    def joined(min_agreement, labels=labels):
+        out = extend_tracks(labels, a, b, image_index, num_images=4, gate=gate,
+                            new_tracks=False, min_agreement=min_agreement)
+        return out[0] == out[3]
+
+    assert not joined(1.0)
+    assert joined(0.5)
+    assert not joined(0.6)
+    assert not joined(0.5, np.array([0, 0, 1, 1, 1]))  # image 1 twice
+
 def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
     """5 neighbours per feature over 24 images: the k-NN lists miss views of many points
     (as a large collection's lists do); guided matching writes more of the true

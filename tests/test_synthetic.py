@@ -91,6 +91,27 @@ def test_the_matcher_scored_against_the_ground_truth(collection, tmp_path):
     assert all(scene[a] == scene[b] for a, b in inliers)  # no pair joins two scenes
 
 
+
+def test_track_merging_joins_split_points_without_losing_precision(collection, tmp_path):
+    """Merging the tracks that a putative match within a geometry links (the default) finds
+    more of the true correspondences than the clustering's tracks alone, as precisely."""
+    import shutil
+    from dataclasses import replace
+
+    figures = {}
+    for merge in (False, True):
+        database = tmp_path / f"merge_{merge}.db"
+        shutil.copyfile(collection.database_path, database)
+        opts = options()
+        opts = replace(opts, geometry=replace(opts.geometry, merge_tracks=merge))
+        summary = match_database(database, opts)
+        figures[merge] = (*match_precision_recall(collection.point_ids,
+                                                  read_raw_matches(database))[:2],
+                          summary.num_tracks)
+    (p_off, r_off, t_off), (p_on, r_on, t_on) = figures[False], figures[True]
+    assert t_on < t_off  # tracks were joined
+    assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, figures
+
 def test_precision_recall_definition_on_a_hand_made_case():
     ids = {1: np.array([0, 1, 2, -1]), 2: np.array([1, 0, 5, 2]), 3: np.array([7, 8, 9, 0])}
     # Correspondences: point 0 in images 1, 2, 3 (3 pairs), 1 in 1-2, 2 in 1-2: 5 in all.

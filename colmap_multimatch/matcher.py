@@ -171,22 +171,28 @@ def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
     """Tracks of one 3D point that the clustering left apart, joined: a putative match (a
     cross-image mutual nearest neighbour under Lowe's ratio, what the geometries were
     estimated from) of two features of two tracks, within a geometry of the completed view
-    graph, joins the tracks where the union still holds one feature per image and agrees
-    with every geometry between its images (EC2, EC3); nearest matches first."""
+    graph, joins the tracks where the union still holds one feature per image (EC2) and
+    ``Geometry.merge_min_agreement`` of its cross pairs with a geometry agree with it (EC3
+    relaxed); nearest matches first."""
     a, b, distances = putative
     keep = (labels[a] >= 0) & (labels[b] >= 0) & (labels[a] != labels[b])
     a, b, distances = a[keep], b[keep], distances[keep]
     keep = gate.admits(a, b, features.image_index)
     a, b, distances = a[keep], b[keep], distances[keep]
     order = np.lexsort((b, a, distances))
-    max_hops = options.quickmatch.max_hops if options.method == Method.QUICKMATCH else 0
     merged = extend_tracks(labels, a[order], b[order], features.image_index,
-                           num_images=features.num_images, gate=gate, max_hops=max_hops,
-                           new_tracks=False,
+                           num_images=features.num_images, gate=gate,
+                           max_hops=_max_hops(options), new_tracks=False,
                            min_agreement=options.geometry.merge_min_agreement)
-    logger.info("track merging: %d candidate matches; %d tracks -> %d", a.size,
-                np.unique(labels[labels >= 0]).size, np.unique(merged[merged >= 0]).size)
+    if logger.isEnabledFor(logging.INFO):  # two sorts of every label: only when logged
+        logger.info("track merging: %d candidate matches; %d tracks -> %d", a.size,
+                    np.unique(labels[labels >= 0]).size, np.unique(merged[merged >= 0]).size)
     return merged
+
+
+def _max_hops(options: MultiMatchOptions) -> int:
+    """The view-graph reach of a track that extends or joins tracks: QuickMatch's."""
+    return options.quickmatch.max_hops if options.method == Method.QUICKMATCH else 0
 
 
 def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.EpipolarGate,
@@ -206,10 +212,9 @@ def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
     order = np.lexsort((b, a, distances))
     logger.info("guided matching: %d matches of %d features in no track", a.size,
                 int((labels < 0).sum()))
-    max_hops = options.quickmatch.max_hops if options.method == Method.QUICKMATCH else 0
     return drop_short_tracks(
         extend_tracks(labels, a[order], b[order], features.image_index,
-                      num_images=features.num_images, gate=gate, max_hops=max_hops,
+                      num_images=features.num_images, gate=gate, max_hops=_max_hops(options),
                       new_tracks=options.geometry.guided_new_tracks),
         options.min_track_length)
 

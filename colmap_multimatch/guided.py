@@ -33,8 +33,6 @@ import math
 import numba
 import numpy as np
 
-from .geometry import symmetric_epipolar_distance
-
 #: Mean number of features per grid cell the cell size is chosen for.
 _FEATURES_PER_CELL = 2.0
 #: Image pairs per kernel call (bounded per-call output: their queries).
@@ -86,23 +84,42 @@ def _build_grid(points, offsets, features_per_cell):
 
 
 @numba.njit(cache=True)
-def _dot(raw, a, b):
+def _distance2(raw, norms, a, b):
+    """Squared distance of the unit descriptors of rows a and b (uint8 rows: an exact
+    integer dot product)."""
     dot = raw[a, 0] * raw[b, 0] * 0  # the accumulator's type: int64 for uint8 rows (exact)
     for d in range(raw.shape[1]):
         dot += raw[a, d] * raw[b, d]
-    return dot
+    return max(2.0 - 2.0 * np.float64(dot) / (norms[a] * norms[b]), 0.0)
 
 
 @numba.njit(cache=True)
-def _descriptor_distance2(raw, norms, a, b):
-    return max(2.0 - 2.0 * np.float64(_dot(raw, a, b)) / (norms[a] * norms[b]), 0.0)
+def _band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
+    """:func:`colmap_multimatch.geometry.symmetric_epipolar_distance` of a at (x, y) and b
+    at (xb, yb) under F = f, given a's line (l0, l1, l2) in b's image, its norm
+    max(hypot(l0, l1), 1e-12) and one_sided = |l . b|: the same operations in the same
+    order, so the very same float (the gate's measure), without recomputing a's line."""
+    if lower_is_a:  # a's line is F a; b's line in a's image is F^T b
+        other = math.hypot(f[0, 0] * xb + f[1, 0] * yb + f[2, 0],
+                           f[0, 1] * xb + f[1, 1] * yb + f[2, 1])
+        return 0.5 * (one_sided / line_norm + one_sided / max(other, 1e-12))
+    # b is in the lower image: the residual is taken on b's line F b in a's image
+    m0 = f[0, 0] * xb + f[0, 1] * yb + f[0, 2]
+    m1 = f[1, 0] * xb + f[1, 1] * yb + f[1, 2]
+    m2 = f[2, 0] * xb + f[2, 1] * yb + f[2, 2]
+    residual = abs(x * m0 + y * m1 + m2)
+    return 0.5 * (residual / max(math.hypot(m0, m1), 1e-12) + residual / line_norm)
 
 
 @numba.njit(cache=True)
-def _nearest_in_band(a, image_a, image_b, row, lower_is_a, points, raw, norms, fundamentals,
+def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamentals,
                      max_error, order, cell_start, origin, shape):
     """Nearest and second nearest descriptor (squared distances) of feature a among the
-    features of image_b within max_error (symmetric epipolar distance) of a: (b, d1, d2)."""
+    features of image_b within max_error (symmetric epipolar distance) of a: (b, d1, d2).
+
+    Features are rows of the grid's order (``points``, ``raw``, ``norms`` sorted by cell,
+    so that a cell's features are read in sequence); ``order`` maps them to the input's
+    rows, by which ties break (the lower input row)."""
     f = fundamentals[row]
     x, y = points[a, 0], points[a, 1]
     if lower_is_a:  # line in b of a point of the lower image: F x
@@ -117,6 +134,7 @@ def _nearest_in_band(a, image_a, image_b, row, lower_is_a, points, raw, norms, f
     best, d1, d2 = -1, np.inf, np.inf
     if norm < 1e-12:
         return best, d1, d2
+    line_norm = max(norm, 1e-12)
     # The symmetric distance is the mean of both one-sided ones: the one in b is <= 2 max_error.
     half = 2.0 * max_error
     reach = half * norm
@@ -124,35 +142,35 @@ def _nearest_in_band(a, image_a, image_b, row, lower_is_a, points, raw, norms, f
     columns, rows, first = shape[image_b, 0], shape[image_b, 1], shape[image_b, 2]
     horizontal = abs(l1) >= abs(l0)
     count = columns if horizontal else rows
+    # The line as v = v_a + slope u in cell units (u: the column's coordinate), its band
+    # widened by a hair so that rounding never drops a cell the exact band reaches.
+    inv = 1.0 / size
+    if horizontal:
+        slope, start = -l0 / l1, (-(l0 * x0 + l2) / l1 - y0) * inv
+        slack, limit = (half * norm / abs(l1)) * inv + 1e-6, rows
+    else:
+        slope, start = -l1 / l0, (-(l1 * y0 + l2) / l0 - x0) * inv
+        slack, limit = (half * norm / abs(l0)) * inv + 1e-6, columns
     for s in range(count):
-        # The band over this column (row): the other coordinate's range, then its cells.
-        if horizontal:
-            u0, u1 = x0 + s * size, x0 + (s + 1) * size
-            va, vb = -(l0 * u0 + l2) / l1, -(l0 * u1 + l2) / l1
-            slack = half * norm / abs(l1)
-            low, high, origin_v, limit = min(va, vb) - slack, max(va, vb) + slack, y0, rows
-        else:
-            u0, u1 = y0 + s * size, y0 + (s + 1) * size
-            va, vb = -(l1 * u0 + l2) / l0, -(l1 * u1 + l2) / l0
-            slack = half * norm / abs(l0)
-            low, high, origin_v, limit = min(va, vb) - slack, max(va, vb) + slack, x0, columns
-        c_low = int(math.floor((low - origin_v) / size))
-        c_high = int(math.floor((high - origin_v) / size))
+        va = start + slope * s
+        vb = va + slope
+        c_low = int(math.floor(min(va, vb) - slack))
+        c_high = int(math.floor(max(va, vb) + slack))
         if c_high < 0 or c_low >= limit:
             continue
         c_low, c_high = max(c_low, 0), min(c_high, limit - 1)
         for t in range(c_low, c_high + 1):
             c = first + (t * columns + s if horizontal else s * columns + t)
-            for k in range(cell_start[c], cell_start[c + 1]):
-                b = order[k]
+            for b in range(cell_start[c], cell_start[c + 1]):
                 # One-sided first (a's line, cheap), then the gate's own measure.
-                if abs(l0 * points[b, 0] + l1 * points[b, 1] + l2) > reach:
+                xb, yb = points[b, 0], points[b, 1]
+                one_sided = abs(l0 * xb + l1 * yb + l2)
+                if one_sided > reach or _band_error(f, lower_is_a, x, y, l0, l1, l2,
+                                                    line_norm, xb, yb,
+                                                    one_sided) > max_error:
                     continue
-                if symmetric_epipolar_distance(points, fundamentals, row, a, b, image_a,
-                                               image_b) > max_error:
-                    continue
-                d = _descriptor_distance2(raw, norms, a, b)
-                if d < d1 or (d == d1 and b < best):
+                d = _distance2(raw, norms, a, b)
+                if d < d1 or (d == d1 and order[b] < order[best]):
                     d2 = d1
                     best, d1 = b, d
                 elif d < d2:
@@ -161,10 +179,13 @@ def _nearest_in_band(a, image_a, image_b, row, lower_is_a, points, raw, norms, f
 
 
 @numba.njit(cache=True, parallel=True)
-def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
-                  query_offsets, query_features, max_error, max_ratio2, order, cell_start,
+def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, order,
+                  query_offsets, query_features, max_error, max_ratio2, cell_start,
                   origin, shape, neighbours, image_index, max_listed, out_offsets, out_a,
                   out_b, out_d):
+    """Guided matches of the pairs ``pair_rows``; features as rows of the grid's order
+    (``order`` maps them to the rows of ``neighbours``, and the matches out_a, out_b are
+    given as those rows)."""
     for p in numba.prange(pair_rows.shape[0]):
         row = pair_rows[p]
         lower, higher = keys[row] // num_images, keys[row] % num_images
@@ -174,17 +195,19 @@ def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
             for q in range(query_offsets[ia], query_offsets[ia + 1]):
                 a = query_features[q]
                 out_a[slot] = -1
-                if max_listed < 0 or _listed(neighbours, image_index, a, ib) <= max_listed:
-                    b, d1, d2 = _nearest_in_band(a, ia, ib, row, direction == 0, points, raw,
-                                                 norms, fundamentals, max_error, order,
-                                                 cell_start, origin, shape)
+                if max_listed < 0 or _listed(neighbours, image_index, order[a],
+                                             ib) <= max_listed:
+                    b, d1, d2 = _nearest_in_band(a, ib, row, direction == 0, points, raw, norms,
+                                                 fundamentals, max_error, order, cell_start,
+                                                 origin, shape)
                     # No second candidate in the band: nothing to test the ratio on.
                     if b >= 0 and d2 < np.inf and d1 <= max_ratio2 * d2:
-                        back, _, _ = _nearest_in_band(b, ib, ia, row, direction == 1, points,
-                                                      raw, norms, fundamentals, max_error,
-                                                      order, cell_start, origin, shape)
+                        back, _, _ = _nearest_in_band(b, ia, row, direction == 1, points, raw,
+                                                      norms, fundamentals, max_error, order,
+                                                      cell_start, origin, shape)
                         if back == a:
-                            out_a[slot], out_b[slot], out_d[slot] = a, b, math.sqrt(d1)
+                            out_a[slot], out_b[slot] = order[a], order[b]
+                            out_d[slot] = math.sqrt(d1)
                 slot += 1
 
 
@@ -305,14 +328,23 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
 
 class _Context:
     """The features of a set of images, their queries and their grids, searched pair by
-    pair (:meth:`search`): the whole collection in this process, or a Dask task's images."""
+    pair (:meth:`search`): the whole collection in this process, or a Dask task's images.
+
+    The features' points, descriptors and norms are copied in the grid's order (each
+    image's features by cell), so that the band's cells are read in sequence: a third less
+    time than reading them scattered (scan37: 17 s to 12 s)."""
 
     def __init__(self, points, raw, norms, offsets, queries, neighbours, image_index):
-        self.points, self.raw, self.norms, self.offsets = points, raw, norms, offsets
-        self.neighbours, self.image_index = neighbours, image_index
-        self.query_features = np.flatnonzero(queries).astype(np.int64)
-        self.query_offsets = np.searchsorted(self.query_features, offsets).astype(np.int64)
-        self.grid = _build_grid(points, offsets, _FEATURES_PER_CELL)
+        self.offsets, self.neighbours, self.image_index = offsets, neighbours, image_index
+        order, self.cell_start, self.origin, self.shape = _build_grid(points, offsets,
+                                                                      _FEATURES_PER_CELL)
+        self.order = order  # within each image (cells are numbered image by image)
+        self.points, self.raw, self.norms = points[order], raw[order], norms[order]
+        position = np.empty_like(order)
+        position[order] = np.arange(order.size)
+        queried = np.flatnonzero(queries)  # in input order, as the matches come out
+        self.query_features = position[queried]
+        self.query_offsets = np.searchsorted(queried, offsets).astype(np.int64)
 
     def search(self, keys, rows, num_images, fundamentals, max_error, max_ratio2, max_listed):
         """Guided matches (a, b, distance) of the pairs ``keys[rows]`` (images as here)."""
@@ -323,11 +355,10 @@ class _Context:
         out_a = np.empty(total, np.int64)
         out_b = np.empty(total, np.int64)
         out_d = np.empty(total, np.float32)
-        order, cell_start, origin, shape = self.grid
         _guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
-                      self.query_offsets, self.query_features, max_error, max_ratio2, order,
-                      cell_start, origin, shape, self.neighbours, self.image_index, max_listed,
-                      out_offsets, out_a, out_b, out_d)
+                      self.order, self.query_offsets, self.query_features, max_error,
+                      max_ratio2, self.cell_start, self.origin, self.shape, self.neighbours,
+                      self.image_index, max_listed, out_offsets, out_a, out_b, out_d)
         kept = out_a >= 0
         return out_a[kept], out_b[kept], out_d[kept]
 

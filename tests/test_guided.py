@@ -9,9 +9,9 @@ import shutil
 import numpy as np
 
 from _helpers import options, two_views
-from colmap_multimatch import match_database
+from colmap_multimatch import guided, match_database
 from colmap_multimatch.database import read_raw_matches
-from colmap_multimatch.geometry import EpipolarGate, PairGeometry
+from colmap_multimatch.geometry import EpipolarGate, PairGeometry, symmetric_epipolar_distance
 from colmap_multimatch.guided import guided_matches, strongest_pairs
 from colmap_multimatch.options import GeometryOptions, NeighborOptions
 from colmap_multimatch.quickmatch import extend_tracks
@@ -87,6 +87,34 @@ def test_guided_matches_are_the_mutual_ratio_tested_nearest_within_the_band():
     assert a.size > 0.3 * queries.sum() and true.mean() > 0.95
     np.testing.assert_allclose(distances, np.linalg.norm(descriptors[a] - descriptors[b],
                                                          axis=1), atol=1e-5)
+
+
+def test_the_band_test_is_the_gates_measure_to_the_last_bit():
+    """The search computes a's line once and the symmetric distance from it: the very float
+    the epipolar gate computes, for a in either image of the pair."""
+    rng = np.random.default_rng(5)
+    p0, p1, F = two_views(rng, 200)
+    points = np.vstack([p0, p1]).astype(np.float64)
+    fundamentals = np.ascontiguousarray(F[None], np.float64)
+    n = p0.shape[0]
+    for a_image, a_rows, b_rows in ((0, range(n), range(n, 2 * n)), (1, range(n, 2 * n),
+                                                                      range(n))):
+        lower_is_a = a_image == 0
+        f = fundamentals[0]
+        for a, b in zip(a_rows, rng.permutation(list(b_rows))):
+            x, y = points[a]
+            if lower_is_a:  # the kernel's own expressions for the line
+                line = [f[r, 0] * x + f[r, 1] * y + f[r, 2] for r in range(3)]
+            else:
+                line = [f[0, r] * x + f[1, r] * y + f[2, r] for r in range(3)]
+            l0, l1, l2 = line
+            one_sided = abs(l0 * points[b, 0] + l1 * points[b, 1] + l2)
+            mine = guided._band_error(f, lower_is_a, x, y, l0, l1, l2,
+                                      max(np.hypot(l0, l1), 1e-12), points[b, 0],
+                                      points[b, 1], one_sided)
+            gate = symmetric_epipolar_distance(points, fundamentals, 0, a, b, a_image,
+                                               1 - a_image)
+            assert mine == gate
 
 
 def test_repeated_structure_in_the_band_fails_the_ratio_test_and_no_band_no_match():

@@ -265,7 +265,7 @@ class GameOptions(_Options):
                                   "the time on fountain-P11; the fragments it leaves are "
                                   "joined by Geometry.merge_tracks); 0 = every game sees every "
                                   "feature, as in the paper, and overlaps are resolved at the "
-                                  "end (7% more matches on fountain-P11, 32% on scan37).")
+                                  "end (7% more matches on fountain-P11, 34% on scan37).")
     hypothesis_ratio: float = _opt(0.2, "Share p of each image's features closest to the query "
                                    "that enter its game (paper: 20%), among the k-NN graph's "
                                    "neighbours of the query.")

@@ -335,7 +335,7 @@ class _Context:
     time than reading them scattered (scan37: 17 s to 12 s)."""
 
     def __init__(self, points, raw, norms, offsets, queries, neighbours, image_index):
-        self.offsets, self.neighbours, self.image_index = offsets, neighbours, image_index
+        self.neighbours, self.image_index = neighbours, image_index
         order, self.cell_start, self.origin, self.shape = _build_grid(points, offsets,
                                                                       _FEATURES_PER_CELL)
         self.order = order  # within each image (cells are numbered image by image)

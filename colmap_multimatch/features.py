@@ -120,6 +120,27 @@ class FeatureSet:
     def num_images(self) -> int:
         return int(self.image_ids.shape[0])
 
+    def images(self, images: np.ndarray) -> tuple[FeatureSet, np.ndarray]:
+        """The FeatureSet of some of the images (indices, increasing), and its rows in this
+        one. Descriptors kept as stored stay so (their rows copied)."""
+        images = np.asarray(images, np.int64)
+        counts = np.diff(self.offsets)[images]
+        rows = (np.repeat(self.offsets[images] - np.cumsum(np.r_[0, counts[:-1]]), counts)
+                + np.arange(int(counts.sum())))
+        descriptors = self.descriptors
+        descriptors = (UnitRows(np.asarray(descriptors.raw[rows]), descriptors.norms[rows])
+                       if isinstance(descriptors, UnitRows) else np.asarray(descriptors[rows]))
+        subset = FeatureSet(
+            descriptors=descriptors,
+            image_index=np.repeat(np.arange(images.size, dtype=np.int32), counts),
+            keypoint_index=self.keypoint_index[rows], keypoints=self.keypoints[rows],
+            offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
+            image_ids=self.image_ids[images], camera_ids=self.camera_ids[images],
+            image_names=[self.image_names[i] for i in images],
+            normalized_coords=self.normalized_coords[rows],
+            focal_lengths=self.focal_lengths[images])
+        return subset, rows
+
     @classmethod
     def from_arrays(cls, descriptors_per_image, keypoints_per_image=None, *, image_ids=None,
                     camera_ids=None, image_names=None, skipped_images=(),

@@ -94,10 +94,95 @@ def match_features(features: FeatureSet, options: MultiMatchOptions | None = Non
         graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
                           seed=options.random_seed, progress=progress_bar, client=client)
         labels, gate = _cluster(features, graph, options, client=client)
-        labels, *_ = _completed_tracks(features, labels, gate, options,
-                                       min_num_inliers=_min_num_inliers(None),
-                                       neighbours=graph.indices, client=client)
+        min_num_inliers = _min_num_inliers(None)
+        labels, gate, *_ = _completed_tracks(features, labels, gate, options,
+                                             min_num_inliers=min_num_inliers,
+                                             neighbours=graph.indices, client=client)
+        labels, _ = _rematched(features, labels, gate, graph.indices, options,
+                               min_num_inliers=min_num_inliers, client=client)
     return labels
+
+
+def _crowded_components(geometry: geometry.PairGeometry, neighbours: np.ndarray,
+                        image_index: np.ndarray, max_share: float) -> tuple:
+    """The view graph's connected component of every image (images joined by a two-view
+    geometry), and the components of two or more images, not all, whose features' k-NN
+    lists point more than ``max_share`` outside them."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    num_images = geometry.num_images
+    low, high = np.divmod(geometry.keys, num_images)
+    _, component = connected_components(
+        coo_matrix((np.ones(low.size), (low, high)), shape=(num_images, num_images)),
+        directed=False)
+    of_feature = component[image_index]
+    outside = np.zeros(int(component.max()) + 1)
+    listed = np.zeros_like(outside)
+    for start in range(0, neighbours.shape[0], 1 << 18):  # bounded scratch memory
+        rows = neighbours[start:start + (1 << 18)]
+        mine = of_feature[start:start + (1 << 18)]
+        valid = rows >= 0
+        away = valid & (of_feature[np.where(valid, rows, 0)] != mine[:, None])
+        outside += np.bincount(mine, away.sum(axis=1), minlength=outside.size)
+        listed += np.bincount(mine, valid.sum(axis=1), minlength=outside.size)
+    sizes = np.bincount(component)
+    crowded = (sizes >= 2) & (sizes < num_images) & (outside > max_share * listed)
+    return component, np.flatnonzero(crowded)
+
+
+def _rematched(features: FeatureSet, labels: np.ndarray, gate: geometry.EpipolarGate | None,
+               neighbours: np.ndarray | None, options: MultiMatchOptions, *,
+               min_num_inliers: int, client=None) -> tuple:
+    """The tracks and gate with every crowded component of the view graph matched again
+    on its own (``Geometry.rematch_outside_share``): its features' k-NN graph, tracks,
+    geometries, track merging and guided matching made as if its images were the whole
+    collection, replacing theirs. In a collection of unrelated scenes each scene's k-NN
+    lists are mostly the other scenes' descriptors (on the shared 100-image collection,
+    63% to 92% of the lists of all scenes but the largest): its weak image pairs then find
+    too few putative matches for a geometry, which matched alone they have.
+
+    Returns labels and gate (as given where no component is crowded)."""
+    if (gate is None or neighbours is None or options.geometry.rematch_outside_share >= 1
+            or features.num_images < 3):  # a crowded component has 2 images, not all
+        return labels, gate
+    component, crowded = _crowded_components(gate.geometry, neighbours, features.image_index,
+                                             options.geometry.rematch_outside_share)
+    logger.info("view graph: %d components of two or more images, %d crowded (matched again "
+                "on their own)", int((np.bincount(component) >= 2).sum()), crowded.size)
+    if not crowded.size:
+        return labels, gate
+    num_images = features.num_images
+    old = gate.geometry
+    kept = ~np.isin(component[old.keys // num_images], crowded)
+    keys, fundamentals, inliers = [old.keys[kept]], [old.fundamentals[kept]], \
+        [old.num_inliers[kept]]
+    labels = labels.copy()
+    next_label = int(labels.max()) + 1
+    for c in crowded:
+        images = np.flatnonzero(component == c)
+        subset, rows = features.images(images)
+        graph = knn_graph(subset.descriptors, subset.offsets, options.neighbors,
+                          seed=options.random_seed, client=client)
+        found, found_gate = _cluster(subset, graph, options, client=client)
+        found, found_gate, *_ = _completed_tracks(subset, found, found_gate, options,
+                                                  min_num_inliers=min_num_inliers,
+                                                  neighbours=graph.indices, client=client)
+        del graph
+        labels[rows] = np.where(found >= 0, found + next_label, -1)
+        next_label += int(found.max()) + 1
+        low, high = np.divmod(found_gate.geometry.keys, subset.num_images)
+        keys.append(images[low] * num_images + images[high])
+        fundamentals.append(found_gate.geometry.fundamentals)
+        inliers.append(found_gate.geometry.num_inliers)
+        _signals.checkpoint()
+    keys = np.concatenate(keys)
+    order = np.argsort(keys, kind="stable")
+    joined = geometry.PairGeometry(num_images, keys[order],
+                                   np.concatenate(fundamentals)[order],
+                                   np.concatenate(inliers)[order])
+    return (drop_short_tracks(labels, options.min_track_length),
+            geometry.EpipolarGate(gate.points, joined, gate.max_error))
 
 
 def _completed_tracks(features: FeatureSet, labels: np.ndarray,
@@ -296,10 +381,14 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
                               seed=options.random_seed, progress=_checked(bar.update),
                               client=client)
         timings["neighbors"] = time.perf_counter() - start
-        guided = options.geometry.epipolar_gate and options.geometry.guided_matching
+        gated = options.geometry.epipolar_gate
+        # Guided matching and matching crowded components again need the descriptors and
+        # the k-NN lists after the tracks.
+        guided = gated and (options.geometry.guided_matching
+                            or options.geometry.rematch_outside_share < 1)
         if options.method == Method.QUICKMATCH and not guided:
             # QuickMatch needs the graph, not the descriptors (the bulk of the features'
-            # memory): free them before the tracks are made (guided matching needs them).
+            # memory): free them before the tracks are made.
             features = dataclasses.replace(features, descriptors=np.zeros(
                 (0, features.descriptors.shape[1]), np.float32))
 
@@ -316,7 +405,12 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
             labels, gate, first, second = _completed_tracks(
                 features, labels, gate, options, min_num_inliers=min_matches,
                 neighbours=neighbours, client=client)
+            rematched, gate = _rematched(features, labels, gate, neighbours, options,
+                                         min_num_inliers=min_matches, client=client)
             del neighbours
+            if rematched is not labels:
+                labels = rematched
+                first, second = track_feature_pairs(labels, features.image_index)
             if gate is not None:
                 # Only what COLMAP's verification can keep is written: matches within the pair's
                 # geometry, pairs with at least its min_num_inliers of them.

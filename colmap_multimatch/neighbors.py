@@ -399,6 +399,12 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
             reported += units
             progress(units)
     indices[~np.isfinite(distances)] = -1
+    # The join finds b for query q only where q's home cell lists b; the reverse edge is
+    # then known too, and it is added to b's list (no distance computed again): on the
+    # mixed collection it raises the share of the exact graph's mutual ratio-test matches
+    # found from 0.73 to 0.90 (docs/experiments.md).
+    if options.ivf_reverse_edges:
+        _add_reverse_edges(indices, distances, distinctiveness, image_of)
     # Descriptors whose own image had no listed neighbour: exact search within the image.
     missing = np.flatnonzero(~np.isfinite(distinctiveness))
     for image in np.unique(image_of[missing]):
@@ -414,6 +420,108 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
         distinctiveness[rows] = dist.min(axis=1)
     np.minimum(distinctiveness, MAX_DISTINCTIVENESS, out=distinctiveness)
     return NeighborGraph(indices, distances, distinctiveness)
+
+
+@numba.njit(cache=True, parallel=True)
+def _reverse_counts(indices, distances, kth, distinctiveness, image_of, num_parts, counts):
+    """How many edges q -> b offer b a reverse edge (nearer than b's k-th neighbour, or
+    than its distinctiveness within one image): ``counts[b]``. Each of ``num_parts``
+    ranges of rows b is counted by one thread over every edge (each writes its own)."""
+    num_points, k = indices.shape
+    for part in numba.prange(num_parts):
+        first = num_points * part // num_parts
+        last = num_points * (part + 1) // num_parts
+        for q in range(num_points):
+            for t in range(k):
+                b = indices[q, t]
+                if b < 0:
+                    break
+                if first <= b < last:
+                    d = distances[q, t]
+                    if d < kth[b] or (image_of[b] == image_of[q] and d < distinctiveness[b]):
+                        counts[b] += 1
+
+
+@numba.njit(cache=True, parallel=True)
+def _reverse_fill(indices, distances, kth, distinctiveness, image_of, num_parts, starts,
+                  sources, source_distances):
+    """The offers :func:`_reverse_counts` counted, by row b, in the order of q: entries
+    ``starts[b]:starts[b + 1]`` of ``sources`` and ``source_distances``."""
+    num_points, k = indices.shape
+    for part in numba.prange(num_parts):
+        first = num_points * part // num_parts
+        last = num_points * (part + 1) // num_parts
+        cursor = starts[first:last].copy()
+        for q in range(num_points):
+            for t in range(k):
+                b = indices[q, t]
+                if b < 0:
+                    break
+                if first <= b < last:
+                    d = distances[q, t]
+                    if d < kth[b] or (image_of[b] == image_of[q] and d < distinctiveness[b]):
+                        sources[cursor[b - first]] = q
+                        source_distances[cursor[b - first]] = d
+                        cursor[b - first] += 1
+
+
+@numba.njit(cache=True, parallel=True)
+def _reverse_merge(indices, distances, distinctiveness, image_of, starts, sources,
+                   source_distances):
+    """Row b takes its offers q, in order: a new edge b -> q where nearer than its k-th
+    neighbour and not listed (ties keep the earlier entry); one within its image also
+    bounds its distinctiveness."""
+    k = indices.shape[1]
+    for b in numba.prange(indices.shape[0]):
+        for o in range(starts[b], starts[b + 1]):
+            q, d = sources[o], source_distances[o]
+            if image_of[q] == image_of[b] and d < distinctiveness[b]:
+                distinctiveness[b] = d
+            if not d < distances[b, k - 1]:
+                continue
+            listed = False
+            for u in range(k):
+                if indices[b, u] == q:
+                    listed = True
+                    break
+            if listed:
+                continue
+            u = k - 1
+            while u > 0 and distances[b, u - 1] > d:
+                indices[b, u] = indices[b, u - 1]
+                distances[b, u] = distances[b, u - 1]
+                u -= 1
+            indices[b, u] = q
+            distances[b, u] = d
+
+
+def _add_reverse_edges(indices: np.ndarray, distances: np.ndarray,
+                       distinctiveness: np.ndarray, image_of: np.ndarray) -> None:
+    """Every edge q -> b of the k-NN lists offered to b as b -> q, in place: b's row
+    becomes the k nearest of its own list and of the q whose lists hold b (the top-k of the
+    graph made symmetric), whatever the thread schedule: offers in the order of q, ties
+    keep the earlier entry. A reverse edge within one image also bounds b's
+    distinctiveness. The offers (those nearer than b's k-th neighbour or, within its image,
+    than its distinctiveness) are gathered first, 8 bytes each; the lists are then read
+    as given."""
+    num_points = indices.shape[0]
+    if num_points == 0:
+        return
+    kth = distances[:, -1].copy()
+    bound = distinctiveness.copy()
+    parts = max(1, numba.get_num_threads())
+    counts = np.zeros(num_points, np.int64)
+    _reverse_counts(indices, distances, kth, bound, image_of, parts, counts)
+    starts = np.zeros(num_points + 1, np.int64)
+    np.cumsum(counts, out=starts[1:])
+    del counts
+    sources = np.empty(int(starts[-1]), np.int32)
+    source_distances = np.empty(int(starts[-1]), np.float32)
+    _reverse_fill(indices, distances, kth, bound, image_of, parts, starts, sources,
+                  source_distances)
+    del kth, bound
+    _reverse_merge(indices, distances, distinctiveness, image_of, starts, sources,
+                   source_distances)
 
 
 @numba.njit(cache=True)

@@ -109,6 +109,10 @@ class NeighborOptions(_Options):
         "IVF: k-means cells per sqrt(number of features).")
     ivf_assignments: int = _opt(4, "IVF: cells each descriptor is listed in (the nprobe of "
                                 "the self-join).")
+    ivf_reverse_edges: bool = _opt(True, "IVF: add every found edge q -> b to b's list as "
+                                   "well (b -> q) where it is among b's nearest: more of the "
+                                   "exact graph's mutual nearest neighbours, no distance "
+                                   "computed again.")
 
     def check(self) -> None:
         _require(isinstance(self.num_neighbors, int) and self.num_neighbors >= 1,
@@ -207,6 +211,12 @@ class GeometryOptions(_Options):
     guided_max_ratio: float = _opt(0.8, "Lowe ratio of guided matching: nearest to second "
                                    "nearest descriptor distance among the features within the "
                                    "epipolar band (COLMAP's max_ratio for SIFT).")
+    rematch_outside_share: float = _opt(0.5, "A component of the view graph (images joined "
+                                        "by two-view geometries) whose features' k-NN lists "
+                                        "point more than this share outside it (unrelated "
+                                        "scenes of one collection crowding them) is matched "
+                                        "again on its own, as if it were the collection; "
+                                        "1 = never. Needs the epipolar gate.")
 
     def check(self) -> None:
         _require(self.epipolar_max_error > 0, "epipolar_max_error", self.epipolar_max_error, "> 0")
@@ -223,6 +233,8 @@ class GeometryOptions(_Options):
                  self.merge_min_agreement, "in (0, 1]")
         _require(0 < self.guided_max_ratio <= 1, "guided_max_ratio", self.guided_max_ratio,
                  "in (0, 1]")
+        _require(0 <= self.rematch_outside_share <= 1, "rematch_outside_share",
+                 self.rematch_outside_share, "in [0, 1]")
 
 
 @dataclass(kw_only=True)

@@ -22,9 +22,20 @@ from _helpers import (
     synthesize,
     track_precision_recall,
 )
-from colmap_multimatch import MatchSummary, match_database, match_features
+from colmap_multimatch import (
+    FeatureSet,
+    GeometryOptions,
+    MatchSummary,
+    NeighborBackend,
+    NeighborOptions,
+    match_database,
+    match_features,
+)
 from colmap_multimatch.database import read_feature_set, read_verified_matches
 from colmap_multimatch.evaluate import track_consistency
+from colmap_multimatch.geometry import estimate_view_graph
+from colmap_multimatch.matcher import _crowded_components
+from colmap_multimatch.neighbors import knn_graph
 
 
 def test_synthesized_views_of_a_point_have_identical_descriptors(tmp_path):
@@ -158,3 +169,57 @@ def test_bad_options_are_rejected_before_touching_the_database(synthetic, bad):
         match_database(synthetic.database_path, options(**bad))
     assert next(iter(bad)) in str(info.value)
     assert read_raw_pairs(synthetic.database_path) == before
+
+
+def test_a_crowded_scene_is_matched_again_as_if_it_were_alone(tmp_path):
+    """Scene A in one collection with B, a scene of look-alike descriptors (A's, noisy) at
+    other places: B's descriptors fill A's k-NN lists and A's tracks break. A's component
+    of the view graph is crowded, so it is matched again on its own: the very tracks of A
+    matched alone."""
+    a = make_synthetic_database(tmp_path / "a.db", num_frames=6, num_points3D=150, seed=1)
+    b = make_synthetic_database(tmp_path / "b.db", num_frames=10, num_points3D=300, seed=2)
+    per_image = {}
+    for name, scene in (("a", a), ("b", b)):
+        fs = read_feature_set(scene.database_path)
+        bounds = list(zip(fs.offsets[:-1], fs.offsets[1:]))
+        per_image[name] = ([fs.descriptors.raw[s:e] for s, e in bounds],
+                           [fs.keypoints[s:e] for s, e in bounds])
+        if name == "a":
+            features_a = fs
+    rng = np.random.default_rng(7)
+    pool = np.concatenate(per_image["a"][0]).astype(np.float64)
+    look_alike = [np.clip(np.rint(pool[rng.integers(0, len(pool), len(d))]
+                                  + rng.normal(0.0, 30.0, d.shape)), 0, 255).astype(np.uint8)
+                  for d in per_image["b"][0]]
+    alone = FeatureSet.from_arrays(*per_image["a"])
+    both = FeatureSet.from_arrays(per_image["a"][0] + look_alike,
+                                  per_image["a"][1] + per_image["b"][1])
+    n = alone.num_features
+    truth = a.labels_of(features_a)
+
+    def run(features, share):
+        return match_features(features, exact_options(
+            neighbors=NeighborOptions(backend=NeighborBackend.EXACT, num_neighbors=10),
+            geometry=GeometryOptions(rematch_outside_share=share)))
+
+    reference = run(alone, 0.5)
+    assert track_precision_recall(reference, truth) == (1.0, 1.0)
+    crowded = run(both, 1.0)  # never matched again: B's descriptors break A's tracks
+    _, recall = track_precision_recall(crowded[:n], truth)
+    assert recall < 0.5, recall
+    labels = run(both, 0.5)
+    joint = np.unique(np.c_[reference, labels[:n]], axis=0).shape[0]
+    assert joint == np.unique(reference).size == np.unique(labels[:n]).size  # one partition
+    # No track holds features of both scenes.
+    in_a = np.unique(labels[:n][labels[:n] >= 0])
+    assert not np.isin(labels[n:], in_a).any()
+
+    # What made it crowded: most of A's k-NN lists point into B.
+    graph = knn_graph(both.descriptors, both.offsets,
+                      NeighborOptions(backend=NeighborBackend.EXACT, num_neighbors=10))
+    gate = estimate_view_graph(both, graph, GeometryOptions())
+    component, found = _crowded_components(gate.geometry, graph.indices, both.image_index, 0.5)
+    assert np.unique(component[:alone.num_images]).size == 1
+    assert component[0] in found
+    _, none = _crowded_components(gate.geometry, graph.indices, both.image_index, 0.99)
+    assert none.size == 0

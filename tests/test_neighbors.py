@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
-from colmap_multimatch.features import keypoints_from_colmap
-from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, knn_graph
+from colmap_multimatch.features import UnitRows, keypoints_from_colmap
+from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, _add_reverse_edges, knn_graph
 
 
 def random_unit(rng, n, dim=32):
@@ -153,6 +155,40 @@ def test_ivf_graph_is_a_valid_approximation_and_deterministic():
     assert recall >= 0.8, recall
 
 
+def test_reverse_edges_make_the_graph_symmetric_top_k():
+    """After the IVF join, every edge q -> b nearer than b's k-th neighbour is in b's list
+    too (nothing found is lost to b), each list sorted, without duplicates or itself; and
+    a reverse edge within one image bounds b's distinctiveness."""
+    rng = np.random.default_rng(8)
+    fs = clustered(rng, num_images=5, num_clusters=300)
+    k = 6
+    given = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
+        num_neighbors=k, backend=NeighborBackend.IVF, ivf_reverse_edges=False), seed=1)
+    indices, distances = given.indices.copy(), given.distances.copy()
+    distinctiveness = given.distinctiveness.copy()
+    image_of = fs.image_index.astype(np.int64)
+    _add_reverse_edges(indices, distances, distinctiveness, image_of)
+    assert (indices != given.indices).any()  # the join alone was not symmetric
+    listed = {(b, q) for b in range(indices.shape[0]) for q in indices[b] if q >= 0}
+    for q in range(indices.shape[0]):
+        for b, d in zip(given.indices[q], given.distances[q]):
+            if b >= 0 and d < distances[b, -1]:
+                assert (b, q) in listed
+            if b >= 0 and image_of[b] == image_of[q]:
+                assert distinctiveness[b] <= d
+    assert (distances[:, 1:] >= distances[:, :-1]).all()
+    assert not (indices == np.arange(indices.shape[0])[:, None]).any()
+    for row in indices:
+        found = row[row >= 0]
+        assert np.unique(found).size == found.size
+    # The lists only gain nearer neighbours, and the option gives this very graph.
+    assert (distances <= given.distances).all()
+    default = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
+        num_neighbors=k, backend=NeighborBackend.IVF), seed=1)
+    np.testing.assert_array_equal(default.indices, indices)
+    np.testing.assert_array_equal(default.distances, distances)
+
+
 # --------------------------------------------------------------------------- FeatureSet
 
 
@@ -175,6 +211,31 @@ def test_feature_set_from_arrays():
     assert fs.image_ids.tolist() == [4, 7, 9] and fs.camera_ids.tolist() == [1, 1, 2]
     assert fs.image_names == ["a", "b", "c"]
     assert fs.keypoints.shape == (5, 4)
+
+
+def test_feature_set_of_some_images_is_those_images():
+    rng = np.random.default_rng(5)
+    counts = [3, 0, 4, 2]
+    raw = [rng.integers(0, 256, (n, 8)).astype(np.uint8) for n in counts]
+    keypoints = [rng.random((n, 4)).astype(np.float32) * 100 for n in counts]
+    whole = FeatureSet.from_arrays(raw, keypoints, image_ids=[2, 5, 6, 9], camera_ids=[1, 1, 2, 2],
+                                   image_names=["a", "b", "c", "d"], focal_lengths=[1, 2, 3, 4])
+    as_stored = UnitRows(np.concatenate(raw), np.linalg.norm(
+        np.concatenate(raw).astype(np.float32), axis=1, keepdims=True))
+    for descriptors in (whole.descriptors, as_stored):
+        fs = dataclasses.replace(whole, descriptors=descriptors)
+        part, rows = fs.images(np.array([0, 2, 3]))
+        assert rows.tolist() == [0, 1, 2, 3, 4, 5, 6, 7, 8]
+        part, rows = fs.images(np.array([1, 3]))
+        assert rows.tolist() == [7, 8]
+        assert part.offsets.tolist() == [0, 0, 2] and part.image_index.tolist() == [1, 1]
+        assert part.image_ids.tolist() == [5, 9] and part.camera_ids.tolist() == [1, 2]
+        assert part.image_names == ["b", "d"] and part.focal_lengths.tolist() == [2, 4]
+        assert type(part.descriptors) is type(descriptors)
+        np.testing.assert_array_equal(np.asarray(part.descriptors), np.asarray(descriptors)[7:])
+        np.testing.assert_array_equal(part.keypoints, keypoints[3])
+        np.testing.assert_array_equal(part.keypoint_index, [0, 1])
+        np.testing.assert_array_equal(part.normalized_coords, fs.normalized_coords[7:])
 
 
 def test_feature_set_rejects_bad_input():

@@ -103,11 +103,21 @@ def match_features(features: FeatureSet, options: MultiMatchOptions | None = Non
     return labels
 
 
+#: The head of a k-NN list whose share outside its component says it is crowded.
+_CROWDING_NEIGHBOURS = 5
+
+
 def _crowded_components(geometry: geometry.PairGeometry, neighbours: np.ndarray,
                         image_index: np.ndarray, max_share: float) -> tuple:
     """The view graph's connected component of every image (images joined by a two-view
-    geometry), and the components of two or more images, not all, whose features' k-NN
-    lists point more than ``max_share`` outside them."""
+    geometry), and the components of two or more images, not all, where more than
+    ``max_share`` of their features' _CROWDING_NEIGHBOURS nearest neighbours lie outside.
+
+    The head of the list, not all of it: in a collection of well separated scenes the tail
+    of every list lies in the other scenes (on a synthetic 100-image collection of two
+    scenes, 42% of the lists and 12% of the heads), which harms nothing; where other scenes'
+    descriptors come before a feature's true matches they are lost (the shared mixed
+    collection: 76% of the heads of dinoSparseRing and templeSparseRing, 11% of scan37's)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -120,7 +130,7 @@ def _crowded_components(geometry: geometry.PairGeometry, neighbours: np.ndarray,
     outside = np.zeros(int(component.max()) + 1)
     listed = np.zeros_like(outside)
     for start in range(0, neighbours.shape[0], 1 << 18):  # bounded scratch memory
-        rows = neighbours[start:start + (1 << 18)]
+        rows = neighbours[start:start + (1 << 18), :_CROWDING_NEIGHBOURS]
         mine = of_feature[start:start + (1 << 18)]
         valid = rows >= 0
         away = valid & (of_feature[np.where(valid, rows, 0)] != mine[:, None])
@@ -140,7 +150,8 @@ def _rematched(features: FeatureSet, labels: np.ndarray, gate: geometry.Epipolar
     collection, replacing theirs. In a collection of unrelated scenes each scene's k-NN
     lists are mostly the other scenes' descriptors (on the shared 100-image collection,
     63% to 92% of the lists of all scenes but the largest): its weak image pairs then find
-    too few putative matches for a geometry, which matched alone they have.
+    too few putative matches for a geometry, which matched alone they have (see
+    :func:`_crowded_components`).
 
     Returns labels and gate (as given where no component is crowded)."""
     if (gate is None or neighbours is None or options.geometry.rematch_outside_share >= 1

@@ -212,11 +212,11 @@ class GeometryOptions(_Options):
                                    "nearest descriptor distance among the features within the "
                                    "epipolar band (COLMAP's max_ratio for SIFT).")
     rematch_outside_share: float = _opt(0.5, "A component of the view graph (images joined "
-                                        "by two-view geometries) whose features' k-NN lists "
-                                        "point more than this share outside it (unrelated "
-                                        "scenes of one collection crowding them) is matched "
-                                        "again on its own, as if it were the collection; "
-                                        "1 = never. Needs the epipolar gate.")
+                                        "by two-view geometries) where more than this share "
+                                        "of its features' 5 nearest neighbours lie outside "
+                                        "it (unrelated scenes of one collection crowding "
+                                        "them) is matched again on its own, as if it were the "
+                                        "collection; 1 = never. Needs the epipolar gate.")
 
     def check(self) -> None:
         _require(self.epipolar_max_error > 0, "epipolar_max_error", self.epipolar_max_error, "> 0")

@@ -400,7 +400,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
             progress(units)
     indices[~np.isfinite(distances)] = -1
     # The join finds b for query q only where q's home cell lists b; the reverse edge is
-    # then known too, and it is added to b's list (no distance computed again): on the
+    # then known too, and it may be added to b's list (no distance computed again): on the
     # mixed collection it raises the share of the exact graph's mutual ratio-test matches
     # found from 0.73 to 0.90 (docs/experiments.md).
     if options.ivf_reverse_edges:
@@ -423,11 +423,15 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
 
 
 @numba.njit(cache=True, parallel=True)
-def _reverse_counts(indices, distances, kth, distinctiveness, image_of, num_parts, counts):
-    """How many edges q -> b offer b a reverse edge (nearer than b's k-th neighbour, or
-    than its distinctiveness within one image): ``counts[b]``. Each of ``num_parts``
-    ranges of rows b is counted by one thread over every edge (each writes its own)."""
+def _reverse_offers(indices, distances, kth, distinctiveness, image_of, num_parts, slots,
+                    sources, source_distances):
+    """The edges q -> b that offer b a reverse edge (nearer than b's k-th neighbour, or
+    than its distinctiveness within one image), row by row in the order of q. With
+    ``sources`` empty they are counted (``slots[b] += 1``); else written at ``slots[b]``,
+    b's next free entry (advanced). Each of ``num_parts`` ranges of rows b is one
+    thread's, over every edge: each thread writes its own rows."""
     num_points, k = indices.shape
+    fill = sources.shape[0] > 0
     for part in numba.prange(num_parts):
         first = num_points * part // num_parts
         last = num_points * (part + 1) // num_parts
@@ -439,30 +443,10 @@ def _reverse_counts(indices, distances, kth, distinctiveness, image_of, num_part
                 if first <= b < last:
                     d = distances[q, t]
                     if d < kth[b] or (image_of[b] == image_of[q] and d < distinctiveness[b]):
-                        counts[b] += 1
-
-
-@numba.njit(cache=True, parallel=True)
-def _reverse_fill(indices, distances, kth, distinctiveness, image_of, num_parts, starts,
-                  sources, source_distances):
-    """The offers :func:`_reverse_counts` counted, by row b, in the order of q: entries
-    ``starts[b]:starts[b + 1]`` of ``sources`` and ``source_distances``."""
-    num_points, k = indices.shape
-    for part in numba.prange(num_parts):
-        first = num_points * part // num_parts
-        last = num_points * (part + 1) // num_parts
-        cursor = starts[first:last].copy()
-        for q in range(num_points):
-            for t in range(k):
-                b = indices[q, t]
-                if b < 0:
-                    break
-                if first <= b < last:
-                    d = distances[q, t]
-                    if d < kth[b] or (image_of[b] == image_of[q] and d < distinctiveness[b]):
-                        sources[cursor[b - first]] = q
-                        source_distances[cursor[b - first]] = d
-                        cursor[b - first] += 1
+                        if fill:
+                            sources[slots[b]] = q
+                            source_distances[slots[b]] = d
+                        slots[b] += 1
 
 
 @numba.njit(cache=True, parallel=True)
@@ -502,8 +486,8 @@ def _add_reverse_edges(indices: np.ndarray, distances: np.ndarray,
     graph made symmetric), whatever the thread schedule: offers in the order of q, ties
     keep the earlier entry. A reverse edge within one image also bounds b's
     distinctiveness. The offers (those nearer than b's k-th neighbour or, within its image,
-    than its distinctiveness) are gathered first, 8 bytes each; the lists are then read
-    as given."""
+    than its distinctiveness; 8 bytes each) are all gathered from the lists as given
+    before any row takes them."""
     num_points = indices.shape[0]
     if num_points == 0:
         return
@@ -511,14 +495,15 @@ def _add_reverse_edges(indices: np.ndarray, distances: np.ndarray,
     bound = distinctiveness.copy()
     parts = max(1, numba.get_num_threads())
     counts = np.zeros(num_points, np.int64)
-    _reverse_counts(indices, distances, kth, bound, image_of, parts, counts)
+    none_i, none_d = np.zeros(0, np.int32), np.zeros(0, np.float32)
+    _reverse_offers(indices, distances, kth, bound, image_of, parts, counts, none_i, none_d)
     starts = np.zeros(num_points + 1, np.int64)
     np.cumsum(counts, out=starts[1:])
     del counts
     sources = np.empty(int(starts[-1]), np.int32)
     source_distances = np.empty(int(starts[-1]), np.float32)
-    _reverse_fill(indices, distances, kth, bound, image_of, parts, starts, sources,
-                  source_distances)
+    _reverse_offers(indices, distances, kth, bound, image_of, parts, starts[:-1].copy(),
+                    sources, source_distances)
     del kth, bound
     _reverse_merge(indices, distances, distinctiveness, image_of, starts, sources,
                    source_distances)

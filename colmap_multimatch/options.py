@@ -109,10 +109,12 @@ class NeighborOptions(_Options):
         "IVF: k-means cells per sqrt(number of features).")
     ivf_assignments: int = _opt(4, "IVF: cells each descriptor is listed in (the nprobe of "
                                 "the self-join).")
-    ivf_reverse_edges: bool = _opt(True, "IVF: add every found edge q -> b to b's list as "
+    ivf_reverse_edges: bool = _opt(False, "IVF: add every found edge q -> b to b's list as "
                                    "well (b -> q) where it is among b's nearest: more of the "
-                                   "exact graph's mutual nearest neighbours, no distance "
-                                   "computed again.")
+                                   "exact graph's mutual nearest neighbours (0.73 -> 0.90 on "
+                                   "the mixed collection's rings), no distance computed "
+                                   "again; off: on scan37 21% more matches, the same "
+                                   "accuracy, COLMAP's verification 26% of the time.")
 
     def check(self) -> None:
         _require(isinstance(self.num_neighbors, int) and self.num_neighbors >= 1,

@@ -183,10 +183,10 @@ def test_reverse_edges_make_the_graph_symmetric_top_k():
         assert np.unique(found).size == found.size
     # The lists only gain nearer neighbours, and the option gives this very graph.
     assert (distances <= given.distances).all()
-    default = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
-        num_neighbors=k, backend=NeighborBackend.IVF), seed=1)
-    np.testing.assert_array_equal(default.indices, indices)
-    np.testing.assert_array_equal(default.distances, distances)
+    with_them = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
+        num_neighbors=k, backend=NeighborBackend.IVF, ivf_reverse_edges=True), seed=1)
+    np.testing.assert_array_equal(with_them.indices, indices)
+    np.testing.assert_array_equal(with_them.distances, distances)
 
 
 # --------------------------------------------------------------------------- FeatureSet

@@ -323,6 +323,8 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     for start, stop in zip([0, *bounds], [*bounds, num_points]):
         _, cells[start:stop] = kmeans.index.search(
             np.ascontiguousarray(descriptors[start:stop], dtype=np.float32), assignments)
+        if progress:  # nothing done yet in images; the caller's checkpoint for signals
+            progress(0)
     if progress:
         progress(1)
     listed_cells = cells.ravel()

@@ -392,12 +392,11 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
                               seed=options.random_seed, progress=_checked(bar.update),
                               client=client)
         timings["neighbors"] = time.perf_counter() - start
-        gated = options.geometry.epipolar_gate
         # Guided matching and matching crowded components again need the descriptors and
         # the k-NN lists after the tracks.
-        guided = gated and (options.geometry.guided_matching
-                            or options.geometry.rematch_outside_share < 1)
-        if options.method == Method.QUICKMATCH and not guided:
+        keep_lists = options.geometry.epipolar_gate and (
+            options.geometry.guided_matching or options.geometry.rematch_outside_share < 1)
+        if options.method == Method.QUICKMATCH and not keep_lists:
             # QuickMatch needs the graph, not the descriptors (the bulk of the features'
             # memory): free them before the tracks are made.
             features = dataclasses.replace(features, descriptors=np.zeros(
@@ -409,8 +408,9 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
             labels, gate = _cluster(features, graph, options, progress=options.progress,
                                     client=client)
             # The tracks are made: the k-NN graph's memory goes back (its lists stay for
-            # guided matching, which asks them which images a feature was compared with).
-            neighbours = graph.indices if guided else None
+            # guided matching, which asks them which images a feature was compared with,
+            # and for finding crowded components).
+            neighbours = graph.indices if keep_lists else None
             del graph
             min_matches = 1 if gate is None else _min_num_inliers(verification_options)
             labels, gate, first, second = _completed_tracks(

@@ -91,23 +91,33 @@ def match_features(features: FeatureSet, options: MultiMatchOptions | None = Non
     with contextlib.ExitStack() as stack:
         if client is None:
             client = stack.enter_context(cluster.connect(options.dask))
-        graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
-                          seed=options.random_seed, progress=progress_bar, client=client)
-        labels, gate = _cluster(features, graph, options, client=client)
         min_num_inliers = _min_num_inliers(None)
-        labels, gate, *_ = _completed_tracks(features, labels, gate, options,
-                                             min_num_inliers=min_num_inliers,
-                                             neighbours=graph.indices, client=client)
-        labels, _ = _rematched(features, labels, gate, graph.indices, options,
+        labels, gate, neighbours = _tracks(features, options, min_num_inliers=min_num_inliers,
+                                           progress=progress_bar, client=client)
+        labels, _ = _rematched(features, labels, gate, neighbours, options,
                                min_num_inliers=min_num_inliers, client=client)
     return labels
+
+
+def _tracks(features: FeatureSet, options: MultiMatchOptions, *, min_num_inliers: int,
+            progress=None, client=None) -> tuple:
+    """In memory, what :func:`match_database` does before writing: the k-NN graph, the
+    matcher's tracks, then :func:`_completed_tracks`. Returns labels, the completed gate
+    (None without) and the k-NN lists."""
+    graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
+                      seed=options.random_seed, progress=progress, client=client)
+    labels, gate = _cluster(features, graph, options, client=client)
+    labels, gate, *_ = _completed_tracks(features, labels, gate, options,
+                                         min_num_inliers=min_num_inliers,
+                                         neighbours=graph.indices, client=client)
+    return labels, gate, graph.indices
 
 
 #: The head of a k-NN list whose share outside its component says it is crowded.
 _CROWDING_NEIGHBOURS = 5
 
 
-def _crowded_components(geometry: geometry.PairGeometry, neighbours: np.ndarray,
+def _crowded_components(view_graph: geometry.PairGeometry, neighbours: np.ndarray,
                         image_index: np.ndarray, max_share: float) -> tuple:
     """The view graph's connected component of every image (images joined by a two-view
     geometry), and the components of two or more images, not all, where more than
@@ -121,8 +131,8 @@ def _crowded_components(geometry: geometry.PairGeometry, neighbours: np.ndarray,
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    num_images = geometry.num_images
-    low, high = np.divmod(geometry.keys, num_images)
+    num_images = view_graph.num_images
+    low, high = np.divmod(view_graph.keys, num_images)
     _, component = connected_components(
         coo_matrix((np.ones(low.size), (low, high)), shape=(num_images, num_images)),
         directed=False)
@@ -166,32 +176,23 @@ def _rematched(features: FeatureSet, labels: np.ndarray, gate: geometry.Epipolar
     num_images = features.num_images
     old = gate.geometry
     kept = ~np.isin(component[old.keys // num_images], crowded)
-    keys, fundamentals, inliers = [old.keys[kept]], [old.fundamentals[kept]], \
-        [old.num_inliers[kept]]
+    joined = geometry.PairGeometry(num_images, old.keys[kept], old.fundamentals[kept],
+                                   old.num_inliers[kept])
     labels = labels.copy()
     next_label = int(labels.max()) + 1
     for c in crowded:
         images = np.flatnonzero(component == c)
         subset, rows = features.images(images)
-        graph = knn_graph(subset.descriptors, subset.offsets, options.neighbors,
-                          seed=options.random_seed, client=client)
-        found, found_gate = _cluster(subset, graph, options, client=client)
-        found, found_gate, *_ = _completed_tracks(subset, found, found_gate, options,
-                                                  min_num_inliers=min_num_inliers,
-                                                  neighbours=graph.indices, client=client)
-        del graph
+        found, found_gate, _ = _tracks(subset, options, min_num_inliers=min_num_inliers,
+                                       client=client)
         labels[rows] = np.where(found >= 0, found + next_label, -1)
         next_label += int(found.max()) + 1
-        low, high = np.divmod(found_gate.geometry.keys, subset.num_images)
-        keys.append(images[low] * num_images + images[high])
-        fundamentals.append(found_gate.geometry.fundamentals)
-        inliers.append(found_gate.geometry.num_inliers)
+        found_pairs = found_gate.geometry
+        low, high = np.divmod(found_pairs.keys, subset.num_images)
+        joined = joined.joined(geometry.PairGeometry.from_pairs(
+            num_images, np.c_[images[low], images[high]], found_pairs.fundamentals,
+            found_pairs.num_inliers))
         _signals.checkpoint()
-    keys = np.concatenate(keys)
-    order = np.argsort(keys, kind="stable")
-    joined = geometry.PairGeometry(num_images, keys[order],
-                                   np.concatenate(fundamentals)[order],
-                                   np.concatenate(inliers)[order])
     return (drop_short_tracks(labels, options.min_track_length),
             geometry.EpipolarGate(gate.points, joined, gate.max_error))
 

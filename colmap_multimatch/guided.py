@@ -12,10 +12,13 @@ band of i back). Both directions of each pair; the matches then extend the track
 tree breaking's EC2 and EC3 (:func:`colmap_multimatch.quickmatch.extend_tracks`).
 
 Where a feature's k-NN list already holds features of image j (``max_listed``, default 0:
-any), the graph did compare it with j and the tree and track completion had their chance:
-j is not searched again. In a small collection that is most queries (fountain-P11: 0.24 s
-instead of 2.0 s); in a large or mixed one, where the lists are spread over the whole
-collection, it is few.
+any) and none of them lies within its epipolar band there, the graph did compare it with j
+and found nothing the geometry admits: j is not searched again. In a small collection that
+is most queries (fountain-P11: 0.24 s instead of 2.0 s); in a large or mixed one, where the
+lists are spread over the whole collection, it is few. A listed feature on the band is a
+candidate the tree refused (a repeated structure elsewhere in the scene drew the cluster
+apart, or the distinctiveness test cut it): j is searched, and the band's ratio test
+decides (the synthetic collection's recall 0.961 -> 0.977, docs/scale.md).
 
 Only each image's strongest pairs are searched (``max_pairs``, by RANSAC inliers,
 :func:`strongest_pairs`): in a dense view graph (scan37: 939 of 1 176 pairs, 12k features per
@@ -112,6 +115,42 @@ def _band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
 
 
 @numba.njit(cache=True)
+def _epipolar_line(f, lower_is_a, x, y):
+    """The epipolar line (l0, l1, l2) of a point (x, y) in the other image of the pair."""
+    if lower_is_a:  # line in b of a point of the lower image: F x
+        return (f[0, 0] * x + f[0, 1] * y + f[0, 2], f[1, 0] * x + f[1, 1] * y + f[1, 2],
+                f[2, 0] * x + f[2, 1] * y + f[2, 2])
+    # of a point of the higher image: F^T x
+    return (f[0, 0] * x + f[1, 0] * y + f[2, 0], f[0, 1] * x + f[1, 1] * y + f[2, 1],
+            f[0, 2] * x + f[1, 2] * y + f[2, 2])
+
+
+@numba.njit(cache=True)
+def _listed_in_band(a, image_b, f, lower_is_a, points, order, position, neighbours,
+                    image_index, max_error):
+    """Whether one of feature a's k nearest neighbours in image_b lies within max_error
+    (symmetric epipolar distance) of a: a candidate the geometry admits, which the tracks
+    did not take. a is a row of the grid's order; ``neighbours`` and ``image_index`` are
+    indexed by the input's rows, which ``position`` maps to the grid's."""
+    x, y = points[a, 0], points[a, 1]
+    l0, l1, l2 = _epipolar_line(f, lower_is_a, x, y)
+    norm = math.hypot(l0, l1)
+    if norm < 1e-12:
+        return False
+    for t in range(neighbours.shape[1]):
+        c = neighbours[order[a], t]
+        if c < 0 or image_index[c] != image_b:
+            continue
+        b = position[c]
+        xb, yb = points[b, 0], points[b, 1]
+        one_sided = abs(l0 * xb + l1 * yb + l2)
+        if one_sided <= 2.0 * max_error * norm and _band_error(
+                f, lower_is_a, x, y, l0, l1, l2, norm, xb, yb, one_sided) <= max_error:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
 def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamentals,
                      max_error, order, cell_start, origin, shape):
     """Nearest and second nearest descriptor (squared distances) of feature a among the
@@ -122,14 +161,7 @@ def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamenta
     rows, by which ties break (the lower input row)."""
     f = fundamentals[row]
     x, y = points[a, 0], points[a, 1]
-    if lower_is_a:  # line in b of a point of the lower image: F x
-        l0 = f[0, 0] * x + f[0, 1] * y + f[0, 2]
-        l1 = f[1, 0] * x + f[1, 1] * y + f[1, 2]
-        l2 = f[2, 0] * x + f[2, 1] * y + f[2, 2]
-    else:  # of a point of the higher image: F^T x
-        l0 = f[0, 0] * x + f[1, 0] * y + f[2, 0]
-        l1 = f[0, 1] * x + f[1, 1] * y + f[2, 1]
-        l2 = f[0, 2] * x + f[1, 2] * y + f[2, 2]
+    l0, l1, l2 = _epipolar_line(f, lower_is_a, x, y)
     norm = math.hypot(l0, l1)
     best, d1, d2 = -1, np.inf, np.inf
     if norm < 1e-12:
@@ -181,8 +213,8 @@ def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamenta
 @numba.njit(cache=True, parallel=True)
 def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, order,
                   query_offsets, query_features, max_error, max_ratio2, cell_start,
-                  origin, shape, neighbours, image_index, max_listed, out_offsets, out_a,
-                  out_b, out_d):
+                  origin, shape, neighbours, image_index, position, max_listed, out_offsets,
+                  out_a, out_b, out_d):
     """Guided matches of the pairs ``pair_rows``; features as rows of the grid's order
     (``order`` maps them to the rows of ``neighbours``, and the matches out_a, out_b are
     given as those rows)."""
@@ -195,8 +227,11 @@ def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
             for q in range(query_offsets[ia], query_offsets[ia + 1]):
                 a = query_features[q]
                 out_a[slot] = -1
-                if max_listed < 0 or _listed(neighbours, image_index, order[a],
-                                             ib) <= max_listed:
+                if (max_listed < 0
+                        or _listed(neighbours, image_index, order[a], ib) <= max_listed
+                        or _listed_in_band(a, ib, fundamentals[row], direction == 0, points,
+                                           order, position, neighbours, image_index,
+                                           max_error)):
                     b, d1, d2 = _nearest_in_band(a, ib, row, direction == 0, points, raw, norms,
                                                  fundamentals, max_error, order, cell_start,
                                                  origin, shape)
@@ -268,7 +303,8 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
         (no second feature in the band: no match).
     neighbours : (N, k) int, optional
         The k-NN graph's lists; with ``max_listed`` >= 0 a query looks into another image
-        only if its list holds at most ``max_listed`` features of that image.
+        only if its list holds at most ``max_listed`` features of that image, or one within
+        its epipolar band there.
     max_pairs : int
         Only the image pairs :func:`strongest_pairs` keeps are searched (< 0: all).
     progress : callable, optional
@@ -340,7 +376,7 @@ class _Context:
                                                                       _FEATURES_PER_CELL)
         self.order = order  # within each image (cells are numbered image by image)
         self.points, self.raw, self.norms = points[order], raw[order], norms[order]
-        position = np.empty_like(order)
+        self.position = position = np.empty_like(order)
         position[order] = np.arange(order.size)
         queried = np.flatnonzero(queries)  # in input order, as the matches come out
         self.query_features = position[queried]
@@ -358,23 +394,24 @@ class _Context:
         _guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
                       self.order, self.query_offsets, self.query_features, max_error,
                       max_ratio2, self.cell_start, self.origin, self.shape, self.neighbours,
-                      self.image_index, max_listed, out_offsets, out_a, out_b, out_d)
+                      self.image_index, self.position, max_listed, out_offsets, out_a, out_b,
+                      out_d)
         kept = out_a >= 0
         return out_a[kept], out_b[kept], out_d[kept]
 
 
-def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbour_images,
+def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbours,
                  members, max_error, max_ratio2, max_listed):
     """One Dask task of guided matching: a batch of image pairs over the features of their
     images only (rows ``members`` of the collection, images renumbered in order). Pure.
 
-    ``keys`` are the pairs as local images (lower * L + higher), ``neighbour_images`` the
-    local image of each feature's k-NN list entries (-1 elsewhere). Returns the matches as
-    collection rows, exactly those the in-process search finds for these pairs.
+    ``keys`` are the pairs as local images (lower * L + higher), ``neighbours`` each
+    feature's k-NN list as local rows (-1 for features of other images). Returns the
+    matches as collection rows, exactly those the in-process search finds for these pairs.
     """
     num_images = np.int64(offsets.size - 1)
-    local_index = np.arange(num_images, dtype=np.int64)  # neighbour_images holds images
-    context = _Context(points, raw, norms, offsets, queries, neighbour_images, local_index)
+    local_index = np.repeat(np.arange(num_images, dtype=np.int64), np.diff(offsets))
+    context = _Context(points, raw, norms, offsets, queries, neighbours, local_index)
     a, b, d = context.search(keys, np.arange(keys.size, dtype=np.int64), num_images,
                              fundamentals, max_error, max_ratio2, max_listed)
     return members[a], members[b], d
@@ -392,10 +429,12 @@ def _partition(rows, keys, n, fundamentals, points, raw, norms, offsets, queries
     local_offsets = np.r_[0, np.cumsum(counts)].astype(np.int64)
     local_keys = local[keys[rows] // n] * images.size + local[keys[rows] % n]
     if neighbours.shape[0]:
+        # The lists as local rows (members is sorted); -1 for features of other images.
         listed = neighbours[members]
-        neighbour_images = np.where(listed >= 0, local[image_index[np.maximum(listed, 0)]], -1)
+        at = np.minimum(np.searchsorted(members, listed), members.size - 1)
+        local_listed = np.where((listed >= 0) & (members[at] == listed), at, -1)
     else:
-        neighbour_images = np.zeros((0, 1), np.int64)
+        local_listed = np.zeros((0, 1), np.int64)
     return (local_keys, np.ascontiguousarray(fundamentals[rows]), points[members],
-            raw[members], norms[members], local_offsets, queries[members], neighbour_images,
+            raw[members], norms[members], local_offsets, queries[members], local_listed,
             members, *settings)

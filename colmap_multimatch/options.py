@@ -202,7 +202,9 @@ class GeometryOptions(_Options):
     guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
                                   "image only where its k nearest neighbours hold at most this "
                                   "many features of that image (0: the k-NN graph, diluted by "
-                                  "the rest of the collection, never compared the two); -1 = "
+                                  "the rest of the collection, never compared the two), or "
+                                  "one within its epipolar band there (a candidate the "
+                                  "geometry admits that the tracks did not take); -1 = "
                                   "everywhere.")
     guided_max_num_pairs: int = _opt(8, "Guided matching searches only the image pairs "
                                      "among the guided_max_num_pairs with the most RANSAC "

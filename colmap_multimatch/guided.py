@@ -12,13 +12,15 @@ band of i back). Both directions of each pair; the matches then extend the track
 tree breaking's EC2 and EC3 (:func:`colmap_multimatch.quickmatch.extend_tracks`).
 
 Where a feature's k-NN list already holds features of image j (``max_listed``, default 0:
-any) and none of them lies within its epipolar band there, the graph did compare it with j
-and found nothing the geometry admits: j is not searched again. In a small collection that
-is most queries (fountain-P11: 0.24 s instead of 2.0 s); in a large or mixed one, where the
-lists are spread over the whole collection, it is few. A listed feature on the band is a
-candidate the tree refused (a repeated structure elsewhere in the scene drew the cluster
-apart, or the distinctiveness test cut it): j is searched, and the band's ratio test
-decides (the synthetic collection's recall 0.961 -> 0.977, docs/scale.md).
+any), the graph did compare it with j and the tree and track completion had their chance:
+j is not searched again. In a small collection that is most queries (fountain-P11: 0.24 s
+instead of 2.0 s); in a large or mixed one, where the lists are spread over the whole
+collection, it is few. With ``listed_on_band``, j is searched all the same where one of the
+listed features lies within the epipolar band: a candidate the geometry admits that the
+tracks did not take (on the synthetic collection, half of such features belong to repeated
+structure, a look-alike elsewhere in the scene). It raises the synthetic collection's recall
+from 0.961 to 0.977, but on real scenes it adds matches of lower precision (docs/scale.md):
+off by default.
 
 Only each image's strongest pairs are searched (``max_pairs``, by RANSAC inliers,
 :func:`strongest_pairs`): in a dense view graph (scan37: 939 of 1 176 pairs, 12k features per
@@ -115,6 +117,15 @@ def _band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
 
 
 @numba.njit(cache=True)
+def _on_band(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, max_error):
+    """Whether b at (xb, yb) lies within max_error of a at (x, y) (:func:`_band_error`;
+    the one-sided distance in b, at most twice the symmetric one, tested first: cheap)."""
+    one_sided = abs(l0 * xb + l1 * yb + l2)
+    return one_sided <= 2.0 * max_error * line_norm and _band_error(
+        f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided) <= max_error
+
+
+@numba.njit(cache=True)
 def _epipolar_line(f, lower_is_a, x, y):
     """The epipolar line (l0, l1, l2) of a point (x, y) in the other image of the pair."""
     if lower_is_a:  # line in b of a point of the lower image: F x
@@ -142,10 +153,8 @@ def _listed_in_band(a, image_b, f, lower_is_a, points, order, position, neighbou
         if c < 0 or image_index[c] != image_b:
             continue
         b = position[c]
-        xb, yb = points[b, 0], points[b, 1]
-        one_sided = abs(l0 * xb + l1 * yb + l2)
-        if one_sided <= 2.0 * max_error * norm and _band_error(
-                f, lower_is_a, x, y, l0, l1, l2, norm, xb, yb, one_sided) <= max_error:
+        if _on_band(f, lower_is_a, x, y, l0, l1, l2, norm, points[b, 0], points[b, 1],
+                    max_error):
             return True
     return False
 
@@ -169,7 +178,6 @@ def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamenta
     line_norm = max(norm, 1e-12)
     # The symmetric distance is the mean of both one-sided ones: the one in b is <= 2 max_error.
     half = 2.0 * max_error
-    reach = half * norm
     x0, y0, size = origin[image_b, 0], origin[image_b, 1], origin[image_b, 2]
     columns, rows, first = shape[image_b, 0], shape[image_b, 1], shape[image_b, 2]
     horizontal = abs(l1) >= abs(l0)
@@ -195,11 +203,8 @@ def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamenta
             c = first + (t * columns + s if horizontal else s * columns + t)
             for b in range(cell_start[c], cell_start[c + 1]):
                 # One-sided first (a's line, cheap), then the gate's own measure.
-                xb, yb = points[b, 0], points[b, 1]
-                one_sided = abs(l0 * xb + l1 * yb + l2)
-                if one_sided > reach or _band_error(f, lower_is_a, x, y, l0, l1, l2,
-                                                    line_norm, xb, yb,
-                                                    one_sided) > max_error:
+                if not _on_band(f, lower_is_a, x, y, l0, l1, l2, line_norm,
+                                points[b, 0], points[b, 1], max_error):
                     continue
                 d = _distance2(raw, norms, a, b)
                 if d < d1 or (d == d1 and order[b] < order[best]):
@@ -213,8 +218,8 @@ def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamenta
 @numba.njit(cache=True, parallel=True)
 def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, order,
                   query_offsets, query_features, max_error, max_ratio2, cell_start,
-                  origin, shape, neighbours, image_index, position, max_listed, out_offsets,
-                  out_a, out_b, out_d):
+                  origin, shape, neighbours, image_index, position, max_listed, on_band,
+                  out_offsets, out_a, out_b, out_d):
     """Guided matches of the pairs ``pair_rows``; features as rows of the grid's order
     (``order`` maps them to the rows of ``neighbours``, and the matches out_a, out_b are
     given as those rows)."""
@@ -229,9 +234,10 @@ def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
                 out_a[slot] = -1
                 if (max_listed < 0
                         or _listed(neighbours, image_index, order[a], ib) <= max_listed
-                        or _listed_in_band(a, ib, fundamentals[row], direction == 0, points,
-                                           order, position, neighbours, image_index,
-                                           max_error)):
+                        or (on_band and _listed_in_band(a, ib, fundamentals[row],
+                                                        direction == 0, points, order,
+                                                        position, neighbours, image_index,
+                                                        max_error))):
                     b, d1, d2 = _nearest_in_band(a, ib, row, direction == 0, points, raw, norms,
                                                  fundamentals, max_error, order, cell_start,
                                                  origin, shape)
@@ -280,8 +286,8 @@ def strongest_pairs(geometry, max_pairs: int) -> np.ndarray:
 
 def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,
                    geometry, *, max_error: float, max_ratio: float, neighbours=None,
-                   max_listed: int = -1, max_pairs: int = -1, progress=None, client=None
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   max_listed: int = -1, listed_on_band: bool = False, max_pairs: int = -1,
+                   progress=None, client=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual, ratio-tested nearest descriptors within the epipolar band of every image pair
     with a geometry, for the ``queries`` features (against all features of the other image).
 
@@ -303,8 +309,8 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
         (no second feature in the band: no match).
     neighbours : (N, k) int, optional
         The k-NN graph's lists; with ``max_listed`` >= 0 a query looks into another image
-        only if its list holds at most ``max_listed`` features of that image, or one within
-        its epipolar band there.
+        only if its list holds at most ``max_listed`` features of that image, or, with
+        ``listed_on_band``, one within its epipolar band there.
     max_pairs : int
         Only the image pairs :func:`strongest_pairs` keeps are searched (< 0: all).
     progress : callable, optional
@@ -338,7 +344,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
         progress(keys.size - searched.size)
     batches = [searched[start:start + _PAIRS_PER_BATCH]
                for start in range(0, searched.size, _PAIRS_PER_BATCH)]
-    settings = (float(max_error), float(max_ratio) ** 2, int(max_listed))
+    settings = (float(max_error), float(max_ratio) ** 2, int(max_listed), bool(listed_on_band))
     if client is None:
         context = _Context(points, raw, norms, offsets, queries, neighbours, image_index)
         results = (context.search(keys, rows, n, geometry.fundamentals, *settings)
@@ -382,7 +388,8 @@ class _Context:
         self.query_features = position[queried]
         self.query_offsets = np.searchsorted(queried, offsets).astype(np.int64)
 
-    def search(self, keys, rows, num_images, fundamentals, max_error, max_ratio2, max_listed):
+    def search(self, keys, rows, num_images, fundamentals, max_error, max_ratio2, max_listed,
+               on_band):
         """Guided matches (a, b, distance) of the pairs ``keys[rows]`` (images as here)."""
         per_image = np.diff(self.query_offsets)
         sizes = per_image[keys[rows] // num_images] + per_image[keys[rows] % num_images]
@@ -394,14 +401,14 @@ class _Context:
         _guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
                       self.order, self.query_offsets, self.query_features, max_error,
                       max_ratio2, self.cell_start, self.origin, self.shape, self.neighbours,
-                      self.image_index, self.position, max_listed, out_offsets, out_a, out_b,
-                      out_d)
+                      self.image_index, self.position, max_listed, on_band, out_offsets,
+                      out_a, out_b, out_d)
         kept = out_a >= 0
         return out_a[kept], out_b[kept], out_d[kept]
 
 
 def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbours,
-                 members, max_error, max_ratio2, max_listed):
+                 members, max_error, max_ratio2, max_listed, on_band):
     """One Dask task of guided matching: a batch of image pairs over the features of their
     images only (rows ``members`` of the collection, images renumbered in order). Pure.
 
@@ -413,7 +420,7 @@ def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neigh
     local_index = np.repeat(np.arange(num_images, dtype=np.int64), np.diff(offsets))
     context = _Context(points, raw, norms, offsets, queries, neighbours, local_index)
     a, b, d = context.search(keys, np.arange(keys.size, dtype=np.int64), num_images,
-                             fundamentals, max_error, max_ratio2, max_listed)
+                             fundamentals, max_error, max_ratio2, max_listed, on_band)
     return members[a], members[b], d
 
 

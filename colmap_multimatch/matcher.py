@@ -304,6 +304,7 @@ def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
             gate.points, features.descriptors, features.offsets, labels < 0, gate.geometry,
             max_error=gate.max_error, max_ratio=options.geometry.guided_max_ratio,
             neighbours=neighbours, max_listed=options.geometry.guided_max_listed,
+            listed_on_band=options.geometry.guided_listed_on_band,
             max_pairs=options.geometry.guided_max_num_pairs, progress=_checked(bar.update),
             client=client)
     order = np.lexsort((b, a, distances))

@@ -202,10 +202,13 @@ class GeometryOptions(_Options):
     guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
                                   "image only where its k nearest neighbours hold at most this "
                                   "many features of that image (0: the k-NN graph, diluted by "
-                                  "the rest of the collection, never compared the two), or "
-                                  "one within its epipolar band there (a candidate the "
-                                  "geometry admits that the tracks did not take); -1 = "
+                                  "the rest of the collection, never compared the two); -1 = "
                                   "everywhere.")
+    guided_listed_on_band: bool = _opt(False, "Guided matching also looks where one of the "
+                                       "features listed there lies within the feature's "
+                                       "epipolar band (a candidate the geometry admits that "
+                                       "the tracks did not take): more recall under repeated "
+                                       "structure, more matches of lower precision.")
     guided_max_num_pairs: int = _opt(8, "Guided matching searches only the image pairs "
                                      "among the guided_max_num_pairs with the most RANSAC "
                                      "inliers of either of their images (its cost then grows "

@@ -152,7 +152,7 @@ def _band_errors(points, geometry, a, others):
                   + residual / np.hypot(back[:, 0], back[:, 1]))
 
 
-def test_a_query_whose_neighbours_saw_the_other_image_is_searched_only_on_their_band():
+def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
     rng = np.random.default_rng(2)
     points, descriptors, offsets, geometry = _pair(rng, n=150)
     n = offsets[1]
@@ -160,25 +160,53 @@ def test_a_query_whose_neighbours_saw_the_other_image_is_searched_only_on_their_
     everywhere, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
                                       max_error=3.0, max_ratio=0.8)
     assert everywhere.size > 0
+    # Lists: the first half of the queries list a feature of image 1, the rest only their own.
+    neighbours = np.full((points.shape[0], 3), -1, np.int64)
+    neighbours[: n // 2, 0] = n
+    neighbours[n // 2: n, 0] = 0
+    a, _, _ = guided_matches(points, descriptors, offsets, queries, geometry, max_error=3.0,
+                             max_ratio=0.8, neighbours=neighbours, max_listed=0)
+    assert set(a.tolist()) == {x for x in everywhere.tolist() if x >= n // 2}
+    a_one, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
+                                 max_error=3.0, max_ratio=0.8, neighbours=neighbours,
+                                 max_listed=1)
+    assert set(a_one.tolist()) == set(everywhere.tolist())
+
+
+def _band_errors(points, geometry, a, others):
+    """Symmetric epipolar distance of feature a (image 0) to each of ``others`` (image 1)."""
+    f = geometry.fundamentals[0]
+    x1 = np.r_[points[a], 1.0]
+    x2 = np.c_[points[others], np.ones(len(others))]
+    line, back = f @ x1, x2 @ f
+    residual = np.abs(x2 @ line)
+    return 0.5 * (residual / np.hypot(line[0], line[1])
+                  + residual / np.hypot(back[:, 0], back[:, 1]))
+
+
+def test_listed_on_band_searches_where_a_listed_feature_lies_on_the_epipolar_band():
+    rng = np.random.default_rng(2)
+    points, descriptors, offsets, geometry = _pair(rng, n=150)
+    n = offsets[1]
+    queries = _queries_of_first_image(points, offsets)
+    everywhere, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
+                                      max_error=3.0, max_ratio=0.8)
     # Every query lists one feature of image 1: for the first half one far off its epipolar
-    # line (the graph saw image 1 and found nothing the geometry admits: not searched
-    # there), for the rest its own true match, on the line (a candidate the tracks did not
-    # take: searched).
+    # line (the graph saw image 1 and found nothing the geometry admits), for the rest its
+    # own true match, on the line (a candidate the tracks did not take).
     neighbours = np.full((points.shape[0], 3), -1, np.int64)
     neighbours[n:, 0] = 0
     for a in range(n):
         errors = _band_errors(points, geometry, a, np.arange(n, 2 * n))
         neighbours[a, 0] = n + (int(np.argmax(errors)) if a < n // 2 else a)
         assert (errors.max() > 30.0) if a < n // 2 else (errors[a] <= 3.0)
-    a, _, _ = guided_matches(points, descriptors, offsets, queries, geometry, max_error=3.0,
-                             max_ratio=0.8, neighbours=neighbours, max_listed=0)
-    assert a.size > 0
-    assert set(a.tolist()) == {x for x in everywhere.tolist() if x >= n // 2}
-    # Lists holding up to max_listed features of the image do not stop the search.
-    a_one, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
-                                 max_error=3.0, max_ratio=0.8, neighbours=neighbours,
-                                 max_listed=1)
-    assert set(a_one.tolist()) == set(everywhere.tolist())
+    settings = dict(max_error=3.0, max_ratio=0.8, neighbours=neighbours, max_listed=0)
+    off, _, _ = guided_matches(points, descriptors, offsets, queries, geometry, **settings)
+    assert off.size == 0  # every query's list saw image 1
+    on, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
+                              listed_on_band=True, **settings)
+    assert on.size > 0
+    assert set(on.tolist()) == {x for x in everywhere.tolist() if x >= n // 2}
 
 
 def test_strongest_pairs_keeps_each_images_best_pairs_by_inliers():

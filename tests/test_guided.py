@@ -141,25 +141,20 @@ def test_repeated_structure_in_the_band_fails_the_ratio_test_and_no_band_no_matc
     assert a3.size == 0
 
 
-def _band_errors(points, geometry, a, others):
-    """Symmetric epipolar distance of feature a (image 0) to each of ``others`` (image 1)."""
-    f = geometry.fundamentals[0]
-    x1 = np.r_[points[a], 1.0]
-    x2 = np.c_[points[others], np.ones(len(others))]
-    line, back = f @ x1, x2 @ f
-    residual = np.abs(x2 @ line)
-    return 0.5 * (residual / np.hypot(line[0], line[1])
-                  + residual / np.hypot(back[:, 0], back[:, 1]))
-
-
-def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
-    rng = np.random.default_rng(2)
-    points, descriptors, offsets, geometry = _pair(rng, n=150)
-    n = offsets[1]
+def _searched_everywhere():
+    """Two views of 150 points, the first image's features as queries, and their guided
+    matches with no k-NN lists (every image searched)."""
+    points, descriptors, offsets, geometry = _pair(np.random.default_rng(2), n=150)
     queries = _queries_of_first_image(points, offsets)
     everywhere, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
                                       max_error=3.0, max_ratio=0.8)
     assert everywhere.size > 0
+    return points, descriptors, offsets, geometry, queries, everywhere
+
+
+def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
+    points, descriptors, offsets, geometry, queries, everywhere = _searched_everywhere()
+    n = offsets[1]
     # Lists: the first half of the queries list a feature of image 1, the rest only their own.
     neighbours = np.full((points.shape[0], 3), -1, np.int64)
     neighbours[: n // 2, 0] = n
@@ -185,12 +180,8 @@ def _band_errors(points, geometry, a, others):
 
 
 def test_listed_on_band_searches_where_a_listed_feature_lies_on_the_epipolar_band():
-    rng = np.random.default_rng(2)
-    points, descriptors, offsets, geometry = _pair(rng, n=150)
+    points, descriptors, offsets, geometry, queries, everywhere = _searched_everywhere()
     n = offsets[1]
-    queries = _queries_of_first_image(points, offsets)
-    everywhere, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
-                                      max_error=3.0, max_ratio=0.8)
     # Every query lists one feature of image 1: for the first half one far off its epipolar
     # line (the graph saw image 1 and found nothing the geometry admits), for the rest its
     # own true match, on the line (a candidate the tracks did not take).

@@ -41,6 +41,18 @@ def _queries_of_first_image(points, offsets):
     return queries
 
 
+def _band_errors(points, f, lower, higher):
+    """Symmetric epipolar distances under F = f of the features ``lower`` (rows of the
+    pair's first image) to ``higher`` (of its second), element by element, in plain numpy."""
+    x1 = np.c_[points[lower], np.ones(len(lower))]
+    x2 = np.c_[points[higher], np.ones(len(higher))]
+    lines = x1 @ f.T
+    back = x2 @ f
+    residual = np.abs((x2 * lines).sum(1))
+    return 0.5 * (residual / np.hypot(lines[:, 0], lines[:, 1])
+                  + residual / np.hypot(back[:, 0], back[:, 1]))
+
+
 def _brute_force(points, descriptors, offsets, queries, geometry, max_error, max_ratio):
     """Every query against every feature of the other image, in plain numpy."""
     f = geometry.fundamentals[0]
@@ -50,14 +62,7 @@ def _brute_force(points, descriptors, offsets, queries, geometry, max_error, max
         other = np.flatnonzero(image != image[a])
         alone = np.full(other.size, a)
         lower, higher = (alone, other) if image[a] == 0 else (other, alone)
-        x1 = np.c_[points[lower], np.ones(other.size)]
-        x2 = np.c_[points[higher], np.ones(other.size)]
-        lines = x1 @ f.T
-        back = x2 @ f
-        residual = np.abs((x2 * lines).sum(1))
-        error = 0.5 * (residual / np.hypot(lines[:, 0], lines[:, 1])
-                       + residual / np.hypot(back[:, 0], back[:, 1]))
-        band = other[error <= max_error]
+        band = other[_band_errors(points, f, lower, higher) <= max_error]
         if band.size < 2:
             return -1
         d = ((descriptors[band] - descriptors[a]) ** 2).sum(1)
@@ -168,17 +173,6 @@ def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
     assert set(a_one.tolist()) == set(everywhere.tolist())
 
 
-def _band_errors(points, geometry, a, others):
-    """Symmetric epipolar distance of feature a (image 0) to each of ``others`` (image 1)."""
-    f = geometry.fundamentals[0]
-    x1 = np.r_[points[a], 1.0]
-    x2 = np.c_[points[others], np.ones(len(others))]
-    line, back = f @ x1, x2 @ f
-    residual = np.abs(x2 @ line)
-    return 0.5 * (residual / np.hypot(line[0], line[1])
-                  + residual / np.hypot(back[:, 0], back[:, 1]))
-
-
 def test_listed_on_band_searches_where_a_listed_feature_lies_on_the_epipolar_band():
     points, descriptors, offsets, geometry, queries, everywhere = _searched_everywhere()
     n = offsets[1]
@@ -188,7 +182,8 @@ def test_listed_on_band_searches_where_a_listed_feature_lies_on_the_epipolar_ban
     neighbours = np.full((points.shape[0], 3), -1, np.int64)
     neighbours[n:, 0] = 0
     for a in range(n):
-        errors = _band_errors(points, geometry, a, np.arange(n, 2 * n))
+        errors = _band_errors(points, geometry.fundamentals[0], np.full(n, a),
+                              np.arange(n, 2 * n))
         neighbours[a, 0] = n + (int(np.argmax(errors)) if a < n // 2 else a)
         assert (errors.max() > 30.0) if a < n // 2 else (errors[a] <= 3.0)
     settings = dict(max_error=3.0, max_ratio=0.8, neighbours=neighbours, max_listed=0)

@@ -18,7 +18,7 @@ import numpy as np
 
 from . import _signals, cluster, game, geometry, guided
 from . import database as db
-from .features import FeatureSet
+from .features import FeatureSet, pair_distances
 from .neighbors import knn_graph, set_num_threads
 from .options import Method, MultiMatchOptions
 from .quickmatch import extend_tracks, quickmatch
@@ -211,15 +211,14 @@ def _completed_tracks(features: FeatureSet, labels: np.ndarray,
     first, second = track_feature_pairs(labels, features.image_index)
     if gate is None:
         return labels, gate, first, second
-    putative = gate.putative
     gate = geometry.complete_view_graph(gate, first, second, features.image_index,
                                         options.geometry, min_num_inliers=min_num_inliers,
                                         num_threads=options.num_threads, client=client)
-    if options.geometry.merge_tracks and putative is not None:
-        labels = _merged_tracks(features, labels, gate, putative, options)
-        first, second = track_feature_pairs(labels, features.image_index)
     if options.geometry.guided_matching:
         labels = _guided_tracks(features, labels, gate, options, neighbours, client)
+    if options.geometry.merge_tracks and neighbours is not None:
+        labels = _merged_tracks(features, labels, gate, neighbours, options)
+    if options.geometry.guided_matching or options.geometry.merge_tracks:
         first, second = track_feature_pairs(labels, features.image_index)
     return labels, gate, first, second
 
@@ -264,27 +263,51 @@ def _cluster(features: FeatureSet, graph, options: MultiMatchOptions, progress: 
 
 
 def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.EpipolarGate,
-                   putative: tuple, options: MultiMatchOptions) -> np.ndarray:
-    """Tracks of one 3D point that the clustering left apart, joined: a putative match (a
-    cross-image mutual nearest neighbour under Lowe's ratio, what the geometries were
-    estimated from) of two features of two tracks, within a geometry of the completed view
-    graph, joins the tracks where the union still holds one feature per image (EC2) and
-    ``Geometry.merge_min_agreement`` of its cross pairs with a geometry agree with it (EC3
-    relaxed); nearest matches first."""
-    a, b, distances = putative
-    keep = (labels[a] >= 0) & (labels[b] >= 0) & (labels[a] != labels[b])
-    a, b, distances = a[keep], b[keep], distances[keep]
+                   neighbours: np.ndarray, options: MultiMatchOptions) -> np.ndarray:
+    """Tracks of one 3D point that the clustering or guided matching left apart, joined: a
+    k-NN edge (b among the ``Geometry.merge_num_neighbors`` nearest descriptors of a) between
+    two tracks, within a geometry of the completed view graph, joins them where the union
+    still holds one feature per image (EC2) and ``Geometry.merge_min_agreement`` of its
+    cross pairs with a geometry agree with it (EC3 relaxed); nearest edges first.
+
+    After guided matching, which makes new tracks of two features in none where the
+    point's track lacks both images: on the synthetic collection the two features of a
+    true correspondence lie in different tracks 1.5% of the time after merging on the
+    putative matches before guided matching, 0.5% after this (docs/scale.md)."""
+    a, b = _edges_between_tracks(neighbours, labels, options.geometry.merge_num_neighbors)
     keep = gate.admits(a, b, features.image_index)
-    a, b, distances = a[keep], b[keep], distances[keep]
+    a, b = a[keep], b[keep]
+    distances = pair_distances(features.descriptors, a, b)
     order = np.lexsort((b, a, distances))
     merged = extend_tracks(labels, a[order], b[order], features.image_index,
                            num_images=features.num_images, gate=gate,
                            max_hops=_max_hops(options), new_tracks=False,
                            min_agreement=options.geometry.merge_min_agreement)
     if logger.isEnabledFor(logging.INFO):  # two sorts of every label: only when logged
-        logger.info("track merging: %d candidate matches; %d tracks -> %d", a.size,
+        logger.info("track merging: %d candidate edges; %d tracks -> %d", a.size,
                     np.unique(labels[labels >= 0]).size, np.unique(merged[merged >= 0]).size)
     return merged
+
+
+#: Rows of the k-NN lists per block of :func:`_edges_between_tracks`.
+_EDGE_ROWS = 1 << 20
+
+
+def _edges_between_tracks(neighbours: np.ndarray, labels: np.ndarray, k: int) -> tuple:
+    """(a, b) int64: the edges from each feature a to the first k of its k-NN list whose
+    b lies in another track, both in tracks; the lists read in blocks of rows."""
+    parts_a, parts_b = [], []
+    for start in range(0, neighbours.shape[0], _EDGE_ROWS):
+        heads = np.asarray(neighbours[start:start + _EDGE_ROWS, :k])
+        own = labels[start:start + heads.shape[0], None]
+        other = np.where(heads >= 0, labels[heads], -1)
+        rows, columns = np.nonzero((own >= 0) & (other >= 0) & (own != other))
+        parts_a.append(rows + start)
+        parts_b.append(heads[rows, columns])
+    if not parts_a:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return (np.concatenate(parts_a).astype(np.int64),
+            np.concatenate(parts_b).astype(np.int64))
 
 
 def _max_hops(options: MultiMatchOptions) -> int:
@@ -394,10 +417,11 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
                               seed=options.random_seed, progress=_checked(bar.update),
                               client=client)
         timings["neighbors"] = time.perf_counter() - start
-        # Guided matching and matching crowded components again need the descriptors and
-        # the k-NN lists after the tracks.
+        # Guided matching, track merging and matching crowded components again need the
+        # descriptors and the k-NN lists after the tracks.
         keep_lists = options.geometry.epipolar_gate and (
-            options.geometry.guided_matching or options.geometry.rematch_outside_share < 1)
+            options.geometry.guided_matching or options.geometry.merge_tracks
+            or options.geometry.rematch_outside_share < 1)
         if options.method == Method.QUICKMATCH and not keep_lists:
             # QuickMatch needs the graph, not the descriptors (the bulk of the features'
             # memory): free them before the tracks are made.

@@ -189,11 +189,15 @@ class GeometryOptions(_Options):
                                  "epipolar_max_error, guided_max_ratio), and extend the tracks "
                                  "with those matches (as COLMAP's guided_matching); needs the "
                                  "epipolar gate.")
-    merge_tracks: bool = _opt(True, "Join two tracks that a putative match (a cross-image "
-                              "mutual nearest neighbour under max_ratio) within a geometry "
-                              "links, where the union keeps one feature per image and agrees "
-                              "with every geometry between its images: one 3D point the "
-                              "clustering split; needs the epipolar gate.")
+    merge_tracks: bool = _opt(True, "After guided matching, join two tracks that a k-NN "
+                              "edge (one feature among the other's merge_num_neighbors "
+                              "nearest descriptors) within a geometry links, where the union "
+                              "keeps one feature per image and merge_min_agreement of its "
+                              "cross pairs agree with the geometries: one 3D point the "
+                              "clustering or guided matching split; needs the epipolar gate.")
+    merge_num_neighbors: int = _opt(5, "Track merging: the head of each feature's k-NN list "
+                                    "whose edges are the candidates (at most "
+                                    "Neighbors.num_neighbors).")
     merge_min_agreement: float = _opt(0.5, "Track merging: the share of the two tracks' "
                                       "cross pairs with a geometry that must agree with it "
                                       "(1 = all, as the clustering's EC3).")
@@ -238,6 +242,8 @@ class GeometryOptions(_Options):
                  self.guided_max_num_pairs, ">= -1")
         _require(0 < self.merge_min_agreement <= 1, "merge_min_agreement",
                  self.merge_min_agreement, "in (0, 1]")
+        _require(self.merge_num_neighbors >= 1, "merge_num_neighbors",
+                 self.merge_num_neighbors, ">= 1")
         _require(0 < self.guided_max_ratio <= 1, "guided_max_ratio", self.guided_max_ratio,
                  "in (0, 1]")
         _require(0 <= self.rematch_outside_share <= 1, "rematch_outside_share",

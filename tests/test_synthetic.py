@@ -93,8 +93,8 @@ def test_the_matcher_scored_against_the_ground_truth(collection, tmp_path):
 
 
 def test_track_merging_joins_split_points_without_losing_precision(collection, tmp_path):
-    """Merging the tracks that a putative match within a geometry links (the default) finds
-    more of the true correspondences than the clustering's tracks alone, as precisely."""
+    """Merging the tracks that a k-NN edge within a geometry links (the default) finds more
+    of the true correspondences than the tracks alone, as precisely."""
     import shutil
     from dataclasses import replace
 

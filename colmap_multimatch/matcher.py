@@ -268,7 +268,10 @@ def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
     k-NN edge (b among the ``Geometry.merge_num_neighbors`` nearest descriptors of a) between
     two tracks, within a geometry of the completed view graph, joins them where the union
     still holds one feature per image (EC2) and ``Geometry.merge_min_agreement`` of its
-    cross pairs with a geometry agree with it (EC3 relaxed); nearest edges first.
+    cross pairs with a geometry agree with it (EC3 relaxed); nearest edges first. An edge
+    is a candidate only where it passes Lowe's ratio test both ways on the k-NN lists
+    (``Geometry.merge_max_ratio``, :func:`_distinct_edges`): repeated structure lists two
+    look-alikes of one image, a split track one feature of each.
 
     After guided matching, which makes new tracks of two features in none where the
     point's track lacks both images: on the synthetic collection the two features of a
@@ -278,6 +281,11 @@ def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
     keep = gate.admits(a, b, features.image_index)
     a, b = a[keep], b[keep]
     distances = pair_distances(features.descriptors, a, b)
+    ratio = options.geometry.merge_max_ratio
+    if ratio < 1:
+        keep = (_distinct_edges(features, neighbours, a, b, distances, ratio)
+                & _distinct_edges(features, neighbours, b, a, distances, ratio))
+        a, b, distances = a[keep], b[keep], distances[keep]
     order = np.lexsort((b, a, distances))
     merged = extend_tracks(labels, a[order], b[order], features.image_index,
                            num_images=features.num_images, gate=gate,
@@ -291,6 +299,30 @@ def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
 
 #: Rows of the k-NN lists per block of :func:`_edges_between_tracks`.
 _EDGE_ROWS = 1 << 20
+#: Edges per block of :func:`_distinct_edges` (each reads a whole k-NN list).
+_RATIO_EDGES = 1 << 16
+
+
+def _distinct_edges(features: FeatureSet, neighbours: np.ndarray, a: np.ndarray,
+                    b: np.ndarray, distances: np.ndarray, ratio: float) -> np.ndarray:
+    """(E,) bool: Lowe's ratio test of the edges a -> b (squared ``distances``) on a's k-NN
+    list: no other feature of b's image in it lies within |a - b| / ratio of a (a list
+    without another feature of that image passes)."""
+    image = features.image_index
+    keep = np.ones(a.size, bool)
+    for start in range(0, a.size, _RATIO_EDGES):
+        stop = start + _RATIO_EDGES
+        lists = np.asarray(neighbours[a[start:stop]])
+        head = b[start:stop, None]
+        rival = ((lists >= 0) & (lists != head)
+                 & (image[np.maximum(lists, 0)] == image[head]))
+        rows, columns = np.nonzero(rival)
+        rival_distances = pair_distances(features.descriptors, a[start:stop][rows],
+                                         lists[rows, columns])
+        nearest = np.full(lists.shape[0], np.inf, np.float32)
+        np.minimum.at(nearest, rows, rival_distances)
+        keep[start:stop] = distances[start:stop] < ratio * ratio * nearest
+    return keep
 
 
 def _edges_between_tracks(neighbours: np.ndarray, labels: np.ndarray, k: int) -> tuple:

@@ -201,6 +201,10 @@ class GeometryOptions(_Options):
     merge_min_agreement: float = _opt(0.5, "Track merging: the share of the two tracks' "
                                       "cross pairs with a geometry that must agree with it "
                                       "(1 = all, as the clustering's EC3).")
+    merge_max_ratio: float = _opt(0.8, "Track merging: Lowe's ratio test both ways on the "
+                                  "k-NN lists: an edge a-b is a candidate only where b is "
+                                  "nearer to a than this ratio times any other feature of b's "
+                                  "image in a's list, and a to b likewise (1 = no test).")
     guided_new_tracks: bool = _opt(True, "Guided matches of two features in no track make "
                                    "new tracks; 0 = guided matches only extend tracks.")
     guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
@@ -242,6 +246,8 @@ class GeometryOptions(_Options):
                  self.guided_max_num_pairs, ">= -1")
         _require(0 < self.merge_min_agreement <= 1, "merge_min_agreement",
                  self.merge_min_agreement, "in (0, 1]")
+        _require(0 < self.merge_max_ratio <= 1, "merge_max_ratio", self.merge_max_ratio,
+                 "in (0, 1]")
         _require(self.merge_num_neighbors >= 1, "merge_num_neighbors",
                  self.merge_num_neighbors, ">= 1")
         _require(0 < self.guided_max_ratio <= 1, "guided_max_ratio", self.guided_max_ratio,

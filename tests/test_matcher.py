@@ -34,7 +34,7 @@ from colmap_multimatch import (
 from colmap_multimatch.database import read_feature_set, read_verified_matches
 from colmap_multimatch.evaluate import track_consistency
 from colmap_multimatch.geometry import estimate_view_graph
-from colmap_multimatch.matcher import _crowded_components
+from colmap_multimatch.matcher import _crowded_components, _distinct_edges
 from colmap_multimatch.neighbors import knn_graph
 
 
@@ -223,3 +223,34 @@ def test_a_crowded_scene_is_matched_again_as_if_it_were_alone(tmp_path):
     assert component[0] in found
     _, none = _crowded_components(gate.geometry, graph.indices, both.image_index, 0.99)
     assert none.size == 0
+
+
+def test_track_merging_takes_only_edges_that_pass_the_ratio_test_both_ways():
+    """Lowe's ratio on the k-NN lists (Geometry.merge_max_ratio): an edge a -> b is dropped
+    where a's list holds another feature of b's image within |a - b| / ratio (repeated
+    structure), kept where the list holds none or only farther ones."""
+    from types import SimpleNamespace
+
+    rows = np.zeros((5, 4), np.float32)
+    rows[0, 0] = 1.0                      # a, image 0
+    rows[1, :2] = [1.0, 0.10]             # b, image 1
+    rows[2, :2] = [1.0, -0.11]            # c, image 1: b's look-alike, as near to a
+    rows[3, :2] = [1.0, 0.50]             # d, image 1: far from a
+    rows[4, :3] = [1.0, 0.0, 0.05]        # e, image 2: alone in its image
+    features = SimpleNamespace(descriptors=rows, image_index=np.array([0, 1, 1, 1, 2]))
+    lists = np.full((5, 3), -1, np.int64)
+    lists[0] = [4, 1, 2]                  # a lists e, b and b's look-alike c
+    lists[1] = [0, 4, -1]
+    lists[4] = [0, 1, 3]
+
+    def passes(a, b, ratio=0.8):
+        a, b = np.array([a]), np.array([b])
+        distance = ((rows[a] - rows[b]) ** 2).sum(axis=1)
+        return bool(_distinct_edges(features, lists, a, b, distance, ratio)[0])
+
+    assert not passes(0, 1)              # c is within |a - b| / 0.8 of a
+    assert passes(0, 1, ratio=0.95)      # ... but not within |a - b| / 0.95: 0.10 / 0.11 < 0.95
+    assert passes(0, 4)                  # no other feature of image 2 in a's list
+    assert passes(1, 0)                  # b's list holds no other feature of image 0
+    lists[0] = [4, 1, 3]                 # a lists d, far, instead of c
+    assert passes(0, 1)

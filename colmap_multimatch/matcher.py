@@ -276,7 +276,7 @@ def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
     After guided matching, which makes new tracks of two features in none where the
     point's track lacks both images: on the synthetic collection the two features of a
     true correspondence lie in different tracks 1.5% of the time after merging on the
-    putative matches before guided matching, 0.5% after this (docs/scale.md)."""
+    putative matches before guided matching, 0.5% after this (docs/experiments.md)."""
     a, b = _edges_between_tracks(neighbours, labels, options.geometry.merge_num_neighbors)
     keep = gate.admits(a, b, features.image_index)
     a, b = a[keep], b[keep]

@@ -277,9 +277,8 @@ def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
     point's track lacks both images: on the synthetic collection the two features of a
     true correspondence lie in different tracks 1.5% of the time after merging on the
     putative matches before guided matching, 0.5% after this (docs/experiments.md)."""
-    a, b = _edges_between_tracks(neighbours, labels, options.geometry.merge_num_neighbors)
-    keep = gate.admits(a, b, features.image_index)
-    a, b = a[keep], b[keep]
+    a, b = _edges_between_tracks(neighbours, labels, options.geometry.merge_num_neighbors,
+                                 admits=lambda a, b: gate.admits(a, b, features.image_index))
     distances = pair_distances(features.descriptors, a, b)
     ratio = options.geometry.merge_max_ratio
     if ratio < 1:
@@ -325,21 +324,27 @@ def _distinct_edges(features: FeatureSet, neighbours: np.ndarray, a: np.ndarray,
     return keep
 
 
-def _edges_between_tracks(neighbours: np.ndarray, labels: np.ndarray, k: int) -> tuple:
+def _edges_between_tracks(neighbours: np.ndarray, labels: np.ndarray, k: int,
+                          admits=None) -> tuple:
     """(a, b) int64: the edges from each feature a to the first k of its k-NN list whose
-    b lies in another track, both in tracks; the lists read in blocks of rows."""
+    b lies in another track, both in tracks, and which ``admits(a, b)`` (a bool mask; e.g.
+    the epipolar gate) keeps; the lists read in blocks of rows, each block's edges
+    filtered before the next is read (memory: the edges kept, not every head edge)."""
     parts_a, parts_b = [], []
     for start in range(0, neighbours.shape[0], _EDGE_ROWS):
         heads = np.asarray(neighbours[start:start + _EDGE_ROWS, :k])
         own = labels[start:start + heads.shape[0], None]
         other = np.where(heads >= 0, labels[heads], -1)
         rows, columns = np.nonzero((own >= 0) & (other >= 0) & (own != other))
-        parts_a.append(rows + start)
-        parts_b.append(heads[rows, columns])
+        a, b = (rows + start).astype(np.int64), heads[rows, columns].astype(np.int64)
+        if admits is not None:
+            keep = admits(a, b)
+            a, b = a[keep], b[keep]
+        parts_a.append(a)
+        parts_b.append(b)
     if not parts_a:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return (np.concatenate(parts_a).astype(np.int64),
-            np.concatenate(parts_b).astype(np.int64))
+    return np.concatenate(parts_a), np.concatenate(parts_b)
 
 
 def _max_hops(options: MultiMatchOptions) -> int:

@@ -31,10 +31,11 @@ from colmap_multimatch import (
     match_database,
     match_features,
 )
+from colmap_multimatch import matcher as matcher_module
 from colmap_multimatch.database import read_feature_set, read_verified_matches
 from colmap_multimatch.evaluate import track_consistency
 from colmap_multimatch.geometry import estimate_view_graph
-from colmap_multimatch.matcher import _crowded_components, _distinct_edges
+from colmap_multimatch.matcher import _crowded_components, _distinct_edges, _edges_between_tracks
 from colmap_multimatch.neighbors import knn_graph
 
 
@@ -254,3 +255,29 @@ def test_track_merging_takes_only_edges_that_pass_the_ratio_test_both_ways():
     assert passes(1, 0)                  # b's list holds no other feature of image 0
     lists[0] = [4, 1, 3]                 # a lists d, far, instead of c
     assert passes(0, 1)
+
+
+def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_block(monkeypatch):
+    """The candidate edges of track merging: from each feature in a track to the first k
+    of its k-NN list in another track, kept where ``admits`` keeps them; reading the lists
+    in blocks of rows (and filtering each block) gives the same edges as one block."""
+    rng = np.random.default_rng(3)
+    labels = rng.integers(-1, 40, 500)
+    lists = rng.integers(-1, 500, (500, 6))
+    a, b = _edges_between_tracks(lists, labels, 3)
+    rows, columns = np.nonzero(np.ones((500, 3), bool))
+    heads = lists[rows, columns]
+    expected = ((labels[rows] >= 0) & (heads >= 0) & (labels[np.maximum(heads, 0)] >= 0)
+                & (labels[rows] != labels[np.maximum(heads, 0)]))
+    assert sorted(zip(a, b)) == sorted(zip(rows[expected], heads[expected]))
+    assert a.dtype == b.dtype == np.int64 and a.size > 0
+
+    def even(x, y):
+        return (x + y) % 2 == 0
+
+    kept = even(a, b)
+    assert 0 < kept.sum() < a.size  # the filter can fail either way
+    monkeypatch.setattr(matcher_module, "_EDGE_ROWS", 64)
+    a2, b2 = _edges_between_tracks(lists, labels, 3, admits=even)
+    np.testing.assert_array_equal(a2, a[kept])
+    np.testing.assert_array_equal(b2, b[kept])

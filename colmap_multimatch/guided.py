@@ -5,11 +5,12 @@ collection, so a view far along a trajectory (its descriptor noisier) often has 
 match among them and ends in no track, although its pair's geometry is known. Guided
 matching (Hartley and Zisserman, section 11.9; COLMAP's ``guided_matching``) looks for it
 where it must be: for every image pair (i, j) with a fundamental matrix and every feature of
-i in no track, the features of j within the gate's band around its epipolar line (found on a
-grid of cells, not by testing all of j), the nearest descriptor among them kept if it passes
-Lowe's ratio test against the second nearest in the band and is mutual (the nearest in the
-band of i back). Both directions of each pair; the matches then extend the tracks under the
-tree breaking's EC2 and EC3 (:func:`colmap_multimatch.quickmatch.extend_tracks`).
+i in no track, the features of j within the gate's band around its epipolar line (found in
+the pencil of epipolar lines, not by testing all of j: :func:`_band_index`), the nearest
+descriptor among them kept if it passes Lowe's ratio test against the second nearest in the
+band and is mutual (the nearest in the band of i back). Both directions of each pair; the
+matches then extend the tracks under the tree breaking's EC2 and EC3
+(:func:`colmap_multimatch.quickmatch.extend_tracks`).
 
 Where a feature's k-NN list already holds features of image j (``max_listed``, default 0:
 any), the graph did compare it with j and the tree and track completion had their chance:
@@ -38,64 +39,21 @@ import math
 import numba
 import numpy as np
 
-#: Mean number of features per grid cell the cell size is chosen for.
-_FEATURES_PER_CELL = 2.0
 #: Image pairs per kernel call (bounded per-call output: their queries).
 _PAIRS_PER_BATCH = 512
+#: Rings of distance from the epipole of :func:`_band_index` (each sqrt(2) nearer than the
+#: last; the last ring takes the rest).
+_NUM_RINGS = 24
 
 
 @numba.njit(cache=True)
-def _build_grid(points, offsets, features_per_cell):
-    """Per image a grid of square cells over its keypoints' bounding box, features sorted by
-    cell: order (N,), cell_start (sum of cells + images,), and per image origin x, y, cell
-    size, columns, rows, first cell."""
-    num_images = offsets.shape[0] - 1
-    origin = np.zeros((num_images, 3))
-    shape = np.zeros((num_images, 3), np.int64)  # columns, rows, first cell
-    total = 0
-    for i in range(num_images):
-        lo, hi = offsets[i], offsets[i + 1]
-        n = hi - lo
-        if n == 0:
-            shape[i, 0], shape[i, 1], shape[i, 2] = 1, 1, total
-            total += 1
-            continue
-        x0, y0 = points[lo, 0], points[lo, 1]
-        x1, y1 = x0, y0
-        for f in range(lo, hi):
-            x0, x1 = min(x0, points[f, 0]), max(x1, points[f, 0])
-            y0, y1 = min(y0, points[f, 1]), max(y1, points[f, 1])
-        area = max((x1 - x0) * (y1 - y0), 1.0)
-        size = max(math.sqrt(area * features_per_cell / n), 1e-6)
-        columns = min(int((x1 - x0) / size) + 1, 4096)
-        rows = min(int((y1 - y0) / size) + 1, 4096)
-        size = max((x1 - x0) / columns, (y1 - y0) / rows, 1e-6) * (1 + 1e-9)
-        origin[i, 0], origin[i, 1], origin[i, 2] = x0, y0, size
-        shape[i, 0], shape[i, 1], shape[i, 2] = columns, rows, total
-        total += columns * rows
-    cell = np.empty(points.shape[0], np.int64)
-    for i in range(num_images):
-        for f in range(offsets[i], offsets[i + 1]):
-            cx = min(int((points[f, 0] - origin[i, 0]) / origin[i, 2]), shape[i, 0] - 1)
-            cy = min(int((points[f, 1] - origin[i, 1]) / origin[i, 2]), shape[i, 1] - 1)
-            cell[f] = shape[i, 2] + cy * shape[i, 0] + cx
-    order = np.argsort(cell, kind="mergesort")
-    cell_start = np.zeros(total + 1, np.int64)
-    for f in range(points.shape[0]):
-        cell_start[cell[f] + 1] += 1
-    for c in range(total):
-        cell_start[c + 1] += cell_start[c]
-    return order, cell_start, origin, shape
-
-
-@numba.njit(cache=True)
-def _distance2(raw, norms, a, b):
-    """Squared distance of the unit descriptors of rows a and b (uint8 rows: an exact
-    integer dot product)."""
-    dot = raw[a, 0] * raw[b, 0] * 0  # the accumulator's type: int64 for uint8 rows (exact)
+def _distance2(raw, norms, a, other, other_norms, b):
+    """Squared distance of the unit descriptors of row a of (raw, norms) and row b of
+    (other, other_norms) (uint8 rows: an exact integer dot product)."""
+    dot = raw[a, 0] * other[b, 0] * 0  # the accumulator's type: int64 for uint8 rows (exact)
     for d in range(raw.shape[1]):
-        dot += raw[a, d] * raw[b, d]
-    return max(2.0 - 2.0 * np.float64(dot) / (norms[a] * norms[b]), 0.0)
+        dot += raw[a, d] * other[b, d]
+    return max(2.0 - 2.0 * np.float64(dot) / (norms[a] * other_norms[b]), 0.0)
 
 
 @numba.njit(cache=True)
@@ -137,22 +95,19 @@ def _epipolar_line(f, lower_is_a, x, y):
 
 
 @numba.njit(cache=True)
-def _listed_in_band(a, image_b, f, lower_is_a, points, order, position, neighbours,
-                    image_index, max_error):
+def _listed_in_band(a, image_b, f, lower_is_a, points, neighbours, image_index, max_error):
     """Whether one of feature a's k nearest neighbours in image_b lies within max_error
     (symmetric epipolar distance) of a: a candidate the geometry admits, which the tracks
-    did not take. a is a row of the grid's order; ``neighbours`` and ``image_index`` are
-    indexed by the input's rows, which ``position`` maps to the grid's."""
+    did not take."""
     x, y = points[a, 0], points[a, 1]
     l0, l1, l2 = _epipolar_line(f, lower_is_a, x, y)
     norm = math.hypot(l0, l1)
     if norm < 1e-12:
         return False
     for t in range(neighbours.shape[1]):
-        c = neighbours[order[a], t]
-        if c < 0 or image_index[c] != image_b:
+        b = neighbours[a, t]
+        if b < 0 or image_index[b] != image_b:
             continue
-        b = position[c]
         if _on_band(f, lower_is_a, x, y, l0, l1, l2, norm, points[b, 0], points[b, 1],
                     max_error):
             return True
@@ -160,15 +115,97 @@ def _listed_in_band(a, image_b, f, lower_is_a, points, order, position, neighbou
 
 
 @numba.njit(cache=True)
-def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamentals,
-                     max_error, order, cell_start, origin, shape):
-    """Nearest and second nearest descriptor (squared distances) of feature a among the
-    features of image_b within max_error (symmetric epipolar distance) of a: (b, d1, d2).
+def _band_index(points, raw, norms, first, last, f, lower_is_a):
+    """The features of one image of a pair (rows first:last), indexed for band searches
+    from the other image: for a in the lower image (``lower_is_a``) its epipolar lines F a,
+    else F^T a.
 
-    Features are rows of the grid's order (``points``, ``raw``, ``norms`` sorted by cell,
-    so that a cell's features are read in sequence); ``order`` maps them to the input's
-    rows, by which ties break (the lower input row)."""
-    f = fundamentals[row]
+    Those lines all pass through the epipole, a pencil: in R^3 they span a plane, with an
+    orthonormal basis (p, q) and normal e (F's singular vectors). A feature b = (x, y, 1)
+    lies on the pencil's line at angle omega_b = atan2(q.b, p.b) mod pi, and its distance to
+    a's line l = alpha p + beta q (+ gamma e, rounding) is rho_b |sin(omega_a - omega_b)|
+    |(alpha, beta)| / |l[:2]|, rho_b = |(p.b, q.b)|, omega_a = atan2(beta, alpha) + pi / 2:
+    the features near the line are those in a window of angles, the wider the nearer the
+    epipole (rho_b small). So the features are sorted by ring of rho (each ring sqrt(2)
+    nearer than the last) and by angle within it, and a search reads in each ring only the
+    window its nearest feature needs: a superset of the band, tested exactly
+    (:func:`_on_band`). Works for an epipole inside the image or at infinity alike.
+
+    Returns (p, q, e, |e.b| max, |x| + |y| + 1 max, rows by ring and angle, their angles,
+    ring starts, each ring's smallest rho, the largest norm of a feature's own line in the
+    other image (for the symmetric distance's bound), and the features' points,
+    descriptors and norms in that order (read in sequence)).
+    """
+    u, _, _ = np.linalg.svd(np.ascontiguousarray(f if lower_is_a else f.T))
+    p, q, e = u[:, 0].copy(), u[:, 1].copy(), u[:, 2].copy()
+    n = last - first
+    angle = np.empty(n)
+    rho = np.empty(n)
+    e_max, size, rho_max = 0.0, 1.0, 0.0
+    x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+    for r in range(n):
+        x, y = points[first + r, 0], points[first + r, 1]
+        x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
+        along_p = p[0] * x + p[1] * y + p[2]
+        along_q = q[0] * x + q[1] * y + q[2]
+        e_max = max(e_max, abs(e[0] * x + e[1] * y + e[2]))
+        size = max(size, abs(x) + abs(y) + 1.0)
+        rho[r] = math.hypot(along_p, along_q)
+        rho_max = max(rho_max, rho[r])
+        w = math.atan2(along_q, along_p)
+        if w < 0.0:
+            w += math.pi
+        angle[r] = w if w < math.pi else w - math.pi
+    ring = np.full(n, _NUM_RINGS - 1, np.int64)
+    nearest = rho_max * 2.0 ** (-0.5 * (_NUM_RINGS - 1))
+    for r in range(n):
+        if rho[r] > nearest:
+            ring[r] = min(_NUM_RINGS - 1, int(2.0 * math.log2(rho_max / rho[r])))
+    by_ring = np.argsort(ring, kind="mergesort")
+    starts = np.searchsorted(ring[by_ring], np.arange(_NUM_RINGS + 1))
+    rows = np.empty(n, np.int64)
+    angles = np.empty(n)
+    rho_low = np.full(_NUM_RINGS, np.inf)
+    for k in range(_NUM_RINGS):
+        members = by_ring[starts[k]:starts[k + 1]]
+        by_angle = np.argsort(angle[members], kind="mergesort")
+        for t in range(members.size):
+            r = members[by_angle[t]]
+            rows[starts[k] + t] = first + r
+            angles[starts[k] + t] = angle[r]
+            rho_low[k] = min(rho_low[k], rho[r])
+    # The norm of a feature's own line in the other image (the symmetric distance's second
+    # denominator) is a convex function of its point: largest at a corner of their box.
+    reach = 1e-12
+    if n:
+        for cx in (x0, x1):
+            for cy in (y0, y1):
+                if lower_is_a:  # b in the higher image: F^T b
+                    other = math.hypot(f[0, 0] * cx + f[1, 0] * cy + f[2, 0],
+                                       f[0, 1] * cx + f[1, 1] * cy + f[2, 1])
+                else:  # b in the lower image: F b
+                    other = math.hypot(f[0, 0] * cx + f[0, 1] * cy + f[0, 2],
+                                       f[1, 0] * cx + f[1, 1] * cy + f[1, 2])
+                reach = max(reach, other)
+    sorted_points = np.empty((n, 2))
+    sorted_raw = np.empty((n, raw.shape[1]), raw.dtype)
+    sorted_norms = np.empty(n)
+    for t in range(n):
+        sorted_points[t, 0], sorted_points[t, 1] = points[rows[t], 0], points[rows[t], 1]
+        sorted_raw[t] = raw[rows[t]]
+        sorted_norms[t] = norms[rows[t]]
+    return (p, q, e, e_max, size, rows, angles, starts, rho_low, reach * (1.0 + 1e-6),
+            sorted_points, sorted_raw, sorted_norms)
+
+
+@numba.njit(cache=True)
+def _nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
+    """Nearest and second nearest descriptor (squared distances) of feature a among the
+    features of the other image of the pair (``index``, :func:`_band_index`) within
+    max_error (symmetric epipolar distance) of a: (b, d1, d2), b a row of the input (ties:
+    the lower row)."""
+    (p, q, e, e_max, size, rows, angles, starts, rho_low, reach, sorted_points, sorted_raw,
+     sorted_norms) = index
     x, y = points[a, 0], points[a, 1]
     l0, l1, l2 = _epipolar_line(f, lower_is_a, x, y)
     norm = math.hypot(l0, l1)
@@ -176,38 +213,51 @@ def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamenta
     if norm < 1e-12:
         return best, d1, d2
     line_norm = max(norm, 1e-12)
-    # The symmetric distance is the mean of both one-sided ones: the one in b is <= 2 max_error.
-    half = 2.0 * max_error
-    x0, y0, size = origin[image_b, 0], origin[image_b, 1], origin[image_b, 2]
-    columns, rows, first = shape[image_b, 0], shape[image_b, 1], shape[image_b, 2]
-    horizontal = abs(l1) >= abs(l0)
-    count = columns if horizontal else rows
-    # The line as v = v_a + slope u in cell units (u: the column's coordinate), its band
-    # widened by a hair so that rounding never drops a cell the exact band reaches.
-    inv = 1.0 / size
-    if horizontal:
-        slope, start = -l0 / l1, (-(l0 * x0 + l2) / l1 - y0) * inv
-        slack, limit = (half * norm / abs(l1)) * inv + 1e-6, rows
-    else:
-        slope, start = -l1 / l0, (-(l1 * y0 + l2) / l0 - x0) * inv
-        slack, limit = (half * norm / abs(l0)) * inv + 1e-6, columns
-    for s in range(count):
-        va = start + slope * s
-        vb = va + slope
-        c_low = int(math.floor(min(va, vb) - slack))
-        c_high = int(math.floor(max(va, vb) + slack))
-        if c_high < 0 or c_low >= limit:
+    alpha = l0 * p[0] + l1 * p[1] + l2 * p[2]
+    beta = l0 * q[0] + l1 * q[1] + l2 * q[2]
+    gamma = l0 * e[0] + l1 * e[1] + l2 * e[2]
+    scale = math.hypot(alpha, beta)
+    # In the band, mean(one-sided in b, one-sided in a) <= max_error, and b's own line in a's
+    # image is at most ``reach`` long: |l . b| <= 2 max_error / (1 / |l[:2]| + 1 / reach).
+    # With margins for rounding (relative, and absolute for the terms' size) and for the
+    # line's part off the pencil's plane (gamma, F not exactly of rank 2).
+    bound = ((2.0 * max_error / (1.0 / line_norm + 1.0 / reach) + abs(gamma) * e_max)
+             * (1.0 + 1e-6) + 1e-9 * (abs(l0) + abs(l1) + abs(l2)) * size)
+    target = math.atan2(beta, alpha) + 0.5 * math.pi  # in (-pi / 2, 3 pi / 2]
+    if target >= math.pi:
+        target -= math.pi
+    if target < 0.0:
+        target += math.pi
+    for k in range(_NUM_RINGS):
+        first, last = starts[k], starts[k + 1]
+        if first == last:
             continue
-        c_low, c_high = max(c_low, 0), min(c_high, limit - 1)
-        for t in range(c_low, c_high + 1):
-            c = first + (t * columns + s if horizontal else s * columns + t)
-            for b in range(cell_start[c], cell_start[c + 1]):
+        # The window of angles that can hold b of this ring: |sin(delta)| <= bound /
+        # (scale rho_b), rho_b >= the ring's smallest.
+        s = 2.0 if scale <= 0.0 or rho_low[k] <= 0.0 else bound / (scale * rho_low[k])
+        spans = ((first, last), (last, last))
+        if s * (1.0 + 1e-6) < 1.0:
+            width = math.asin(s * (1.0 + 1e-6)) + 1e-9
+            low, high = target - width, target + width
+            ring = angles[first:last]
+            if low < 0.0:  # the window wraps around 0 = pi
+                spans = ((first, first + np.searchsorted(ring, high, side="right")),
+                         (first + np.searchsorted(ring, low + math.pi), last))
+            elif high >= math.pi:
+                spans = ((first + np.searchsorted(ring, low), last),
+                         (first, first + np.searchsorted(ring, high - math.pi, side="right")))
+            else:
+                spans = ((first + np.searchsorted(ring, low),
+                          first + np.searchsorted(ring, high, side="right")), (last, last))
+        for span in spans:
+            for t in range(span[0], span[1]):
                 # One-sided first (a's line, cheap), then the gate's own measure.
                 if not _on_band(f, lower_is_a, x, y, l0, l1, l2, line_norm,
-                                points[b, 0], points[b, 1], max_error):
+                                sorted_points[t, 0], sorted_points[t, 1], max_error):
                     continue
-                d = _distance2(raw, norms, a, b)
-                if d < d1 or (d == d1 and order[b] < order[best]):
+                b = rows[t]
+                d = _distance2(raw, norms, a, sorted_raw, sorted_norms, t)
+                if d < d1 or (d == d1 and b < best):
                     d2 = d1
                     best, d1 = b, d
                 elif d < d2:
@@ -216,38 +266,41 @@ def _nearest_in_band(a, image_b, row, lower_is_a, points, raw, norms, fundamenta
 
 
 @numba.njit(cache=True, parallel=True)
-def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, order,
-                  query_offsets, query_features, max_error, max_ratio2, cell_start,
-                  origin, shape, neighbours, image_index, position, max_listed, on_band,
-                  out_offsets, out_a, out_b, out_d):
-    """Guided matches of the pairs ``pair_rows``; features as rows of the grid's order
-    (``order`` maps them to the rows of ``neighbours``, and the matches out_a, out_b are
-    given as those rows)."""
+def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, offsets,
+                  query_offsets, query_features, max_error, max_ratio2, neighbours,
+                  image_index, max_listed, on_band, out_offsets, out_a, out_b, out_d):
+    """Guided matches of the pairs ``pair_rows`` (one pair per thread)."""
     for p in numba.prange(pair_rows.shape[0]):
         row = pair_rows[p]
         lower, higher = keys[row] // num_images, keys[row] % num_images
+        f = fundamentals[row]
+        # Each image's features indexed for searches from the other (both directions and
+        # the mutual test's way back).
+        in_higher = _band_index(points, raw, norms, offsets[higher], offsets[higher + 1], f,
+                                True)
+        in_lower = _band_index(points, raw, norms, offsets[lower], offsets[lower + 1], f,
+                               False)
         slot = out_offsets[p]
         for direction in range(2):
             ia, ib = (lower, higher) if direction == 0 else (higher, lower)
+            there, back_here = (in_higher, in_lower) if direction == 0 else (in_lower,
+                                                                              in_higher)
             for q in range(query_offsets[ia], query_offsets[ia + 1]):
                 a = query_features[q]
                 out_a[slot] = -1
                 if (max_listed < 0
-                        or _listed(neighbours, image_index, order[a], ib) <= max_listed
-                        or (on_band and _listed_in_band(a, ib, fundamentals[row],
-                                                        direction == 0, points, order,
-                                                        position, neighbours, image_index,
+                        or _listed(neighbours, image_index, a, ib) <= max_listed
+                        or (on_band and _listed_in_band(a, ib, f, direction == 0, points,
+                                                        neighbours, image_index,
                                                         max_error))):
-                    b, d1, d2 = _nearest_in_band(a, ib, row, direction == 0, points, raw, norms,
-                                                 fundamentals, max_error, order, cell_start,
-                                                 origin, shape)
+                    b, d1, d2 = _nearest_in_band(a, f, direction == 0, points, raw, norms,
+                                                 max_error, there)
                     # No second candidate in the band: nothing to test the ratio on.
                     if b >= 0 and d2 < np.inf and d1 <= max_ratio2 * d2:
-                        back, _, _ = _nearest_in_band(b, ia, row, direction == 1, points, raw,
-                                                      norms, fundamentals, max_error, order,
-                                                      cell_start, origin, shape)
+                        back, _, _ = _nearest_in_band(b, f, direction == 1, points, raw,
+                                                      norms, max_error, back_here)
                         if back == a:
-                            out_a[slot], out_b[slot] = order[a], order[b]
+                            out_a[slot], out_b[slot] = a, b
                             out_d[slot] = math.sqrt(d1)
                 slot += 1
 
@@ -369,24 +422,15 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
 
 
 class _Context:
-    """The features of a set of images, their queries and their grids, searched pair by
-    pair (:meth:`search`): the whole collection in this process, or a Dask task's images.
-
-    The features' points, descriptors and norms are copied in the grid's order (each
-    image's features by cell), so that the band's cells are read in sequence: a third less
-    time than reading them scattered (scan37: 17 s to 12 s)."""
+    """The features of a set of images and their queries, searched pair by pair
+    (:meth:`search`): the whole collection in this process, or a Dask task's images."""
 
     def __init__(self, points, raw, norms, offsets, queries, neighbours, image_index):
+        self.points, self.raw, self.norms = points, raw, norms
+        self.offsets = offsets
         self.neighbours, self.image_index = neighbours, image_index
-        order, self.cell_start, self.origin, self.shape = _build_grid(points, offsets,
-                                                                      _FEATURES_PER_CELL)
-        self.order = order  # within each image (cells are numbered image by image)
-        self.points, self.raw, self.norms = points[order], raw[order], norms[order]
-        self.position = position = np.empty_like(order)
-        position[order] = np.arange(order.size)
-        queried = np.flatnonzero(queries)  # in input order, as the matches come out
-        self.query_features = position[queried]
-        self.query_offsets = np.searchsorted(queried, offsets).astype(np.int64)
+        self.query_features = np.flatnonzero(queries)  # in input order, as matches come out
+        self.query_offsets = np.searchsorted(self.query_features, offsets).astype(np.int64)
 
     def search(self, keys, rows, num_images, fundamentals, max_error, max_ratio2, max_listed,
                on_band):
@@ -399,10 +443,9 @@ class _Context:
         out_b = np.empty(total, np.int64)
         out_d = np.empty(total, np.float32)
         _guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
-                      self.order, self.query_offsets, self.query_features, max_error,
-                      max_ratio2, self.cell_start, self.origin, self.shape, self.neighbours,
-                      self.image_index, self.position, max_listed, on_band, out_offsets,
-                      out_a, out_b, out_d)
+                      self.offsets, self.query_offsets, self.query_features, max_error,
+                      max_ratio2, self.neighbours, self.image_index, max_listed, on_band,
+                      out_offsets, out_a, out_b, out_d)
         kept = out_a >= 0
         return out_a[kept], out_b[kept], out_d[kept]
 

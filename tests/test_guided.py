@@ -122,6 +122,65 @@ def test_the_band_test_is_the_gates_measure_to_the_last_bit():
             assert mine == gate
 
 
+def _views(rng, n, R, t):
+    """n points in front of two 500 px cameras (640 x 480), the second at R, t, and F."""
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X = np.c_[rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(4, 6, n)]
+    x0, x1 = X @ K.T, (X @ R.T + t) @ K.T
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    Kinv = np.linalg.inv(K)
+    F = Kinv.T @ tx @ R @ Kinv
+    return x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:], F / np.linalg.norm(F)
+
+
+def test_the_band_search_finds_what_testing_every_feature_finds_wherever_the_epipole():
+    """The pencil index (features by ring around the epipole and by angle) reads a superset
+    of the band: nearest, second nearest and ties as a test of every feature of the other
+    image gives them, for an epipole inside the images (forward motion), at infinity
+    (sideways: parallel lines), nearly so, and in general position."""
+    rng = np.random.default_rng(11)
+    turn = np.array([[np.cos(0.2), 0, np.sin(0.2)], [0, 1, 0], [-np.sin(0.2), 0, np.cos(0.2)]])
+    motions = [(np.eye(3), np.array([0.0, 0.0, -1.0])),  # epipole at the image centre
+               (np.eye(3), np.array([-1.0, 0.0, 0.0])),  # at infinity
+               (np.eye(3), np.array([-1.0, 0.3, 1e-9])),  # nearly
+               (turn, np.array([-0.8, 0.05, 0.1]))]
+    max_error = 4.0
+    for R, t in motions:
+        n = 250
+        p0, p1, F = _views(rng, n, R, t)
+        points = np.vstack([p0, p1]).astype(np.float64)
+        fundamentals = np.ascontiguousarray(F[None], np.float64)
+        raw = rng.integers(0, 8, (2 * n, 16)).astype(np.uint8)  # coarse: ties happen
+        raw[:, 0] = 1  # no all-zero row
+        norms = np.sqrt((raw.astype(np.float64) ** 2).sum(1))
+        offsets = np.array([0, n, 2 * n])
+        f = fundamentals[0]
+        indices = [guided._band_index(points, raw, norms, offsets[i], offsets[i + 1], f,
+                                      i == 1) for i in range(2)]
+        found = in_band = 0
+        for a in range(2 * n):
+            image_a = int(a >= n)
+            other = np.arange(offsets[1 - image_a], offsets[2 - image_a])
+            errors = np.array([symmetric_epipolar_distance(points, fundamentals, 0, a, b,
+                                                           image_a, 1 - image_a)
+                               for b in other])
+            band = other[errors <= max_error]
+            dots = (raw[band].astype(np.int64) * raw[a].astype(np.int64)).sum(1)
+            d = np.maximum(2.0 - 2.0 * dots.astype(np.float64) / (norms[a] * norms[band]),
+                           0.0)
+            best, d1, d2 = guided._nearest_in_band(a, f, image_a == 0, points, raw, norms,
+                                                   max_error, indices[1 - image_a])
+            if band.size == 0:
+                assert (best, d1, d2) == (-1, np.inf, np.inf)
+                continue
+            ranked = np.lexsort((band, d))
+            assert best == band[ranked[0]] and d1 == d[ranked[0]]
+            assert d2 == (d[ranked[1]] if band.size > 1 else np.inf)
+            found += 1
+            in_band += band.size
+        assert found > n and in_band > 2 * n  # the bands are not empty: the test bites
+
+
 def test_repeated_structure_in_the_band_fails_the_ratio_test_and_no_band_no_match():
     rng = np.random.default_rng(1)
     points, descriptors, offsets, geometry = _pair(rng, n=200)

@@ -147,16 +147,56 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     return NeighborGraph(kept_idx, kept_dist, distinctiveness)
 
 
+#: Buckets of squared distance (unit vectors: [0, 4]) of :func:`_cells_neighbours`'
+#: selection; 128 per unit, a power of two: d * _PER_UNIT is exact.
+_BUCKETS = 512
+_PER_UNIT = np.float32(_BUCKETS / 4.0)
+_LOW_BITS = np.int64(0xFFFFFFFF)
+
+
+@numba.njit(cache=True, inline="always")
+def _select_smallest(keys, n, k):
+    """Reorder keys[:n] so that keys[:k] are its k smallest (in no order): quickselect."""
+    lo, hi = 0, n - 1
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        a, b, c = keys[lo], keys[mid], keys[hi]  # the median of three to keys[hi]: the pivot
+        if (a <= b <= c) or (c <= b <= a):
+            keys[mid], keys[hi] = keys[hi], keys[mid]
+        elif (b <= a <= c) or (c <= a <= b):
+            keys[lo], keys[hi] = keys[hi], keys[lo]
+        pivot = keys[hi]
+        store = lo
+        for i in range(lo, hi):
+            if keys[i] < pivot:
+                keys[store], keys[i] = keys[i], keys[store]
+                store += 1
+        keys[store], keys[hi] = keys[hi], keys[store]
+        if store == k - 1:
+            return
+        if store < k - 1:
+            lo = store + 1
+        else:
+            hi = store - 1
+
+
 @numba.njit(cache=True, parallel=True)
 def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
                       squared_norms, scale, image_of, member_ids, indices, distances,
                       distinctiveness):
     """The k nearest listed descriptors of every query of a group of cells (sorted, itself
-    left out), and its nearest listed descriptor of the same image, from each cell's Gram
-    matrix (``grams[gram_start[c]:]``, row-major queries x listed, each product times both
-    rows' ``scale``); one cell per thread. Queries and listed descriptors are rows of the
-    group's block (``member_ids`` maps them to the collection's); the results go to row
-    ``query_start[c] + r`` of the outputs."""
+    left out; ties: the earlier listed), and its nearest listed descriptor of the same
+    image, from each cell's Gram matrix (``grams[gram_start[c]:]``, row-major queries x
+    listed, each product times both rows' ``scale``); one cell per thread. Queries and
+    listed descriptors are rows of the group's block (``member_ids`` maps them to the
+    collection's); the results go to row ``query_start[c] + r`` of the outputs.
+
+    Per query: its squared distances to the listed in one pass, a histogram of them in
+    buckets, the entries of the buckets up to the one that reaches k (a superset of the k
+    nearest), and those sorted by (distance, position) as 64-bit keys: the float's bits
+    (non-negative: ordered as integers) above the position. The same lists as keeping a
+    sorted top k while scanning, in 0.65x its time on fountain-P11's groups and 0.76x on the
+    mixed collection's (docs/experiments.md)."""
     k = indices.shape[1]
     for c in numba.prange(query_start.shape[0] - 1):
         queries = cell_queries[query_start[c]:query_start[c + 1]]
@@ -165,37 +205,57 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
         listed_norms = squared_norms[listed]  # gathered once per cell
         listed_scale = scale[listed]
         listed_images = image_of[listed]
-        best_d = np.empty(k, np.float32)
-        best_i = np.empty(k, np.int64)
+        row_d = np.empty(num_listed, np.float32)
+        bits = row_d.view(np.uint32)
+        keys = np.empty(num_listed, np.int64)
+        histogram = np.zeros(_BUCKETS + 1, np.int32)
         for r in range(queries.shape[0]):
             query = queries[r]
             row = gram_start[c] + r * num_listed
             out = query_start[c] + r
             norm, image, query_scale = squared_norms[query], image_of[query], scale[query]
-            best_d[:] = np.inf
-            best_i[:] = -1
             own = np.float32(np.inf)
             for t in range(num_listed):
-                other = listed[t]
-                if other == query:
-                    continue
                 d = max(norm + listed_norms[t]
                         - np.float32(2.0) * grams[row + t] * (query_scale * listed_scale[t]),
                         np.float32(0.0))
-                if listed_images[t] == image and d < own:
-                    own = d
-                if d < best_d[k - 1]:
-                    u = k - 1  # insertion into the sorted top-k; ties keep the earlier one
-                    while u > 0 and best_d[u - 1] > d:
-                        best_d[u] = best_d[u - 1]
-                        best_i[u] = best_i[u - 1]
-                        u -= 1
-                    best_d[u] = d
-                    best_i[u] = other
+                d = np.float32(np.inf) if listed[t] == query else d
+                row_d[t] = d
+                own = min(own, d if listed_images[t] == image else np.float32(np.inf))
+            histogram[:] = 0
+            for t in range(num_listed):
+                histogram[min(np.int64(row_d[t] * _PER_UNIT), _BUCKETS)] += 1
+            total = 0
+            last = _BUCKETS  # bucket _BUCKETS: itself (inf), never taken
+            for b in range(_BUCKETS):
+                total += histogram[b]
+                if total >= k:
+                    last = b
+                    break
+            limit = np.float32(last + 1) / _PER_UNIT  # exact: below it, bucket <= last
+            count = 0
+            for t in range(num_listed):
+                if row_d[t] < limit:
+                    keys[count] = (np.int64(bits[t]) << 32) | t
+                    count += 1
+            if count > k:
+                _select_smallest(keys, count, k)
+                count = k
+            for u in range(1, count):  # insertion sort of the k kept
+                key = keys[u]
+                v = u
+                while v > 0 and keys[v - 1] > key:
+                    keys[v] = keys[v - 1]
+                    v -= 1
+                keys[v] = key
             for u in range(k):
-                found = best_i[u] >= 0
-                distances[out, u] = math.sqrt(best_d[u]) if found else np.inf
-                indices[out, u] = member_ids[best_i[u]] if found else -1
+                if u < count:
+                    t = keys[u] & _LOW_BITS
+                    distances[out, u] = math.sqrt(row_d[t])
+                    indices[out, u] = member_ids[listed[t]]
+                else:
+                    distances[out, u] = np.inf
+                    indices[out, u] = -1
             distinctiveness[out] = math.sqrt(own) if own < np.inf else np.inf
 
 

@@ -9,7 +9,8 @@ import pytest
 
 from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
 from colmap_multimatch.features import UnitRows, keypoints_from_colmap
-from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, _add_reverse_edges, knn_graph
+from colmap_multimatch.neighbors import (MAX_DISTINCTIVENESS, _add_reverse_edges,
+                                         group_neighbours, knn_graph)
 
 
 def random_unit(rng, n, dim=32):
@@ -153,6 +154,59 @@ def test_ivf_graph_is_a_valid_approximation_and_deterministic():
                       NeighborOptions(num_neighbors=k, backend=NeighborBackend.EXACT))
     recall = np.mean(graph.indices[:, 0] == exact.indices[:, 0])
     assert recall >= 0.8, recall
+
+
+def test_a_group_of_cells_lists_the_k_nearest_by_distance_then_position_as_all_pairs_do():
+    """group_neighbours (one partition of the IVF join) against every listed descriptor
+    compared with every query of its cell in numpy, with the kernel's float32 operations:
+    the same k nearest, ties (duplicate rows) to the earlier listed, the query itself left
+    out, -1 / inf past the listed, and the nearest listed of the query's own image."""
+    rng = np.random.default_rng(21)
+    num_rows, k = 400, 12
+    # uint8 rows as stored (SIFT), as the join takes them: exact integer Gram entries, each
+    # scaled by both rows' 1 / norm, unit squared norms. Few distinct rows: exact duplicates,
+    # so equal distances, in every cell.
+    block = rng.integers(0, 40, (60, 16)).astype(np.float32)[rng.integers(0, 60, num_rows)]
+    scale = (1.0 / np.linalg.norm(block, axis=1)).astype(np.float32)
+    norms = np.ones(num_rows, np.float32)
+    image_of = rng.integers(0, 5, num_rows).astype(np.int64)
+    member_ids = rng.permutation(10 * num_rows)[:num_rows].astype(np.int64)
+    sizes_q = np.array([30, 1, 0, 45, 7])
+    sizes_l = np.array([90, 6, 20, 150, 9])  # the cell of 6 lists fewer than k
+    queries, listed = [], []
+    for q_size, l_size in zip(sizes_q, sizes_l):
+        cell_listed = rng.choice(num_rows, l_size, replace=False)
+        listed.append(cell_listed)
+        queries.append(cell_listed[:q_size])  # every query is listed in its own cell
+    query_start = np.r_[0, np.cumsum(sizes_q)].astype(np.int64)
+    listed_start = np.r_[0, np.cumsum(sizes_l)].astype(np.int64)
+    cell_queries, cell_listed = np.concatenate(queries), np.concatenate(listed)
+    indices, distances, own = group_neighbours(block, member_ids, image_of, cell_queries,
+                                               query_start, cell_listed, listed_start, k,
+                                               norms, scale)
+    ties = 0
+    for c in range(sizes_q.size):
+        rows = np.arange(query_start[c], query_start[c + 1])
+        cell = listed[c]
+        for out, query in zip(rows, queries[c]):
+            gram = block[cell] @ block[query]
+            d = np.maximum(norms[query] + norms[cell]
+                           - np.float32(2.0) * gram * (scale[query] * scale[cell]),
+                           np.float32(0.0))
+            d[cell == query] = np.inf
+            order = np.lexsort((np.arange(cell.size), d))[:k]
+            order = order[np.isfinite(d[order])]
+            expected = np.full(k, -1)
+            expected[:order.size] = member_ids[cell[order]]
+            assert np.array_equal(indices[out], expected)
+            expected_d = np.full(k, np.inf, np.float32)
+            expected_d[:order.size] = np.sqrt(d[order].astype(np.float64))
+            assert np.array_equal(distances[out], expected_d)
+            same = (image_of[cell] == image_of[query]) & np.isfinite(d)
+            assert own[out] == (np.float32(np.sqrt(np.float64(d[same].min())))
+                                if same.any() else np.inf)
+            ties += int((np.diff(d[order]) == 0).sum())
+    assert ties > 10  # duplicates did tie within the lists: the order rule was tested
 
 
 def test_reverse_edges_make_the_graph_symmetric_top_k():

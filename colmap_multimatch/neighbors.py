@@ -313,6 +313,62 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
     return indices, distances, distinctiveness
 
 
+#: Cells beyond the m nearest that faiss's search proposes for the exact ranking.
+_SPARE_CELLS = 2
+
+
+@numba.njit(cache=True, parallel=True)
+def _nearest_cells(rows, centroids, candidates, m):
+    """(R, m): of each row's candidate cells (-1: none), the m nearest by the squared
+    distance summed in float64 in a fixed order, ties to the lower cell."""
+    out = np.full((rows.shape[0], m), -1, np.int64)
+    for r in numba.prange(rows.shape[0]):
+        width = candidates.shape[1]
+        distance = np.full(width, np.inf)
+        cell = candidates[r].copy()
+        for j in range(width):
+            if cell[j] < 0:
+                continue
+            total = 0.0
+            for t in range(rows.shape[1]):
+                difference = np.float64(rows[r, t]) - np.float64(centroids[cell[j], t])
+                total += difference * difference
+            distance[j] = total
+        for u in range(1, width):  # insertion sort by (distance, cell)
+            d, c = distance[u], cell[u]
+            v = u
+            while v > 0 and (distance[v - 1] > d
+                             or (distance[v - 1] == d and cell[v - 1] > c)):
+                distance[v], cell[v] = distance[v - 1], cell[v - 1]
+                v -= 1
+            distance[v], cell[v] = d, c
+        for u in range(m):
+            if distance[u] < np.inf:
+                out[r, u] = cell[u]
+    return out
+
+
+def assign_cells(centroids: np.ndarray, rows, norms: np.ndarray | None,
+                 assignments: int) -> np.ndarray:
+    """One partition of the quantiser's assignment: the ``assignments`` nearest centroids
+    of each row, (R, assignments) int64. Pure (a Dask task).
+
+    faiss's flat search proposes a few more (its float32 distances come from BLAS, whose
+    summation order follows the thread count: 3 rows in 262 144 of the mixed collection
+    rank their 4th and 5th cells otherwise on one thread than on two) and they are ranked
+    again exactly (:func:`_nearest_cells`): the same cells in this process and on a worker.
+    ``rows`` are float32 unit rows, or with ``norms`` uint8 rows as stored, normalised here
+    as :class:`UnitRows` normalises them (the very floats the caller's process has).
+    """
+    if norms is not None:
+        rows = UnitRows(rows, norms).rows(slice(None))
+    rows = np.ascontiguousarray(rows, dtype=np.float32)
+    index = faiss.IndexFlatL2(centroids.shape[1])
+    index.add(centroids)
+    proposed = min(assignments + _SPARE_CELLS, centroids.shape[0])
+    return _nearest_cells(rows, centroids, index.search(rows, proposed)[1], assignments)
+
+
 def _exact_rows(descriptors) -> np.ndarray | None:
     """For uint8 rows as stored (:class:`UnitRows`) short enough that a dot product of two
     is an integer below 2^24 (exact in float32), their unit descriptors' squared norms
@@ -339,9 +395,9 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     same distance matrices (nearest listed descriptor of the same image); where none is
     listed, it is searched exactly in the image.
 
-    The cells are joined in groups of about 16 M distances (:func:`group_neighbours`, one
-    partition each): here one after the other, or as Dask tasks on ``client``, with the
-    same result.
+    The rows are assigned to their cells in blocks (:func:`assign_cells`) and the cells
+    joined in groups of about 16 M distances (:func:`group_neighbours`), one partition
+    each: here one after the other, or as Dask tasks on ``client``, with the same result.
     """
     from .cluster import map_tasks
 
@@ -374,15 +430,22 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
                           max_points_per_centroid=16, min_points_per_centroid=1)
     kmeans.train(sample)
     assignments = min(options.ivf_assignments, num_lists)
-    # (N, m) nearest cells, in blocks of rows (whole multiples of faiss's 4096-query
-    # blocks, no short tail: the same cells as one search of all rows).
+    # (N, m) nearest cells, in blocks of rows, each block one task (assign_cells): here,
+    # or on Dask's workers (uint8 rows sent as stored).
     cells = np.empty((num_points, assignments), np.int64)
     bounds = list(range(0, num_points, _SEARCH_ROWS))[1:]
-    if bounds and num_points - bounds[-1] < 4096:
-        bounds.pop()
-    for start, stop in zip([0, *bounds], [*bounds, num_points]):
-        _, cells[start:stop] = kmeans.index.search(
-            np.ascontiguousarray(descriptors[start:stop], dtype=np.float32), assignments)
+    blocks = list(zip([0, *bounds], [*bounds, num_points]))
+    centroids = np.ascontiguousarray(kmeans.centroids, dtype=np.float32)
+
+    def assignment_block(start, stop):
+        if client is not None and isinstance(descriptors, UnitRows):
+            return (centroids, np.asarray(descriptors.raw[start:stop]),
+                    np.asarray(descriptors.norms[start:stop]), assignments)
+        return (centroids, descriptors[start:stop], None, assignments)
+
+    found = map_tasks(assign_cells, (assignment_block(*b) for b in blocks), client)
+    for (start, stop), block_cells in zip(blocks, found):
+        cells[start:stop] = block_cells
         if progress:  # nothing done yet in images; the caller's checkpoint for signals
             progress(0)
     if progress:

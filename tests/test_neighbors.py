@@ -10,7 +10,7 @@ import pytest
 from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
 from colmap_multimatch.features import UnitRows, keypoints_from_colmap
 from colmap_multimatch.neighbors import (MAX_DISTINCTIVENESS, _add_reverse_edges,
-                                         group_neighbours, knn_graph)
+                                         assign_cells, group_neighbours, knn_graph)
 
 
 def random_unit(rng, n, dim=32):
@@ -207,6 +207,29 @@ def test_a_group_of_cells_lists_the_k_nearest_by_distance_then_position_as_all_p
                                 if same.any() else np.inf)
             ties += int((np.diff(d[order]) == 0).sum())
     assert ties > 10  # duplicates did tie within the lists: the order rule was tested
+
+
+def test_cells_are_the_nearest_centroids_in_float64_ties_to_the_lower_cell():
+    """The quantiser's assignment (a Dask task or here): each row's m nearest centroids by
+    the float64 distance, ties (a duplicated centroid) to the lower cell, whatever faiss's
+    float32 search proposed; uint8 rows as stored give the cells of their unit rows."""
+    rng = np.random.default_rng(8)
+    raw = rng.integers(0, 60, (3000, 16)).astype(np.uint8)
+    rows = UnitRows(raw, np.linalg.norm(raw.astype(np.float32), axis=1, keepdims=True))
+    centroids = random_unit(rng, 50, dim=16)
+    centroids[7] = centroids[31]  # a tie in every row: cell 7 ranks first
+    m = 4
+    cells = assign_cells(centroids, rows[:], None, m)
+    assert np.array_equal(assign_cells(centroids, raw, rows.norms, m), cells)
+    x = rows[:].astype(np.float64)
+    d = ((x[:, None, :] - centroids[None].astype(np.float64)) ** 2).sum(axis=2)
+    expected = np.lexsort((np.broadcast_to(np.arange(50), d.shape), d), axis=1)[:, :m]
+    agree = (cells == expected).all(axis=1)
+    # numpy sums in another order: only rows with a near tie may rank otherwise
+    near = np.sort(d, axis=1)
+    assert agree.mean() > 0.99
+    assert (np.abs(near[~agree, 1:m + 1] - near[~agree, :m]) < 1e-12).any(axis=1).all()
+    assert ((cells == 31).any(axis=1) <= (cells == 7).any(axis=1)).all()
 
 
 def test_reverse_edges_make_the_graph_symmetric_top_k():

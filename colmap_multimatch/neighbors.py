@@ -21,7 +21,7 @@ from .options import NeighborBackend, NeighborOptions
 
 logger = logging.getLogger(__name__)
 
-#: Rows per faiss search of the quantiser (a multiple of faiss's 4096-query blocks).
+#: Rows per task of the quantiser's assignment (:func:`assign_cells`; 32 MiB of SIFT as stored).
 _SEARCH_ROWS = 1 << 18
 #: Largest float32 copy of uint8 descriptors the in-process IVF join makes (512 MiB: one
 #: million SIFT rows); larger collections normalise each group's members as it is joined.

@@ -9,8 +9,13 @@ import pytest
 
 from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
 from colmap_multimatch.features import UnitRows, keypoints_from_colmap
-from colmap_multimatch.neighbors import (MAX_DISTINCTIVENESS, _add_reverse_edges,
-                                         assign_cells, group_neighbours, knn_graph)
+from colmap_multimatch.neighbors import (
+    MAX_DISTINCTIVENESS,
+    _add_reverse_edges,
+    assign_cells,
+    group_neighbours,
+    knn_graph,
+)
 
 
 def random_unit(rng, n, dim=32):

@@ -180,13 +180,8 @@ def _band_index(points, raw, norms, first, last, f, lower_is_a):
     if n:
         for cx in (x0, x1):
             for cy in (y0, y1):
-                if lower_is_a:  # b in the higher image: F^T b
-                    other = math.hypot(f[0, 0] * cx + f[1, 0] * cy + f[2, 0],
-                                       f[0, 1] * cx + f[1, 1] * cy + f[2, 1])
-                else:  # b in the lower image: F b
-                    other = math.hypot(f[0, 0] * cx + f[0, 1] * cy + f[0, 2],
-                                       f[1, 0] * cx + f[1, 1] * cy + f[1, 2])
-                reach = max(reach, other)
+                m0, m1, _ = _epipolar_line(f, not lower_is_a, cx, cy)
+                reach = max(reach, math.hypot(m0, m1))
     sorted_points = np.empty((n, 2))
     sorted_raw = np.empty((n, raw.shape[1]), raw.dtype)
     sorted_norms = np.empty(n)

@@ -320,13 +320,17 @@ def assert_summary_agrees_with_database(summary, database_path: Path, raw: dict,
         database.close()
 
 
-def two_views(rng, n):
-    """n points in front of two 500 px cameras (640 x 480) and the true F of view 0 -> 1."""
+def two_views(rng, n, R=None, t=None):
+    """n points in front of two 500 px cameras (640 x 480), the second at R, t (default: a
+    turn of 0.15 rad and a step mostly sideways), and the true F of view 0 -> 1."""
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     X = np.c_[rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(4, 6, n)]
-    angle = 0.15
-    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
-    t = np.array([-0.8, 0.05, 0.1])
+    if R is None:
+        angle = 0.15
+        R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0],
+                      [-np.sin(angle), 0, np.cos(angle)]])
+    if t is None:
+        t = np.array([-0.8, 0.05, 0.1])
     x0 = X @ K.T
     x1 = (X @ R.T + t) @ K.T
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])

@@ -122,17 +122,6 @@ def test_the_band_test_is_the_gates_measure_to_the_last_bit():
             assert mine == gate
 
 
-def _views(rng, n, R, t):
-    """n points in front of two 500 px cameras (640 x 480), the second at R, t, and F."""
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    X = np.c_[rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(4, 6, n)]
-    x0, x1 = X @ K.T, (X @ R.T + t) @ K.T
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    Kinv = np.linalg.inv(K)
-    F = Kinv.T @ tx @ R @ Kinv
-    return x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:], F / np.linalg.norm(F)
-
-
 def test_the_band_search_finds_what_testing_every_feature_finds_wherever_the_epipole():
     """The pencil index (features by ring around the epipole and by angle) reads a superset
     of the band: nearest, second nearest and ties as a test of every feature of the other
@@ -147,7 +136,7 @@ def test_the_band_search_finds_what_testing_every_feature_finds_wherever_the_epi
     max_error = 4.0
     for R, t in motions:
         n = 250
-        p0, p1, F = _views(rng, n, R, t)
+        p0, p1, F = two_views(rng, n, R, t)
         points = np.vstack([p0, p1]).astype(np.float64)
         fundamentals = np.ascontiguousarray(F[None], np.float64)
         raw = rng.integers(0, 8, (2 * n, 16)).astype(np.uint8)  # coarse: ties happen

@@ -12,15 +12,19 @@ band and is mutual (the nearest in the band of i back). Both directions of each 
 matches then extend the tracks under the tree breaking's EC2 and EC3
 (:func:`colmap_multimatch.quickmatch.extend_tracks`).
 
-Where a feature's k-NN list already holds features of image j (``max_listed``, default 0:
-any), the graph did compare it with j and the tree and track completion had their chance:
-j is not searched again. In a small collection that is most queries (fountain-P11: 0.24 s
-instead of 2.0 s); in a large or mixed one, where the lists are spread over the whole
-collection, it is few. With ``listed_on_band``, j is searched all the same where one of the
-listed features lies within the epipolar band: a candidate the geometry admits that the
-tracks did not take (on the synthetic collection, half of such features belong to repeated
-structure, a look-alike elsewhere in the scene). It raises the synthetic collection's recall
-from 0.961 to 0.977, but on real scenes it adds matches of lower precision (docs/scale.md):
+Where a feature's k-NN list already holds more than ``max_listed`` features of image j
+(``Geometry.guided_max_listed``, 1 by default), the graph did compare it with j and the
+tree and track completion had their chance: j is not searched again. In a small collection
+that is most queries (fountain-P11 with 0: 0.24 s instead of 2.0 s); in a large or mixed
+one, where the lists are spread over the whole collection, it is few. One listed feature of
+j is often a look-alike that crowded the true match out of the list: searching there too
+(the default since this was measured: recall 0.973 -> 0.983 on the 1000-image synthetic
+collection, the rings' raw precision 0.989 -> 0.978, docs/scale.md) finds it.
+With ``listed_on_band``, j is searched all the same where one of the listed features lies
+within the epipolar band: a candidate the geometry admits that the tracks did not take (on
+the synthetic collection, half of such features belong to repeated structure, a look-alike
+elsewhere in the scene). It raised the synthetic collection's recall from 0.961 to 0.977
+(with max_listed 0), but on real scenes it adds matches of lower precision (docs/scale.md):
 off by default.
 
 Only each image's strongest pairs are searched (``max_pairs``, by RANSAC inliers,

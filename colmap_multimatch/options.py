@@ -207,11 +207,12 @@ class GeometryOptions(_Options):
                                   "image in a's list, and a to b likewise (1 = no test).")
     guided_new_tracks: bool = _opt(True, "Guided matches of two features in no track make "
                                    "new tracks; 0 = guided matches only extend tracks.")
-    guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
+    guided_max_listed: int = _opt(1, "Guided matching looks for a feature's match in another "
                                   "image only where its k nearest neighbours hold at most this "
-                                  "many features of that image (0: the k-NN graph, diluted by "
-                                  "the rest of the collection, never compared the two); -1 = "
-                                  "everywhere.")
+                                  "many features of that image (0: only where the k-NN graph, "
+                                  "diluted by the rest of the collection, never compared the "
+                                  "two; 1: also where one look-alike there crowded the true "
+                                  "match out of the list); -1 = everywhere.")
     guided_listed_on_band: bool = _opt(False, "Guided matching also looks where one of the "
                                        "features listed there lies within the feature's "
                                        "epipolar band (a candidate the geometry admits that "

@@ -13,13 +13,14 @@ matches then extend the tracks under the tree breaking's EC2 and EC3
 (:func:`colmap_multimatch.quickmatch.extend_tracks`).
 
 Where a feature's k-NN list already holds more than ``max_listed`` features of image j
-(``Geometry.guided_max_listed``, 1 by default), the graph did compare it with j and the
+(``Geometry.guided_max_listed``, 0 by default), the graph did compare it with j and the
 tree and track completion had their chance: j is not searched again. In a small collection
-that is most queries (fountain-P11 with 0: 0.24 s instead of 2.0 s); in a large or mixed
-one, where the lists are spread over the whole collection, it is few. One listed feature of
-j is often a look-alike that crowded the true match out of the list: searching there too
-(the default since this was measured: recall 0.973 -> 0.983 on the 1000-image synthetic
-collection, the rings' raw precision 0.989 -> 0.978, docs/scale.md) finds it.
+that is most queries (fountain-P11: 0.24 s instead of 2.0 s); in a large or mixed one, where
+the lists are spread over the whole collection, it is few. One listed feature of j is often
+a look-alike that crowded the true match out of the list: searching there too (1) finds it
+(recall 0.973 -> 0.983 on the 1000-image synthetic collection), but on real scenes it adds
+matches of a little lower precision that the mapper then pays for (the mixed collection's
+mapping 1.10x -> 1.43x the exhaustive matcher's; docs/experiments.md): an option.
 With ``listed_on_band``, j is searched all the same where one of the listed features lies
 within the epipolar band: a candidate the geometry admits that the tracks did not take (on
 the synthetic collection, half of such features belong to repeated structure, a look-alike

@@ -207,7 +207,7 @@ class GeometryOptions(_Options):
                                   "image in a's list, and a to b likewise (1 = no test).")
     guided_new_tracks: bool = _opt(True, "Guided matches of two features in no track make "
                                    "new tracks; 0 = guided matches only extend tracks.")
-    guided_max_listed: int = _opt(1, "Guided matching looks for a feature's match in another "
+    guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
                                   "image only where its k nearest neighbours hold at most this "
                                   "many features of that image (0: only where the k-NN graph, "
                                   "diluted by the rest of the collection, never compared the "

@@ -112,8 +112,8 @@ def test_guided_matching_on_dask_is_the_in_process_search(client, monkeypatch):
     queries = rng.random(4 * n) < 0.6
     neighbours = rng.integers(-1, 4 * n, (4 * n, 6))
     monkeypatch.setattr(guided, "_PAIRS_PER_BATCH", 1)  # one task per image pair
-    for settings in ({}, {"neighbours": neighbours, "max_listed": 0},
-                     {"neighbours": neighbours, "max_listed": 1},  # the default
+    for settings in ({}, {"neighbours": neighbours, "max_listed": 0},  # the default
+                     {"neighbours": neighbours, "max_listed": 1},
                      {"neighbours": neighbours, "max_listed": 0, "listed_on_band": True},
                      {"max_pairs": 1}):
         here = guided.guided_matches(points, descriptors, offsets, queries, geometry,

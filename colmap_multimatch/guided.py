@@ -44,6 +44,8 @@ import math
 import numba
 import numpy as np
 
+from .tracks import top_pairs_per_image
+
 #: Image pairs per kernel call (bounded per-call output: their queries).
 _PAIRS_PER_BATCH = 512
 #: Rings of distance from the epipole of :func:`_band_index` (each sqrt(2) nearer than the
@@ -318,23 +320,13 @@ def _listed(neighbours, image_index, a, image):
 
 def strongest_pairs(geometry, max_pairs: int) -> np.ndarray:
     """Rows of the image pairs among the ``max_pairs`` with the most RANSAC inliers of
-    either of their images (ties: the lower row), sorted; all rows with ``max_pairs`` < 0.
-
-    Every image keeps its strongest pairs (min(max_pairs, its pairs) of them at least), and a
-    pair one image ranks low but the other ranks high is kept for both.
-    """
-    rows = np.arange(geometry.num_pairs, dtype=np.int64)
-    if max_pairs < 0 or rows.size == 0:
-        return rows
+    either of their images (:func:`colmap_multimatch.tracks.top_pairs_per_image`), sorted;
+    all rows with ``max_pairs`` < 0."""
+    if max_pairs < 0 or geometry.num_pairs == 0:
+        return np.arange(geometry.num_pairs, dtype=np.int64)
     n = np.int64(geometry.num_images)
-    images = np.concatenate([geometry.keys // n, geometry.keys % n])
-    both = np.concatenate([rows, rows])
-    inliers = np.concatenate([geometry.num_inliers, geometry.num_inliers])
-    order = np.lexsort((both, -inliers, images))
-    images = images[order]
-    first = np.searchsorted(images, images, side="left")
-    rank = np.arange(images.size) - first
-    return np.unique(both[order][rank < max_pairs])
+    return top_pairs_per_image(geometry.keys // n, geometry.keys % n, geometry.num_inliers,
+                               max_pairs)
 
 
 def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,

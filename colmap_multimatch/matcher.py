@@ -27,6 +27,7 @@ from .tracks import (
     drop_short_tracks,
     feature_pairs_to_pair_matches,
     length_histogram,
+    strongest_pairs,
     track_feature_pairs,
     written_tracks,
 )
@@ -493,6 +494,8 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
             pair_matches = feature_pairs_to_pair_matches(first, second, features.image_index,
                                                          features.keypoint_index,
                                                          min_matches=min_matches)
+            pair_matches = strongest_pairs(pair_matches, features.num_images,
+                                           options.max_pairs_per_image)
         timings["matching"] = time.perf_counter() - start
 
         # Room for the matches in the copy and, at the commit, in the original and its log.

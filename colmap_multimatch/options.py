@@ -473,6 +473,11 @@ class MultiMatchOptions(_Options):
     dask: DaskOptions = field(default_factory=DaskOptions)
     min_track_length: int = _opt(2,
         "Tracks shorter than this are dropped (2 keeps every pairwise match).")
+    max_pairs_per_image: int = _opt(15,
+        "Matches are written for each image's max_pairs_per_image image pairs with the most "
+        "track matches, and a maximum spanning forest of the pairs, so that no set of images "
+        "comes apart: a dense capture's tracks join nearly every two images, whose "
+        "verification then grows with their square; 0 = every pair the tracks join.")
     skip_geometric_verification: bool = _opt(False,
         "Write the track matches as two-view geometries directly, without COLMAP's RANSAC.")
     overwrite: bool = _opt(False,
@@ -494,6 +499,8 @@ class MultiMatchOptions(_Options):
         _require(isinstance(self.method, Method), "method", self.method,
                  f"one of {[m.value for m in Method]}")
         _require(self.min_track_length >= 2, "min_track_length", self.min_track_length, ">= 2")
+        _require(isinstance(self.max_pairs_per_image, int) and self.max_pairs_per_image >= 0,
+                 "max_pairs_per_image", self.max_pairs_per_image, "an integer >= 0")
         _require(self.num_threads == -1 or self.num_threads >= 1, "num_threads", self.num_threads,
                  "-1 (all cores) or >= 1")
         _require(isinstance(self.num_threads, int) and self.num_threads < 2**15, "num_threads",

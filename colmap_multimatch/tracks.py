@@ -193,6 +193,64 @@ def feature_pairs_to_pair_matches(first: np.ndarray, second: np.ndarray,
     )
 
 
+def top_pairs_per_image(image1: np.ndarray, image2: np.ndarray, weight: np.ndarray,
+                        max_pairs: int) -> np.ndarray:
+    """Sorted rows of the image pairs (image1[r], image2[r]) among the ``max_pairs``
+    heaviest of either of their images (ties: the lower row).
+
+    Every image keeps its heaviest pairs (min(max_pairs, its pairs) of them at least), and a
+    pair one image ranks low but the other ranks high is kept for both.
+    """
+    rows = np.arange(len(weight), dtype=np.int64)
+    images = np.concatenate([image1, image2])
+    both = np.concatenate([rows, rows])
+    order = np.lexsort((both, -np.concatenate([weight, weight]), images))
+    images = images[order]
+    rank = np.arange(images.size) - np.searchsorted(images, images, side="left")
+    return np.unique(both[order][rank < max_pairs])
+
+
+def strongest_pairs(pair_matches: PairMatches, num_images: int, max_pairs: int
+                    ) -> PairMatches:
+    """The image pairs each image keeps: its ``max_pairs`` with the most matches (ties: the
+    lower pair), and the pairs of a maximum spanning forest of the image graph weighted by
+    matches, so that every connected set of images stays connected; all pairs with
+    ``max_pairs`` <= 0.
+
+    Tracks hold one 3D point's features in every image that sees it, so a dense capture
+    (an object ring of 50 images) has a track pair between nearly every two images, and
+    COLMAP's verification and the mapper's correspondence graph grow with their square. A
+    pair one image ranks low but the other ranks high is kept for both; a track whose pairs
+    are thinned still reaches the mapper through the kept ones (it triangulates a feature
+    from any registered image it has a correspondence with).
+    """
+    count = np.diff(pair_matches.offsets)
+    num_pairs = pair_matches.num_pairs
+    if max_pairs <= 0 or num_pairs == 0:
+        return pair_matches
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    keep = np.zeros(num_pairs, bool)
+    keep[top_pairs_per_image(pair_matches.image_pairs[:, 0], pair_matches.image_pairs[:, 1],
+                             count, max_pairs)] = True
+    # Heaviest pairs first: weight count.max() + 1 - count > 0 (a zero weight is no edge).
+    weight = (count.max() + 1 - count).astype(np.float64)
+    forest = minimum_spanning_tree(coo_matrix(
+        (weight, (pair_matches.image_pairs[:, 0], pair_matches.image_pairs[:, 1])),
+        shape=(num_images, num_images)).tocsr()).tocoo()
+    key = pair_matches.image_pairs[:, 0] * np.int64(num_images) + pair_matches.image_pairs[:, 1]
+    lower, upper = np.minimum(forest.row, forest.col), np.maximum(forest.row, forest.col)
+    keep[np.searchsorted(key, lower.astype(np.int64) * num_images + upper)] = True
+    if keep.all():
+        return pair_matches
+    kept = np.repeat(keep, count)
+    kept_count = count[keep]
+    return PairMatches(image_pairs=pair_matches.image_pairs[keep],
+                       offsets=np.r_[0, np.cumsum(kept_count)].astype(np.int64),
+                       matches=pair_matches.matches[kept])
+
+
 def match_components(first: np.ndarray, second: np.ndarray, num_features: int) -> np.ndarray:
     """Connected components of a match graph over features: (N,) labels 0..T-1 in order of
     each component's smallest feature, -1 for features in no match."""

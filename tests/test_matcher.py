@@ -154,6 +154,32 @@ def test_match_database_min_track_length(synthetic):
     assert consistency.num_tracks == summary.num_tracks
 
 
+def test_match_database_writes_each_images_strongest_pairs(tmp_path):
+    """max_pairs_per_image thins the written pairs to each image's strongest: the kept pairs'
+    matches are the very rows of the full run, every image keeps its best, no image is cut
+    off."""
+    runs = {}
+    for max_pairs in (0, 3):
+        scene = make_synthetic_database(tmp_path / f"{max_pairs}.db", num_frames=12,
+                                        num_points3D=150, seed=4)
+        summary = match_database(scene.database_path,
+                                 exact_options(max_pairs_per_image=max_pairs))
+        runs[max_pairs] = (summary, as_sets(read_raw_pairs(scene.database_path)))
+    (full_summary, full), (thin_summary, thin) = runs[0], runs[3]
+    assert 0 < len(thin) < len(full)
+    assert thin_summary.num_pairs_written == len(thin)
+    assert thin_summary.num_matches_written < full_summary.num_matches_written
+    for pair, rows in thin.items():
+        assert rows == full[pair]
+    images = {i for pair in full for i in pair}
+    for image in images:
+        mine = sorted(((len(rows), pair) for pair, rows in full.items() if image in pair),
+                      key=lambda item: -item[0])
+        assert sum(image in pair for pair in thin) >= min(3, len(mine))
+        assert max(len(rows) for pair, rows in thin.items() if image in pair) == mine[0][0]
+    assert {i for pair in thin for i in pair} == images
+
+
 def test_points_of_synthetic_images_are_distinct(synthetic):
     """Helper sanity: truth ids per image are unique and match the reconstruction."""
     for image_id, image in synthetic.reconstruction.images.items():
@@ -163,7 +189,8 @@ def test_points_of_synthetic_images_are_distinct(synthetic):
 
 
 @pytest.mark.parametrize("bad", [
-    dict(min_track_length=1), dict(num_threads=0), dict(random_seed=-1)])
+    dict(min_track_length=1), dict(num_threads=0), dict(random_seed=-1),
+    dict(max_pairs_per_image=-1)])
 def test_bad_options_are_rejected_before_touching_the_database(synthetic, bad):
     before = read_raw_pairs(synthetic.database_path)
     with pytest.raises(ValueError) as info:

@@ -116,3 +116,64 @@ def test_tracks_to_pair_matches_empty_and_invalid():
     assert pm.num_pairs == 0
     with pytest.raises(ValueError):
         tracks_to_pair_matches(np.array([0, 0]), np.array([1, 1]), np.array([0, 1]))
+
+
+def _pair_matches(pairs, counts):
+    from colmap_multimatch.tracks import PairMatches
+
+    offsets = np.r_[0, np.cumsum(counts)].astype(np.int64)
+    matches = np.stack([np.arange(offsets[-1]), np.arange(offsets[-1]) + 1000],
+                       axis=1).astype(np.uint32)
+    return PairMatches(np.asarray(pairs, np.int64).reshape(-1, 2), offsets, matches)
+
+
+def test_strongest_pairs_known_answer():
+    from colmap_multimatch.tracks import strongest_pairs
+
+    # A chain 0-1-2-3-4 with a triangle 0-1-2: image 3's strongest is (3, 4), so (2, 3)
+    # is nobody's first choice, but the spanning forest keeps the chain connected.
+    pm = _pair_matches([[0, 1], [0, 2], [1, 2], [2, 3], [3, 4]], [5, 3, 4, 1, 2])
+    kept = strongest_pairs(pm, 5, 1)
+    assert kept.image_pairs.tolist() == [[0, 1], [1, 2], [2, 3], [3, 4]]
+    assert np.diff(kept.offsets).tolist() == [5, 4, 1, 2]
+    # The kept pairs' matches are theirs, unchanged.
+    assert kept.matches[:, 0].tolist() == [0, 1, 2, 3, 4, 8, 9, 10, 11, 12, 13, 14]
+    assert strongest_pairs(pm, 5, 0) is pm
+    assert strongest_pairs(pm, 5, 2).num_pairs == 5
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_strongest_pairs_keeps_each_images_best_and_connectivity(seed):
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from colmap_multimatch.tracks import strongest_pairs
+
+    rng = np.random.default_rng(seed)
+    num_images, max_pairs = 30, 3
+    # Two dense groups joined by one weak pair, and an isolated image.
+    pairs = [(i, j) for i in range(num_images - 1) for j in range(i + 1, num_images - 1)
+             if (i < 14) == (j < 14) and rng.random() < 0.7] + [(3, 20)]
+    pairs = sorted(set(pairs))
+    counts = rng.integers(20, 200, len(pairs))
+    counts[pairs.index((3, 20))] = 1
+    pm = _pair_matches(pairs, counts)
+    kept = strongest_pairs(pm, num_images, max_pairs)
+    kept_set = {tuple(p) for p in kept.image_pairs.tolist()}
+    for image in range(num_images):
+        mine = [(c, -k, p) for k, (p, c) in enumerate(zip(pairs, counts)) if image in p]
+        best = [p for _, _, p in sorted(mine, reverse=True)[:max_pairs]]
+        assert set(best) <= kept_set
+    assert (3, 20) in kept_set  # the only bridge between the groups
+    assert kept.num_pairs < pm.num_pairs
+
+    def components(p):
+        p = np.asarray(p, np.int64).reshape(-1, 2)
+        graph = coo_matrix((np.ones(len(p)), (p[:, 0], p[:, 1])), (num_images, num_images))
+        return connected_components(graph, directed=False)[1]
+
+    before, after = components(pairs), components(kept.image_pairs)
+    assert np.array_equal(before[:, None] == before[None], after[:, None] == after[None])
+    for (i, j), (_, _, m) in zip(kept.image_pairs.tolist(), kept):
+        k = pairs.index((i, j))
+        assert np.array_equal(m, pm.matches[pm.offsets[k]:pm.offsets[k + 1]])

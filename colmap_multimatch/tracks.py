@@ -39,6 +39,13 @@ class PairMatches:
     def num_matches(self) -> int:
         return int(self.matches.shape[0])
 
+    def subset(self, keep: np.ndarray) -> PairMatches:
+        """The pairs where ``keep`` (P,) bool is True, with all their matches."""
+        counts = np.diff(self.offsets)[keep]
+        return PairMatches(image_pairs=self.image_pairs[keep],
+                           offsets=np.r_[0, np.cumsum(counts)].astype(np.int64),
+                           matches=self.matches[np.repeat(keep, np.diff(self.offsets))])
+
     def __iter__(self):
         for p in range(self.num_pairs):
             yield (int(self.image_pairs[p, 0]), int(self.image_pairs[p, 1]),
@@ -180,17 +187,14 @@ def feature_pairs_to_pair_matches(first: np.ndarray, second: np.ndarray,
     img1, img2, kp1, kp2 = img1[order], img2[order], kp1[order], kp2[order]
     new_pair = np.r_[True, (img1[1:] != img1[:-1]) | (img2[1:] != img2[:-1])]
     pair_starts = np.flatnonzero(new_pair)
-    if min_matches > 1:
-        counts = np.diff(np.r_[pair_starts, img1.size])
-        enough = counts >= min_matches
-        rows = np.repeat(enough, counts)
-        img1, img2, kp1, kp2 = img1[rows], img2[rows], kp1[rows], kp2[rows]
-        pair_starts = np.cumsum(counts[enough]) - counts[enough]
-    return PairMatches(
+    pair_matches = PairMatches(
         image_pairs=np.stack([img1[pair_starts], img2[pair_starts]], axis=1),
         offsets=np.r_[pair_starts, img1.size].astype(np.int64),
         matches=np.stack([kp1, kp2], axis=1).astype(np.uint32),
     )
+    if min_matches > 1:
+        return pair_matches.subset(np.diff(pair_matches.offsets) >= min_matches)
+    return pair_matches
 
 
 def top_pairs_per_image(image1: np.ndarray, image2: np.ndarray, weight: np.ndarray,
@@ -239,16 +243,11 @@ def strongest_pairs(pair_matches: PairMatches, num_images: int, max_pairs: int
     forest = minimum_spanning_tree(coo_matrix(
         (weight, (pair_matches.image_pairs[:, 0], pair_matches.image_pairs[:, 1])),
         shape=(num_images, num_images)).tocsr()).tocoo()
+    # The forest's edges as rows: image_pairs are sorted (feature_pairs_to_pair_matches).
     key = pair_matches.image_pairs[:, 0] * np.int64(num_images) + pair_matches.image_pairs[:, 1]
     lower, upper = np.minimum(forest.row, forest.col), np.maximum(forest.row, forest.col)
     keep[np.searchsorted(key, lower.astype(np.int64) * num_images + upper)] = True
-    if keep.all():
-        return pair_matches
-    kept = np.repeat(keep, count)
-    kept_count = count[keep]
-    return PairMatches(image_pairs=pair_matches.image_pairs[keep],
-                       offsets=np.r_[0, np.cumsum(kept_count)].astype(np.int64),
-                       matches=pair_matches.matches[kept])
+    return pair_matches if keep.all() else pair_matches.subset(keep)
 
 
 def match_components(first: np.ndarray, second: np.ndarray, num_features: int) -> np.ndarray:

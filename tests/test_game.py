@@ -11,6 +11,7 @@ import pytest
 from _helpers import assert_track_invariants, make_synthetic_database, track_precision_recall
 from colmap_multimatch import GameOptions, Method, MultiMatchOptions, match_features
 from colmap_multimatch.database import read_feature_set
+from colmap_multimatch.features import UnitRows
 from colmap_multimatch.game import (
     disjoint_labels,
     labels_to_members,
@@ -21,6 +22,7 @@ from colmap_multimatch.game import (
     replicator_dynamics,
     selection_hypotheses,
 )
+from colmap_multimatch.game.selection import hypothesis_distances
 from colmap_multimatch.neighbors import knn_graph
 
 # ----------------------------------------------------------------- replicator dynamics
@@ -179,6 +181,27 @@ def test_one_per_image_keeps_the_strongest():
     support = np.array([[True, True, True]])
     images = np.array([[0, 0, 1]])
     assert one_per_image(population, support, images).tolist() == [[True, False, True]]
+
+
+def test_hypothesis_distances_are_the_unit_descriptors_distances():
+    rng = np.random.default_rng(3)
+    raw = rng.integers(0, 256, size=(40, 128)).astype(np.uint8)
+    raw[7] = 0  # an all-zero row (norm 1 as the reader stores it): the zero vector
+    norms = np.linalg.norm(raw.astype(np.float32), axis=1, keepdims=True)
+    norms[norms == 0] = 1.0
+    unit = raw.astype(np.float64) / norms
+    hypotheses = np.array([[0, 5, 7, -1], [3, 3, 12, 39], [-1, -1, -1, -1]])
+    expected = np.zeros((3, 4, 4))
+    for q, row in enumerate(hypotheses):
+        for a, fa in enumerate(row):
+            for b, fb in enumerate(row):
+                if fa >= 0 and fb >= 0 and a != b:
+                    expected[q, a, b] = np.linalg.norm(unit[fa] - unit[fb])
+    for descriptors in (UnitRows(raw, norms), unit.astype(np.float32)):
+        got = hypothesis_distances(descriptors, hypotheses)
+        np.testing.assert_allclose(got, expected, atol=1e-6)
+    assert got[0, 0, 2] == pytest.approx(1.0)
+    assert got[1, 0, 1] == pytest.approx(0.0, abs=1e-6)  # one feature twice: distance 0
 
 
 def test_selection_hypotheses_respect_the_cap_and_availability():

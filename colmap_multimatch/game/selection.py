@@ -116,6 +116,59 @@ def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_in
     return out
 
 
+def hypothesis_distances(descriptors, hypotheses: np.ndarray) -> np.ndarray:
+    """(Q, n, n) float64: the distance between the unit descriptors of every two hypotheses
+    of each game (0 on the diagonal and wherever one is padding, -1; an all-zero row is
+    the zero vector, as :class:`~colmap_multimatch.features.UnitRows` gives it).
+
+    ``descriptors`` are :class:`~colmap_multimatch.features.UnitRows` (the stored rows and
+    their norms: the dot products of uint8 rows are exact integers, whatever the order of
+    summation) or (N, D) unit rows."""
+    raw = getattr(descriptors, "raw", None)
+    if raw is not None:
+        rows = np.asarray(raw)  # a memory map's plain view, no copy
+        scale = 1.0 / np.asarray(descriptors.norms, np.float64).ravel()
+    else:
+        rows = np.ascontiguousarray(descriptors, dtype=np.float32)
+        scale = np.ones(rows.shape[0])
+    return _hypothesis_distances(rows, scale, np.ascontiguousarray(hypotheses, np.int64))
+
+
+@numba.njit(cache=True, parallel=True, fastmath=True)
+def _hypothesis_distances(rows, scale, hypotheses):
+    """Kernel of :func:`hypothesis_distances`, one game per iteration: the games' own
+    distances (n^2 / 2 dot products each) in place of a gathered (Q, n, D) copy and a
+    batched matrix product (fountain-P11: 0.53 s of the selection games' 1.5 s)."""
+    num_games, n = hypotheses.shape
+    dim = rows.shape[1]
+    out = np.zeros((num_games, n, n))
+    for q in numba.prange(num_games):
+        squared = np.zeros(n)  # |x_a|^2 of the scaled rows: 1 up to rounding, 0 if all-zero
+        for a in range(n):
+            fa = hypotheses[q, a]
+            if fa >= 0:
+                dot = 0.0
+                for t in range(dim):
+                    dot += np.float64(rows[fa, t]) * np.float64(rows[fa, t])
+                squared[a] = dot * scale[fa] * scale[fa]
+        for a in range(n):
+            fa = hypotheses[q, a]
+            if fa < 0:
+                continue
+            for b in range(a + 1, n):
+                fb = hypotheses[q, b]
+                if fb < 0:
+                    continue
+                dot = 0.0
+                for t in range(dim):
+                    dot += np.float64(rows[fa, t]) * np.float64(rows[fb, t])
+                d = math.sqrt(max(squared[a] + squared[b] - 2.0 * dot * scale[fa] * scale[fb],
+                                  0.0))
+                out[q, a, b] = d
+                out[q, b, a] = d
+    return out
+
+
 def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_index: np.ndarray,
                          *, sigma_a: float, max_iterations: int = 1000,
                          support_threshold: float = 1e-4, graph=None,
@@ -145,9 +198,7 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
     """
     valid = hypotheses >= 0
     safe = np.where(valid, hypotheses, 0)
-    vectors = descriptors[safe].astype(np.float32, copy=False)  # (Q, n, D)
-    gram = np.matmul(vectors, vectors.transpose(0, 2, 1))  # batched BLAS
-    distance = np.sqrt(np.maximum(2.0 - 2.0 * gram, 0.0)).astype(np.float64)  # unit vectors
+    distance = hypothesis_distances(descriptors, hypotheses)
     images = np.where(valid, image_index[safe], -1)
     if graph is None:
         payoff = gaussian_payoff(distance, sigma_a)

@@ -8,9 +8,12 @@ the wall time of that whole process from start to exit (imports, JIT loading, re
 matching, writing, COLMAP's verification) and its peak memory; pairs written and verified,
 raw precision of the written matches, conflicted tracks of the verified match graph; then
 pycolmap.incremental_mapping and, against the scene's gt_colmap, relative-pose AUC. At the
-end, the import times and which of issue 9's figures hold.
+end, the import times and which of issue 9's figures hold. With ``--repeats N`` every
+matcher runs N times per scene, the methods in turn, and the times are medians (the ratios
+paired run by run).
 
     python scripts/benchmark.py --datasets ../shared/datasets --scenes fountain-P11 Herz-Jesus-P8
+        [--repeats 3]
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import argparse
 import json
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -160,17 +164,44 @@ def cross_scene_pairs(names: dict[int, str], pairs) -> int:
     return sum(1 for i1, i2 in pairs if scene[i1] != scene[i2])
 
 
-def run_method(method: str, features: Path, work: Path, image_path: Path, ground_truth,
-               options: dict) -> dict:
-    run_dir = work / method
-    database, seconds, peak_mib, stdout = match_copy(method, features, run_dir, options)
-    stages = stage_seconds(stdout)
-    # Everything but the time and memory: the same evaluation as `compare` (evaluate.py).
-    row, _ = evaluate_matches(database, image_path, run_dir / "sparse", ground_truth)
-    row.update(method=method, seconds_process=seconds,
-               seconds_verification=stages.get("verification"), stage_seconds=stages,
-               peak_memory_mib=peak_mib)
-    return row
+def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, ground_truth,
+              options: dict, repeats: int = 1) -> list[dict]:
+    """Each method's row for one scene. The matchers run ``repeats`` times in turn (A B C A B
+    C ...), each run on a fresh copy, so that a drift of the machine's speed falls on all of
+    them alike; a row's times are the medians over its runs and its ratio to the first
+    method the median of the ratios run by run (paired). The matches of the last run (the
+    same every run: every matcher is seeded) are mapped and evaluated."""
+    runs: dict[str, list[dict]] = {method: [] for method in methods}
+    for _ in range(repeats):
+        for method in methods:
+            database, seconds, peak_mib, stdout = match_copy(method, features, work / method,
+                                                             options)
+            stages = stage_seconds(stdout)
+            runs[method].append({"database": database, "seconds": seconds, "peak": peak_mib,
+                                 "stages": stages,
+                                 "verification_share": (stages["verification"] / seconds
+                                                        if "verification" in stages
+                                                        else None)})
+    reference = [run["seconds"] for run in runs[methods[0]]]
+    rows = []
+    for method in methods:
+        own = runs[method]
+        # Everything but the time and memory: the same evaluation as `compare` (evaluate.py).
+        row, _ = evaluate_matches(own[-1]["database"], image_path, work / method / "sparse",
+                                  ground_truth)
+        shares = [run["verification_share"] for run in own]
+        stages = {name: statistics.median(run["stages"][name] for run in own)
+                  for name in own[0]["stages"]}
+        row.update(method=method, seconds_process=statistics.median(r["seconds"] for r in own),
+                   seconds_runs=[run["seconds"] for run in own],
+                   seconds_verification=stages.get("verification"), stage_seconds=stages,
+                   verification_share=(statistics.median(shares) if None not in shares
+                                       else None),
+                   time_ratio_to_first=statistics.median(
+                       run["seconds"] / first for run, first in zip(own, reference)),
+                   peak_memory_mib=max(run["peak"] for run in own))
+        rows.append(row)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -188,6 +219,8 @@ def main(argv=None) -> int:
                              "0.0067; lower = more features); use its own --cache_dir")
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value, e.g. QuickMatch.rho_edge=0.8")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs of every matcher per scene, in turn; the table gives medians")
     parser.add_argument("--output", type=Path, default=None, help="write results as JSON here")
     parser.add_argument("--markdown", type=Path, default=None,
                         help="write the results table as Markdown here (for the README)")
@@ -204,13 +237,9 @@ def main(argv=None) -> int:
         scene_dir = args.datasets / scene
         features = extract(scene_dir, args.cache_dir or args.work_dir, args.sift_peak_threshold)
         ground_truth = pycolmap.Reconstruction(str(scene_dir / "gt_colmap"))
-        reference = None
-        for method in args.methods:
-            row = run_method(method, features, args.work_dir / scene, scene_dir / "images",
-                             ground_truth, options)
+        for row in run_scene(args.methods, features, args.work_dir / scene,
+                             scene_dir / "images", ground_truth, options, args.repeats):
             row["scene"] = scene
-            reference = reference or row["seconds_process"]
-            row["time_ratio_to_first"] = row["seconds_process"] / reference
             results.append(row)
             print(ROW.format(*cells(row)), flush=True)
     imports = import_seconds()
@@ -237,8 +266,8 @@ ROW = ("{:18s} {:10s} {:>9s} {:>5s} {:>7s} {:>8s} {:>13s} {:>8s} {:>15s} {:>13s}
 
 
 def cells(r: dict) -> list[str]:
-    share = (f"{100 * r['seconds_verification'] / r['seconds_process']:.0f}"
-             if r["seconds_verification"] is not None else "-")
+    share = (f"{100 * r['verification_share']:.0f}"
+             if r["verification_share"] is not None else "-")
     return [r["scene"], r["method"], f"{r['seconds_process']:.2f}",
             f"{r['time_ratio_to_first']:.2f}", share, f"{r['peak_memory_mib']:.0f}",
             str(r["pairs_written"]),
@@ -281,8 +310,9 @@ def criteria(results: list[dict], imports: dict[str, float]) -> list[str]:
                 continue
             auc, ref_auc = r["auc"]["5"], reference["auc"]["5"]
             margin = AUC_MARGIN.get(scene, -0.5)
-            ratio = r["seconds_process"] / reference["seconds_process"]
-            share = (r["seconds_verification"] or 0.0) / r["seconds_process"]
+            ratio = statistics.median(  # paired, run by run
+                a / b for a, b in zip(r["seconds_runs"], reference["seconds_runs"]))
+            share = r["verification_share"] or 0.0
             verified = r["verified_pairs"] / max(r["pairs_written"], 1)
             checks = {
                 "registered": r["registered"] >= reference["registered"],

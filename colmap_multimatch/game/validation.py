@@ -132,7 +132,9 @@ def _pair_variance(table, coords, scales, pairs, min_shared, relative, iteration
         x2 = lo + golden * (hi - lo)
         f1 = _variance_at(math.cos(x1), math.sin(x1), va, vb, n)[0]
         f2 = _variance_at(math.cos(x2), math.sin(x2), va, vb, n)[0]
-        for _ in range(24):
+        for _ in range(24):  # the 0.7 rad bracket down to 1e-5 rad: the variance is
+            # quadratic at its minimum (40 steps, 3e-9 rad, took 1.4x as long; see
+            # docs/experiments.md, "The game's selection distances and validation refinement")
             if f1 <= f2:
                 hi, x2, f2 = x2, x1, f1
                 x1 = hi - golden * (hi - lo)

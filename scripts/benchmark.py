@@ -164,6 +164,11 @@ def cross_scene_pairs(names: dict[int, str], pairs) -> int:
     return sum(1 for i1, i2 in pairs if scene[i1] != scene[i2])
 
 
+def paired_ratio(seconds: list[float], reference: list[float]) -> float:
+    """Median of the run-by-run ratios of two methods' times (runs taken in turn)."""
+    return statistics.median(a / b for a, b in zip(seconds, reference))
+
+
 def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, ground_truth,
               options: dict, repeats: int = 1) -> list[dict]:
     """Each method's row for one scene. The matchers run ``repeats`` times in turn (A B C A B
@@ -197,8 +202,8 @@ def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, 
                    seconds_verification=stages.get("verification"), stage_seconds=stages,
                    verification_share=(statistics.median(shares) if None not in shares
                                        else None),
-                   time_ratio_to_first=statistics.median(
-                       run["seconds"] / first for run, first in zip(own, reference)),
+                   time_ratio_to_first=paired_ratio([run["seconds"] for run in own],
+                                                    reference),
                    peak_memory_mib=max(run["peak"] for run in own))
         rows.append(row)
     return rows
@@ -310,8 +315,7 @@ def criteria(results: list[dict], imports: dict[str, float]) -> list[str]:
                 continue
             auc, ref_auc = r["auc"]["5"], reference["auc"]["5"]
             margin = AUC_MARGIN.get(scene, -0.5)
-            ratio = statistics.median(  # paired, run by run
-                a / b for a, b in zip(r["seconds_runs"], reference["seconds_runs"]))
+            ratio = paired_ratio(r["seconds_runs"], reference["seconds_runs"])
             share = r["verification_share"] or 0.0
             verified = r["verified_pairs"] / max(r["pairs_written"], 1)
             checks = {

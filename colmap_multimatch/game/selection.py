@@ -134,23 +134,28 @@ def hypothesis_distances(descriptors, hypotheses: np.ndarray) -> np.ndarray:
     return _hypothesis_distances(rows, scale, np.ascontiguousarray(hypotheses, np.int64))
 
 
+@numba.njit(cache=True, inline="always", fastmath=True)
+def _row_dot(rows, i, j):
+    """rows[i] . rows[j] summed in float64 (exact for uint8 rows, in any order)."""
+    dot = 0.0
+    for t in range(rows.shape[1]):
+        dot += np.float64(rows[i, t]) * np.float64(rows[j, t])
+    return dot
+
+
 @numba.njit(cache=True, parallel=True, fastmath=True)
 def _hypothesis_distances(rows, scale, hypotheses):
     """Kernel of :func:`hypothesis_distances`, one game per iteration: the games' own
     distances (n^2 / 2 dot products each) in place of a gathered (Q, n, D) copy and a
     batched matrix product (fountain-P11: 0.53 s of the selection games' 1.5 s)."""
     num_games, n = hypotheses.shape
-    dim = rows.shape[1]
     out = np.zeros((num_games, n, n))
     for q in numba.prange(num_games):
         squared = np.zeros(n)  # |x_a|^2 of the scaled rows: 1 up to rounding, 0 if all-zero
         for a in range(n):
             fa = hypotheses[q, a]
             if fa >= 0:
-                dot = 0.0
-                for t in range(dim):
-                    dot += np.float64(rows[fa, t]) * np.float64(rows[fa, t])
-                squared[a] = dot * scale[fa] * scale[fa]
+                squared[a] = _row_dot(rows, fa, fa) * scale[fa] * scale[fa]
         for a in range(n):
             fa = hypotheses[q, a]
             if fa < 0:
@@ -159,11 +164,8 @@ def _hypothesis_distances(rows, scale, hypotheses):
                 fb = hypotheses[q, b]
                 if fb < 0:
                     continue
-                dot = 0.0
-                for t in range(dim):
-                    dot += np.float64(rows[fa, t]) * np.float64(rows[fb, t])
-                d = math.sqrt(max(squared[a] + squared[b] - 2.0 * dot * scale[fa] * scale[fb],
-                                  0.0))
+                dot = _row_dot(rows, fa, fb) * scale[fa] * scale[fb]
+                d = math.sqrt(max(squared[a] + squared[b] - 2.0 * dot, 0.0))
                 out[q, a, b] = d
                 out[q, b, a] = d
     return out

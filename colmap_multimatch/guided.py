@@ -19,8 +19,8 @@ that is most queries (fountain-P11: 0.24 s instead of 2.0 s); in a large or mixe
 the lists are spread over the whole collection, it is few. One listed feature of j is often
 a look-alike that crowded the true match out of the list: searching there too (1) finds it
 (recall 0.973 -> 0.983 on the 1000-image synthetic collection), but on real scenes it adds
-matches of a little lower precision that the mapper then pays for (the mixed collection's
-mapping 1.10x -> 1.43x the exhaustive matcher's; docs/experiments.md): an option.
+matches of a little lower precision and true points that the mapper then pays for (the
+mixed collection's scan37 model 13% more points; docs/scale.md): an option.
 With ``listed_on_band``, j is searched all the same where one of the listed features lies
 within the epipolar band: a candidate the geometry admits that the tracks did not take (on
 the synthetic collection, half of such features belong to repeated structure, a look-alike

@@ -25,6 +25,7 @@ from .quickmatch import extend_tracks, quickmatch
 from .tracks import (
     check_tracks,
     drop_short_tracks,
+    drop_twin_duplicates,
     feature_pairs_to_pair_matches,
     length_histogram,
     strongest_pairs,
@@ -219,7 +220,11 @@ def _completed_tracks(features: FeatureSet, labels: np.ndarray,
         labels = _guided_tracks(features, labels, gate, options, neighbours, client)
     if options.geometry.merge_tracks and neighbours is not None:
         labels = _merged_tracks(features, labels, gate, neighbours, options)
-    if options.geometry.guided_matching or options.geometry.merge_tracks:
+    if options.twin_keypoints:
+        labels = drop_twin_duplicates(labels, features.keypoints, features.image_index,
+                                      options.min_track_length)
+    if options.geometry.guided_matching or options.geometry.merge_tracks \
+            or options.twin_keypoints:
         first, second = track_feature_pairs(labels, features.image_index)
     return labels, gate, first, second
 

@@ -107,6 +107,52 @@ def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
     return out
 
 
+def twin_groups(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Features at one keypoint: the same image and the same x and y (SIFT gives a keypoint
+    one descriptor per dominant orientation; a third of the shared scenes' features are such
+    twins). Returns the features of every group of two or more, grouped, and the groups'
+    start offsets (G + 1,)."""
+    keypoints = np.asarray(keypoints)
+    image_index = np.asarray(image_index)
+    if image_index.size < 2:
+        return np.zeros(0, np.int64), np.zeros(1, np.int64)
+    x, y = keypoints[:, 0], keypoints[:, 1]
+    order = np.lexsort((np.arange(image_index.size), y, x, image_index))
+    same = ((image_index[order][1:] == image_index[order][:-1])
+            & (x[order][1:] == x[order][:-1]) & (y[order][1:] == y[order][:-1]))
+    starts = np.flatnonzero(np.r_[True, ~same])
+    sizes = np.diff(np.r_[starts, order.size])
+    grouped = sizes >= 2
+    members = order[np.repeat(grouped, sizes)]
+    return members.astype(np.int64), np.r_[0, np.cumsum(sizes[grouped])].astype(np.int64)
+
+
+def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index: np.ndarray,
+                         min_length: int = 2) -> np.ndarray:
+    """One observation per keypoint: where the twins of one keypoint (:func:`twin_groups`)
+    lie in different tracks, they observe one 3D point there, which the mapper would
+    otherwise triangulate once per track from the same pixels. The twin of the longest
+    of those tracks (ties: the lowest label) stays; the others leave their tracks, and
+    tracks left shorter than ``min_length`` are dropped. Labels renumbered as
+    :func:`drop_short_tracks`'s."""
+    labels = np.asarray(labels, np.int64)
+    members, starts = twin_groups(keypoints, image_index)
+    if members.size == 0:
+        return drop_short_tracks(labels, min_length)
+    lengths = track_lengths(labels)
+    member_labels = labels[members]
+    tracked = member_labels >= 0
+    group = np.repeat(np.arange(starts.size - 1), np.diff(starts))
+    # Rank of each member in its group: tracked first, longest track first, lowest label.
+    length = np.where(tracked, lengths[np.maximum(member_labels, 0)], -1)
+    order = np.lexsort((member_labels, -length, group))
+    first = np.r_[True, group[order][1:] != group[order][:-1]]
+    leave = order[~first & tracked[order]]
+    out = labels.copy()
+    out[members[leave]] = -1
+    return drop_short_tracks(out, min_length)
+
+
 def track_feature_pairs(labels: np.ndarray, image_index: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray]:
     """Every pair of features inside a track, as feature indices.

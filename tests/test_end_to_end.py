@@ -15,6 +15,7 @@ import pytest
 from _helpers import (
     assert_summary_agrees_with_database,
     assert_written_matches_valid,
+    copy_database,
     keypoint_counts,
     options,
     read_raw_pairs,
@@ -175,6 +176,42 @@ def test_match_database_on_extracted_features(box_db):
     configs = read_two_view_configs(box_db)
     assert set(configs) <= set(raw)
     assert staged_leftovers(box_db.parent) == []
+
+
+def _twins_in_two_written_tracks(database_path: Path) -> int:
+    """Keypoints (one image, one x and y) whose features lie in two written tracks."""
+    from colmap_multimatch.database import read_feature_set
+    from colmap_multimatch.tracks import match_components, twin_groups
+
+    features = read_feature_set(database_path)
+    row = {int(image_id): i for i, image_id in enumerate(features.image_ids)}
+    assert np.array_equal(features.keypoint_index, np.concatenate(  # rows as stored
+        [np.arange(n) for n in np.diff(features.offsets)]))
+    first, second = [], []
+    for (id1, id2), matches in read_raw_pairs(database_path).items():
+        first.append(features.offsets[row[id1]] + matches[:, 0].astype(np.int64))
+        second.append(features.offsets[row[id2]] + matches[:, 1].astype(np.int64))
+    labels = match_components(np.concatenate(first), np.concatenate(second),
+                              features.num_features)
+    members, starts = twin_groups(features.keypoints, features.image_index)
+    count = 0
+    for a, b in zip(starts[:-1], starts[1:]):
+        tracks = labels[members[a:b]]
+        count += np.unique(tracks[tracks >= 0]).size >= 2
+    return count
+
+
+def test_a_keypoints_twins_stay_in_one_written_track(box_features_db, tmp_path):
+    """SIFT gives a keypoint a descriptor per dominant orientation: the sample scene has such
+    twins in two tracks unless twin_keypoints keeps only the longer track's."""
+    counts = {}
+    for twins in (False, True):
+        database = copy_database(box_features_db, tmp_path / f"twins_{twins}.db")
+        match_database(database, options(twin_keypoints=twins))
+        assert_written_matches_valid(database)
+        counts[twins] = _twins_in_two_written_tracks(database)
+    assert counts[False] > 10
+    assert counts[True] == 0
 
 
 def test_an_unreadable_image_is_a_clear_error_and_leaves_the_workspace_usable(box_scene, tmp_path):

@@ -10,9 +10,11 @@ import pytest
 from colmap_multimatch.tracks import (
     check_tracks,
     drop_short_tracks,
+    drop_twin_duplicates,
     length_histogram,
     track_lengths,
     tracks_to_pair_matches,
+    twin_groups,
 )
 
 
@@ -177,3 +179,43 @@ def test_strongest_pairs_keeps_each_images_best_and_connectivity(seed):
     for (i, j), (_, _, m) in zip(kept.image_pairs.tolist(), kept):
         k = pairs.index((i, j))
         assert np.array_equal(m, pm.matches[pm.offsets[k]:pm.offsets[k + 1]])
+
+
+def test_twin_groups_are_one_image_one_position():
+    keypoints = np.array([[1, 1], [1, 1], [2, 2], [1, 1], [3, 3], [3, 3], [3, 3], [3, 3.001]],
+                         np.float32)
+    image_index = np.array([0, 0, 0, 1, 1, 1, 1, 1])
+    members, starts = twin_groups(keypoints, image_index)
+    groups = [sorted(members[a:b].tolist()) for a, b in zip(starts[:-1], starts[1:])]
+    # (1, 1) in image 0 and in image 1 are two keypoints; 3.001 is not 3.
+    assert sorted(groups) == [[0, 1], [4, 5, 6]]
+    members, starts = twin_groups(keypoints[:1], image_index[:1])
+    assert members.size == 0 and starts.tolist() == [0]
+
+
+def test_drop_twin_duplicates_keeps_the_longest_tracks_twin():
+    #            image 0      image 1      image 2
+    # feature    0  1  2      3  4  5      6  7
+    # position   a  a  b      c  c  d      e  f
+    keypoints = np.array([[0, 0], [0, 0], [5, 5], [1, 1], [1, 1], [6, 6], [2, 2], [7, 7]],
+                         np.float32)
+    image_index = np.array([0, 0, 0, 1, 1, 1, 2, 2])
+    # Track 0 (0, 3, 6) and track 1 (1, 4, 7) hold twins in images 0 and 1; track 2 (2, 5)
+    # none. Track 1 loses its twins and, left with feature 7 alone, goes.
+    labels = np.array([0, 1, 2, 0, 1, 2, 0, 1])
+    out = drop_twin_duplicates(labels, keypoints, image_index)
+    assert out.tolist() == [0, -1, 1, 0, -1, 1, 0, -1]
+    check_tracks(out, image_index)
+    # A twin in no track does not count; equal lengths: the lower label keeps its twin.
+    labels = np.array([0, -1, -1, 0, 1, -1, -1, 1])
+    out = drop_twin_duplicates(labels, keypoints, image_index)
+    assert out.tolist() == [0, -1, -1, 0, -1, -1, -1, -1]
+    labels = np.array([1, 0, -1, 1, -1, -1, -1, 0])
+    out = drop_twin_duplicates(labels, keypoints, image_index)
+    assert out.tolist() == [-1, 0, -1, -1, -1, -1, -1, 0]
+    # No twins: only the renumbering of drop_short_tracks.
+    rng = np.random.default_rng(0)
+    labels, image_index, _ = random_tracks(rng)
+    keypoints = rng.uniform(0, 100, (image_index.size, 2)).astype(np.float32)
+    assert np.array_equal(drop_twin_duplicates(labels, keypoints, image_index),
+                          drop_short_tracks(labels, 2))

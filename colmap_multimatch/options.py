@@ -473,11 +473,12 @@ class MultiMatchOptions(_Options):
     dask: DaskOptions = field(default_factory=DaskOptions)
     min_track_length: int = _opt(2,
         "Tracks shorter than this are dropped (2 keeps every pairwise match).")
-    twin_keypoints: bool = _opt(True,
+    twin_keypoints: bool = _opt(False,
         "One observation per keypoint: SIFT gives a keypoint a descriptor per dominant "
         "orientation, and where these twins lie in different tracks, only the longest track "
         "keeps its twin (the mapper would triangulate the point once per track from the "
-        "same pixels).")
+        "same pixels). Off by default: a shorter track's other matches go with it, and a "
+        "weak ring's pair can fall below min_num_inliers (docs/experiments.md).")
     max_pairs_per_image: int = _opt(15,
         "Matches are written for each image's max_pairs_per_image image pairs with the most "
         "track matches, and a maximum spanning forest of the pairs, so that no set of images "

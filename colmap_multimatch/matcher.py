@@ -221,8 +221,13 @@ def _completed_tracks(features: FeatureSet, labels: np.ndarray,
     if options.geometry.merge_tracks and neighbours is not None:
         labels = _merged_tracks(features, labels, gate, neighbours, options)
     if options.twin_keypoints:
-        labels = drop_twin_duplicates(labels, features.keypoints, features.image_index,
-                                      options.min_track_length)
+        labels, (a, b) = drop_twin_duplicates(labels, features.keypoints, features.image_index,
+                                              options.min_track_length, return_edges=True)
+        if a.size:  # what else the shorter tracks saw joins the longer, under EC2 and EC3
+            labels = drop_short_tracks(extend_tracks(
+                labels, a, b, features.image_index, num_images=features.num_images, gate=gate,
+                max_hops=_max_hops(options), new_tracks=False,
+                min_agreement=options.geometry.merge_min_agreement), options.min_track_length)
     if options.geometry.guided_matching or options.geometry.merge_tracks \
             or options.twin_keypoints:
         first, second = track_feature_pairs(labels, features.image_index)

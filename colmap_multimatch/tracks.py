@@ -128,17 +128,23 @@ def twin_groups(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndar
 
 
 def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index: np.ndarray,
-                         min_length: int = 2) -> np.ndarray:
+                         min_length: int = 2, *, return_edges: bool = False):
     """One observation per keypoint: where the twins of one keypoint (:func:`twin_groups`)
     lie in different tracks, they observe one 3D point there, which the mapper would
     otherwise triangulate once per track from the same pixels. The twin of the longest
     of those tracks (ties: the lowest label) stays; the others leave their tracks, and
     tracks left shorter than ``min_length`` are dropped. Labels renumbered as
-    :func:`drop_short_tracks`'s."""
+    :func:`drop_short_tracks`'s.
+
+    With ``return_edges`` also (a, b): each kept twin with every feature left of a track
+    that gave up the other twin (the same point; for the caller to join under EC2 and EC3,
+    so that only the duplicated observation goes)."""
     labels = np.asarray(labels, np.int64)
     members, starts = twin_groups(keypoints, image_index)
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if members.size == 0:
-        return drop_short_tracks(labels, min_length)
+        out = drop_short_tracks(labels, min_length)
+        return (out, none) if return_edges else out
     lengths = track_lengths(labels)
     member_labels = labels[members]
     tracked = member_labels >= 0
@@ -150,7 +156,20 @@ def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index:
     leave = order[~first & tracked[order]]
     out = labels.copy()
     out[members[leave]] = -1
-    return drop_short_tracks(out, min_length)
+    if not return_edges:
+        return drop_short_tracks(out, min_length)
+    keeper = np.full(starts.size - 1, -1, np.int64)
+    keeper[group[order[first]]] = members[order[first]]
+    pairs = np.unique(np.c_[keeper[group[leave]], labels[members[leave]]], axis=0)
+    rest = np.flatnonzero(out >= 0)
+    rest = rest[np.isin(out[rest], pairs[:, 1])]
+    rest = rest[np.argsort(out[rest], kind="stable")]
+    low = np.searchsorted(out[rest], pairs[:, 1], "left")
+    count = np.searchsorted(out[rest], pairs[:, 1], "right") - low
+    a = np.repeat(pairs[:, 0], count)
+    b = rest[np.repeat(low, count) + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count,
+                                                                          count)]
+    return drop_short_tracks(out, min_length), (a, b)
 
 
 def track_feature_pairs(labels: np.ndarray, image_index: np.ndarray

@@ -203,15 +203,18 @@ def _twins_in_two_written_tracks(database_path: Path) -> int:
 
 def test_a_keypoints_twins_stay_in_one_written_track(box_features_db, tmp_path):
     """SIFT gives a keypoint a descriptor per dominant orientation: the sample scene has such
-    twins in two tracks unless twin_keypoints keeps only the longer track's."""
-    counts = {}
+    twins in two tracks unless twin_keypoints keeps only the longer track's; what else
+    the shorter track saw joins it, so about as many matches are written."""
+    counts, written = {}, {}
     for twins in (False, True):
         database = copy_database(box_features_db, tmp_path / f"twins_{twins}.db")
-        match_database(database, options(twin_keypoints=twins))
+        written[twins] = match_database(database, options(twin_keypoints=twins)
+                                        ).num_matches_written
         assert_written_matches_valid(database)
         counts[twins] = _twins_in_two_written_tracks(database)
     assert counts[False] > 10
     assert counts[True] == 0
+    assert written[True] >= 0.9 * written[False]
 
 
 def test_an_unreadable_image_is_a_clear_error_and_leaves_the_workspace_usable(box_scene, tmp_path):

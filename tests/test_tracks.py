@@ -213,6 +213,15 @@ def test_drop_twin_duplicates_keeps_the_longest_tracks_twin():
     labels = np.array([1, 0, -1, 1, -1, -1, -1, 0])
     out = drop_twin_duplicates(labels, keypoints, image_index)
     assert out.tolist() == [-1, 0, -1, -1, -1, -1, -1, 0]
+    # The edges: each kept twin with what is left of the track that gave up the other.
+    labels = np.array([0, 1, 2, 0, 1, 2, 0, 1])
+    out, (a, b) = drop_twin_duplicates(labels, keypoints, image_index, return_edges=True)
+    assert out.tolist() == [0, -1, 1, 0, -1, 1, 0, -1]
+    assert sorted(zip(a.tolist(), b.tolist())) == [(0, 7), (3, 7)]
+    labels = np.array([0, 2, 1, 0, -1, 1, -1, 2])
+    out, (a, b) = drop_twin_duplicates(labels, keypoints, image_index, return_edges=True)
+    assert out.tolist() == [0, -1, 1, 0, -1, 1, -1, -1]
+    assert list(zip(a.tolist(), b.tolist())) == [(0, 7)]
     # No twins: only the renumbering of drop_short_tracks.
     rng = np.random.default_rng(0)
     labels, image_index, _ = random_tracks(rng)

@@ -222,7 +222,7 @@ def _completed_tracks(features: FeatureSet, labels: np.ndarray,
         labels = _merged_tracks(features, labels, gate, neighbours, options)
     if options.twin_keypoints:
         labels, (a, b) = drop_twin_duplicates(labels, features.keypoints, features.image_index,
-                                              options.min_track_length, return_edges=True)
+                                              options.min_track_length)
         if a.size:  # what else the shorter tracks saw joins the longer, under EC2 and EC3
             labels = drop_short_tracks(extend_tracks(
                 labels, a, b, features.image_index, num_images=features.num_images, gate=gate,

@@ -116,10 +116,10 @@ def twin_groups(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndar
     image_index = np.asarray(image_index)
     if image_index.size < 2:
         return np.zeros(0, np.int64), np.zeros(1, np.int64)
-    x, y = keypoints[:, 0], keypoints[:, 1]
-    order = np.lexsort((np.arange(image_index.size), y, x, image_index))
-    same = ((image_index[order][1:] == image_index[order][:-1])
-            & (x[order][1:] == x[order][:-1]) & (y[order][1:] == y[order][:-1]))
+    order = np.lexsort((np.arange(image_index.size), keypoints[:, 1], keypoints[:, 0],
+                        image_index))
+    image, x, y = image_index[order], keypoints[order, 0], keypoints[order, 1]
+    same = (image[1:] == image[:-1]) & (x[1:] == x[:-1]) & (y[1:] == y[:-1])
     starts = np.flatnonzero(np.r_[True, ~same])
     sizes = np.diff(np.r_[starts, order.size])
     grouped = sizes >= 2
@@ -128,23 +128,22 @@ def twin_groups(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndar
 
 
 def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index: np.ndarray,
-                         min_length: int = 2, *, return_edges: bool = False):
+                         min_length: int = 2) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """One observation per keypoint: where the twins of one keypoint (:func:`twin_groups`)
     lie in different tracks, they observe one 3D point there, which the mapper would
     otherwise triangulate once per track from the same pixels. The twin of the longest
     of those tracks (ties: the lowest label) stays; the others leave their tracks, and
-    tracks left shorter than ``min_length`` are dropped. Labels renumbered as
-    :func:`drop_short_tracks`'s.
+    tracks left shorter than ``min_length`` are dropped.
 
-    With ``return_edges`` also (a, b): each kept twin with every feature left of a track
-    that gave up the other twin (the same point; for the caller to join under EC2 and EC3,
-    so that only the duplicated observation goes)."""
+    Returns the labels (renumbered as :func:`drop_short_tracks`'s) and edges (a, b): each
+    kept twin with every feature left of a track that gave up the other twin (the same
+    point; for the caller to join under EC2 and EC3, so that only the duplicated
+    observation goes)."""
     labels = np.asarray(labels, np.int64)
     members, starts = twin_groups(keypoints, image_index)
-    none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if members.size == 0:
-        out = drop_short_tracks(labels, min_length)
-        return (out, none) if return_edges else out
+        return drop_short_tracks(labels, min_length), (np.zeros(0, np.int64),
+                                                       np.zeros(0, np.int64))
     lengths = track_lengths(labels)
     member_labels = labels[members]
     tracked = member_labels >= 0
@@ -156,8 +155,6 @@ def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index:
     leave = order[~first & tracked[order]]
     out = labels.copy()
     out[members[leave]] = -1
-    if not return_edges:
-        return drop_short_tracks(out, min_length)
     keeper = np.full(starts.size - 1, -1, np.int64)
     keeper[group[order[first]]] = members[order[first]]
     pairs = np.unique(np.c_[keeper[group[leave]], labels[members[leave]]], axis=0)
@@ -166,9 +163,9 @@ def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index:
     rest = rest[np.argsort(out[rest], kind="stable")]
     low = np.searchsorted(out[rest], pairs[:, 1], "left")
     count = np.searchsorted(out[rest], pairs[:, 1], "right") - low
-    a = np.repeat(pairs[:, 0], count)
-    b = rest[np.repeat(low, count) + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count,
-                                                                          count)]
+    run = np.repeat(np.arange(pairs.shape[0]), count)  # the pair of each edge
+    a = pairs[run, 0]
+    b = rest[low[run] + np.arange(run.size) - (np.cumsum(count) - count)[run]]
     return drop_short_tracks(out, min_length), (a, b)
 
 

@@ -181,18 +181,15 @@ def test_match_database_on_extracted_features(box_db):
 def _twins_in_two_written_tracks(database_path: Path) -> int:
     """Keypoints (one image, one x and y) whose features lie in two written tracks."""
     from colmap_multimatch.database import read_feature_set
-    from colmap_multimatch.tracks import match_components, twin_groups
+    from colmap_multimatch.evaluate import component_labels
+    from colmap_multimatch.tracks import twin_groups
 
     features = read_feature_set(database_path)
-    row = {int(image_id): i for i, image_id in enumerate(features.image_ids)}
-    assert np.array_equal(features.keypoint_index, np.concatenate(  # rows as stored
+    # component_labels' feature order: images by id, keypoints as stored.
+    assert np.all(np.diff(features.image_ids) > 0)
+    assert np.array_equal(features.keypoint_index, np.concatenate(
         [np.arange(n) for n in np.diff(features.offsets)]))
-    first, second = [], []
-    for (id1, id2), matches in read_raw_pairs(database_path).items():
-        first.append(features.offsets[row[id1]] + matches[:, 0].astype(np.int64))
-        second.append(features.offsets[row[id2]] + matches[:, 1].astype(np.int64))
-    labels = match_components(np.concatenate(first), np.concatenate(second),
-                              features.num_features)
+    labels = component_labels(keypoint_counts(database_path), read_raw_pairs(database_path))
     members, starts = twin_groups(features.keypoints, features.image_index)
     count = 0
     for a, b in zip(starts[:-1], starts[1:]):

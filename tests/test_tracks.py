@@ -203,28 +203,29 @@ def test_drop_twin_duplicates_keeps_the_longest_tracks_twin():
     # Track 0 (0, 3, 6) and track 1 (1, 4, 7) hold twins in images 0 and 1; track 2 (2, 5)
     # none. Track 1 loses its twins and, left with feature 7 alone, goes.
     labels = np.array([0, 1, 2, 0, 1, 2, 0, 1])
-    out = drop_twin_duplicates(labels, keypoints, image_index)
+    out, _ = drop_twin_duplicates(labels, keypoints, image_index)
     assert out.tolist() == [0, -1, 1, 0, -1, 1, 0, -1]
     check_tracks(out, image_index)
     # A twin in no track does not count; equal lengths: the lower label keeps its twin.
     labels = np.array([0, -1, -1, 0, 1, -1, -1, 1])
-    out = drop_twin_duplicates(labels, keypoints, image_index)
+    out, _ = drop_twin_duplicates(labels, keypoints, image_index)
     assert out.tolist() == [0, -1, -1, 0, -1, -1, -1, -1]
     labels = np.array([1, 0, -1, 1, -1, -1, -1, 0])
-    out = drop_twin_duplicates(labels, keypoints, image_index)
+    out, _ = drop_twin_duplicates(labels, keypoints, image_index)
     assert out.tolist() == [-1, 0, -1, -1, -1, -1, -1, 0]
     # The edges: each kept twin with what is left of the track that gave up the other.
     labels = np.array([0, 1, 2, 0, 1, 2, 0, 1])
-    out, (a, b) = drop_twin_duplicates(labels, keypoints, image_index, return_edges=True)
+    out, (a, b) = drop_twin_duplicates(labels, keypoints, image_index)
     assert out.tolist() == [0, -1, 1, 0, -1, 1, 0, -1]
     assert sorted(zip(a.tolist(), b.tolist())) == [(0, 7), (3, 7)]
     labels = np.array([0, 2, 1, 0, -1, 1, -1, 2])
-    out, (a, b) = drop_twin_duplicates(labels, keypoints, image_index, return_edges=True)
+    out, (a, b) = drop_twin_duplicates(labels, keypoints, image_index)
     assert out.tolist() == [0, -1, 1, 0, -1, 1, -1, -1]
     assert list(zip(a.tolist(), b.tolist())) == [(0, 7)]
     # No twins: only the renumbering of drop_short_tracks.
     rng = np.random.default_rng(0)
     labels, image_index, _ = random_tracks(rng)
     keypoints = rng.uniform(0, 100, (image_index.size, 2)).astype(np.float32)
-    assert np.array_equal(drop_twin_duplicates(labels, keypoints, image_index),
-                          drop_short_tracks(labels, 2))
+    out, (a, b) = drop_twin_duplicates(labels, keypoints, image_index)
+    assert np.array_equal(out, drop_short_tracks(labels, 2))
+    assert a.size == b.size == 0

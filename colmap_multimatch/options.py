@@ -473,12 +473,12 @@ class MultiMatchOptions(_Options):
     dask: DaskOptions = field(default_factory=DaskOptions)
     min_track_length: int = _opt(2,
         "Tracks shorter than this are dropped (2 keeps every pairwise match).")
-    twin_keypoints: bool = _opt(False,
+    twin_keypoints: bool = _opt(True,
         "One observation per keypoint: SIFT gives a keypoint a descriptor per dominant "
         "orientation, and where these twins lie in different tracks, only the longest track "
         "keeps its twin (the mapper would triangulate the point once per track from the "
-        "same pixels); what else the shorter tracks saw joins the longest under EC2 and EC3. "
-        "Off by default until measured on every scene (docs/experiments.md).")
+        "same pixels); what else the shorter tracks saw joins the longest under EC2 and EC3 "
+        "(docs/experiments.md).")
     max_pairs_per_image: int = _opt(15,
         "Matches are written for each image's max_pairs_per_image image pairs with the most "
         "track matches, and a maximum spanning forest of the pairs, so that no set of images "

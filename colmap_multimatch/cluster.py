@@ -22,7 +22,7 @@ import tempfile
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 
-from . import _signals
+from . import _pages, _signals
 from .options import DaskOptions
 
 logger = logging.getLogger(__name__)
@@ -67,6 +67,7 @@ def connect(options: DaskOptions | None):
                                      local_directory=scratch,
                                      silence_logs=logging.ERROR) as cluster, \
             distributed.Client(cluster) as client:
+        client.run(_pages.use_base_pages)  # as the matcher's own process (_pages)
         logger.info("local Dask cluster: %d workers", options.num_workers)
         yield client
 

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import _signals, cluster, game, geometry, guided
+from . import _pages, _signals, cluster, game, geometry, guided
 from . import database as db
 from .features import FeatureSet, pair_distances
 from .neighbors import knn_graph, set_num_threads
@@ -445,7 +445,7 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     # Everything from here on works on a private snapshot; its matches reach the user's
     # database in one SQLite transaction at the end (stage.commit): an error, a signal or a
     # kill anywhere before leaves the user's file as it was.
-    with db.staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
+    with _pages.base_pages(), db.staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
             cluster.connect(options.dask) as client:
         staged = stage.path
         logger.info("stage: read")

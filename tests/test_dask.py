@@ -34,6 +34,19 @@ def test_local_cluster_has_the_workers_asked_for(client):
     assert cluster.num_workers(None) == 1
 
 
+def _huge_page_advice() -> bool:
+    from colmap_multimatch import _pages
+
+    setter = _pages._setter()
+    previous = setter(False)
+    setter(previous)
+    return bool(previous)
+
+
+def test_local_workers_use_base_pages_as_the_matcher_does(client):
+    assert set(client.run(_huge_page_advice).values()) == {False}
+
+
 def test_map_tasks_keeps_the_order_and_runs_on_the_workers(client):
     import os
 

@@ -308,3 +308,40 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
     a2, b2 = _edges_between_tracks(lists, labels, 3, admits=even)
     np.testing.assert_array_equal(a2, a[kept])
     np.testing.assert_array_equal(b2, b[kept])
+
+
+def _huge_page_advice() -> bool:
+    from colmap_multimatch import _pages
+
+    setter = _pages._setter()
+    previous = setter(False)
+    setter(previous)
+    return bool(previous)
+
+
+def test_the_match_runs_in_base_pages_and_restores_numpys_setting(tmp_path, monkeypatch):
+    """numpy's huge-page advice is off during match_database (where a huge page is slow
+    to back it costs the matcher a fifth of its time) and as it was afterwards; a user's
+    NUMPY_MADVISE_HUGEPAGE is obeyed."""
+    from colmap_multimatch import _pages, matcher
+
+    seen = []
+    knn = matcher.knn_graph
+
+    def spying_knn(*args, **kwargs):
+        seen.append(_huge_page_advice())
+        return knn(*args, **kwargs)
+
+    monkeypatch.setattr(matcher, "knn_graph", spying_knn)
+    monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE", raising=False)
+    setter = _pages._setter()
+    for before in (True, False):
+        setter(before)
+        scene = make_synthetic_database(tmp_path / f"pages_{before}.db")
+        match_database(scene.database_path, options())
+        assert seen[-1] is False
+        assert _huge_page_advice() is before
+    monkeypatch.setenv("NUMPY_MADVISE_HUGEPAGE", "1")
+    setter(True)
+    with _pages.base_pages():
+        assert _huge_page_advice() is True

@@ -110,14 +110,17 @@ def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
 def twin_groups(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Features at one keypoint: the same image and the same x and y (SIFT gives a keypoint
     one descriptor per dominant orientation; a third of the shared scenes' features are such
-    twins). Returns the features of every group of two or more, grouped, and the groups'
-    start offsets (G + 1,)."""
+    twins). A keypoint of scale 0 is a placeholder (features given without keypoints:
+    :meth:`FeatureSet.from_arrays`), not a location, and has no twins. Returns the features
+    of every group of two or more, grouped, and the groups' start offsets (G + 1,)."""
     keypoints = np.asarray(keypoints)
     image_index = np.asarray(image_index)
-    if image_index.size < 2:
+    located = np.flatnonzero(keypoints[:, 2] > 0) if keypoints.shape[1] > 2 \
+        else np.arange(image_index.size)
+    if located.size < 2:
         return np.zeros(0, np.int64), np.zeros(1, np.int64)
-    order = np.lexsort((np.arange(image_index.size), keypoints[:, 1], keypoints[:, 0],
-                        image_index))
+    order = located[np.lexsort((located, keypoints[located, 1], keypoints[located, 0],
+                                image_index[located]))]
     image, x, y = image_index[order], keypoints[order, 0], keypoints[order, 1]
     same = (image[1:] == image[:-1]) & (x[1:] == x[:-1]) & (y[1:] == y[:-1])
     starts = np.flatnonzero(np.r_[True, ~same])
@@ -149,7 +152,8 @@ def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index:
     tracked = member_labels >= 0
     group = np.repeat(np.arange(starts.size - 1), np.diff(starts))
     # Rank of each member in its group: tracked first, longest track first, lowest label.
-    length = np.where(tracked, lengths[np.maximum(member_labels, 0)], -1)
+    length = np.full(members.size, -1, np.int64)
+    length[tracked] = lengths[member_labels[tracked]]
     order = np.lexsort((member_labels, -length, group))
     first = np.r_[True, group[order][1:] != group[order][:-1]]
     leave = order[~first & tracked[order]]

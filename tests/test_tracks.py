@@ -191,6 +191,13 @@ def test_twin_groups_are_one_image_one_position():
     assert sorted(groups) == [[0, 1], [4, 5, 6]]
     members, starts = twin_groups(keypoints[:1], image_index[:1])
     assert members.size == 0 and starts.tolist() == [0]
+    # Keypoints of scale 0 are placeholders (descriptors given without keypoints): no twins.
+    with_scale = np.c_[keypoints, np.ones(8), np.zeros(8)].astype(np.float32)
+    with_scale[[4, 5], 2] = 0
+    members, starts = twin_groups(with_scale, image_index)
+    groups = [sorted(members[a:b].tolist()) for a, b in zip(starts[:-1], starts[1:])]
+    assert sorted(groups) == [[0, 1]]
+    assert twin_groups(np.zeros((8, 4), np.float32), image_index)[0].size == 0
 
 
 def test_drop_twin_duplicates_keeps_the_longest_tracks_twin():
@@ -222,6 +229,9 @@ def test_drop_twin_duplicates_keeps_the_longest_tracks_twin():
     out, (a, b) = drop_twin_duplicates(labels, keypoints, image_index)
     assert out.tolist() == [0, -1, 1, 0, -1, 1, -1, -1]
     assert list(zip(a.tolist(), b.tolist())) == [(0, 7)]
+    # No tracks at all: nothing to keep or join.
+    out, (a, b) = drop_twin_duplicates(np.full(8, -1), keypoints, image_index)
+    assert (out == -1).all() and a.size == b.size == 0
     # No twins: only the renumbering of drop_short_tracks.
     rng = np.random.default_rng(0)
     labels, image_index, _ = random_tracks(rng)

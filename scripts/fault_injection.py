@@ -172,7 +172,9 @@ def one_round(kind: str, target_stage: str, signum: int, delay: float, work: Pat
     # After "stage: done" the interpreter may be exiting, with the default handlers back.
     allowed = {expected, -int(signum)} if stage == "done" else {expected}
     if not finished and child.returncode not in allowed:
-        failures.append(f"exit status {child.returncode}, expected {expected} or 0")
+        last = stderr.strip().splitlines()[-1:] or ["(nothing on stderr)"]
+        failures.append(f"exit status {child.returncode}, expected {expected} or 0; "
+                        f"its last line: {last[0][-300:]}")
     if not finished and signum != signal.SIGKILL and "Traceback" in stderr:
         failures.append("a traceback on the interrupt")
 

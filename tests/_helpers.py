@@ -337,3 +337,13 @@ def two_views(rng, n, R=None, t=None):
     Kinv = np.linalg.inv(K)
     F = Kinv.T @ tx @ R @ Kinv
     return x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:], F / np.linalg.norm(F)
+
+
+def huge_page_advice() -> bool:
+    """numpy's huge-page advice for large arrays in this process (colmap_multimatch._pages)."""
+    from colmap_multimatch import _pages
+
+    setter = _pages._setter()
+    previous = setter(False)
+    setter(previous)
+    return bool(previous)

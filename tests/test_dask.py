@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 from test_neighbors import clustered
 
-from _helpers import copy_database, exact_options, read_raw_pairs, read_two_view_configs, two_views
+from _helpers import (
+    copy_database,
+    exact_options,
+    huge_page_advice,
+    read_raw_pairs,
+    read_two_view_configs,
+    two_views,
+)
 from colmap_multimatch import (
     DaskOptions,
     NeighborBackend,
@@ -34,17 +41,8 @@ def test_local_cluster_has_the_workers_asked_for(client):
     assert cluster.num_workers(None) == 1
 
 
-def _huge_page_advice() -> bool:
-    from colmap_multimatch import _pages
-
-    setter = _pages._setter()
-    previous = setter(False)
-    setter(previous)
-    return bool(previous)
-
-
 def test_local_workers_use_base_pages_as_the_matcher_does(client):
-    assert set(client.run(_huge_page_advice).values()) == {False}
+    assert set(client.run(huge_page_advice).values()) == {False}
 
 
 def test_map_tasks_keeps_the_order_and_runs_on_the_workers(client):

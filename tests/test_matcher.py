@@ -14,6 +14,7 @@ from _helpers import (
     assert_written_matches_valid,
     exact_options,
     expected_pair_matches,
+    huge_page_advice,
     keypoint_counts,
     make_synthetic_database,
     options,
@@ -310,15 +311,6 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
     np.testing.assert_array_equal(b2, b[kept])
 
 
-def _huge_page_advice() -> bool:
-    from colmap_multimatch import _pages
-
-    setter = _pages._setter()
-    previous = setter(False)
-    setter(previous)
-    return bool(previous)
-
-
 def test_the_match_runs_in_base_pages_and_restores_numpys_setting(tmp_path, monkeypatch):
     """numpy's huge-page advice is off during match_database (where a huge page is slow
     to back it costs the matcher a fifth of its time) and as it was afterwards; a user's
@@ -329,7 +321,7 @@ def test_the_match_runs_in_base_pages_and_restores_numpys_setting(tmp_path, monk
     knn = matcher.knn_graph
 
     def spying_knn(*args, **kwargs):
-        seen.append(_huge_page_advice())
+        seen.append(huge_page_advice())
         return knn(*args, **kwargs)
 
     monkeypatch.setattr(matcher, "knn_graph", spying_knn)
@@ -340,8 +332,8 @@ def test_the_match_runs_in_base_pages_and_restores_numpys_setting(tmp_path, monk
         scene = make_synthetic_database(tmp_path / f"pages_{before}.db")
         match_database(scene.database_path, options())
         assert seen[-1] is False
-        assert _huge_page_advice() is before
+        assert huge_page_advice() is before
     monkeypatch.setenv("NUMPY_MADVISE_HUGEPAGE", "1")
     setter(True)
     with _pages.base_pages():
-        assert _huge_page_advice() is True
+        assert huge_page_advice() is True

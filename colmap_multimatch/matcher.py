@@ -224,10 +224,8 @@ def _completed_tracks(features: FeatureSet, labels: np.ndarray,
         labels, (a, b) = drop_twin_duplicates(labels, features.keypoints, features.image_index,
                                               options.min_track_length)
         if a.size:  # what else the shorter tracks saw joins the longer, under EC2 and EC3
-            labels = drop_short_tracks(extend_tracks(
-                labels, a, b, features.image_index, num_images=features.num_images, gate=gate,
-                max_hops=_max_hops(options), new_tracks=False,
-                min_agreement=options.geometry.merge_min_agreement), options.min_track_length)
+            labels = drop_short_tracks(_joined_tracks(features, labels, a, b, gate, options),
+                                       options.min_track_length)
     if options.geometry.guided_matching or options.geometry.merge_tracks \
             or options.twin_keypoints:
         first, second = track_feature_pairs(labels, features.image_index)
@@ -297,10 +295,7 @@ def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
                 & _distinct_edges(features, neighbours, b, a, distances, ratio))
         a, b, distances = a[keep], b[keep], distances[keep]
     order = np.lexsort((b, a, distances))
-    merged = extend_tracks(labels, a[order], b[order], features.image_index,
-                           num_images=features.num_images, gate=gate,
-                           max_hops=_max_hops(options), new_tracks=False,
-                           min_agreement=options.geometry.merge_min_agreement)
+    merged = _joined_tracks(features, labels, a[order], b[order], gate, options)
     if logger.isEnabledFor(logging.INFO):  # two sorts of every label: only when logged
         logger.info("track merging: %d candidate edges; %d tracks -> %d", a.size,
                     np.unique(labels[labels >= 0]).size, np.unique(merged[merged >= 0]).size)
@@ -356,6 +351,16 @@ def _edges_between_tracks(neighbours: np.ndarray, labels: np.ndarray, k: int,
     if not parts_a:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(parts_a), np.concatenate(parts_b)
+
+
+def _joined_tracks(features: FeatureSet, labels: np.ndarray, a: np.ndarray, b: np.ndarray,
+                   gate: geometry.EpipolarGate, options: MultiMatchOptions) -> np.ndarray:
+    """Edges (a, b) join the tracks of their features, in order, where the union holds one
+    feature per image (EC2) and ``Geometry.merge_min_agreement`` of its cross pairs with a
+    geometry agree (EC3 relaxed); no new tracks. Track merging's and the twins' join."""
+    return extend_tracks(labels, a, b, features.image_index, num_images=features.num_images,
+                         gate=gate, max_hops=_max_hops(options), new_tracks=False,
+                         min_agreement=options.geometry.merge_min_agreement)
 
 
 def _max_hops(options: MultiMatchOptions) -> int:

@@ -226,6 +226,44 @@ def test_selection_hypotheses_respect_the_cap_and_availability():
     assert not np.isin(hyp[0][1:], graph.indices[0, :5]).any()
 
 
+def _hypotheses_by_hand(queries, indices, image_index, counts, ratio, cap, available):
+    """selection_hypotheses' rule, one feature at a time: the query, then each available
+    listed neighbour whose image has had fewer than min(ceil(ratio * K_i), cap) candidates
+    before it in the row (the query included)."""
+    rows = []
+    for query in queries:
+        row, seen = [query], {image_index[query]: 1}
+        for feature in indices[query]:
+            if feature < 0 or (available is not None and not available[feature]):
+                continue
+            image = image_index[feature]
+            if seen.get(image, 0) < min(math.ceil(ratio * counts[image]), cap):
+                row.append(feature)
+            seen[image] = seen.get(image, 0) + 1
+        rows.append(row)
+    out = np.full((len(rows), max(map(len, rows), default=1)), -1, np.int64)
+    for r, row in enumerate(rows):
+        out[r, :len(row)] = row
+    return out
+
+
+def test_selection_hypotheses_match_the_rule_by_hand():
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        num_points, num_images, k = int(rng.integers(5, 200)), int(rng.integers(1, 6)), 8
+        image_index = np.sort(rng.integers(0, num_images, num_points))
+        counts = np.bincount(image_index, minlength=num_images)
+        indices = rng.integers(-1, num_points, (num_points, k))
+        queries = rng.choice(num_points, int(rng.integers(1, num_points)), replace=False)
+        available = rng.random(num_points) < 0.7 if trial % 2 else None
+        ratio, cap = float(rng.choice([0.05, 0.3, 1.0])), int(rng.integers(1, 4))
+        got = selection_hypotheses(queries, indices, image_index, counts, ratio=ratio, cap=cap,
+                                   available=available)
+        expected = _hypotheses_by_hand(queries, indices, image_index, counts, ratio, cap,
+                                       available)
+        np.testing.assert_array_equal(got, expected)
+
+
 # ------------------------------------------------------------------ validation payoff
 
 

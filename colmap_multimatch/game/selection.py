@@ -38,26 +38,51 @@ def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_i
     The query itself and, from every image, its ceil(ratio * K_i) (at most ``cap``) closest
     features among the query's k nearest neighbours; ``available`` removes used features.
     """
+    per_image_cap = np.minimum(np.ceil(ratio * np.asarray(counts)).astype(np.int64), cap)
+    if available is None:
+        available = np.ones(0, np.bool_)  # empty: every feature is available
+    out, width = _hypotheses(np.ascontiguousarray(queries, np.int64),
+                             np.ascontiguousarray(graph_indices, np.int64),
+                             np.ascontiguousarray(image_index, np.int64), per_image_cap,
+                             np.ascontiguousarray(available, np.bool_))
+    return out[:, :max(width, 1)]
+
+
+@numba.njit(cache=True)
+def _hypotheses(queries, graph_indices, image_index, per_image_cap, available):
+    """Kernel of :func:`selection_hypotheses`: each row's query, then its listed neighbours
+    in list order while their image has had fewer than its cap (the query counting for
+    its own image); (Q, k + 1) padded with -1 and the widest row's length."""
     num_queries = queries.shape[0]
-    candidates = np.concatenate([queries[:, None], graph_indices[queries]], axis=1)
-    ok = candidates >= 0
-    if available is not None:
-        ok[:, 1:] &= available[np.where(candidates[:, 1:] >= 0, candidates[:, 1:], 0)]
-    images = np.where(ok, image_index[np.where(ok, candidates, 0)], -1)
-    per_image_cap = np.minimum(np.ceil(ratio * counts).astype(np.int64), cap)
-    # Rank of each candidate among earlier candidates of the same image in its row.
-    rank = np.zeros(candidates.shape, np.int64)
-    for column in range(1, candidates.shape[1]):
-        rank[:, column] = ((images[:, :column] == images[:, column:column + 1]) & ok[:, :column]
-                           ).sum(axis=1)
-    ok &= rank < per_image_cap[np.maximum(images, 0)]
-    ok[:, 0] = True  # the query plays its own game
-    width = int(ok.sum(axis=1).max()) if num_queries else 1
-    out = np.full((num_queries, width), -1, np.int64)
-    order = np.argsort(~ok, axis=1, kind="stable")
-    packed = np.take_along_axis(np.where(ok, candidates, -1), order, axis=1)[:, :width]
-    out[:, :packed.shape[1]] = packed
-    return out
+    k = graph_indices.shape[1]
+    out = np.full((num_queries, k + 1), -1, np.int64)
+    taken = np.zeros(per_image_cap.shape[0], np.int64)  # per image, in the current row
+    touched = np.empty(k + 1, np.int64)
+    check = available.shape[0] > 0
+    width = 0
+    for q in range(num_queries):
+        query = queries[q]
+        out[q, 0] = query
+        count = 1
+        num_touched = 1
+        touched[0] = image_index[query]
+        taken[image_index[query]] = 1
+        for j in range(k):
+            f = graph_indices[query, j]
+            if f < 0 or (check and not available[f]):
+                continue
+            image = image_index[f]
+            if taken[image] == 0:
+                touched[num_touched] = image
+                num_touched += 1
+            taken[image] += 1  # counted even past the cap, as the rank of the later ones
+            if taken[image] <= per_image_cap[image]:
+                out[q, count] = f
+                count += 1
+        for t in range(num_touched):
+            taken[touched[t]] = 0
+        width = max(width, count)
+    return out, width
 
 
 @numba.njit(cache=True, parallel=True)

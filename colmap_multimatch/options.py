@@ -103,10 +103,10 @@ class NeighborOptions(_Options):
     backend: NeighborBackend = _opt(NeighborBackend.AUTO,
         "exact: faiss brute force; ivf: approximate inverted-file self-join; auto: exact up to "
         "exact_max_features")
-    exact_max_features: int = _opt(10_000,
-        "With backend=auto, collections up to this many features are searched exactly (its "
-        "cost grows with the square of their number: 0.2 s at 4k features, 2.1 s at 24k "
-        "against the inverted file's 0.6 s, docs/experiments.md).")
+    exact_max_features: int = _opt(30_000,
+        "With backend=auto, collections up to this many features are searched exactly: the "
+        "same graph whatever the seed or the collection around them (the inverted file's "
+        "quantiser moves templeSparseRing's AUC@5 by 4 from seed to seed, docs/experiments.md).")
     ivf_lists_per_sqrt: float = _opt(3.0,
         "IVF: k-means cells per sqrt(number of features).")
     ivf_assignments: int = _opt(4, "IVF: cells each descriptor is listed in (the nprobe of "

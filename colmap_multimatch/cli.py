@@ -301,17 +301,24 @@ def main(argv=None) -> int:
 
 
 def run() -> None:
-    """The program's entry point: :func:`main`, and after an interrupt (its clean-up done)
-    an immediate exit: a COLMAP pipeline or numba's thread pool may still be running, and
-    the interpreter's teardown under them crashes (measured: SIGSEGV, SIGABRT)."""
+    """The program's entry point: :func:`main`, then an immediate exit once its output is
+    flushed. After an interrupt (its clean-up done) a COLMAP pipeline or numba's thread pool
+    may still be running, and the interpreter's teardown under them crashes (measured:
+    SIGSEGV, SIGABRT). After a normal run the teardown only frees what the process is about
+    to give back, object by object: 0.3 s after an import, 0.6 s after matching (numba's
+    registries, llvmlite, scipy, faiss, pycolmap), a quarter of a small scene's whole
+    process. Every database and model is closed by then (context managers; the tests check
+    that no SQLite journal is left), and the ``atexit`` handlers (logging, Dask) run."""
     status = main()
-    if status >= 128:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        if "colmap_multimatch.database" in sys.modules:
-            sys.modules["colmap_multimatch.database"].sweep_owned()
-        os._exit(status)
-    sys.exit(status)
+    if status < 128:
+        import atexit
+
+        atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if status >= 128 and "colmap_multimatch.database" in sys.modules:
+        sys.modules["colmap_multimatch.database"].sweep_owned()
+    os._exit(status)
 
 
 if __name__ == "__main__":

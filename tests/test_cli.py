@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -67,6 +68,26 @@ def test_error_exit_status_in_a_subprocess(tmp_path):
     assert result.returncode == 1
     assert str(missing) in one_line(result.stderr)
     assert not missing.exists()
+
+
+def test_a_finished_run_exits_at_once_with_its_output_flushed_and_nothing_left(box_db):
+    """run() skips the interpreter's teardown (os._exit): the summary still reaches a pipe,
+    the matches are committed, and no SQLite journal, WAL index or staged file is left."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # a pipe buffers
+    result = subprocess.run(executable() + ["matcher", "--database_path", str(box_db),
+                                            "--no_progress"],
+                            capture_output=True, text=True, timeout=600, env=env)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[-1].startswith("time: read "), result.stdout
+    assert sorted(p.name for p in box_db.parent.iterdir()) == [box_db.name]
+    database = pycolmap.Database.open(str(box_db))
+    try:
+        verified = verified_pairs(database)
+    finally:
+        database.close()
+    assert verified > 0
+    assert f"verified pairs: {verified}," in result.stdout
+    assert_written_matches_valid(box_db)
 
 
 # --------------------------------------------------------------------------- help and usage

@@ -60,6 +60,13 @@ def install() -> None:
         signal.signal(signum, _interrupt)
 
 
+def settle() -> None:
+    """The work is done (or cleaned up): a later signal is only recorded, so that neither
+    the exit status nor the output changes in the last milliseconds before the exit."""
+    for signum in HANDLED:
+        signal.signal(signum, _record)
+
+
 def received() -> int | None:
     """The first signal received, or None."""
     return _received[0] if _received else None

@@ -309,7 +309,14 @@ def run() -> None:
     registries, llvmlite, scipy, faiss, pycolmap), a quarter of a small scene's whole
     process. Every database and model is closed by then (context managers; the tests check
     that no SQLite journal is left), and the ``atexit`` handlers (logging, Dask) run."""
-    status = main()
+    from . import _signals
+
+    try:
+        status = main()
+        if threading.current_thread() is threading.main_thread():
+            _signals.settle()  # a signal from here on: the run is complete, its status stands
+    except KeyboardInterrupt:  # one in the instant between main's return and settle()
+        status = _signals.exit_status()
     if status < 128:
         import atexit
 

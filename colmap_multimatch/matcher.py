@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import _pages, _signals, _warmup, cluster, game, geometry, guided
+from . import _pages, _signals, cluster, game, geometry, guided
 from . import database as db
 from .features import FeatureSet, pair_distances
 from .neighbors import knn_graph, set_num_threads
@@ -441,7 +441,6 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     options = options or MultiMatchOptions()
     options.check()
     total_start = time.perf_counter()
-    _warmup.start()  # numba's registries load while the database is copied and read
     timings: dict[str, float] = {}
     db.check_verification_options(verification_options)
     path = db.check_writable(database_path, overwrite=options.overwrite,

@@ -14,6 +14,7 @@ twenty interrupts during matching).
 from __future__ import annotations
 
 import contextlib
+import shutil
 import signal
 
 _received: list[int] = []
@@ -52,6 +53,15 @@ def deferred():
     finally:
         _state["deferring"] -= 1
     checkpoint()
+
+
+def rmtree(path, ignore_errors: bool = False) -> None:
+    """:func:`shutil.rmtree` with signals deferred to its end. Its fd-based walk closes each
+    folder's descriptor and then sets a flag; a KeyboardInterrupt between the two makes its
+    ``finally`` close the descriptor again, and the OSError (EBADF, "Bad file descriptor")
+    replaces the interrupt (measured: ``reconstruct`` exiting 1 after a SIGTERM at its swap)."""
+    with deferred():
+        shutil.rmtree(path, ignore_errors=ignore_errors)
 
 
 def install() -> None:

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from . import _signals
 from . import database as db
 from . import workspace as ws
 from .evaluate import evaluate_matches
@@ -203,7 +204,7 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
     clouds = {}
     for method in methods:
         folder = workspace / method
-        shutil.rmtree(folder, ignore_errors=True)
+        _signals.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
         database_path = folder / "database.db"
         shutil.copyfile(features_path, database_path)

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from . import _signals
 from .features import FeatureSet
 from .tracks import PairMatches
 
@@ -343,7 +344,7 @@ def check_writable(database_path: str | os.PathLike, *, overwrite: bool,
 def _remove(path: Path) -> None:
     """Delete a file or folder, if it is still there."""
     if path.is_dir():
-        shutil.rmtree(path, ignore_errors=True)
+        _signals.rmtree(path, ignore_errors=True)
     else:
         with contextlib.suppress(FileNotFoundError):
             os.remove(path)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import tempfile
 import time
 from collections import Counter
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from . import _signals
 from .database import (
     count_verified_pairs,
     image_ids_and_names,
@@ -183,7 +183,8 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
     """Each component mapped alone into a hidden folder of ``output`` (removed on any exit),
     then the kept models written to ``output/<index>``, largest first."""
     models: list[pycolmap.Reconstruction] = []
-    with tempfile.TemporaryDirectory(dir=output, prefix=".components-") as scratch:
+    scratch = tempfile.mkdtemp(dir=output, prefix=".components-")
+    try:  # not TemporaryDirectory: its clean-up is a plain rmtree (see _signals.rmtree)
         for k, names in enumerate(components):
             component_options = pycolmap.IncrementalPipelineOptions(options.todict())
             component_options.image_names = names
@@ -194,7 +195,9 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
                                callbacks).values())
             logger.info("view-graph component %d (%d images): mapped in %.1f s", k, len(names),
                         time.perf_counter() - start)
-            shutil.rmtree(folder)  # written by pycolmap; only the returned models are kept
+            _signals.rmtree(folder)  # written by pycolmap; only the returned models are kept
+    finally:
+        _signals.rmtree(scratch, ignore_errors=True)
     models = [m for m in models if m.num_reg_images()]
     models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
     registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]

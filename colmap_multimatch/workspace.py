@@ -17,9 +17,9 @@ import hashlib
 import json
 import logging
 import os
-import shutil
 from pathlib import Path
 
+from . import _signals
 from .database import RunLock
 
 logger = logging.getLogger(__name__)
@@ -50,7 +50,7 @@ def recover(target: Path) -> None:
     previous = _previous(target)
     if previous.exists():
         if target.exists():  # the swap was done: the old model is garbage
-            shutil.rmtree(previous, ignore_errors=True)
+            _signals.rmtree(previous, ignore_errors=True)
         else:  # killed between the two renames: the old model comes back
             os.replace(previous, target)
 
@@ -63,7 +63,7 @@ def swap_in(staging: Path, target: Path) -> None:
     if target.exists():
         os.replace(target, previous)
     os.replace(staging, target)
-    shutil.rmtree(previous, ignore_errors=True)
+    _signals.rmtree(previous, ignore_errors=True)
 
 
 def write_json_atomically(path: Path, data, staging: Path) -> None:

@@ -512,3 +512,56 @@ def test_mixed_image_sizes_say_so(box_scene, tmp_path):
         image.resize((image.width // 2, image.height // 2)).save(first)
     with pytest.raises(ValueError, match="single_camera 0"):
         reconstruct(images, tmp_path / "ws", options=options())
+
+
+_RMTREE_PROBE = r"""
+import os, signal, shutil, sys
+from pathlib import Path
+from colmap_multimatch import _signals
+
+tree = Path(sys.argv[1])
+(tree / "a" / "b").mkdir(parents=True)
+for folder in (tree, tree / "a", tree / "a" / "b"):
+    (folder / "f.txt").write_text("x")
+remove = _signals.rmtree if sys.argv[2] == "ours" else shutil.rmtree
+real_close, fired = os.close, []
+
+
+def close_then_signal(fd):  # a SIGTERM the instant a folder's descriptor is closed
+    real_close(fd)
+    if not fired:
+        fired.append(fd)
+        signal.raise_signal(signal.SIGTERM)
+
+
+_signals.install()
+os.close = close_then_signal
+try:
+    remove(tree)
+    outcome = "finished"
+except KeyboardInterrupt:
+    outcome = "KeyboardInterrupt"
+except OSError as error:
+    outcome = f"OSError_{error.errno}"
+os.close = real_close
+print(outcome, tree.exists(), bool(fired))
+"""
+
+
+def test_a_signal_inside_rmtree_is_an_interrupt_after_it_not_a_bad_descriptor(tmp_path):
+    """shutil.rmtree closes a folder's descriptor, then sets the flag its ``finally`` reads:
+    a KeyboardInterrupt in between closes it twice, and EBADF replaces the interrupt (how
+    ``reconstruct`` once exited 1, "Bad file descriptor", after a SIGTERM at its swap).
+    _signals.rmtree defers the signal to its end: the tree is gone, then the interrupt."""
+    def probe(remover: str) -> list[str]:
+        result = subprocess.run([sys.executable, "-c", _RMTREE_PROBE,
+                                 str(tmp_path / remover), remover],
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr
+        return result.stdout.split()
+
+    plain = probe("shutil")
+    if plain[0] != "OSError_9":
+        pytest.skip(f"this Python's shutil.rmtree keeps the interrupt ({plain})")
+    assert plain[1:] == ["True", "True"]  # the race hit: part of the tree is left
+    assert probe("ours") == ["KeyboardInterrupt", "False", "True"]

@@ -270,7 +270,9 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     verbose = "--verbose" in argv  # accepted anywhere on the line
     argv = [a for a in argv if a != "--verbose"]
-    command = next((a for a in argv if not a.startswith("-")), "colmap-multimatch")
+    # Named in messages before the parser has run (not an option's value: "--log_level info").
+    command = next((a for a in argv if a in ("matcher", "mapper", "reconstruct", "compare")),
+                   "colmap-multimatch")
     try:
         if "compare" in argv:
             # Before the parser loads pycolmap (for its defaults): compare loads open3d first.
@@ -287,17 +289,27 @@ def main(argv=None) -> int:
         pycolmap.logging.minloglevel = 2  # COLMAP's INFO chatter off; warnings and errors stay
         return args.run(args)
     except KeyboardInterrupt:
-        status = _signals.exit_status()
-        print(f"colmap-multimatch {command}: interrupted; no database or model was left "
-              "half-written (each is as before or complete)", file=sys.stderr)
-        return status
+        return _interrupted(command)
     except SystemExit:
         raise
     except Exception as error:  # every failure: exit 1 and one line
+        if _signals.received() is not None:
+            # The interrupt surfaced as another error: a signal during `import pycolmap`
+            # fails its C++ module's initialisation, which pycolmap reports as RuntimeError
+            # ("Cannot import the C++ backend"; measured in fault_injection.py at start-up).
+            return _interrupted(command)
         if verbose:
             traceback.print_exc()
         print(f"colmap-multimatch {command}: error: {_one_line(error)}", file=sys.stderr)
         return 1
+
+
+def _interrupted(command: str) -> int:
+    from . import _signals
+
+    print(f"colmap-multimatch {command}: interrupted; no database or model was left "
+          "half-written (each is as before or complete)", file=sys.stderr)
+    return _signals.exit_status()
 
 
 def run() -> None:

@@ -266,6 +266,42 @@ def test_interrupt_exits_130_and_writes_nothing(synthetic, monkeypatch, capsys):
     assert staged_leftovers(synthetic.database_path.parent) == []
 
 
+def test_an_interrupt_that_surfaces_as_another_error_exits_as_interrupted(synthetic,
+                                                                        monkeypatch, capsys):
+    """A signal can come out as another exception (during `import pycolmap` it fails the C++
+    module's initialisation: RuntimeError "Cannot import the C++ backend"); once a signal
+    was received, the run reports the interrupt and its status, not an error."""
+    import signal
+
+    import colmap_multimatch.database as cdb
+    from colmap_multimatch import _signals
+
+    monkeypatch.setattr(_signals, "_received", [])
+
+    def signalled_then_failed(*args, **kwargs):
+        _signals._received.append(signal.SIGTERM)  # what the handler records
+        raise RuntimeError("Cannot import the C++ backend pycolmap._core.")
+
+    monkeypatch.setattr(cdb, "_write_pair", signalled_then_failed)
+    code = main(["matcher", "--database_path", str(synthetic.database_path), "--no_progress"])
+    assert code == 128 + signal.SIGTERM
+    assert "interrupted" in one_line(capsys.readouterr().err)
+    assert read_raw_pairs(synthetic.database_path) == {}
+    assert staged_leftovers(synthetic.database_path.parent) == []
+
+
+def test_an_error_before_parsing_names_the_command_not_an_options_value(monkeypatch, capsys):
+    import colmap_multimatch.cli as cli
+
+    def parser_fails():  # e.g. pycolmap failing to load while the parser reads its defaults
+        raise RuntimeError("no parser")
+
+    monkeypatch.setattr(cli, "build_parser", parser_fails)
+    code = main(["--log_level", "info", "matcher", "--database_path", "db", "--no_progress"])
+    assert code == 1
+    assert one_line(capsys.readouterr().err) == "colmap-multimatch matcher: error: no parser"
+
+
 def test_matcher_with_progress_bars(synthetic, capsys):
     """The default (progress bars on) runs too; bars go to stderr, the summary to stdout."""
     code = main(["matcher", "--database_path", str(synthetic.database_path)])

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import shutil
 import signal
+import tempfile
 
 _received: list[int] = []
 HANDLED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -62,6 +63,17 @@ def rmtree(path, ignore_errors: bool = False) -> None:
     replaces the interrupt (measured: ``reconstruct`` exiting 1 after a SIGTERM at its swap)."""
     with deferred():
         shutil.rmtree(path, ignore_errors=ignore_errors)
+
+
+@contextlib.contextmanager
+def temporary_directory(**kwargs):
+    """:class:`tempfile.TemporaryDirectory` (same arguments) removed by :func:`rmtree`: its
+    own clean-up is a plain ``shutil.rmtree``."""
+    folder = tempfile.mkdtemp(**kwargs)
+    try:
+        yield folder
+    finally:
+        rmtree(folder, ignore_errors=True)
 
 
 def install() -> None:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import tempfile
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 
@@ -61,7 +60,7 @@ def connect(options: DaskOptions | None):
             yield client
         return
     # The workers' scratch space in a temporary folder of ours, removed on exit.
-    with tempfile.TemporaryDirectory(prefix="colmap-multimatch-dask-") as scratch, \
+    with _signals.temporary_directory(prefix="colmap-multimatch-dask-") as scratch, \
             distributed.LocalCluster(n_workers=options.num_workers, threads_per_worker=1,
                                      processes=True, dashboard_address=":0",
                                      local_directory=scratch,

@@ -715,7 +715,6 @@ def check_verification_options(verification_options=None) -> None:
     their allowed ranges; then COLMAP's own check runs on a two-image probe database in a
     temporary folder, which catches everything else the same way COLMAP will.
     """
-    import tempfile
 
     options = verification_options or pycolmap.TwoViewGeometryOptions()
     unit = lambda v: 0 <= v <= 1  # noqa: E731
@@ -738,7 +737,7 @@ def check_verification_options(verification_options=None) -> None:
     asked["ransac"] = {**asked["ransac"], "random_seed": defaults["ransac"]["random_seed"]}
     if asked == defaults:
         return  # COLMAP's own defaults pass its check: no probe needed
-    with tempfile.TemporaryDirectory(prefix="colmap-multimatch-probe-") as folder:
+    with _signals.temporary_directory(prefix="colmap-multimatch-probe-") as folder:
         probe = os.path.join(folder, "probe.db")
         database = pycolmap.Database.open(probe)
         try:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass
@@ -183,8 +182,7 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
     """Each component mapped alone into a hidden folder of ``output`` (removed on any exit),
     then the kept models written to ``output/<index>``, largest first."""
     models: list[pycolmap.Reconstruction] = []
-    scratch = tempfile.mkdtemp(dir=output, prefix=".components-")
-    try:  # not TemporaryDirectory: its clean-up is a plain rmtree (see _signals.rmtree)
+    with _signals.temporary_directory(dir=output, prefix=".components-") as scratch:
         for k, names in enumerate(components):
             component_options = pycolmap.IncrementalPipelineOptions(options.todict())
             component_options.image_names = names
@@ -196,8 +194,6 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
             logger.info("view-graph component %d (%d images): mapped in %.1f s", k, len(names),
                         time.perf_counter() - start)
             _signals.rmtree(folder)  # written by pycolmap; only the returned models are kept
-    finally:
-        _signals.rmtree(scratch, ignore_errors=True)
     models = [m for m in models if m.num_reg_images()]
     models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
     registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]

@@ -565,3 +565,20 @@ def test_a_signal_inside_rmtree_is_an_interrupt_after_it_not_a_bad_descriptor(tm
         pytest.skip(f"this Python's shutil.rmtree keeps the interrupt ({plain})")
     assert plain[1:] == ["True", "True"]  # the race hit: part of the tree is left
     assert probe("ours") == ["KeyboardInterrupt", "False", "True"]
+
+
+def test_temporary_directories_are_removed_on_any_exit(tmp_path):
+    """_signals.temporary_directory: TemporaryDirectory's behaviour, its removal by
+    _signals.rmtree (the mapping's scratch, Dask's scratch, the verification probe)."""
+    from colmap_multimatch import _signals
+
+    with _signals.temporary_directory(dir=tmp_path, prefix=".scratch-") as folder:
+        (Path(folder) / "a").mkdir()
+        (Path(folder) / "a" / "f.txt").write_text("x")
+        assert Path(folder).parent == tmp_path and Path(folder).name.startswith(".scratch-")
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(KeyboardInterrupt):
+        with _signals.temporary_directory(dir=tmp_path) as folder:
+            (Path(folder) / "f.txt").write_text("x")
+            raise KeyboardInterrupt
+    assert list(tmp_path.iterdir()) == []

@@ -260,6 +260,10 @@ def _one_line(error: BaseException) -> str:
     return " ".join(str(error).split()) or type(error).__name__
 
 
+#: The subcommands of :func:`build_parser` (a test keeps the two the same).
+COMMANDS = ("matcher", "mapper", "reconstruct", "compare")
+
+
 def main(argv=None) -> int:
     """Run one command; the exit status: 0, 1 with a one-line reason (traceback with
     --verbose), 2 for bad usage, 128 + the signal (130 for Ctrl-C) when interrupted."""
@@ -271,8 +275,7 @@ def main(argv=None) -> int:
     verbose = "--verbose" in argv  # accepted anywhere on the line
     argv = [a for a in argv if a != "--verbose"]
     # Named in messages before the parser has run (not an option's value: "--log_level info").
-    command = next((a for a in argv if a in ("matcher", "mapper", "reconstruct", "compare")),
-                   "colmap-multimatch")
+    command = next((a for a in argv if a in COMMANDS), "colmap-multimatch")
     try:
         if "compare" in argv:
             # Before the parser loads pycolmap (for its defaults): compare loads open3d first.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -296,6 +297,9 @@ def test_an_error_before_parsing_names_the_command_not_an_options_value(monkeypa
     def parser_fails():  # e.g. pycolmap failing to load while the parser reads its defaults
         raise RuntimeError("no parser")
 
+    subcommands = next(a for a in build_parser()._actions
+                       if isinstance(a, argparse._SubParsersAction))
+    assert tuple(subcommands.choices) == cli.COMMANDS
     monkeypatch.setattr(cli, "build_parser", parser_fails)
     code = main(["--log_level", "info", "matcher", "--database_path", "db", "--no_progress"])
     assert code == 1

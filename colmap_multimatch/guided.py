@@ -270,7 +270,8 @@ def _nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
 @numba.njit(cache=True, parallel=True)
 def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, offsets,
                   query_offsets, query_features, max_error, max_ratio2, neighbours,
-                  image_index, max_listed, on_band, out_offsets, out_a, out_b, out_d):
+                  image_index, max_listed, min_listed, on_band, out_offsets, out_a, out_b,
+                  out_d):
     """Guided matches of the pairs ``pair_rows`` (one pair per thread)."""
     for p in numba.prange(pair_rows.shape[0]):
         row = pair_rows[p]
@@ -290,11 +291,13 @@ def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
             for q in range(query_offsets[ia], query_offsets[ia + 1]):
                 a = query_features[q]
                 out_a[slot] = -1
-                if (max_listed < 0
-                        or _listed(neighbours, image_index, a, ib) <= max_listed
-                        or (on_band and _listed_in_band(a, ib, f, direction == 0, points,
-                                                        neighbours, image_index,
-                                                        max_error))):
+                listed = (_listed(neighbours, image_index, a, ib)
+                          if max_listed >= 0 or min_listed >= 0 else 0)
+                if (listed > min_listed
+                        and (max_listed < 0 or listed <= max_listed
+                             or (on_band and _listed_in_band(a, ib, f, direction == 0,
+                                                             points, neighbours, image_index,
+                                                             max_error)))):
                     b, d1, d2 = _nearest_in_band(a, f, direction == 0, points, raw, norms,
                                                  max_error, there)
                     # No second candidate in the band: nothing to test the ratio on.
@@ -331,8 +334,9 @@ def strongest_pairs(geometry, max_pairs: int) -> np.ndarray:
 
 def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,
                    geometry, *, max_error: float, max_ratio: float, neighbours=None,
-                   max_listed: int = -1, listed_on_band: bool = False, max_pairs: int = -1,
-                   progress=None, client=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   max_listed: int = -1, min_listed: int = -1, listed_on_band: bool = False,
+                   max_pairs: int = -1, progress=None, client=None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual, ratio-tested nearest descriptors within the epipolar band of every image pair
     with a geometry, for the ``queries`` features (against all features of the other image).
 
@@ -355,7 +359,9 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     neighbours : (N, k) int, optional
         The k-NN graph's lists; with ``max_listed`` >= 0 a query looks into another image
         only if its list holds at most ``max_listed`` features of that image, or, with
-        ``listed_on_band``, one within its epipolar band there.
+        ``listed_on_band``, one within its epipolar band there; with ``min_listed`` >= 0
+        only if it holds more than ``min_listed`` of them (a second pass over the queries
+        a first one with ``max_listed`` = ``min_listed`` did not search).
     max_pairs : int
         Only the image pairs :func:`strongest_pairs` keeps are searched (< 0: all).
     progress : callable, optional
@@ -380,7 +386,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     queries = np.asarray(queries, bool)
     image_index = np.repeat(np.arange(offsets.size - 1, dtype=np.int64), np.diff(offsets))
     if neighbours is None:
-        neighbours, max_listed = np.zeros((0, 1), np.int64), -1
+        neighbours, max_listed, min_listed = np.zeros((0, 1), np.int64), -1, -1
     neighbours = np.asarray(neighbours)
     keys = geometry.keys
     n = np.int64(geometry.num_images)
@@ -389,7 +395,8 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
         progress(keys.size - searched.size)
     batches = [searched[start:start + _PAIRS_PER_BATCH]
                for start in range(0, searched.size, _PAIRS_PER_BATCH)]
-    settings = (float(max_error), float(max_ratio) ** 2, int(max_listed), bool(listed_on_band))
+    settings = (float(max_error), float(max_ratio) ** 2, int(max_listed), int(min_listed),
+                bool(listed_on_band))
     if client is None:
         context = _Context(points, raw, norms, offsets, queries, neighbours, image_index)
         results = (context.search(keys, rows, n, geometry.fundamentals, *settings)
@@ -425,7 +432,7 @@ class _Context:
         self.query_offsets = np.searchsorted(self.query_features, offsets).astype(np.int64)
 
     def search(self, keys, rows, num_images, fundamentals, max_error, max_ratio2, max_listed,
-               on_band):
+               min_listed, on_band):
         """Guided matches (a, b, distance) of the pairs ``keys[rows]`` (images as here)."""
         per_image = np.diff(self.query_offsets)
         sizes = per_image[keys[rows] // num_images] + per_image[keys[rows] % num_images]
@@ -436,14 +443,14 @@ class _Context:
         out_d = np.empty(total, np.float32)
         _guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
                       self.offsets, self.query_offsets, self.query_features, max_error,
-                      max_ratio2, self.neighbours, self.image_index, max_listed, on_band,
-                      out_offsets, out_a, out_b, out_d)
+                      max_ratio2, self.neighbours, self.image_index, max_listed, min_listed,
+                      on_band, out_offsets, out_a, out_b, out_d)
         kept = out_a >= 0
         return out_a[kept], out_b[kept], out_d[kept]
 
 
 def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbours,
-                 members, max_error, max_ratio2, max_listed, on_band):
+                 members, max_error, max_ratio2, max_listed, min_listed, on_band):
     """One Dask task of guided matching: a batch of image pairs over the features of their
     images only (rows ``members`` of the collection, images renumbered in order). Pure.
 
@@ -455,7 +462,8 @@ def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neigh
     local_index = np.repeat(np.arange(num_images, dtype=np.int64), np.diff(offsets))
     context = _Context(points, raw, norms, offsets, queries, neighbours, local_index)
     a, b, d = context.search(keys, np.arange(keys.size, dtype=np.int64), num_images,
-                             fundamentals, max_error, max_ratio2, max_listed, on_band)
+                             fundamentals, max_error, max_ratio2, max_listed, min_listed,
+                             on_band)
     return members[a], members[b], d
 
 

@@ -371,26 +371,35 @@ def _max_hops(options: MultiMatchOptions) -> int:
 def _guided_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.EpipolarGate,
                    options: MultiMatchOptions, neighbours, client=None) -> np.ndarray:
     """The tracks extended by guided matching of the features in none (see
-    :mod:`colmap_multimatch.guided`), nearest matches first."""
+    :mod:`colmap_multimatch.guided`), nearest matches first; then, with
+    ``Geometry.guided_extend_max_listed`` above ``guided_max_listed``, a second pass over the
+    features still in none, into the images their k-NN lists hold a few look-alikes of,
+    whose matches only extend tracks."""
     from tqdm.auto import tqdm
 
-    with tqdm(total=gate.geometry.num_pairs, desc="guided matching", unit="pair",
-              disable=not options.progress, leave=False) as bar:
-        a, b, distances = guided.guided_matches(
-            gate.points, features.descriptors, features.offsets, labels < 0, gate.geometry,
-            max_error=gate.max_error, max_ratio=options.geometry.guided_max_ratio,
-            neighbours=neighbours, max_listed=options.geometry.guided_max_listed,
-            listed_on_band=options.geometry.guided_listed_on_band,
-            max_pairs=options.geometry.guided_max_num_pairs, progress=_checked(bar.update),
-            client=client)
-    order = np.lexsort((b, a, distances))
-    logger.info("guided matching: %d matches of %d features in no track", a.size,
-                int((labels < 0).sum()))
-    return drop_short_tracks(
-        extend_tracks(labels, a[order], b[order], features.image_index,
-                      num_images=features.num_images, gate=gate, max_hops=_max_hops(options),
-                      new_tracks=options.geometry.guided_new_tracks),
-        options.min_track_length)
+    first = options.geometry.guided_max_listed
+    second = options.geometry.guided_extend_max_listed
+    passes = [(first, -1, options.geometry.guided_listed_on_band,
+               options.geometry.guided_new_tracks)]
+    if neighbours is not None and first >= 0 and (second < 0 or second > first):
+        passes.append((second, first, False, False))
+    with tqdm(total=gate.geometry.num_pairs * len(passes), desc="guided matching",
+              unit="pair", disable=not options.progress, leave=False) as bar:
+        for max_listed, min_listed, on_band, new_tracks in passes:
+            a, b, distances = guided.guided_matches(
+                gate.points, features.descriptors, features.offsets, labels < 0,
+                gate.geometry, max_error=gate.max_error,
+                max_ratio=options.geometry.guided_max_ratio, neighbours=neighbours,
+                max_listed=max_listed, min_listed=min_listed, listed_on_band=on_band,
+                max_pairs=options.geometry.guided_max_num_pairs, progress=_checked(bar.update),
+                client=client)
+            order = np.lexsort((b, a, distances))
+            logger.info("guided matching (listed %d to %d): %d matches of %d features in no "
+                        "track", min_listed + 1, max_listed, a.size, int((labels < 0).sum()))
+            labels = extend_tracks(labels, a[order], b[order], features.image_index,
+                                   num_images=features.num_images, gate=gate,
+                                   max_hops=_max_hops(options), new_tracks=new_tracks)
+    return drop_short_tracks(labels, options.min_track_length)
 
 
 def _checked(update):

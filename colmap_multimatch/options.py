@@ -215,6 +215,15 @@ class GeometryOptions(_Options):
                                   "diluted by the rest of the collection, never compared the "
                                   "two; 1: also where one look-alike there crowded the true "
                                   "match out of the list); -1 = everywhere.")
+    guided_extend_max_listed: int = _opt(0, "A second guided pass over the features still "
+                                         "in no track, into the images where their k-NN "
+                                         "lists hold more than guided_max_listed but at most "
+                                         "this many features (1: a look-alike that crowded "
+                                         "the true match out of the list); what it finds only "
+                                         "extends tracks, no new tracks. More recall in large "
+                                         "collections, a slower matcher and mapper on small "
+                                         "ones (docs/scale.md); -1 = every image. At most "
+                                         "guided_max_listed: no second pass.")
     guided_listed_on_band: bool = _opt(False, "Guided matching also looks where one of the "
                                        "features listed there lies within the feature's "
                                        "epipolar band (a candidate the geometry admits that "
@@ -245,6 +254,8 @@ class GeometryOptions(_Options):
         _require(self.max_iterations >= 1, "max_iterations", self.max_iterations, ">= 1")
         _require(self.guided_max_listed >= -1, "guided_max_listed", self.guided_max_listed,
                  ">= -1")
+        _require(self.guided_extend_max_listed >= -1, "guided_extend_max_listed",
+                 self.guided_extend_max_listed, ">= -1")
         _require(self.guided_max_num_pairs >= -1, "guided_max_num_pairs",
                  self.guided_max_num_pairs, ">= -1")
         _require(0 < self.merge_min_agreement <= 1, "merge_min_agreement",

@@ -219,6 +219,11 @@ def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
                                  max_error=3.0, max_ratio=0.8, neighbours=neighbours,
                                  max_listed=1)
     assert set(a_one.tolist()) == set(everywhere.tolist())
+    # The second pass (min_listed 0): exactly the queries the first left out.
+    a_second, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
+                                    max_error=3.0, max_ratio=0.8, neighbours=neighbours,
+                                    max_listed=1, min_listed=0)
+    assert set(a_second.tolist()) == {x for x in everywhere.tolist() if x < n // 2}
 
 
 def test_listed_on_band_searches_where_a_listed_feature_lies_on_the_epipolar_band():
@@ -363,3 +368,48 @@ def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
     (_, r_off), (p_on, r_on) = run(False), run(True)
     assert r_on > r_off + 0.03, (r_off, r_on)
     assert p_on >= 0.995, p_on
+
+
+def _components(matches: dict) -> dict:
+    """Features (image id, keypoint) of the written matches -> their connected component."""
+    parent = {}
+
+    def find(x):
+        while parent.setdefault(x, x) != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for (i1, i2), m in matches.items():
+        for k1, k2 in np.asarray(m).tolist():
+            r1, r2 = find((i1, k1)), find((i2, k2))
+            if r1 != r2:
+                parent[r1] = r2
+    return {x: find(x) for x in parent}
+
+
+def test_the_second_guided_pass_only_extends_tracks(tmp_path):
+    """guided_extend_max_listed 1 searches where a query's short k-NN list holds one feature
+    of the other image: more true correspondences, but no new track (no new 3D point)."""
+    collection = synthesize_collection(tmp_path / "synthetic" / "database.db", num_images=24,
+                                       features_per_image=1500, images_per_scene=12, seed=3)
+
+    def run(extend):
+        database = tmp_path / f"extend_{extend}.db"
+        shutil.copyfile(collection.database_path, database)
+        match_database(database, options(
+            neighbors=NeighborOptions(num_neighbors=5),
+            geometry=GeometryOptions(merge_tracks=False, guided_extend_max_listed=extend)))
+        matches = read_raw_matches(database)
+        return matches, match_precision_recall(collection.point_ids, matches)
+
+    (first, (_, r_first, _)), (second, (p_second, r_second, _)) = run(0), run(1)
+    before, after = _components(first), _components(second)
+    assert len(after) > len(before)  # the second pass took more features into tracks
+    assert r_second > r_first and p_second >= 0.995, (r_first, r_second, p_second)
+    # Each first-pass track lies whole in one track, and there are no more tracks (a
+    # feature the pass adds to one track may join it to another: fewer).
+    inside = {}
+    for feature, root in before.items():
+        assert inside.setdefault(root, after[feature]) == after[feature]
+    assert len(set(after.values())) <= len(set(before.values()))

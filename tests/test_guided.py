@@ -11,6 +11,7 @@ import numpy as np
 from _helpers import options, two_views
 from colmap_multimatch import guided, match_database
 from colmap_multimatch.database import read_raw_matches
+from colmap_multimatch.evaluate import component_labels
 from colmap_multimatch.geometry import EpipolarGate, PairGeometry, symmetric_epipolar_distance
 from colmap_multimatch.guided import guided_matches, strongest_pairs
 from colmap_multimatch.options import GeometryOptions, NeighborOptions
@@ -370,24 +371,6 @@ def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
     assert p_on >= 0.995, p_on
 
 
-def _components(matches: dict) -> dict:
-    """Features (image id, keypoint) of the written matches -> their connected component."""
-    parent = {}
-
-    def find(x):
-        while parent.setdefault(x, x) != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for (i1, i2), m in matches.items():
-        for k1, k2 in np.asarray(m).tolist():
-            r1, r2 = find((i1, k1)), find((i2, k2))
-            if r1 != r2:
-                parent[r1] = r2
-    return {x: find(x) for x in parent}
-
-
 def test_the_second_guided_pass_only_extends_tracks(tmp_path):
     """guided_extend_max_listed 1 searches where a query's short k-NN list holds one feature
     of the other image: more true correspondences, but no new track (no new 3D point)."""
@@ -404,12 +387,15 @@ def test_the_second_guided_pass_only_extends_tracks(tmp_path):
         return matches, match_precision_recall(collection.point_ids, matches)
 
     (first, (_, r_first, _)), (second, (p_second, r_second, _)) = run(0), run(1)
-    before, after = _components(first), _components(second)
-    assert len(after) > len(before)  # the second pass took more features into tracks
+    num_keypoints = {image: len(ids) for image, ids in collection.point_ids.items()}
+    before = component_labels(num_keypoints, first)
+    after = component_labels(num_keypoints, second)
+    tracked = before >= 0
+    assert (after >= 0).sum() > tracked.sum()  # the second pass took more features in
     assert r_second > r_first and p_second >= 0.995, (r_first, r_second, p_second)
     # Each first-pass track lies whole in one track, and there are no more tracks (a
     # feature the pass adds to one track may join it to another: fewer).
-    inside = {}
-    for feature, root in before.items():
-        assert inside.setdefault(root, after[feature]) == after[feature]
-    assert len(set(after.values())) <= len(set(before.values()))
+    assert (after[tracked] >= 0).all()
+    joined = np.unique(np.c_[before[tracked], after[tracked]], axis=0)
+    assert np.unique(joined[:, 0]).size == joined.shape[0]
+    assert np.unique(after[after >= 0]).size <= np.unique(before[tracked]).size

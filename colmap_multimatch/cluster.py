@@ -79,28 +79,45 @@ def num_workers(client) -> int:
 
 
 def map_tasks(function: Callable, arguments: Iterable[tuple], client=None, *,
-              window: int | None = None) -> Iterator:
+              window: int | None = None, threads: int = 1) -> Iterator:
     """``function(*args)`` for every tuple of ``arguments``, results in order.
 
-    Without a client they run here, one by one. With one they are Dask tasks, at most
-    ``window`` in flight (default: twice the workers), so the arguments are made, sent and
-    freed as the results come back rather than all held at once.
+    Without a client they run here: one by one, or with ``threads`` > 1 on a pool of that
+    many threads (for a function that releases the GIL; at most ``window`` in flight,
+    default twice the threads). With a client they are Dask tasks, at most ``window`` in
+    flight (default: twice the workers). Either way the arguments are made and freed as the
+    results come back rather than all held at once.
     """
-    if client is None:
+    if client is None and threads <= 1:
         for args in arguments:
             yield function(*args)
             _signals.checkpoint()
         return
-    window = window or 2 * num_workers(client)
+    if client is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads, thread_name_prefix="colmap-multimatch") as pool:
+            yield from _windowed(lambda args: pool.submit(function, *args), arguments,
+                                 window or 2 * threads)
+        return
     import numpy as np
 
+    def submit(args):
+        # Arrays go as data of their own, not inside the task's description.
+        args = [client.scatter(a, hash=False) if isinstance(a, np.ndarray) and a.nbytes
+                > 2**16 else a for a in args]
+        return client.submit(function, *args, pure=False)
+
+    yield from _windowed(submit, arguments, window or 2 * num_workers(client))
+
+
+def _windowed(submit: Callable, arguments: Iterable[tuple], window: int) -> Iterator:
+    """The results of ``submit(args)``'s futures in order, at most ``window`` pending; those
+    still pending are cancelled if the caller stops early (an error, a signal)."""
     pending: deque = deque()
     try:
         for args in arguments:
-            # Arrays go as data of their own, not inside the task's description.
-            args = [client.scatter(a, hash=False) if isinstance(a, np.ndarray) and a.nbytes
-                    > 2**16 else a for a in args]
-            pending.append(client.submit(function, *args, pure=False))
+            pending.append(submit(args))
             if len(pending) >= window:
                 yield pending.popleft().result()
                 _signals.checkpoint()

@@ -8,6 +8,7 @@ Eq. 1 and 3).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from dataclasses import dataclass
@@ -187,7 +188,8 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
     """The k nearest listed descriptors of every query of a group of cells (sorted, itself
     left out; ties: the earlier listed), and its nearest listed descriptor of the same
     image, from each cell's Gram matrix (``grams[gram_start[c]:]``, row-major queries x
-    listed, each product times both rows' ``scale``); one cell per thread. Queries and
+    listed, each product times both rows' ``scale``); one cell per thread (numba's; a
+    pool's thread takes a group with :func:`_cells_neighbours_serial`). Queries and
     listed descriptors are rows of the group's block (``member_ids`` maps them to the
     collection's); the results go to row ``query_start[c] + r`` of the outputs.
 
@@ -197,73 +199,96 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
     (non-negative: ordered as integers) above the position. The same lists as keeping a
     sorted top k while scanning, in 0.65x its time on fountain-P11's groups and 0.76x on the
     mixed collection's (docs/experiments.md)."""
-    k = indices.shape[1]
     for c in numba.prange(query_start.shape[0] - 1):
-        queries = cell_queries[query_start[c]:query_start[c + 1]]
-        listed = cell_listed[listed_start[c]:listed_start[c + 1]]
-        num_listed = listed.shape[0]
-        listed_norms = squared_norms[listed]  # gathered once per cell
-        listed_scale = scale[listed]
-        listed_images = image_of[listed]
-        row_d = np.empty(num_listed, np.float32)
-        bits = row_d.view(np.uint32)
-        keys = np.empty(num_listed, np.int64)
-        histogram = np.zeros(_BUCKETS + 1, np.int32)
-        for r in range(queries.shape[0]):
-            query = queries[r]
-            row = gram_start[c] + r * num_listed
-            out = query_start[c] + r
-            norm, image, query_scale = squared_norms[query], image_of[query], scale[query]
-            own = np.float32(np.inf)
-            for t in range(num_listed):
-                d = max(norm + listed_norms[t]
-                        - np.float32(2.0) * grams[row + t] * (query_scale * listed_scale[t]),
-                        np.float32(0.0))
-                d = np.float32(np.inf) if listed[t] == query else d
-                row_d[t] = d
-                own = min(own, d if listed_images[t] == image else np.float32(np.inf))
-            histogram[:] = 0
-            for t in range(num_listed):
-                histogram[min(np.int64(row_d[t] * _PER_UNIT), _BUCKETS)] += 1
-            total = 0
-            last = _BUCKETS  # bucket _BUCKETS: itself (inf), never taken
-            for b in range(_BUCKETS):
-                total += histogram[b]
-                if total >= k:
-                    last = b
-                    break
-            limit = np.float32(last + 1) / _PER_UNIT  # exact: below it, bucket <= last
-            count = 0
-            for t in range(num_listed):
-                if row_d[t] < limit:
-                    keys[count] = (np.int64(bits[t]) << 32) | t
-                    count += 1
-            if count > k:
-                _select_smallest(keys, count, k)
-                count = k
-            for u in range(1, count):  # insertion sort of the k kept
-                key = keys[u]
-                v = u
-                while v > 0 and keys[v - 1] > key:
-                    keys[v] = keys[v - 1]
-                    v -= 1
-                keys[v] = key
-            for u in range(k):
-                if u < count:
-                    t = keys[u] & _LOW_BITS
-                    distances[out, u] = math.sqrt(row_d[t])
-                    indices[out, u] = member_ids[listed[t]]
-                else:
-                    distances[out, u] = np.inf
-                    indices[out, u] = -1
-            distinctiveness[out] = math.sqrt(own) if own < np.inf else np.inf
+        _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_listed,
+                         listed_start, squared_norms, scale, image_of, member_ids, indices,
+                         distances, distinctiveness)
+
+
+@numba.njit(cache=True, nogil=True)
+def _cells_neighbours_serial(grams, gram_start, cell_queries, query_start, cell_listed,
+                             listed_start, squared_norms, scale, image_of, member_ids, indices,
+                             distances, distinctiveness):
+    """:func:`_cells_neighbours` on the calling thread, the GIL released: for a pool of
+    threads each taking whole groups (numba's work-queue threading layer, the one this
+    package uses, takes no parallel launches from two threads at once)."""
+    for c in range(query_start.shape[0] - 1):
+        _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_listed,
+                         listed_start, squared_norms, scale, image_of, member_ids, indices,
+                         distances, distinctiveness)
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
+                     squared_norms, scale, image_of, member_ids, indices, distances,
+                     distinctiveness):
+    """Cell ``c``'s queries of :func:`_cells_neighbours`."""
+    k = indices.shape[1]
+    queries = cell_queries[query_start[c]:query_start[c + 1]]
+    listed = cell_listed[listed_start[c]:listed_start[c + 1]]
+    num_listed = listed.shape[0]
+    listed_norms = squared_norms[listed]  # gathered once per cell
+    listed_scale = scale[listed]
+    listed_images = image_of[listed]
+    row_d = np.empty(num_listed, np.float32)
+    bits = row_d.view(np.uint32)
+    keys = np.empty(num_listed, np.int64)
+    histogram = np.zeros(_BUCKETS + 1, np.int32)
+    for r in range(queries.shape[0]):
+        query = queries[r]
+        row = gram_start[c] + r * num_listed
+        out = query_start[c] + r
+        norm, image, query_scale = squared_norms[query], image_of[query], scale[query]
+        own = np.float32(np.inf)
+        for t in range(num_listed):
+            d = max(norm + listed_norms[t]
+                    - np.float32(2.0) * grams[row + t] * (query_scale * listed_scale[t]),
+                    np.float32(0.0))
+            d = np.float32(np.inf) if listed[t] == query else d
+            row_d[t] = d
+            own = min(own, d if listed_images[t] == image else np.float32(np.inf))
+        histogram[:] = 0
+        for t in range(num_listed):
+            histogram[min(np.int64(row_d[t] * _PER_UNIT), _BUCKETS)] += 1
+        total = 0
+        last = _BUCKETS  # bucket _BUCKETS: itself (inf), never taken
+        for b in range(_BUCKETS):
+            total += histogram[b]
+            if total >= k:
+                last = b
+                break
+        limit = np.float32(last + 1) / _PER_UNIT  # exact: below it, bucket <= last
+        count = 0
+        for t in range(num_listed):
+            if row_d[t] < limit:
+                keys[count] = (np.int64(bits[t]) << 32) | t
+                count += 1
+        if count > k:
+            _select_smallest(keys, count, k)
+            count = k
+        for u in range(1, count):  # insertion sort of the k kept
+            key = keys[u]
+            v = u
+            while v > 0 and keys[v - 1] > key:
+                keys[v] = keys[v - 1]
+                v -= 1
+            keys[v] = key
+        for u in range(k):
+            if u < count:
+                t = keys[u] & _LOW_BITS
+                distances[out, u] = math.sqrt(row_d[t])
+                indices[out, u] = member_ids[listed[t]]
+            else:
+                distances[out, u] = np.inf
+                indices[out, u] = -1
+        distinctiveness[out] = math.sqrt(own) if own < np.inf else np.inf
 
 
 def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.ndarray,
                      cell_queries: np.ndarray, query_start: np.ndarray,
                      cell_listed: np.ndarray, listed_start: np.ndarray, k: int,
-                     norms: np.ndarray | None = None, scale: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     norms: np.ndarray | None = None, scale: np.ndarray | None = None,
+                     *, serial: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One partition of the IVF self-join: a group of quantiser cells. Pure (a Dask task).
 
     Parameters
@@ -307,9 +332,9 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
     indices = np.full((num_queries, k), -1, np.int64)
     distances = np.full((num_queries, k), np.inf, np.float32)
     distinctiveness = np.full(num_queries, np.inf, np.float32)
-    _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
-                      squared_norms, scale, image_of, member_ids, indices, distances,
-                      distinctiveness)
+    kernel = _cells_neighbours_serial if serial else _cells_neighbours
+    kernel(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
+           squared_norms, scale, image_of, member_ids, indices, distances, distinctiveness)
     return indices, distances, distinctiveness
 
 
@@ -381,6 +406,36 @@ def _exact_rows(descriptors) -> np.ndarray | None:
     maybe_zero = np.flatnonzero(norms == 1)  # UnitRows gives an all-zero row norm 1
     squared[maybe_zero[~np.asarray(raw[maybe_zero]).any(axis=1)]] = 0.0
     return squared
+
+
+def _join_threads(client, num_groups: int) -> int:
+    """Threads of the in-process IVF join: as many as numba's, each taking whole groups on
+    one core; 1 on Dask (its workers are the parallelism) or for one group.
+
+    One group at a time on every thread measured no faster on two threads than on one: its
+    Gram matrices (OpenBLAS) are small products, and OpenBLAS's threads still spin while
+    the selection kernel runs after them (docs/scale.md, "The inverted-file join's cost")."""
+    if client is not None or num_groups < 2:
+        return 1
+    return max(1, min(numba.get_num_threads(), num_groups))
+
+
+def _serial_groups(*args):
+    """:func:`group_neighbours` with its kernel on the calling thread (a pool's thread)."""
+    return group_neighbours(*args, serial=True)
+
+
+@contextlib.contextmanager
+def _blas_threads(limit: int | None):
+    """BLAS (numpy's OpenBLAS) at ``limit`` threads inside (threadpoolctl; the process's
+    setting, restored after); None: unchanged."""
+    if limit is None:
+        yield
+        return
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=limit, user_api="blas"):
+        yield
 
 
 def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
@@ -515,14 +570,18 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
 
     num_images = len(offsets) - 1
     reported = 0
-    results = map_tasks(group_neighbours, (partition(g) for g in groups), client)
-    for (first, last), (found_i, found_d, found_s) in zip(groups, results):
-        rows = query_order[query_start[first]:query_start[last]]
-        indices[rows], distances[rows], distinctiveness[rows] = found_i, found_d, found_s
-        if progress:  # the bar counts images: the share of cells done, in images
-            units = round(last / num_lists * num_images) - reported
-            reported += units
-            progress(units)
+    threads = _join_threads(client, len(groups))
+    with _blas_threads(1 if threads > 1 else None):
+        results = map_tasks(_serial_groups if threads > 1 else group_neighbours,
+                            (partition(g) for g in groups), client, threads=threads,
+                            window=threads + 1 if threads > 1 else None)
+        for (first, last), (found_i, found_d, found_s) in zip(groups, results):
+            rows = query_order[query_start[first]:query_start[last]]
+            indices[rows], distances[rows], distinctiveness[rows] = found_i, found_d, found_s
+            if progress:  # the bar counts images: the share of cells done, in images
+                units = round(last / num_lists * num_images) - reported
+                reported += units
+                progress(units)
     indices[~np.isfinite(distances)] = -1
     # The join finds b for query q only where q's home cell lists b; the reverse edge is
     # then known too, and it may be added to b's list (no distance computed again): on the

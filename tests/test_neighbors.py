@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
+from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions, neighbors
 from colmap_multimatch.features import UnitRows, keypoints_from_colmap
 from colmap_multimatch.neighbors import (
     MAX_DISTINCTIVENESS,
@@ -379,3 +379,49 @@ def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
     np.testing.assert_allclose(raw.distances[found], d[rows[found], raw.indices[found]],
                                atol=1e-4)
 
+
+
+def test_map_tasks_on_threads_keeps_the_order_and_runs_them_at_once():
+    import threading
+
+    from colmap_multimatch import cluster
+
+    together = threading.Barrier(2, timeout=10)  # broken unless two calls overlap
+
+    def call(i):
+        if i < 2:
+            together.wait()
+        return i * i, threading.current_thread().name
+
+    results = list(cluster.map_tasks(call, [(i,) for i in range(7)], threads=2, window=3))
+    assert [r[0] for r in results] == [i * i for i in range(7)]
+    assert all(r[1].startswith("colmap-multimatch") for r in results)
+
+
+def test_the_in_process_join_on_threads_finds_the_one_thread_graph():
+    import numba
+
+    import colmap_multimatch.game  # noqa: F401  (numba's threading layer as the matcher's)
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one numba thread: the join has no pool to run on")
+    rng = np.random.default_rng(4)
+    fs = clustered(rng, num_images=8, num_clusters=3000, dim=32, noise=0.03)
+    x = np.asarray(fs.descriptors, np.float64)
+    raw = np.round((x - x.min()) / (x.max() - x.min()) * 255).astype(np.uint8)
+    builder = FeatureSet.builder([raw.shape[0]], raw.shape[1], raw_dtype=np.uint8)
+    builder.add(0, raw)  # uint8 rows as read from a database: exact Gram matrices
+    ivf = NeighborOptions(num_neighbors=10, backend=NeighborBackend.IVF, ivf_lists_per_sqrt=1.0)
+    threads = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        assert neighbors._join_threads(None, 5) == 1
+        alone = knn_graph(builder.descriptors, fs.offsets, ivf, seed=3)
+    finally:
+        numba.set_num_threads(threads)
+    assert neighbors._join_threads(None, 5) == min(threads, 5) > 1
+    pooled = knn_graph(builder.descriptors, fs.offsets, ivf, seed=3)
+    assert (alone.indices >= 0).mean() > 0.99
+    np.testing.assert_array_equal(pooled.indices, alone.indices)
+    np.testing.assert_array_equal(pooled.distances, alone.distances)
+    np.testing.assert_array_equal(pooled.distinctiveness, alone.distinctiveness)

@@ -452,7 +452,8 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
 
     The rows are assigned to their cells in blocks (:func:`assign_cells`) and the cells
     joined in groups of about 16 M distances (:func:`group_neighbours`), one partition
-    each: here one after the other, or as Dask tasks on ``client``, with the same result.
+    each: here a group per thread of a pool (:func:`_join_threads`), or as Dask tasks on
+    ``client``, with the same result.
     """
     from .cluster import map_tasks
 

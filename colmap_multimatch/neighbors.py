@@ -414,7 +414,8 @@ def _join_threads(client, num_groups: int) -> int:
 
     One group at a time on every thread measured no faster on two threads than on one: its
     Gram matrices (OpenBLAS) are small products, and OpenBLAS's threads still spin while
-    the selection kernel runs after them (docs/scale.md, "The inverted-file join's cost")."""
+    the selection kernel runs after them (docs/scale.md, "The IVF join's groups on a pool of
+    threads")."""
     if client is not None or num_groups < 2:
         return 1
     return max(1, min(numba.get_num_threads(), num_groups))
@@ -425,17 +426,12 @@ def _serial_groups(*args):
     return group_neighbours(*args, serial=True)
 
 
-@contextlib.contextmanager
-def _blas_threads(limit: int | None):
-    """BLAS (numpy's OpenBLAS) at ``limit`` threads inside (threadpoolctl; the process's
-    setting, restored after); None: unchanged."""
-    if limit is None:
-        yield
-        return
+def _one_blas_thread():
+    """numpy's BLAS (OpenBLAS) at one thread inside (threadpoolctl; the process's setting,
+    restored after): for a pool whose threads each take a core."""
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=limit, user_api="blas"):
-        yield
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
@@ -572,10 +568,11 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     num_images = len(offsets) - 1
     reported = 0
     threads = _join_threads(client, len(groups))
-    with _blas_threads(1 if threads > 1 else None):
-        results = map_tasks(_serial_groups if threads > 1 else group_neighbours,
+    pooled = threads > 1
+    with _one_blas_thread() if pooled else contextlib.nullcontext():
+        results = map_tasks(_serial_groups if pooled else group_neighbours,
                             (partition(g) for g in groups), client, threads=threads,
-                            window=threads + 1 if threads > 1 else None)
+                            window=threads + 1 if pooled else None)
         for (first, last), (found_i, found_d, found_s) in zip(groups, results):
             rows = query_order[query_start[first]:query_start[last]]
             indices[rows], distances[rows], distinctiveness[rows] = found_i, found_d, found_s

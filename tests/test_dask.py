@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_neighbors import clustered
+from test_neighbors import clustered, quantised, stored_rows
 
 from _helpers import (
     copy_database,
@@ -23,7 +23,6 @@ from colmap_multimatch import (
     guided,
     match_database,
 )
-from colmap_multimatch.features import FeatureSet
 from colmap_multimatch.geometry import PairGeometry, estimate_pair_geometry
 from colmap_multimatch.neighbors import knn_graph
 
@@ -57,26 +56,13 @@ def test_map_tasks_keeps_the_order_and_runs_on_the_workers(client):
     assert list(cluster.map_tasks(lambda i: i * i, [(i,) for i in range(4)])) == [0, 1, 4, 9]
 
 
-def _stored_rows(raw):
-    """uint8 rows as the database reader keeps them (UnitRows: the values and their norms)."""
-    builder = FeatureSet.builder([raw.shape[0]], raw.shape[1], raw_dtype=np.uint8)
-    builder.add(0, raw)
-    return builder.descriptors
-
-
-def _quantised(descriptors):
-    """Float rows as uint8 values over their range, as SIFT's are stored."""
-    x = np.asarray(descriptors, np.float64)
-    return np.round((x - x.min()) / (x.max() - x.min()) * 255).astype(np.uint8)
-
-
 def test_ivf_graph_on_dask_is_the_in_process_graph(client):
     rng = np.random.default_rng(4)
     fs = clustered(rng, num_images=8, num_clusters=3000, dim=32, noise=0.03)
     ivf = NeighborOptions(num_neighbors=10, backend=NeighborBackend.IVF, ivf_lists_per_sqrt=1.0)
     # uint8 rows (as read from a database): exact Gram matrices, so the worker's BLAS (one
     # thread there, two here: other summation orders) finds the very same distances.
-    descriptors = _stored_rows(_quantised(fs.descriptors))
+    descriptors = stored_rows(quantised(fs.descriptors))
     here = knn_graph(descriptors, fs.offsets, ivf, seed=3)
     there = knn_graph(descriptors, fs.offsets, ivf, seed=3, client=client)
     # 24 000 points in ~155 cells: several partitions (groups of cells), so the tasks'
@@ -113,7 +99,7 @@ def test_guided_matching_on_dask_is_the_in_process_search(client, monkeypatch):
     base = rng.random((n, 64))
     views = [np.clip(base + rng.normal(0, 0.03, base.shape), 0, 1) for _ in range(4)]
     raw = np.vstack([np.round(v * 255).astype(np.uint8) for v in views])
-    descriptors = _stored_rows(raw)
+    descriptors = stored_rows(raw)
     # Images 0 and 3 at the first camera, 1 and 2 at the second: every pair but (0, 3) and
     # (1, 2) has a geometry, with its own inlier count (the pair budget has a choice).
     points = np.vstack([p0, p1, p1, p0])

@@ -33,6 +33,19 @@ def clustered(rng, num_images=6, num_clusters=60, dim=32, noise=0.02):
     return FeatureSet.from_arrays(per_image)
 
 
+def stored_rows(raw):
+    """uint8 rows as the database reader keeps them (UnitRows: the values and their norms)."""
+    builder = FeatureSet.builder([raw.shape[0]], raw.shape[1], raw_dtype=np.uint8)
+    builder.add(0, raw)
+    return builder.descriptors
+
+
+def quantised(descriptors):
+    """Float rows as uint8 values over their range, as SIFT's are stored."""
+    x = np.asarray(descriptors, np.float64)
+    return np.round((x - x.min()) / (x.max() - x.min()) * 255).astype(np.uint8)
+
+
 def brute_force(descriptors, offsets):
     x = descriptors.astype(np.float64)
     squared = (x * x).sum(1)[:, None] + (x * x).sum(1)[None, :] - 2.0 * x @ x.T
@@ -380,7 +393,6 @@ def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
                                atol=1e-4)
 
 
-
 def test_map_tasks_on_threads_keeps_the_order_and_runs_them_at_once():
     import threading
 
@@ -407,20 +419,17 @@ def test_the_in_process_join_on_threads_finds_the_one_thread_graph():
         pytest.skip("one numba thread: the join has no pool to run on")
     rng = np.random.default_rng(4)
     fs = clustered(rng, num_images=8, num_clusters=3000, dim=32, noise=0.03)
-    x = np.asarray(fs.descriptors, np.float64)
-    raw = np.round((x - x.min()) / (x.max() - x.min()) * 255).astype(np.uint8)
-    builder = FeatureSet.builder([raw.shape[0]], raw.shape[1], raw_dtype=np.uint8)
-    builder.add(0, raw)  # uint8 rows as read from a database: exact Gram matrices
+    descriptors = stored_rows(quantised(fs.descriptors))  # exact Gram matrices
     ivf = NeighborOptions(num_neighbors=10, backend=NeighborBackend.IVF, ivf_lists_per_sqrt=1.0)
     threads = numba.get_num_threads()
     try:
         numba.set_num_threads(1)
         assert neighbors._join_threads(None, 5) == 1
-        alone = knn_graph(builder.descriptors, fs.offsets, ivf, seed=3)
+        alone = knn_graph(descriptors, fs.offsets, ivf, seed=3)
     finally:
         numba.set_num_threads(threads)
     assert neighbors._join_threads(None, 5) == min(threads, 5) > 1
-    pooled = knn_graph(builder.descriptors, fs.offsets, ivf, seed=3)
+    pooled = knn_graph(descriptors, fs.offsets, ivf, seed=3)
     assert (alone.indices >= 0).mean() > 0.99
     np.testing.assert_array_equal(pooled.indices, alone.indices)
     np.testing.assert_array_equal(pooled.distances, alone.distances)

@@ -19,7 +19,7 @@ import numpy as np
 from . import _pages, _signals, cluster, game, geometry, guided
 from . import database as db
 from .features import FeatureSet, pair_distances
-from .neighbors import knn_graph, set_num_threads
+from .neighbors import knn_graph, thread_limit
 from .options import Method, MultiMatchOptions
 from .quickmatch import extend_tracks, quickmatch
 from .tracks import (
@@ -454,12 +454,12 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     db.check_verification_options(verification_options)
     path = db.check_writable(database_path, overwrite=options.overwrite,
                              busy_timeout=options.busy_timeout)
-    set_num_threads(options.num_threads)
 
     # Everything from here on works on a private snapshot; its matches reach the user's
     # database in one SQLite transaction at the end (stage.commit): an error, a signal or a
     # kill anywhere before leaves the user's file as it was.
-    with _pages.base_pages(), db.staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
+    with _pages.base_pages(), thread_limit(options.num_threads), \
+            db.staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
             cluster.connect(options.dask) as client:
         staged = stage.path
         logger.info("stage: read")

@@ -53,9 +53,27 @@ class NeighborGraph:
     distinctiveness: np.ndarray
 
 
-def set_num_threads(num_threads: int) -> None:
-    if num_threads and num_threads > 0:
-        faiss.omp_set_num_threads(int(num_threads))
+@contextlib.contextmanager
+def thread_limit(num_threads: int):
+    """Every thread pool the matcher computes on at ``num_threads`` inside (-1: as they are):
+    numba's (its kernels, and the IVF join's pool, which takes as many threads), faiss's
+    OpenMP and numpy's BLAS (threadpoolctl); each restored on leaving, for the caller's
+    process. numba's setting is the calling thread's, the one that launches every parallel
+    kernel; numba has at most ``NUMBA_NUM_THREADS``."""
+    if not num_threads or num_threads < 1:
+        yield
+        return
+    from threadpoolctl import threadpool_limits
+
+    previous_numba, previous_faiss = numba.get_num_threads(), faiss.omp_get_max_threads()
+    numba.set_num_threads(min(int(num_threads), numba.config.NUMBA_NUM_THREADS))
+    faiss.omp_set_num_threads(int(num_threads))
+    try:
+        with threadpool_limits(limits=int(num_threads), user_api="blas"):
+            yield
+    finally:
+        numba.set_num_threads(previous_numba)
+        faiss.omp_set_num_threads(previous_faiss)
 
 
 def _search(index, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -502,7 +502,8 @@ class MultiMatchOptions(_Options):
     overwrite: bool = _opt(False,
         "Replace matches and two-view geometries already in the database.")
     num_threads: int = _opt(-1,
-        "Threads for nearest-neighbour search and verification; -1 = all cores.")
+        "Threads of every stage (numba's kernels, faiss, BLAS, the pair geometries, "
+        "COLMAP's verification); -1 = all cores.")
     busy_timeout: float = _opt(60.0, "Seconds to wait for another program's lock on the "
                                "database (COLMAP's GUI, a pipeline still writing) before "
                                "refusing; nothing is written then.")

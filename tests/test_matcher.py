@@ -337,3 +337,38 @@ def test_the_match_runs_in_base_pages_and_restores_numpys_setting(tmp_path, monk
     setter(True)
     with _pages.base_pages():
         assert huge_page_advice() is True
+
+
+def _thread_counts() -> tuple[int, int, set]:
+    import faiss
+    import numba
+    from threadpoolctl import threadpool_info
+
+    return (numba.get_num_threads(), faiss.omp_get_max_threads(),
+            {pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"})
+
+
+def test_num_threads_limits_every_pool_during_the_match_and_restores_them(tmp_path,
+                                                                          monkeypatch):
+    """num_threads holds for numba, faiss and BLAS while match_database runs (seen from inside
+    the k-NN stage, on the inverted file, whose join pool follows numba's count), each
+    restored afterwards; one thread writes the matches two do."""
+    seen = []
+    knn = matcher_module.knn_graph
+
+    def spying_knn(*args, **kwargs):
+        seen.append(_thread_counts())
+        return knn(*args, **kwargs)
+
+    monkeypatch.setattr(matcher_module, "knn_graph", spying_knn)
+    before = _thread_counts()
+    written = []
+    for threads in (1, 2):
+        scene = make_synthetic_database(tmp_path / f"threads_{threads}.db", num_frames=6,
+                                        num_points3D=120, seed=4)
+        match_database(scene.database_path, options(
+            num_threads=threads, neighbors=NeighborOptions(backend=NeighborBackend.IVF)))
+        assert seen[-1] == (threads, threads, {threads})
+        assert _thread_counts() == before
+        written.append(as_sets(read_raw_pairs(scene.database_path)))
+    assert written[0] == written[1] and written[0]

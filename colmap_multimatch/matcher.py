@@ -282,12 +282,18 @@ def _merged_tracks(features: FeatureSet, labels: np.ndarray, gate: geometry.Epip
     (``Geometry.merge_max_ratio``, :func:`_distinct_edges`): repeated structure lists two
     look-alikes of one image, a split track one feature of each.
 
+    With ``Geometry.merge_singletons`` a feature in no track joins a track by the same
+    test (no two such features make one): on the synthetic collection most of what a
+    second guided pass finds is the very feature of the image that the k-NN list holds,
+    in a track lacking the query's image, which the tree did not join (docs/scale.md).
+
     After guided matching, which makes new tracks of two features in none where the
     point's track lacks both images: on the synthetic collection the two features of a
     true correspondence lie in different tracks 1.5% of the time after merging on the
     putative matches before guided matching, 0.5% after this (docs/experiments.md)."""
     a, b = _edges_between_tracks(neighbours, labels, options.geometry.merge_num_neighbors,
-                                 admits=lambda a, b: gate.admits(a, b, features.image_index))
+                                 admits=lambda a, b: gate.admits(a, b, features.image_index),
+                                 singletons=options.geometry.merge_singletons)
     distances = pair_distances(features.descriptors, a, b)
     ratio = options.geometry.merge_max_ratio
     if ratio < 1:
@@ -331,17 +337,19 @@ def _distinct_edges(features: FeatureSet, neighbours: np.ndarray, a: np.ndarray,
 
 
 def _edges_between_tracks(neighbours: np.ndarray, labels: np.ndarray, k: int,
-                          admits=None) -> tuple:
+                          admits=None, singletons: bool = False) -> tuple:
     """(a, b) int64: the edges from each feature a to the first k of its k-NN list whose
-    b lies in another track, both in tracks, and which ``admits(a, b)`` (a bool mask; e.g.
-    the epipolar gate) keeps; the lists read in blocks of rows, each block's edges
-    filtered before the next is read (memory: the edges kept, not every head edge)."""
+    b lies in another track, both in tracks (with ``singletons``, one of them may be in
+    none), and which ``admits(a, b)`` (a bool mask; e.g. the epipolar gate) keeps; the
+    lists read in blocks of rows, each block's edges filtered before the next is read
+    (memory: the edges kept, not every head edge)."""
     parts_a, parts_b = [], []
     for start in range(0, neighbours.shape[0], _EDGE_ROWS):
         heads = np.asarray(neighbours[start:start + _EDGE_ROWS, :k])
         own = labels[start:start + heads.shape[0], None]
         other = np.where(heads >= 0, labels[heads], -1)
-        rows, columns = np.nonzero((own >= 0) & (other >= 0) & (own != other))
+        tracked = ((own >= 0) | (other >= 0)) if singletons else ((own >= 0) & (other >= 0))
+        rows, columns = np.nonzero(tracked & (own != other) & (heads >= 0))
         a, b = (rows + start).astype(np.int64), heads[rows, columns].astype(np.int64)
         if admits is not None:
             keep = admits(a, b)

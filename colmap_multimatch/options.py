@@ -197,6 +197,9 @@ class GeometryOptions(_Options):
                               "keeps one feature per image and merge_min_agreement of its "
                               "cross pairs agree with the geometries: one 3D point the "
                               "clustering or guided matching split; needs the epipolar gate.")
+    merge_singletons: bool = _opt(True, "Track merging also joins a feature in no track to "
+                                  "a track by the same k-NN edge test (never two such "
+                                  "features into a new track); 0 = tracks only.")
     merge_num_neighbors: int = _opt(5, "Track merging: the head of each feature's k-NN list "
                                     "whose edges are the candidates (at most "
                                     "Neighbors.num_neighbors).")

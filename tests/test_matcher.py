@@ -299,6 +299,14 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
                 & (labels[rows] != labels[np.maximum(heads, 0)]))
     assert sorted(zip(a, b)) == sorted(zip(rows[expected], heads[expected]))
     assert a.dtype == b.dtype == np.int64 and a.size > 0
+    # With singletons, also the edges of a feature in no track to one in a track, and back.
+    a1, b1 = _edges_between_tracks(lists, labels, 3, singletons=True)
+    own, other = labels[rows], np.where(heads >= 0, labels[np.maximum(heads, 0)], -1)
+    expected1 = (heads >= 0) & ((own >= 0) | (other >= 0)) & (own != other)
+    assert sorted(zip(a1, b1)) == sorted(zip(rows[expected1], heads[expected1]))
+    assert ((labels[a1] < 0) & (labels[b1] >= 0)).any()
+    assert ((labels[a1] >= 0) & (labels[b1] < 0)).any()
+    assert not ((labels[a1] < 0) & (labels[b1] < 0)).any()
 
     def even(x, y):
         return (x + y) % 2 == 0

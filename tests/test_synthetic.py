@@ -112,6 +112,29 @@ def test_track_merging_joins_split_points_without_losing_precision(collection, t
     assert t_on < t_off  # tracks were joined
     assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, figures
 
+def test_track_merging_takes_features_in_no_track_in_without_new_tracks(collection,
+                                                                       tmp_path):
+    """Geometry.merge_singletons (the default): a feature in no track joins a track by
+    merging's k-NN edge test; more features in tracks and more true correspondences, as
+    precisely, and no new track (two features alone never make one)."""
+    import shutil
+    from dataclasses import replace
+
+    figures = {}
+    for singletons in (False, True):
+        database = tmp_path / f"singletons_{singletons}.db"
+        shutil.copyfile(collection.database_path, database)
+        opts = options()
+        opts = replace(opts, geometry=replace(opts.geometry, merge_singletons=singletons))
+        summary = match_database(database, opts)
+        figures[singletons] = (*match_precision_recall(collection.point_ids,
+                                                       read_raw_matches(database))[:2],
+                               summary.num_tracks, summary.num_features_in_tracks)
+    (p_off, r_off, t_off, f_off), (p_on, r_on, t_on, f_on) = figures[False], figures[True]
+    assert f_on > f_off and t_on <= t_off, figures
+    assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, figures
+
+
 def test_precision_recall_definition_on_a_hand_made_case():
     ids = {1: np.array([0, 1, 2, -1]), 2: np.array([1, 0, 5, 2]), 3: np.array([7, 8, 9, 0])}
     # Correspondences: point 0 in images 1, 2, 3 (3 pairs), 1 in 1-2, 2 in 1-2: 5 in all.

@@ -92,47 +92,41 @@ def test_the_matcher_scored_against_the_ground_truth(collection, tmp_path):
 
 
 
-def test_track_merging_joins_split_points_without_losing_precision(collection, tmp_path):
-    """Merging the tracks that a k-NN edge within a geometry links (the default) finds more
-    of the true correspondences than the tracks alone, as precisely."""
+def _matched_with(collection, folder, **geometry):
+    """(precision, recall, summary) of match_database on a copy of the collection with
+    these GeometryOptions changed."""
     import shutil
     from dataclasses import replace
 
-    figures = {}
-    for merge in (False, True):
-        database = tmp_path / f"merge_{merge}.db"
-        shutil.copyfile(collection.database_path, database)
-        opts = options()
-        opts = replace(opts, geometry=replace(opts.geometry, merge_tracks=merge))
-        summary = match_database(database, opts)
-        figures[merge] = (*match_precision_recall(collection.point_ids,
-                                                  read_raw_matches(database))[:2],
-                          summary.num_tracks)
-    (p_off, r_off, t_off), (p_on, r_on, t_on) = figures[False], figures[True]
-    assert t_on < t_off  # tracks were joined
-    assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, figures
+    database = folder / ("_".join(f"{k}_{v}" for k, v in geometry.items()) + ".db")
+    shutil.copyfile(collection.database_path, database)
+    opts = options()
+    summary = match_database(database, replace(opts, geometry=replace(opts.geometry,
+                                                                      **geometry)))
+    precision, recall, _ = match_precision_recall(collection.point_ids,
+                                                  read_raw_matches(database))
+    return precision, recall, summary
+
+
+def test_track_merging_joins_split_points_without_losing_precision(collection, tmp_path):
+    """Merging the tracks that a k-NN edge within a geometry links (the default) finds more
+    of the true correspondences than the tracks alone, as precisely."""
+    p_off, r_off, off = _matched_with(collection, tmp_path, merge_tracks=False)
+    p_on, r_on, on = _matched_with(collection, tmp_path, merge_tracks=True)
+    assert on.num_tracks < off.num_tracks  # tracks were joined
+    assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, (p_off, r_off, p_on, r_on)
+
 
 def test_track_merging_takes_features_in_no_track_in_without_new_tracks(collection,
                                                                        tmp_path):
     """Geometry.merge_singletons (the default): a feature in no track joins a track by
     merging's k-NN edge test; more features in tracks and more true correspondences, as
     precisely, and no new track (two features alone never make one)."""
-    import shutil
-    from dataclasses import replace
-
-    figures = {}
-    for singletons in (False, True):
-        database = tmp_path / f"singletons_{singletons}.db"
-        shutil.copyfile(collection.database_path, database)
-        opts = options()
-        opts = replace(opts, geometry=replace(opts.geometry, merge_singletons=singletons))
-        summary = match_database(database, opts)
-        figures[singletons] = (*match_precision_recall(collection.point_ids,
-                                                       read_raw_matches(database))[:2],
-                               summary.num_tracks, summary.num_features_in_tracks)
-    (p_off, r_off, t_off, f_off), (p_on, r_on, t_on, f_on) = figures[False], figures[True]
-    assert f_on > f_off and t_on <= t_off, figures
-    assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, figures
+    p_off, r_off, off = _matched_with(collection, tmp_path, merge_singletons=False)
+    p_on, r_on, on = _matched_with(collection, tmp_path, merge_singletons=True)
+    assert on.num_features_in_tracks > off.num_features_in_tracks
+    assert on.num_tracks <= off.num_tracks
+    assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, (p_off, r_off, p_on, r_on)
 
 
 def test_precision_recall_definition_on_a_hand_made_case():

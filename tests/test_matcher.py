@@ -319,20 +319,27 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
     np.testing.assert_array_equal(b2, b[kept])
 
 
+def _seen_at_knn_graph(monkeypatch, probe) -> list:
+    """A list that gets ``probe()`` each time match_database enters its k-NN stage: the
+    process's state while it matches."""
+    seen = []
+    knn = matcher_module.knn_graph
+
+    def spying_knn(*args, **kwargs):
+        seen.append(probe())
+        return knn(*args, **kwargs)
+
+    monkeypatch.setattr(matcher_module, "knn_graph", spying_knn)
+    return seen
+
+
 def test_the_match_runs_in_base_pages_and_restores_numpys_setting(tmp_path, monkeypatch):
     """numpy's huge-page advice is off during match_database (where a huge page is slow
     to back it costs the matcher a fifth of its time) and as it was afterwards; a user's
     NUMPY_MADVISE_HUGEPAGE is obeyed."""
-    from colmap_multimatch import _pages, matcher
+    from colmap_multimatch import _pages
 
-    seen = []
-    knn = matcher.knn_graph
-
-    def spying_knn(*args, **kwargs):
-        seen.append(huge_page_advice())
-        return knn(*args, **kwargs)
-
-    monkeypatch.setattr(matcher, "knn_graph", spying_knn)
+    seen = _seen_at_knn_graph(monkeypatch, huge_page_advice)
     monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE", raising=False)
     setter = _pages._setter()
     for before in (True, False):
@@ -361,14 +368,7 @@ def test_num_threads_limits_every_pool_during_the_match_and_restores_them(tmp_pa
     """num_threads holds for numba, faiss and BLAS while match_database runs (seen from inside
     the k-NN stage, on the inverted file, whose join pool follows numba's count), each
     restored afterwards; one thread writes the matches two do."""
-    seen = []
-    knn = matcher_module.knn_graph
-
-    def spying_knn(*args, **kwargs):
-        seen.append(_thread_counts())
-        return knn(*args, **kwargs)
-
-    monkeypatch.setattr(matcher_module, "knn_graph", spying_knn)
+    seen = _seen_at_knn_graph(monkeypatch, _thread_counts)
     before = _thread_counts()
     written = []
     for threads in (1, 2):

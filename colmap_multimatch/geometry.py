@@ -338,7 +338,7 @@ def epipolar_error(points, keys, fundamentals, num_images, fa, fb, image_a, imag
 def _gate_neighbours(indices, distances, image_index, points, num_images, keys, fundamentals,
                      max_error, keep_without_geometry):
     num_points, k = indices.shape
-    out_indices = np.full((num_points, k), -1, np.int64)
+    out_indices = np.full_like(indices, -1)
     out_distances = np.full((num_points, k), np.inf, np.float32)
     for a in numba.prange(num_points):
         kept = 0
@@ -372,9 +372,10 @@ def gate_neighbours(indices: np.ndarray, distances: np.ndarray, image_index: np.
 
     Returns
     -------
-    indices : (N, k) int64, -1 padded; distances : (N, k) float32, inf padded
+    indices : (N, k), -1 padded, of the lists' integer dtype; distances : (N, k) float32,
+    inf padded
     """
-    return _gate_neighbours(np.asarray(indices, np.int64), np.asarray(distances, np.float32),
+    return _gate_neighbours(np.ascontiguousarray(indices), np.asarray(distances, np.float32),
                             np.asarray(image_index, np.int64), np.asarray(points, np.float64),
                             np.int64(geometry.num_images), geometry.keys,
                             geometry.fundamentals, float(max_error), bool(keep_without_geometry))

@@ -386,7 +386,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     queries = np.asarray(queries, bool)
     image_index = np.repeat(np.arange(offsets.size - 1, dtype=np.int64), np.diff(offsets))
     if neighbours is None:
-        neighbours, max_listed, min_listed = np.zeros((0, 1), np.int64), -1, -1
+        neighbours, max_listed, min_listed = np.zeros((0, 1), np.int32), -1, -1
     neighbours = np.asarray(neighbours)
     keys = geometry.keys
     n = np.int64(geometry.num_images)
@@ -482,9 +482,10 @@ def _partition(rows, keys, n, fundamentals, points, raw, norms, offsets, queries
         # The lists as local rows (members is sorted); -1 for features of other images.
         listed = neighbours[members]
         at = np.minimum(np.searchsorted(members, listed), members.size - 1)
-        local_listed = np.where((listed >= 0) & (members[at] == listed), at, -1)
+        local_listed = np.where((listed >= 0) & (members[at] == listed), at,
+                                -1).astype(listed.dtype)
     else:
-        local_listed = np.zeros((0, 1), np.int64)
+        local_listed = np.zeros((0, 1), neighbours.dtype)
     return (local_keys, np.ascontiguousarray(fundamentals[rows]), points[members],
             raw[members], norms[members], local_offsets, queries[members], local_listed,
             members, *settings)

@@ -33,13 +33,21 @@ _WHOLE_MAX_BYTES = 1 << 29
 MAX_DISTINCTIVENESS = math.sqrt(2.0)
 
 
+def index_dtype(num_points: int) -> np.dtype:
+    """dtype of a k-NN graph's indices over ``num_points`` descriptors: int32 while every
+    row and the -1 of a missing neighbour fit (up to 2^31 - 1 descriptors, about 260 000
+    images of 8 000 features), else int64. Half the bytes of the lists, which QuickMatch
+    keeps from the k-NN stage to the end of the tracks (docs/scale.md)."""
+    return np.dtype(np.int32 if num_points < np.iinfo(np.int32).max else np.int64)
+
+
 @dataclass(frozen=True)
 class NeighborGraph:
     """k-NN graph of N descriptors.
 
     Attributes
     ----------
-    indices : (N, k) int64
+    indices : (N, k) int32 (int64 past 2^31 - 1 descriptors, :func:`index_dtype`)
         Neighbours of each descriptor, nearest first, itself excluded; -1 where fewer exist.
     distances : (N, k) float32
         Euclidean distances to them (inf where the index is -1).
@@ -113,7 +121,7 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     num_points, dim = descriptors.shape
     k = options.num_neighbors
     if num_points == 0:
-        return NeighborGraph(np.zeros((0, k), np.int64), np.zeros((0, k), np.float32),
+        return NeighborGraph(np.zeros((0, k), index_dtype(0)), np.zeros((0, k), np.float32),
                              np.zeros(0, np.float32))
 
     backend = options.backend
@@ -157,7 +165,7 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     keep_last = ~is_self.any(axis=1)
     drop = is_self.copy()
     drop[keep_last, -1] = True
-    kept_idx = indices[~drop].reshape(num_points, k_search - 1)
+    kept_idx = indices[~drop].reshape(num_points, k_search - 1).astype(index_dtype(num_points))
     kept_dist = distances[~drop].reshape(num_points, k_search - 1)
     if kept_idx.shape[1] < k:
         pad = k - kept_idx.shape[1]
@@ -328,7 +336,8 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
 
     Returns
     -------
-    indices (Q, k) int64, distances (Q, k) float32, distinctiveness (Q,) float32
+    indices (Q, k) int32 (int64 for rows past 2^31 - 1, :func:`index_dtype`),
+    distances (Q, k) float32, distinctiveness (Q,) float32
         For the queries in the order of ``cell_queries``; neighbours as collection rows;
         inf where no neighbour (or no same-image descriptor) is listed.
     """
@@ -347,7 +356,8 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
     if scale is None:
         scale = np.ones(block.shape[0], np.float32)
     num_queries = int(query_start[-1])
-    indices = np.full((num_queries, k), -1, np.int64)
+    indices = np.full((num_queries, k), -1,
+                      index_dtype(int(member_ids.max()) + 1 if member_ids.size else 0))
     distances = np.full((num_queries, k), np.inf, np.float32)
     distinctiveness = np.full(num_queries, np.inf, np.float32)
     kernel = _cells_neighbours_serial if serial else _cells_neighbours
@@ -532,7 +542,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     query_start = np.searchsorted(home[query_order], np.arange(num_lists + 1))
     image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)).astype(np.int64)
 
-    indices = np.full((num_points, k), -1, np.int64)
+    indices = np.full((num_points, k), -1, index_dtype(num_points))
     distances = np.full((num_points, k), np.inf, np.float32)
     distinctiveness = np.full(num_points, np.inf, np.float32)
     sizes_q = np.diff(query_start)

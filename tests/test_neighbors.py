@@ -81,6 +81,7 @@ def test_exact_graph_equals_brute_force():
     d, own = brute_force(fs.descriptors, fs.offsets)
     n = fs.num_features
     assert graph.indices.shape == (n, k) and graph.distances.shape == (n, k)
+    assert graph.indices.dtype == np.int32  # the lists in half the bytes (index_dtype)
     assert not (graph.indices == np.arange(n)[:, None]).any(), "a point is its own neighbour"
     expected_idx = np.argsort(d, axis=1, kind="stable")[:, :k]
     expected_dist = np.take_along_axis(d, expected_idx, axis=1)
@@ -139,6 +140,14 @@ def test_empty_graph():
     assert graph.indices.shape == (0, 5) and graph.distinctiveness.shape == (0,)
 
 
+def test_graph_indices_are_int32_while_every_row_fits():
+    assert neighbors.index_dtype(0) == np.int32
+    assert neighbors.index_dtype(2**31 - 2) == np.int32  # rows 0 .. 2^31 - 3, and -1
+    assert neighbors.index_dtype(2**31) == np.int64
+    assert knn_graph(np.zeros((0, 8), np.float32), np.zeros(1, np.int64)).indices.dtype \
+        == np.int32
+
+
 def test_ivf_graph_is_a_valid_approximation_and_deterministic():
     rng = np.random.default_rng(3)
     fs = clustered(rng, num_images=6, num_clusters=400)
@@ -150,7 +159,7 @@ def test_ivf_graph_is_a_valid_approximation_and_deterministic():
     assert np.array_equal(graph.distances, again.distances)
     assert np.array_equal(graph.distinctiveness, again.distinctiveness)
 
-    assert graph.indices.shape == (n, k)
+    assert graph.indices.shape == (n, k) and graph.indices.dtype == np.int32
     valid = graph.indices >= 0
     assert not (graph.indices == np.arange(n)[:, None]).any()
     assert np.isinf(graph.distances[~valid]).all()

@@ -42,7 +42,7 @@ def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_i
     if available is None:
         available = np.ones(0, np.bool_)  # empty: every feature is available
     out, width = _hypotheses(np.ascontiguousarray(queries, np.int64),
-                             np.ascontiguousarray(graph_indices, np.int64),
+                             np.ascontiguousarray(graph_indices),
                              np.ascontiguousarray(image_index, np.int64), per_image_cap,
                              np.ascontiguousarray(available, np.bool_))
     return out[:, :max(width, 1)]

@@ -44,6 +44,7 @@ import math
 import numba
 import numpy as np
 
+from .neighbors import index_dtype
 from .tracks import top_pairs_per_image
 
 #: Image pairs per kernel call (bounded per-call output: their queries).
@@ -386,7 +387,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     queries = np.asarray(queries, bool)
     image_index = np.repeat(np.arange(offsets.size - 1, dtype=np.int64), np.diff(offsets))
     if neighbours is None:
-        neighbours, max_listed, min_listed = np.zeros((0, 1), np.int32), -1, -1
+        neighbours, max_listed, min_listed = np.zeros((0, 1), index_dtype(0)), -1, -1
     neighbours = np.asarray(neighbours)
     keys = geometry.keys
     n = np.int64(geometry.num_images)

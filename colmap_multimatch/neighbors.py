@@ -34,8 +34,8 @@ MAX_DISTINCTIVENESS = math.sqrt(2.0)
 
 
 def index_dtype(num_points: int) -> np.dtype:
-    """dtype of a k-NN graph's indices over ``num_points`` descriptors: int32 while every
-    row and the -1 of a missing neighbour fit (up to 2^31 - 1 descriptors, about 260 000
+    """dtype of a k-NN graph's indices over ``num_points`` descriptors: int32 for fewer than
+    2^31 - 1 descriptors (every row and the -1 of a missing neighbour fit; about 260 000
     images of 8 000 features), else int64. Half the bytes of the lists, which QuickMatch
     keeps from the k-NN stage to the end of the tracks (docs/scale.md)."""
     return np.dtype(np.int32 if num_points < np.iinfo(np.int32).max else np.int64)
@@ -47,7 +47,7 @@ class NeighborGraph:
 
     Attributes
     ----------
-    indices : (N, k) int32 (int64 past 2^31 - 1 descriptors, :func:`index_dtype`)
+    indices : (N, k) int32 (int64 from 2^31 - 1 descriptors on, :func:`index_dtype`)
         Neighbours of each descriptor, nearest first, itself excluded; -1 where fewer exist.
     distances : (N, k) float32
         Euclidean distances to them (inf where the index is -1).
@@ -336,7 +336,7 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
 
     Returns
     -------
-    indices (Q, k) int32 (int64 for rows past 2^31 - 1, :func:`index_dtype`),
+    indices (Q, k) int32 (:func:`index_dtype` of the largest member row + 1),
     distances (Q, k) float32, distinctiveness (Q,) float32
         For the queries in the order of ``cell_queries``; neighbours as collection rows;
         inf where no neighbour (or no same-image descriptor) is listed.

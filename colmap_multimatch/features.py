@@ -56,21 +56,6 @@ class UnitRows:
         return full if dtype is None else full.astype(dtype, copy=False)
 
 
-#: Pairs per block of :func:`pair_distances` (two float32 blocks of SIFT rows: 256 MiB).
-_PAIR_ROWS = 1 << 18
-
-
-def pair_distances(descriptors, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(M,) float32 squared distances between the descriptor rows a[i] and b[i] (the unit
-    rows of :class:`UnitRows`, or the rows of an array), in blocks of bounded memory."""
-    out = np.empty(len(a), np.float32)
-    for start in range(0, len(a), _PAIR_ROWS):
-        stop = start + _PAIR_ROWS
-        difference = descriptors[a[start:stop]] - descriptors[b[start:stop]]
-        out[start:stop] = np.einsum("ij,ij->i", difference, difference)
-    return out
-
-
 @dataclass(frozen=True)
 class FeatureSet:
     """All features of a collection of images.

@@ -18,8 +18,8 @@ import numpy as np
 
 from . import _pages, _signals, cluster, game, geometry, guided
 from . import database as db
-from .features import FeatureSet, pair_distances
-from .neighbors import knn_graph, thread_limit
+from .features import FeatureSet
+from .neighbors import knn_graph, pair_distances, thread_limit
 from .options import Method, MultiMatchOptions
 from .quickmatch import extend_tracks, quickmatch
 from .tracks import (

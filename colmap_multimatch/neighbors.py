@@ -61,6 +61,49 @@ class NeighborGraph:
     distinctiveness: np.ndarray
 
 
+#: Pairs per block of :func:`pair_distances` on float rows (two float32 blocks of SIFT rows:
+#: 256 MiB).
+_PAIR_ROWS = 1 << 18
+
+
+def pair_distances(descriptors, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(M,) float32 squared distances between the unit descriptor rows a[i] and b[i].
+
+    ``descriptors`` is a :class:`~colmap_multimatch.features.UnitRows` (rows as stored,
+    uint8 for SIFT: integer sums, no float copy of the rows) or an (N, D) float array of
+    rows (read in blocks of bounded memory)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if isinstance(descriptors, UnitRows) and descriptors.raw.dtype.kind in "ui":
+        out = np.empty(a.size, np.float32)
+        if a.size:
+            _stored_pair_distances(descriptors.raw, descriptors.norms.reshape(-1), a, b, out)
+        return out
+    out = np.empty(len(a), np.float32)
+    for start in range(0, len(a), _PAIR_ROWS):
+        stop = start + _PAIR_ROWS
+        difference = descriptors[a[start:stop]] - descriptors[b[start:stop]]
+        out[start:stop] = np.einsum("ij,ij->i", difference, difference)
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _stored_pair_distances(raw, norms, a, b, out):
+    """|x/|x| - y/|y||^2 of integer rows x = raw[a[i]], y = raw[b[i]] with their ``norms``
+    (1 for an all-zero row, as :class:`UnitRows` divides): the dot products and squared
+    norms summed exactly in int64, the rest in float64."""
+    for i in numba.prange(a.shape[0]):
+        x, y = a[i], b[i]
+        xx, yy, xy = np.int64(0), np.int64(0), np.int64(0)
+        for d in range(raw.shape[1]):
+            p, q = np.int64(raw[x, d]), np.int64(raw[y, d])
+            xx += p * p
+            yy += q * q
+            xy += p * q
+        nx, ny = np.float64(norms[x]), np.float64(norms[y])
+        value = xx / (nx * nx) + yy / (ny * ny) - 2.0 * xy / (nx * ny)
+        out[i] = max(value, 0.0)
+
+
 @contextlib.contextmanager
 def thread_limit(num_threads: int):
     """Every thread pool the matcher computes on at ``num_threads`` inside (-1: as they are):

@@ -443,3 +443,28 @@ def test_the_in_process_join_on_threads_finds_the_one_thread_graph():
     np.testing.assert_array_equal(pooled.indices, alone.indices)
     np.testing.assert_array_equal(pooled.distances, alone.distances)
     np.testing.assert_array_equal(pooled.distinctiveness, alone.distinctiveness)
+
+
+def test_pair_distances_of_stored_rows_are_those_of_the_unit_rows():
+    """pair_distances on uint8 rows as stored (integer sums, no float copy) gives the squared
+    distances of their float32 unit rows, an all-zero row (norm 1) included; float rows go
+    through the blocked path."""
+    from colmap_multimatch.neighbors import pair_distances
+
+    rng = np.random.default_rng(5)
+    raw = rng.integers(0, 256, (300, 128)).astype(np.uint8)
+    raw[:50] = raw[50:100] // 3 + rng.integers(0, 4, (50, 128)).astype(np.uint8)  # near pairs
+    raw[7] = 0
+    rows = stored_rows(raw)
+    unit = np.asarray(rows)
+    a = rng.integers(0, 300, 5000)
+    b = rng.integers(0, 300, 5000)
+    a[:50], b[:50] = np.arange(50), np.arange(50, 100)
+    a[50], b[50], a[51], b[51] = 7, 8, 9, 9  # the zero row; a row and itself
+    expected = ((unit[a].astype(np.float64) - unit[b]) ** 2).sum(axis=1)
+    got = pair_distances(rows, a, b)
+    assert got.dtype == np.float32 and got.shape == (5000,)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+    assert got[51] == 0.0 and abs(got[50] - 1.0) < 1e-6  # |0 - y/|y||^2 = 1
+    np.testing.assert_allclose(pair_distances(unit, a, b), expected, rtol=1e-5, atol=1e-6)
+    assert pair_distances(rows, a[:0], b[:0]).shape == (0,)

@@ -72,8 +72,10 @@ def pair_distances(descriptors, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ``descriptors`` is a :class:`~colmap_multimatch.features.UnitRows` (rows as stored,
     uint8 for SIFT: integer sums, no float copy of the rows) or an (N, D) float array of
     rows (read in blocks of bounded memory)."""
-    a, b = np.asarray(a), np.asarray(b)
     if isinstance(descriptors, UnitRows) and descriptors.raw.dtype.kind in "ui":
+        # One index type (track edges are int64, k-NN list entries int32): one kernel
+        # signature to compile and load, not one per mix.
+        a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
         out = np.empty(a.size, np.float32)
         if a.size:
             _stored_pair_distances(descriptors.raw, descriptors.norms.reshape(-1), a, b, out)

@@ -44,7 +44,7 @@ import math
 import numba
 import numpy as np
 
-from .neighbors import index_dtype
+from .neighbors import index_dtype, unit_distance2
 from .tracks import top_pairs_per_image
 
 #: Image pairs per kernel call (bounded per-call output: their queries).
@@ -52,16 +52,6 @@ _PAIRS_PER_BATCH = 512
 #: Rings of distance from the epipole of :func:`_band_index` (each sqrt(2) nearer than the
 #: last; the last ring takes the rest).
 _NUM_RINGS = 24
-
-
-@numba.njit(cache=True)
-def _distance2(raw, norms, a, other, other_norms, b):
-    """Squared distance of the unit descriptors of row a of (raw, norms) and row b of
-    (other, other_norms) (uint8 rows: an exact integer dot product)."""
-    dot = raw[a, 0] * other[b, 0] * 0  # the accumulator's type: int64 for uint8 rows (exact)
-    for d in range(raw.shape[1]):
-        dot += raw[a, d] * other[b, d]
-    return max(2.0 - 2.0 * np.float64(dot) / (norms[a] * other_norms[b]), 0.0)
 
 
 @numba.njit(cache=True)
@@ -259,7 +249,7 @@ def _nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
                                 sorted_points[t, 0], sorted_points[t, 1], max_error):
                     continue
                 b = rows[t]
-                d = _distance2(raw, norms, a, sorted_raw, sorted_norms, t)
+                d = unit_distance2(raw, norms, a, sorted_raw, sorted_norms, t)
                 if d < d1 or (d == d1 and b < best):
                     d2 = d1
                     best, d1 = b, d

@@ -88,22 +88,29 @@ def pair_distances(descriptors, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+@numba.njit(cache=True)
+def unit_distance2(raw, norms, x, other, other_norms, y):
+    """|u - v|^2 of the unit rows u = raw[x] / norms[x] and v = other[y] / other_norms[y]
+    (a norm of 1 for an all-zero row, as :class:`UnitRows` divides): the dot product and
+    squared norms summed from the rows as stored, exactly in int64 for integer rows (float64
+    for float rows), the rest in float64. The one descriptor distance of track merging and
+    guided matching."""
+    zero = raw[x, 0] * np.int64(0)  # int64 for integer rows, float64 for float rows
+    xx, yy, xy = zero, zero, zero
+    for d in range(raw.shape[1]):
+        p, q = raw[x, d] + zero, other[y, d] + zero
+        xx += p * p
+        yy += q * q
+        xy += p * q
+    nx, ny = np.float64(norms[x]), np.float64(other_norms[y])
+    return max(xx / (nx * nx) + yy / (ny * ny) - 2.0 * xy / (nx * ny), 0.0)
+
+
 @numba.njit(cache=True, parallel=True)
 def _stored_pair_distances(raw, norms, a, b, out):
-    """|x/|x| - y/|y||^2 of integer rows x = raw[a[i]], y = raw[b[i]] with their ``norms``
-    (1 for an all-zero row, as :class:`UnitRows` divides): the dot products and squared
-    norms summed exactly in int64, the rest in float64."""
+    """:func:`unit_distance2` of the rows a[i] and b[i], for each i."""
     for i in numba.prange(a.shape[0]):
-        x, y = a[i], b[i]
-        xx, yy, xy = np.int64(0), np.int64(0), np.int64(0)
-        for d in range(raw.shape[1]):
-            p, q = np.int64(raw[x, d]), np.int64(raw[y, d])
-            xx += p * p
-            yy += q * q
-            xy += p * q
-        nx, ny = np.float64(norms[x]), np.float64(norms[y])
-        value = xx / (nx * nx) + yy / (ny * ny) - 2.0 * xy / (nx * ny)
-        out[i] = max(value, 0.0)
+        out[i] = unit_distance2(raw, norms, a[i], raw, norms, b[i])
 
 
 @contextlib.contextmanager

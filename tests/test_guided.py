@@ -155,9 +155,12 @@ def test_the_band_search_finds_what_testing_every_feature_finds_wherever_the_epi
                                                            image_a, 1 - image_a)
                                for b in other])
             band = other[errors <= max_error]
-            dots = (raw[band].astype(np.int64) * raw[a].astype(np.int64)).sum(1)
-            d = np.maximum(2.0 - 2.0 * dots.astype(np.float64) / (norms[a] * norms[band]),
-                           0.0)
+            # neighbors.unit_distance2's operations, in its order: the very same floats
+            rows = raw.astype(np.int64)
+            xx, yy = (rows[a] ** 2).sum(), (rows[band] ** 2).sum(1)
+            xy = (rows[band] * rows[a]).sum(1)
+            d = np.maximum(xx / (norms[a] * norms[a]) + yy / (norms[band] * norms[band])
+                           - 2.0 * xy / (norms[a] * norms[band]), 0.0)
             best, d1, d2 = guided._nearest_in_band(a, f, image_a == 0, points, raw, norms,
                                                    max_error, indices[1 - image_a])
             if band.size == 0:

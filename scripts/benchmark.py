@@ -105,26 +105,20 @@ def stage_seconds(stdout: str) -> dict[str, float]:
     return {name: float(value) for name, value in re.findall(r"(\w+) ([0-9.]+) s", line)}
 
 
-def warm_up(args, options: dict) -> dict:
-    """Run each of our methods once, untimed in the table, on the first scene: numba compiles
-    its kernels on the first run after an install or a code change and caches them; the
-    table's runs are what a user waits for from then on. Returns the first runs' seconds
-    (the compile cost, reported beside the table)."""
-    scene = args.scenes[0]
-    features = extract(args.datasets / scene, args.cache_dir or args.work_dir,
-                       args.sift_peak_threshold)
-    first = {"scene": scene}
-    for method in args.methods:
+def warm_up(features: Path, methods: list[str], work_dir: Path, options: dict,
+            label: str) -> dict:
+    """Run each of our methods once on a copy of ``features``, untimed in the results: numba
+    compiles its kernels on the first run after an install or a code change and caches them;
+    the timed runs are what a user waits for from then on. Returns the first runs' seconds
+    (the compile cost, reported beside the results) under ``"scene": label``."""
+    first = {"scene": label}
+    for method in methods:
         if method == "exhaustive":
             continue
-        folder = args.work_dir / "warm_up" / method
-        shutil.rmtree(folder, ignore_errors=True)
-        folder.mkdir(parents=True)
-        shutil.copyfile(features, folder / "database.db")
-        first[method] = timed_process(matcher_command(method, folder / "database.db",
-                                                      options))[0]
+        folder = work_dir / "warm_up" / method
+        first[method] = match_copy(method, features, folder, options)[1]
         shutil.rmtree(folder)
-        print(f"first run of {method} on {scene} (numba compiling or loading its cache): "
+        print(f"first run of {method} on {label} (numba compiling or loading its cache): "
               f"{first[method]:.1f} s", flush=True)
     return first
 
@@ -236,7 +230,9 @@ def main(argv=None) -> int:
     pycolmap.logging.minloglevel = 2
     options = dict(item.split("=", 1) for item in args.option)
     results = []
-    first_runs = warm_up(args, options)
+    first_runs = warm_up(extract(args.datasets / args.scenes[0], args.cache_dir or args.work_dir,
+                                 args.sift_peak_threshold),
+                         args.methods, args.work_dir, options, args.scenes[0])
     print(ROW.format(*COLUMNS))
     for scene in args.scenes:
         scene_dir = args.datasets / scene

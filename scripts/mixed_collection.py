@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pycolmap  # noqa: E402
-from benchmark import SCENES, cross_scene_pairs, image_names, match_copy  # noqa: E402
+from benchmark import SCENES, cross_scene_pairs, image_names, match_copy, warm_up  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.evaluate import collection_scores  # noqa: E402
@@ -82,6 +82,7 @@ def main(argv=None) -> int:
     if args.alone and args.alone.exists():
         for row in json.loads(args.alone.read_text())["results"]:
             alone[(row["scene"], row["method"])] = row
+    first_runs = warm_up(features, args.methods, args.work_dir, options, "the collection")
     rows = []
     for method in args.methods:
         folder = args.work_dir / method
@@ -112,7 +113,8 @@ def main(argv=None) -> int:
                   f"{row['seconds_matching'] / base['seconds_matching']:.2f}x, mapping "
                   f"{row['seconds_mapping'] / base['seconds_mapping']:.2f}x")
     if args.output:
-        args.output.write_text(json.dumps({"rows": rows}, indent=2, default=str))
+        results = {"rows": rows, "first_runs": first_runs}
+        args.output.write_text(json.dumps(results, indent=2, default=str))
     return 0
 
 

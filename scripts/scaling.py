@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark import cross_scene_pairs, image_names, match_copy  # noqa: E402
+from benchmark import cross_scene_pairs, image_names, match_copy, warm_up  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.synthetic import (  # noqa: E402
@@ -82,6 +82,10 @@ def main(argv=None) -> int:
     rows = []
     header = ("images", "features", "method", "process s", "peak MiB", "precision", "recall",
               "verified precision", "verified recall", "cross-scene pairs")
+    # numba's compile on the first run after an install, untimed, on a small collection
+    smallest = min([*args.num_images, 100])
+    first_runs = warm_up(collection(args.work_dir, smallest, args), args.methods, args.work_dir,
+                         options, f"{smallest} images")
     print(" | ".join(header), flush=True)
     for n in args.num_images:
         source = collection(args.work_dir, n, args)
@@ -107,7 +111,8 @@ def main(argv=None) -> int:
             fits[method] = float(np.polyfit(x, y, 1)[0])
             print(f"{method}: time grows as (features)^{fits[method]:.2f}")
     if args.output:
-        args.output.write_text(json.dumps({"rows": rows, "exponents": fits}, indent=2))
+        results = {"rows": rows, "exponents": fits, "first_runs": first_runs}
+        args.output.write_text(json.dumps(results, indent=2))
     return 0
 
 

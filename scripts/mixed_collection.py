@@ -3,7 +3,8 @@
 
 The collection is ``<work>/images/<scene>/<image>`` (links to the shared files), extracted
 once with one camera per folder (``--ImageReader.single_camera_per_folder 1``, pycolmap's
-CameraMode.PER_FOLDER; full-size images as scripts/benchmark.py). Each matcher then runs on
+CameraMode.PER_FOLDER; full-size images as scripts/benchmark.py). Each of our methods runs
+once untimed first (numba's compile after an install: ``first_runs``). Each matcher then runs on
 its own copy as a user runs it (a child process, whole wall time, peak memory), followed by
 pycolmap's incremental mapping (timed; as ``reconstruct`` maps: each connected component
 of the verified view graph alone, each folder keeping at least its largest model,

@@ -8,8 +8,10 @@ descriptors with view-to-view noise, repeated structure, clutter) is written onc
 (``python -m colmap_multimatch matcher``, seeded ``pycolmap.match_exhaustive``): wall time
 from start to exit (COLMAP's verification included), peak memory, and the precision and
 recall of the written and of the verified matches against the ground truth. The exhaustive
-matcher runs only up to --exhaustive_max_images (its cost is quadratic). At the end, the
-growth exponent of our time in the number of features (least squares on log-log).
+matcher runs only up to --exhaustive_max_images (its cost is quadratic). Before the timed
+runs, each of our methods runs once untimed on the smallest collection (at most 100 images):
+numba's compile after an install (``first_runs`` in the JSON). At the end, the growth
+exponent of our time in the number of features (least squares on log-log).
 
     python scripts/scaling.py --num_images 100 300 1000 3000 --work_dir scaling_work
 """

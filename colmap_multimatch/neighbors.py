@@ -231,6 +231,10 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
 _BUCKETS = 512
 _PER_UNIT = np.float32(_BUCKETS / 4.0)
 _LOW_BITS = np.int64(0xFFFFFFFF)
+#: The histogram's last bucket as a float, for clamping before the conversion to an integer:
+#: converting inf (the query's own entry) gives int64's minimum, which indexed one past the
+#: histogram's end (numba's wraparound of a negative index).
+_TOP_BUCKET = np.float32(_BUCKETS)
 
 
 @numba.njit(cache=True, inline="always")
@@ -326,8 +330,8 @@ def _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_liste
             row_d[t] = d
             own = min(own, d if listed_images[t] == image else np.float32(np.inf))
         histogram[:] = 0
-        for t in range(num_listed):
-            histogram[min(np.int64(row_d[t] * _PER_UNIT), _BUCKETS)] += 1
+        for t in range(num_listed):  # clamped as a float: inf (itself) to _BUCKETS
+            histogram[np.int64(min(row_d[t] * _PER_UNIT, _TOP_BUCKET))] += 1
         total = 0
         last = _BUCKETS  # bucket _BUCKETS: itself (inf), never taken
         for b in range(_BUCKETS):

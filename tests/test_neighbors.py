@@ -468,3 +468,40 @@ def test_pair_distances_of_stored_rows_are_those_of_the_unit_rows():
     assert got[51] == 0.0 and abs(got[50] - 1.0) < 1e-6  # |0 - y/|y||^2 = 1
     np.testing.assert_allclose(pair_distances(unit, a, b), expected, rtol=1e-5, atol=1e-6)
     assert pair_distances(rows, a[:0], b[:0]).shape == (0,)
+
+
+_BOUNDS_CHECKED_JOIN = """
+import numpy as np
+from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
+from colmap_multimatch.neighbors import group_neighbours, knn_graph
+rng = np.random.default_rng(0)
+builder = FeatureSet.builder([300] * 8, 128, raw_dtype=np.uint8)  # rows as the reader keeps them
+for image in range(8):
+    builder.add(image, rng.integers(0, 120, (300, 128)).astype(np.uint8))
+fs = builder.build()
+options = NeighborOptions(num_neighbors=8, backend=NeighborBackend.IVF, ivf_reverse_edges=True)
+graph = knn_graph(fs.descriptors, fs.offsets, options, seed=0)
+block = np.asarray(fs.descriptors)[:600]  # float unit rows
+rows = np.arange(600)
+cells = (np.array([0, 250, 600]), np.array([0, 400, 900]))
+listed = np.r_[rows[:400], rows[100:]]
+for serial in (False, True):  # one cell per thread, and a pool's thread
+    group_neighbours(block, rows, rows // 300, rows, cells[0], listed, cells[1], 8,
+                     serial=serial)
+print("in bounds", int((graph.indices >= 0).sum()))
+"""
+
+
+def test_the_inverted_file_join_stays_in_its_arrays_bounds(tmp_path):
+    """numba checks no index unless told: compiled with NUMBA_BOUNDSCHECK=1 (in a cache of its
+    own), the join's kernels raise IndexError on any access outside an array. The query's own
+    entry (an infinite distance) once indexed one past the selection's histogram."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    child = subprocess.run([sys.executable, "-c", _BOUNDS_CHECKED_JOIN], env=env,
+                           capture_output=True, text=True, timeout=600)
+    assert child.returncode == 0, child.stderr[-3000:]
+    assert "in bounds" in child.stdout

@@ -235,6 +235,7 @@ _LOW_BITS = np.int64(0xFFFFFFFF)
 #: converting inf (the query's own entry) gives int64's minimum, which indexed one past the
 #: histogram's end (numba's wraparound of a negative index).
 _TOP_BUCKET = np.float32(_BUCKETS)
+_INF_BITS = np.uint32(0x7F800000)  # the bits of float32 inf
 
 
 @numba.njit(cache=True, inline="always")
@@ -275,12 +276,15 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
     listed descriptors are rows of the group's block (``member_ids`` maps them to the
     collection's); the results go to row ``query_start[c] + r`` of the outputs.
 
-    Per query: its squared distances to the listed in one pass, a histogram of them in
-    buckets, the entries of the buckets up to the one that reaches k (a superset of the k
-    nearest), and those sorted by (distance, position) as 64-bit keys: the float's bits
-    (non-negative: ordered as integers) above the position. The same lists as keeping a
-    sorted top k while scanning, in 0.65x its time on fountain-P11's groups and 0.76x on the
-    mixed collection's (docs/experiments.md)."""
+    Per query: its squared distances to the listed in one pass, a histogram of them (of
+    every 4th or 8th in a long list) in buckets, the entries of the buckets up to the one
+    that reaches k (a superset of the k nearest; in the rare case a sampled histogram's bound
+    keeps fewer, the full histogram's), and those sorted by (distance, position) as 64-bit
+    keys: the float's bits (non-negative: ordered as integers) above the position. The same
+    lists as keeping a sorted top k while scanning, in 0.65x its time on fountain-P11's
+    groups and 0.76x on the mixed collection's (docs/experiments.md); the sampled
+    histogram and the integer minimum for distinctiveness, 0.68x of that on the 100-image
+    synthetic collection's groups."""
     for c in numba.prange(query_start.shape[0] - 1):
         _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_listed,
                          listed_start, squared_norms, scale, image_of, member_ids, indices,
@@ -316,35 +320,48 @@ def _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_liste
     bits = row_d.view(np.uint32)
     keys = np.empty(num_listed, np.int64)
     histogram = np.zeros(_BUCKETS + 1, np.int32)
+    own_bits = np.empty(1, np.uint32)
+    own_float = own_bits.view(np.float32)
     for r in range(queries.shape[0]):
         query = queries[r]
         row = gram_start[c] + r * num_listed
         out = query_start[c] + r
         norm, image, query_scale = squared_norms[query], image_of[query], scale[query]
-        own = np.float32(np.inf)
-        for t in range(num_listed):
+        for t in range(num_listed):  # no reduction here: the loop vectorises
             d = max(norm + listed_norms[t]
                     - np.float32(2.0) * grams[row + t] * (query_scale * listed_scale[t]),
                     np.float32(0.0))
-            d = np.float32(np.inf) if listed[t] == query else d
-            row_d[t] = d
-            own = min(own, d if listed_images[t] == image else np.float32(np.inf))
-        histogram[:] = 0
-        for t in range(num_listed):  # clamped as a float: inf (itself) to _BUCKETS
-            histogram[np.int64(min(row_d[t] * _PER_UNIT, _TOP_BUCKET))] += 1
-        total = 0
-        last = _BUCKETS  # bucket _BUCKETS: itself (inf), never taken
-        for b in range(_BUCKETS):
-            total += histogram[b]
-            if total >= k:
-                last = b
-                break
-        limit = np.float32(last + 1) / _PER_UNIT  # exact: below it, bucket <= last
-        count = 0
+            row_d[t] = np.float32(np.inf) if listed[t] == query else d
+        # The nearest of its own image as the smallest bits (an integer minimum vectorises
+        # where a float one does not).
+        own = _INF_BITS
         for t in range(num_listed):
-            if row_d[t] < limit:
-                keys[count] = (np.int64(bits[t]) << 32) | t
-                count += 1
+            own = min(own, bits[t] if listed_images[t] == image else _INF_BITS)
+        # The histogram of every step-th entry first: its bucket where about k / step + 3
+        # sigma are reached bounds a superset of the k nearest nearly always; else (count
+        # under k) the histogram of every entry, whose bound always holds.
+        step = 8 if num_listed >= 128 * k else (4 if num_listed >= 32 * k else 1)
+        while True:
+            histogram[:] = 0
+            for t in range(0, num_listed, step):  # clamped as a float: inf (itself) to the top
+                histogram[np.int64(min(row_d[t] * _PER_UNIT, _TOP_BUCKET))] += 1
+            need = k if step == 1 else k // step + 3 * int(math.sqrt(k / step)) + 2
+            total = 0
+            last = _BUCKETS  # bucket _BUCKETS: itself (inf), never taken
+            for b in range(_BUCKETS):
+                total += histogram[b]
+                if total >= need:
+                    last = b
+                    break
+            limit = np.float32(last + 1) / _PER_UNIT  # exact: below it, bucket <= last
+            count = 0
+            for t in range(num_listed):
+                if row_d[t] < limit:
+                    keys[count] = (np.int64(bits[t]) << 32) | t
+                    count += 1
+            if count >= k or step == 1:
+                break
+            step = 1
         if count > k:
             _select_smallest(keys, count, k)
             count = k
@@ -363,7 +380,8 @@ def _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_liste
             else:
                 distances[out, u] = np.inf
                 indices[out, u] = -1
-        distinctiveness[out] = math.sqrt(own) if own < np.inf else np.inf
+        own_bits[0] = own
+        distinctiveness[out] = math.sqrt(own_float[0]) if own < _INF_BITS else np.inf
 
 
 def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.ndarray,

@@ -424,6 +424,26 @@ def _min_num_inliers(verification_options) -> int:
     return int((verification_options or pycolmap.TwoViewGeometryOptions()).min_num_inliers)
 
 
+def numba_cache_cold(kernels) -> bool:
+    """Whether numba's cache holds machine code for none of ``kernels`` (numba dispatchers
+    with ``cache=True``) for their current source: a fresh install, or changed sources, where
+    the first calls compile (the README gives the first run's time). False where numba's
+    cache cannot be read this way (nothing to warn about then)."""
+    try:
+        return not any(kernel._cache._cache_file._load_index() for kernel in kernels)
+    except Exception:  # numba's private cache API moved: say nothing rather than fail
+        return False
+
+
+def _method_kernels(method: Method) -> list:
+    """Kernels that every run of the method calls (geometry's with the epipolar gate)."""
+    from .quickmatch import _break_tree
+
+    if method == Method.GAME:
+        return [game.dynamics._replicator_batch, geometry._nearest_per_image]
+    return [_break_tree, geometry._nearest_per_image]
+
+
 def match_database(database_path: str | os.PathLike, options: MultiMatchOptions | None = None,
                    verification_options=None) -> MatchSummary:
     """Match all images of a COLMAP database at once and write the tracks back.
@@ -479,6 +499,9 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         logger.info("read %d features from %d images", features.num_features,
                     features.num_images)
 
+        if numba_cache_cold(_method_kernels(options.method)):
+            logger.warning("first run since install: numba compiles the matcher's kernels "
+                           "once (about a minute); later runs load them in under a second")
         logger.info("stage: neighbors")
         start = time.perf_counter()
         with tqdm(total=features.num_images + 1, desc="nearest neighbours", unit="image",

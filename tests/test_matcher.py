@@ -380,3 +380,51 @@ def test_num_threads_limits_every_pool_during_the_match_and_restores_them(tmp_pa
         assert _thread_counts() == before
         written.append(as_sets(read_raw_pairs(scene.database_path)))
     assert written[0] == written[1] and written[0]
+
+
+_CACHE_CHECK = """
+import sys
+sys.path.insert(0, sys.argv[1])
+import tiny_kernel
+from colmap_multimatch.matcher import numba_cache_cold
+before = numba_cache_cold([tiny_kernel.twice])
+tiny_kernel.twice(3)
+print(before, numba_cache_cold([tiny_kernel.twice]))
+"""
+
+
+def test_numba_cache_cold_tells_a_fresh_cache_from_a_filled_one(tmp_path):
+    """A kernel never compiled (an empty NUMBA_CACHE_DIR) is cold; once called, cached, in
+    that process and the next; after its source changes, cold again."""
+    import os
+    import subprocess
+    import sys
+
+    source = tmp_path / "tiny_kernel.py"
+    source.write_text("import numba\n\n@numba.njit(cache=True)\ndef twice(x):\n    return 2 * x\n")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+
+    def run():
+        child = subprocess.run([sys.executable, "-c", _CACHE_CHECK, str(tmp_path)], env=env,
+                               capture_output=True, text=True, timeout=300)
+        assert child.returncode == 0, child.stderr[-2000:]
+        return child.stdout.split()
+
+    assert run() == ["True", "False"]
+    assert run() == ["False", "False"]
+    source.write_text("import numba\n\n@numba.njit(cache=True)\ndef twice(x):\n    return x + x\n")
+    os.utime(source, (1, 1))  # another stamp, whatever the file system's time resolution
+    assert run() == ["True", "False"]
+
+
+def test_a_first_run_says_that_numba_compiles_once(tmp_path, monkeypatch, caplog):
+    """The warning comes where a method's kernels are cold, and only then."""
+    match_database(make_synthetic_database(tmp_path / "first.db").database_path, options())
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="colmap_multimatch"):  # compiled by now: cached
+        match_database(make_synthetic_database(tmp_path / "warm.db").database_path, options())
+    assert "numba compiles" not in caplog.text
+    monkeypatch.setattr(matcher_module, "numba_cache_cold", lambda kernels: True)
+    with caplog.at_level("WARNING", logger="colmap_multimatch"):
+        match_database(make_synthetic_database(tmp_path / "cold.db").database_path, options())
+    assert "first run since install: numba compiles" in caplog.text

@@ -21,7 +21,7 @@ from . import database as db
 from .features import FeatureSet
 from .neighbors import knn_graph, pair_distances, thread_limit
 from .options import Method, MultiMatchOptions
-from .quickmatch import extend_tracks, quickmatch
+from .quickmatch import _break_tree, extend_tracks, quickmatch
 from .tracks import (
     check_tracks,
     drop_short_tracks,
@@ -437,8 +437,6 @@ def numba_cache_cold(kernels) -> bool:
 
 def _method_kernels(method: Method) -> list:
     """Kernels that every run of the method calls (geometry's with the epipolar gate)."""
-    from .quickmatch import _break_tree
-
     if method == Method.GAME:
         return [game.dynamics._replicator_batch, geometry._nearest_per_image]
     return [_break_tree, geometry._nearest_per_image]

@@ -16,8 +16,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import _pages, _signals, cluster, game, geometry, guided
+from . import _compile_ahead, _pages, _signals, cluster, game, geometry, guided
 from . import database as db
+from ._compile_ahead import numba_cache_cold
 from .features import FeatureSet
 from .neighbors import knn_graph, pair_distances, thread_limit
 from .options import Method, MultiMatchOptions
@@ -424,22 +425,21 @@ def _min_num_inliers(verification_options) -> int:
     return int((verification_options or pycolmap.TwoViewGeometryOptions()).min_num_inliers)
 
 
-def numba_cache_cold(kernels) -> bool:
-    """Whether numba's cache holds machine code for none of ``kernels`` (numba dispatchers
-    with ``cache=True``) for their current source: a fresh install, or changed sources, where
-    the first calls compile (the README gives the first run's time). False where numba's
-    cache cannot be read this way (nothing to warn about then)."""
-    try:
-        return not any(kernel._cache._cache_file._load_index() for kernel in kernels)
-    except Exception:  # numba's private cache API moved: say nothing rather than fail
-        return False
-
-
 def _method_kernels(method: Method) -> list:
     """Kernels that every run of the method calls (geometry's with the epipolar gate)."""
     if method == Method.GAME:
         return [game.dynamics._replicator_batch, geometry._nearest_per_image]
     return [_break_tree, geometry._nearest_per_image]
+
+
+def _compiles_ahead(options: MultiMatchOptions, features: FeatureSet, client) -> bool:
+    """Whether the run may compile guided matching's kernel in a second process
+    (:mod:`colmap_multimatch._compile_ahead`): in this process (on Dask the workers compile),
+    with guided matching on, over SIFT rows as stored (the argument types it compiles for)."""
+    geometry = options.effective().geometry
+    raw = getattr(features.descriptors, "raw", None)
+    return (options.compile_ahead and client is None and geometry.epipolar_gate
+            and geometry.guided_matching and raw is not None and raw.dtype == np.uint8)
 
 
 def match_database(database_path: str | os.PathLike, options: MultiMatchOptions | None = None,
@@ -486,7 +486,7 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     # kill anywhere before leaves the user's file as it was.
     with _pages.base_pages(), thread_limit(options.num_threads), \
             db.staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
-            cluster.connect(options.dask) as client:
+            cluster.connect(options.dask) as client, contextlib.ExitStack() as cleanup:
         staged = stage.path
         logger.info("stage: read")
         start = time.perf_counter()
@@ -500,6 +500,10 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         if numba_cache_cold(_method_kernels(options.method)):
             logger.warning("first run since install: numba compiles the matcher's kernels "
                            "once (about a minute); later runs load them in under a second")
+        # On a first run, guided matching's kernel compiles in a second process meanwhile.
+        ahead = _compile_ahead.start() if _compiles_ahead(options, features, client) else None
+        if ahead is not None:
+            cleanup.callback(ahead.stop)
         logger.info("stage: neighbors")
         start = time.perf_counter()
         with tqdm(total=features.num_images + 1, desc="nearest neighbours", unit="image",
@@ -530,6 +534,8 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
             neighbours = graph.indices if keep_lists else None
             del graph
             min_matches = 1 if gate is None else _min_num_inliers(verification_options)
+            if ahead is not None:
+                ahead.wait()  # its kernel is cached now: guided matching loads it
             labels, gate, first, second = _completed_tracks(
                 features, labels, gate, options, min_num_inliers=min_matches,
                 neighbours=neighbours, client=client)

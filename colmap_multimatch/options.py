@@ -517,6 +517,11 @@ class MultiMatchOptions(_Options):
                             "unless the verification options seed it; same seed, same result")
     progress: bool = _opt(True,
         "Progress bars on the stages that take time.")
+    compile_ahead: bool = _opt(True,
+        "On a first run (numba's cache without guided matching's kernel), compile that "
+        "kernel in a second process while this one compiles and runs the stages before it "
+        "(fountain-P11's first run: about 40 s -> 28 s; later runs load the cache and start "
+        "no process).")
 
     def check(self) -> None:
         _require(isinstance(self.method, Method), "method", self.method,

@@ -386,7 +386,7 @@ _CACHE_CHECK = """
 import sys
 sys.path.insert(0, sys.argv[1])
 import tiny_kernel
-from colmap_multimatch.matcher import numba_cache_cold
+from colmap_multimatch._compile_ahead import numba_cache_cold
 before = numba_cache_cold([tiny_kernel.twice])
 tiny_kernel.twice(3)
 print(before, numba_cache_cold([tiny_kernel.twice]))

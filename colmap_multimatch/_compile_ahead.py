@@ -1,0 +1,149 @@
+"""On a first run, guided matching's kernels compiled in a second process.
+
+numba compiles each kernel the first time a process calls it (and caches the machine code for
+later runs), on one core, under a lock that lets one thread of a process compile at a time.
+On a fresh install that is most of the first run: about 35 s of fountain-P11's 40 s, and
+guided matching's kernel (:func:`colmap_multimatch.guided._guided_batch`, with the band
+search it inlines) is about 15 s of it, compiled last. So where numba's cache has no code for
+that kernel, :func:`start` launches ``python -m colmap_multimatch._compile_ahead``: it calls
+:func:`colmap_multimatch.guided.guided_matches` on a two-image problem of the very argument
+types the matcher passes (SIFT as stored: uint8 rows), which compiles the kernel into the
+shared cache while the matcher compiles and runs the stages before guided matching on the
+other core. Before guided matching the matcher waits for it (:meth:`CompileAhead.wait`), and
+numba then loads the kernel from the cache instead of compiling it.
+
+The second process is only a head start: if it fails, or the matcher's arguments have other
+types (float descriptors), the matcher compiles the kernel itself, as without it. It writes
+nothing but numba's cache, it ends with the matcher (:meth:`CompileAhead.stop`, and on Linux
+when the matcher's process dies), and Ctrl-C reaches it with the rest of the process group.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+#: Longest wait for the second process before guided matching (it takes 15 to 25 s here);
+#: past it the matcher stops it and compiles the kernel itself.
+_MAX_WAIT_SECONDS = 300.0
+
+
+def numba_cache_cold(kernels) -> bool:
+    """Whether numba's cache holds machine code for none of ``kernels`` (numba dispatchers
+    with ``cache=True``) for their current source: a fresh install, or changed sources, where
+    the first calls compile (the README gives the first run's time). False where numba's
+    cache cannot be read this way (nothing to warn about then)."""
+    try:
+        return not any(kernel._cache._cache_file._load_index() for kernel in kernels)
+    except Exception:  # numba's private cache API moved: say nothing rather than fail
+        return False
+
+
+def tiny_guided_problem() -> dict:
+    """Arguments of :func:`colmap_multimatch.guided.guided_matches` for two images of eight
+    features each, typed as the matcher types them (points float64, uint8 rows with float32 norms
+    as :class:`~colmap_multimatch.features.UnitRows`, int64 offsets, bool queries, int32 k-NN
+    lists, a :class:`~colmap_multimatch.geometry.PairGeometry`)."""
+    import numpy as np
+
+    from .features import UnitRows
+    from .geometry import PairGeometry
+    from .neighbors import index_dtype
+
+    rng = np.random.default_rng(0)
+    count = 16
+    raw = rng.integers(0, 64, (count, 128)).astype(np.uint8)
+    norms = np.linalg.norm(raw.astype(np.float32), axis=1, keepdims=True)
+    skew = np.array([[0.0, -1.0, 0.5], [1.0, 0.0, -0.25], [-0.5, 0.25, 0.0]])
+    geometry = PairGeometry(num_images=2, keys=np.array([1], np.int64),
+                            fundamentals=skew[None].copy(), num_inliers=np.array([16], np.int64))
+    neighbours = np.full((count, 4), -1, index_dtype(count))
+    return dict(points=rng.uniform(0.0, 100.0, (count, 2)), descriptors=UnitRows(raw, norms),
+                offsets=np.array([0, 8, 16], np.int64), queries=np.ones(count, bool),
+                geometry=geometry, max_error=4.0, max_ratio=0.8, neighbours=neighbours,
+                max_listed=0, min_listed=-1, listed_on_band=True)
+
+
+class CompileAhead:
+    """The second process (see the module's docstring)."""
+
+    def __init__(self, process: subprocess.Popen) -> None:
+        self.process = process
+
+    def wait(self) -> None:
+        """Until the second process has ended (its kernel is then in numba's cache, or it
+        failed and the caller compiles it), at most ``_MAX_WAIT_SECONDS``; a signal
+        checkpoint every quarter second (the matcher defers signals around its stages)."""
+        from . import _signals
+
+        start = time.perf_counter()
+        while self.process.poll() is None and time.perf_counter() - start < _MAX_WAIT_SECONDS:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.process.wait(timeout=0.25)
+            _signals.checkpoint()
+        logger.info("guided matching's kernel compiled ahead (waited %.1f s for it)",
+                    time.perf_counter() - start)
+        self.stop()
+
+    def stop(self) -> None:
+        """End the second process if it still runs, and reap it."""
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        if self.process.returncode not in (0, -signal.SIGTERM):
+            logger.debug("compiling ahead ended with %s", self.process.returncode)
+
+
+def start() -> CompileAhead | None:
+    """Launch the second process where numba's cache holds no code for guided matching's
+    kernel; None where it does (or the process cannot start)."""
+    from . import guided
+
+    if not numba_cache_cold([guided._guided_batch]):
+        return None
+    # This very package (its folder first on the path): numba caches per source file.
+    package_root = str(Path(__file__).resolve().parent.parent)
+    path = os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))
+    try:
+        process = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.DEVNULL,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                   env={**os.environ, "PYTHONPATH": path})
+    except OSError as error:
+        logger.debug("compiling ahead not started: %s", error)
+        return None
+    return CompileAhead(process)
+
+
+def _end_with_parent() -> None:
+    """On Linux, SIGTERM when the process that started this one dies (however it dies)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except Exception:  # not Linux: the process ends when its compile does
+        pass
+
+
+def main() -> None:
+    _end_with_parent()
+    from . import guided
+
+    guided.guided_matches(**tiny_guided_problem())
+
+
+if __name__ == "__main__":
+    main()

@@ -5,7 +5,8 @@ later runs), on one core, under a lock that lets one thread of a process compile
 On a fresh install that is most of the first run: about 35 s of fountain-P11's 40 s, and
 guided matching's kernel (:func:`colmap_multimatch.guided._guided_batch`, with the band
 search it inlines) is about 15 s of it, compiled last. So where numba's cache has no code for
-that kernel, :func:`start` launches ``python -m colmap_multimatch._compile_ahead``: it calls
+that kernel, :func:`start` launches a second Python process (this module's :func:`main`,
+imported from this very package's folder): it calls
 :func:`colmap_multimatch.guided.guided_matches` on a two-image problem of the very argument
 types the matcher passes (SIFT as stored: uint8 rows), which compiles the kernel into the
 shared cache while the matcher compiles and runs the stages before guided matching on the
@@ -27,7 +28,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 logger = logging.getLogger(__name__)
 
@@ -113,13 +113,17 @@ def start() -> CompileAhead | None:
 
     if not numba_cache_cold([guided._guided_batch]):
         return None
-    # This very package (its folder first on the path): numba caches per source file.
-    package_root = str(Path(__file__).resolve().parent.parent)
-    path = os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))
+    # This very package, first on the child's path: numba caches per source file, and the
+    # working directory (first on the path of `python -m` or `-c`) may hold another copy
+    # (a checkout installed with `pip install .`, run from the checkout).
+    package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    source = guided._guided_batch.py_func.__code__.co_filename
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); "
+            "from colmap_multimatch._compile_ahead import main; main(sys.argv[2])")
     try:
-        process = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.DEVNULL,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                   env={**os.environ, "PYTHONPATH": path})
+        process = subprocess.Popen([sys.executable, "-c", code, package_root, source],
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.DEVNULL)
     except OSError as error:
         logger.debug("compiling ahead not started: %s", error)
         return None
@@ -138,10 +142,15 @@ def _end_with_parent() -> None:
         pass
 
 
-def main() -> None:
+def main(source: str | None = None) -> None:
+    """Compile guided matching's kernel into numba's cache. ``source``: the file the matcher's
+    kernel comes from; another copy of the package here (exit status 3) would fill another
+    cache entry, so nothing is compiled then."""
     _end_with_parent()
     from . import guided
 
+    if source is not None and guided._guided_batch.py_func.__code__.co_filename != source:
+        sys.exit(3)
     guided.guided_matches(**tiny_guided_problem())
 
 

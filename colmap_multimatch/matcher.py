@@ -499,7 +499,7 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
 
         if numba_cache_cold(_method_kernels(options.method)):
             logger.warning("first run since install: numba compiles the matcher's kernels "
-                           "once (about a minute); later runs load them in under a second")
+                           "once (about half a minute); later runs load them in under a second")
         # On a first run, guided matching's kernel compiles in a second process meanwhile.
         ahead = _compile_ahead.start() if _compiles_ahead(options, features, client) else None
         if ahead is not None:

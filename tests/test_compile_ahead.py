@@ -45,7 +45,9 @@ def test_the_tiny_problem_calls_the_kernel_with_the_matchers_argument_types(tmp_
 
 
 _CHILD = """
+import os, sys
 from colmap_multimatch import _compile_ahead, guided
+os.chdir(sys.argv[1])  # a folder with another colmap_multimatch: not the one to compile
 stopped = _compile_ahead.start()
 stopped.stop()  # at once: still importing, nothing compiled
 print(stopped.process.returncode, _compile_ahead.numba_cache_cold([guided._guided_batch]))
@@ -58,10 +60,15 @@ print(ahead.process.returncode, _compile_ahead.numba_cache_cold([guided._guided_
 
 def test_the_second_process_fills_numbas_cache_and_starts_only_where_it_is_cold(tmp_path):
     """In an empty NUMBA_CACHE_DIR: a second process stopped at once is reaped and leaves the
-    kernel cold; one waited for exits 0 with the kernel cached, and no third one starts."""
+    kernel cold; one waited for exits 0 with the kernel cached, and no third one starts. The
+    matcher's working directory holds another copy of the package (as where a checkout is
+    installed with `pip install .` and run from): the second process compiles the matcher's."""
+    decoy = tmp_path / "checkout" / "colmap_multimatch"
+    decoy.mkdir(parents=True)
+    (decoy / "__init__.py").write_text("raise SystemExit(7)\n")
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
-    child = subprocess.run([sys.executable, "-c", _CHILD], env=env, capture_output=True,
-                           text=True, timeout=900)
+    child = subprocess.run([sys.executable, "-c", _CHILD, str(decoy.parent)], env=env,
+                           capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert child.returncode == 0, child.stderr[-3000:]
     assert child.stdout.split() == [str(-15), "True", "0", "False", "True"]
 

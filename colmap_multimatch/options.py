@@ -520,7 +520,7 @@ class MultiMatchOptions(_Options):
     compile_ahead: bool = _opt(True,
         "On a first run (numba's cache without guided matching's kernel), compile that "
         "kernel in a second process while this one compiles and runs the stages before it "
-        "(fountain-P11's first run: about 40 s -> 28 s; later runs load the cache and start "
+        "(fountain-P11's first run: about 39 s -> 26 s; later runs load the cache and start "
         "no process).")
 
     def check(self) -> None:

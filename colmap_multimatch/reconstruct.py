@@ -199,7 +199,7 @@ def matcher_record(options: MultiMatchOptions, verification_options) -> dict:
     """The options that make the matches, as the workspace records them (effective ones:
     presets applied; what does not change the matches left out)."""
     matcher = options.effective().todict()
-    for key in ("overwrite", "progress", "num_threads", "busy_timeout"):
+    for key in ("overwrite", "progress", "num_threads", "busy_timeout", "compile_ahead"):
         matcher.pop(key, None)
     verification = (verification_options or pycolmap.TwoViewGeometryOptions()).todict()
     return {"matcher": matcher, "verification": verification}

@@ -111,7 +111,8 @@ def test_rerun_reuses_features_and_matches(reconstructed, box_scene, tmp_path):
     copy = shutil.copytree(workspace, tmp_path / "workspace")
     before = {t: read_raw_pairs(copy / "database.db", t) for t in ("matches",
                                                                    "two_view_geometries")}
-    report = reconstruct(box_scene / "images", copy, options=options())
+    # compile_ahead changes how the kernels compile, not the matches: no reason to redo them.
+    report = reconstruct(box_scene / "images", copy, options=options(compile_ahead=False))
     assert report.reused == ["features", "matches"]
     rewritten = json.loads((copy / "report.json").read_text())
     assert rewritten["reused"] == ["features", "matches"]

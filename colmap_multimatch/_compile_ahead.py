@@ -89,9 +89,13 @@ class CompileAhead:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 self.process.wait(timeout=0.25)
             _signals.checkpoint()
-        logger.info("guided matching's kernel compiled ahead (waited %.1f s for it)",
-                    time.perf_counter() - start)
+        waited = time.perf_counter() - start
         self.stop()
+        if self.process.returncode == 0:
+            logger.info("guided matching's kernel compiled ahead (waited %.1f s for it)", waited)
+        else:
+            logger.info("guided matching's kernel not compiled ahead (status %s after %.1f s): "
+                        "compiling it here", self.process.returncode, waited)
 
     def stop(self) -> None:
         """End the second process if it still runs, and reap it."""

@@ -228,9 +228,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument("--kills", type=int, default=36)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--work_dir", type=Path, default=None)
+    parser.add_argument("--work_dir", type=Path, default=None,
+                        help="where the throwaway folder is made (default: the system's "
+                             "temporary folder; made if missing)")
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args(argv)
+    if args.work_dir is not None:
+        args.work_dir.mkdir(parents=True, exist_ok=True)
     rng = random.Random(args.seed)
     with tempfile.TemporaryDirectory(prefix="fault-injection-", dir=args.work_dir) as folder:
         work = Path(folder)

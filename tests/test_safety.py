@@ -48,13 +48,14 @@ def _integrity(path: Path) -> str:
 
 def test_fault_injection_short_form(tmp_path):
     """The CI form of scripts/fault_injection.py: six kills (SIGKILL, SIGTERM, SIGINT on
-    the matcher and on reconstruct, at random moments); every check of every round holds."""
+    the matcher and on reconstruct, at random moments); every check of every round holds.
+    Its --work_dir need not exist yet."""
     spec = importlib.util.spec_from_file_location("fault_injection",
                                                   REPO / "scripts" / "fault_injection.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     output = tmp_path / "faults.json"
-    status = module.main(["--kills", "6", "--seed", "1", "--work_dir", str(tmp_path),
+    status = module.main(["--kills", "6", "--seed", "1", "--work_dir", str(tmp_path / "new"),
                           "--output", str(output)])
     rounds = json.loads(output.read_text())["rounds"]
     assert len(rounds) == 6

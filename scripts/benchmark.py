@@ -87,6 +87,14 @@ def matcher_command(method: str, database: Path, options: dict) -> list[str]:
             str(database), "--no_progress", "--method", method, *flags]
 
 
+def output_file(value: str) -> Path:
+    """An argparse type for a file a script writes when it ends: its folder is made now, so
+    that a missing folder cannot lose a long run's results at the last step."""
+    path = Path(value)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def extract(scene_dir: Path, cache: Path, peak_threshold: float | None = None) -> Path:
     """SIFT features of a scene (pycolmap's defaults: full size, one camera), cached."""
     features = cache / scene_dir.name / "features.db"
@@ -220,8 +228,9 @@ def main(argv=None) -> int:
                         help="matcher option as Section.name=value, e.g. QuickMatch.rho_edge=0.8")
     parser.add_argument("--repeats", type=int, default=1,
                         help="runs of every matcher per scene, in turn; the table gives medians")
-    parser.add_argument("--output", type=Path, default=None, help="write results as JSON here")
-    parser.add_argument("--markdown", type=Path, default=None,
+    parser.add_argument("--output", type=output_file, default=None,
+                        help="write results as JSON here")
+    parser.add_argument("--markdown", type=output_file, default=None,
                         help="write the results table as Markdown here (for the README)")
     args = parser.parse_args(argv)
     if not args.datasets.is_dir():

@@ -25,7 +25,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark import SCENES, extract, matcher_command, timed_process  # noqa: E402
+from benchmark import SCENES, extract, matcher_command, output_file, timed_process  # noqa: E402
 
 RUNS = {"in-process": {}, "dask 1 worker": {"Dask.num_workers": 1},
         "dask 2 workers": {"Dask.num_workers": 2}}
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--runs", nargs="+", choices=list(RUNS), default=list(RUNS),
                         help="which of the runs (at least two to compare; default all)")
-    parser.add_argument("--output", type=Path)
+    parser.add_argument("--output", type=output_file)
     args = parser.parse_args(argv)
     inputs = []
     if args.datasets and args.datasets.is_dir():

@@ -235,6 +235,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.work_dir is not None:
         args.work_dir.mkdir(parents=True, exist_ok=True)
+    if args.output is not None:  # before the run, not after it
+        args.output.parent.mkdir(parents=True, exist_ok=True)
     rng = random.Random(args.seed)
     with tempfile.TemporaryDirectory(prefix="fault-injection-", dir=args.work_dir) as folder:
         work = Path(folder)

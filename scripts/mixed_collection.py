@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pycolmap  # noqa: E402
-from benchmark import SCENES, cross_scene_pairs, image_names, match_copy, warm_up  # noqa: E402
+from benchmark import SCENES, cross_scene_pairs, image_names, match_copy, output_file, warm_up  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.evaluate import collection_scores  # noqa: E402
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
                         help="a scripts/benchmark.py JSON: the scenes' figures when alone")
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value, e.g. QuickMatch.max_hops=3")
-    parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("--output", type=output_file, default=None)
     args = parser.parse_args(argv)
     options = dict(item.split("=", 1) for item in args.option)
     if not args.datasets.is_dir():

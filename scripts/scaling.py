@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark import cross_scene_pairs, image_names, match_copy, warm_up  # noqa: E402
+from benchmark import cross_scene_pairs, image_names, match_copy, output_file, warm_up  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.synthetic import (  # noqa: E402
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     parser.add_argument("--work_dir", type=Path, default=Path("scaling_work"))
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value")
-    parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("--output", type=output_file, default=None)
     args = parser.parse_args(argv)
     options = dict(item.split("=", 1) for item in args.option)
     rows = []

@@ -1,5 +1,6 @@
-"""scripts/heldout_scenes.py: a variant holds the kept images (links, not copies) and the
-scene's ground truth cut to them, readable by pycolmap as the benchmark reads it."""
+"""The measuring scripts: heldout_scenes.py's variants hold the kept images (links, not
+copies) and the scene's ground truth cut to them, readable by pycolmap as the benchmark reads
+it; the benchmark scripts make their result files' folders before they run."""
 
 import subprocess
 import sys
@@ -73,3 +74,19 @@ def test_an_existing_variant_is_not_overwritten_and_a_missing_scene_is_skipped(t
     assert result.returncode == 0
     assert "fountain-P11 not in" in result.stderr
     assert not (out / "fountain-P11-every2").exists()
+
+
+def test_the_scripts_make_the_folder_of_their_results_file_before_they_run(tmp_path):
+    """benchmark.py (and scaling.py, mixed_collection.py, dask_check.py, which take its
+    argparse type) makes --output's and --markdown's folder when it parses them, so a
+    missing folder cannot lose a long run's results when they are written at the end."""
+    output, markdown = tmp_path / "a" / "b" / "r.json", tmp_path / "c" / "t.md"
+    result = subprocess.run([sys.executable, str(REPO / "scripts" / "benchmark.py"),
+                             "--datasets", str(tmp_path / "no-datasets"), "--output",
+                             str(output), "--markdown", str(markdown)],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "nothing to benchmark" in result.stderr
+    assert output.parent.is_dir() and markdown.parent.is_dir()
+    for script in ("scaling.py", "mixed_collection.py", "dask_check.py"):
+        assert "type=output_file" in (REPO / "scripts" / script).read_text()

@@ -135,8 +135,16 @@ def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
                              "descriptors: run feature extraction first (colmap feature_extractor)")
         builder = None
         focal_lengths = []
+        kinds = set()
         for index, image in enumerate(kept):
-            image_descriptors = np.asarray(database.read_descriptors(image.image_id).data)
+            stored = database.read_descriptors(image.image_id)
+            kinds.add(stored.type)
+            if len(kinds) > 1:
+                raise ValueError(f"descriptors of mixed extractors in {name!r}: "
+                                 f"{' and '.join(sorted(k.name for k in kinds))} (image "
+                                 f"{image.name!r}); extract all images' features with one "
+                                 "extractor")
+            image_descriptors = descriptor_rows(stored)
             if builder is None:
                 # SIFT's uint8 rows stay uint8 (a quarter of float32), normalised on use.
                 builder = FeatureSet.builder(
@@ -165,10 +173,21 @@ def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
                          focal_lengths=focal_lengths)
 
 
+def descriptor_rows(descriptors: pycolmap.FeatureDescriptors) -> np.ndarray:
+    """One image's descriptors as the matcher compares them. SIFT's uint8 rows as stored (and
+    the rows of a database that records no extractor); learned descriptors (ALIKED, LoMa),
+    which COLMAP stores as the bytes of their float32 rows, as those float32 rows: read as
+    bytes, a 128-D ALIKED row would be 512 meaningless uint8 values."""
+    if descriptors.type in (pycolmap.FeatureExtractorType.SIFT,
+                            pycolmap.FeatureExtractorType.UNDEFINED):
+        return np.asarray(descriptors.data)
+    return np.asarray(descriptors.to_float().data)
+
+
 def _raise_mixed_dimensions(database, kept, name: str):
     dims: dict[int, list[str]] = {}
     for image in kept:
-        dim = int(np.asarray(database.read_descriptors(image.image_id).data).shape[1])
+        dim = int(descriptor_rows(database.read_descriptors(image.image_id)).shape[1])
         dims.setdefault(dim, []).append(image.name)
     found = "; ".join(f"{dim}-D in {len(names)} images (e.g. {names[0]!r})"
                       for dim, names in sorted(dims.items()))

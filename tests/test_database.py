@@ -151,6 +151,70 @@ def test_database_with_mixed_descriptor_dimensions(tmp_path):
     assert read_raw_pairs(path) == {}
 
 
+def _as_learned_descriptors(path, kind=pycolmap.FeatureExtractorType.ALIKED_N32, images=None):
+    """Rewrite the database's descriptors as a learned extractor's: float32 unit rows, which
+    COLMAP stores as their bytes (4 per value). The unit rows per image, as written."""
+    database = pycolmap.Database.open(str(path))
+    written = {}
+    try:
+        stored = {image.image_id: database.read_descriptors(image.image_id)
+                  for image in database.read_all_images()}
+        database.clear_descriptors()
+        for image_id, descriptors in stored.items():
+            if images is None or image_id in images:
+                rows = np.asarray(descriptors.data, np.float32)
+                rows /= np.maximum(np.linalg.norm(rows, axis=1, keepdims=True), 1e-12)
+                descriptors = pycolmap.FeatureDescriptors.from_float(
+                    pycolmap.FeatureDescriptorsFloat(kind, np.ascontiguousarray(rows)))
+                written[image_id] = rows
+            database.write_descriptors(image_id, descriptors)
+    finally:
+        database.close()
+    return written
+
+
+def test_learned_descriptors_are_read_as_their_float_rows_and_matched_as_sift_is(tmp_path):
+    """ALIKED's (and LoMa's) descriptors are stored as the bytes of float32 rows: read as
+    float rows (128-D), not as 512 uint8 values, they match as the same rows stored as SIFT's
+    uint8 do."""
+    sift = make_synthetic_database(tmp_path / "sift.db", seed=3).database_path
+    learned = tmp_path / "aliked.db"
+    shutil.copy(sift, learned)
+    rows = _as_learned_descriptors(learned)
+    database = pycolmap.Database.open(str(learned))
+    assert np.asarray(database.read_descriptors(1).data).shape[1] == 4 * 128  # as bytes
+    database.close()
+    features = read_feature_set(learned)
+    assert features.descriptors.shape[1] == 128
+    for index, image_id in enumerate(features.image_ids):
+        start, stop = features.offsets[index], features.offsets[index + 1]
+        assert np.allclose(np.asarray(features.descriptors[start:stop]), rows[int(image_id)],
+                           atol=1e-6)
+    match_database(sift, options())
+    match_database(learned, options())
+    ours, reference = as_sets(read_raw_pairs(learned)), as_sets(read_raw_pairs(sift))
+    same = sum(len(ours.get(pair, set()) & matches) for pair, matches in reference.items())
+    total = sum(len(matches) for matches in reference.values())
+    assert total > 0 and same >= 0.95 * total
+    assert sum(len(matches) for matches in ours.values()) <= 1.05 * total
+
+
+def test_descriptors_of_two_extractors_are_refused(tmp_path):
+    path = tmp_path / "mixed.db"
+    synthesize(path, num_frames=3)
+    database = pycolmap.Database.open(str(path))
+    database.clear_matches()
+    database.clear_two_view_geometries()
+    database.close()
+    _as_learned_descriptors(path, images={2})
+    for call in (lambda: match_database(path, options()), lambda: read_feature_set(path)):
+        with pytest.raises(ValueError) as info:
+            call()
+        message = message_without(info.value, path)
+        assert "ALIKED_N32" in message and "SIFT" in message, message
+    assert read_raw_pairs(path) == {}
+
+
 @pytest.mark.parametrize("defect", ["no descriptors", "count mismatch"])
 def test_images_without_usable_descriptors_are_skipped(tmp_path, defect):
     scene = make_synthetic_database(tmp_path / "skip.db")

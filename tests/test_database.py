@@ -200,12 +200,7 @@ def test_learned_descriptors_are_read_as_their_float_rows_and_matched_as_sift_is
 
 
 def test_descriptors_of_two_extractors_are_refused(tmp_path):
-    path = tmp_path / "mixed.db"
-    synthesize(path, num_frames=3)
-    database = pycolmap.Database.open(str(path))
-    database.clear_matches()
-    database.clear_two_view_geometries()
-    database.close()
+    path = make_synthetic_database(tmp_path / "mixed.db", num_frames=3).database_path
     _as_learned_descriptors(path, images={2})
     for call in (lambda: match_database(path, options()), lambda: read_feature_set(path)):
         with pytest.raises(ValueError) as info:

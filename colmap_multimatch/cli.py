@@ -37,7 +37,9 @@ logger = logging.getLogger("colmap_multimatch")
 _SECTIONS, _MOVED = SECTIONS, MOVED_FLAGS
 #: COLMAP's names for the top-level options, accepted beside ours.
 _ALIASES = {"skip_geometric_verification": ["--FeatureMatching.skip_geometric_verification"],
-            "num_threads": ["--FeatureMatching.num_threads"]}
+            "num_threads": ["--FeatureMatching.num_threads", "--SiftMatching.num_threads"]}
+#: COLMAP 3's names of FeatureMatching fields (SiftMatching.*), accepted beside COLMAP 4's.
+_COLMAP3_MATCHING = ("use_gpu", "gpu_index", "guided_matching", "max_num_matches")
 #: TwoViewGeometryOptions fields taken from the command line (ransac ones flattened, as COLMAP).
 _TWO_VIEW_FIELDS = ["min_num_inliers", "min_E_F_inlier_ratio", "max_H_inlier_ratio",
                     "detect_watermark", "multiple_models", "force_H_use", "compute_relative_pose"]
@@ -93,6 +95,63 @@ def _add_matcher_options(parser: argparse.ArgumentParser, exclude=("progress",))
                    getattr(two_view.ransac, name))
 
 
+def _add_colmap_matching_flags(parser) -> None:
+    """``colmap exhaustive_matcher``'s own flags, so that its command line runs unchanged:
+    --FeatureMatching.* (num_threads and skip_geometric_verification are ours too),
+    --SiftMatching.* and --ExhaustiveMatching.block_size, each typed as pycolmap's option.
+    The matcher takes them as pycolmap's options (matcher.from_colmap_options), and warns
+    that those which tune a pair-by-pair matcher are ignored."""
+    import pycolmap
+
+    group = parser.add_argument_group(
+        "COLMAP's exhaustive_matcher flags (accepted so its command lines run unchanged; "
+        "those tuning its pair-by-pair matcher are ignored with a warning)")
+    matching = pycolmap.FeatureMatchingOptions()
+    for name in matching.todict():
+        if name in ("num_threads", "skip_geometric_verification", "sift"):
+            continue
+        aliases = [f"--SiftMatching.{name}"] if name in _COLMAP3_MATCHING else []
+        _add_colmap_flag(group, f"--FeatureMatching.{name}", f"colmap:matching.{name}",
+                         getattr(matching, name), aliases)
+    for name in matching.sift.todict():
+        _add_colmap_flag(group, f"--SiftMatching.{name}", f"colmap:matching.sift.{name}",
+                         getattr(matching.sift, name))
+    _add_colmap_flag(group, "--ExhaustiveMatching.block_size", "colmap:pairing.block_size",
+                     pycolmap.ExhaustivePairingOptions().block_size)
+
+
+def _add_colmap_flag(group, flag: str, dest: str, default, aliases=()) -> None:
+    if isinstance(default, (bool, int, float, str)):
+        _add_field(group, flag, dest, default, aliases=aliases)
+    else:  # a pybind11 enum (FeatureMatching.type)
+        group.add_argument(flag, *aliases, dest=dest, default=None,
+                           choices=list(type(default).__members__),
+                           help=f"(default {default.name})")
+
+
+def _colmap_options_from_args(args) -> dict:
+    """match_database's matching_options / pairing_options from COLMAP's flags (only those
+    given; none if no flag was)."""
+    import pycolmap
+
+    made = {}
+    for dest, value in vars(args).items():
+        if value is None or not dest.startswith("colmap:"):
+            continue
+        kind, *parents, name = dest.split(":", 1)[1].split(".")
+        key = f"{kind}_options"
+        if key not in made:
+            made[key] = (pycolmap.FeatureMatchingOptions() if kind == "matching"
+                         else pycolmap.ExhaustivePairingOptions())
+        target = made[key]
+        for parent in parents:
+            target = getattr(target, parent)
+        current = getattr(target, name)
+        setattr(target, name, type(current).__members__[value]
+                if hasattr(type(current), "__members__") else _coerce(current, value))
+    return made
+
+
 def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
     import pycolmap
 
@@ -102,7 +161,7 @@ def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
         if value is None or ":" not in dest:
             continue
         kind, path = dest.split(":", 1)
-        if kind == "ext":  # _extraction_from_args
+        if kind in ("ext", "colmap"):  # _extraction_from_args, _colmap_options_from_args
             continue
         if kind == "deprecated":
             logger.warning("--%s does nothing for %s and will be removed in 0.3%s", path,
@@ -127,7 +186,8 @@ def _cmd_matcher(args) -> int:
     from .matcher import match_database
 
     options, two_view = _options_from_args(args)
-    summary = match_database(args.database_path, options, verification_options=two_view)
+    summary = match_database(args.database_path, options, verification_options=two_view,
+                             **_colmap_options_from_args(args))
     print(summary.summary())
     return 0
 
@@ -213,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
     matcher.add_argument("--database_path", required=True, type=Path)
     matcher.add_argument("--no_progress", action="store_true", help="no progress bars")
     _add_matcher_options(matcher)
+    _add_colmap_matching_flags(matcher)
     matcher.set_defaults(run=_cmd_matcher)
 
     mapper = commands.add_parser("mapper",

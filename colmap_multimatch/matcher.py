@@ -442,8 +442,67 @@ def _compiles_ahead(options: MultiMatchOptions, features: FeatureSet, client) ->
             and geometry.guided_matching and raw is not None and raw.dtype == np.uint8)
 
 
+#: pycolmap.FeatureMatchingOptions fields that mean the same here (MultiMatchOptions' name).
+_COLMAP_MATCHING_FIELDS = ("num_threads", "skip_geometric_verification")
+
+
+def _changed_fields(given: dict, default: dict, prefix: str = "") -> list[str]:
+    """The dotted names of the fields of ``given`` (a pycolmap ``todict()``) that differ
+    from ``default``'s."""
+    changed = []
+    for key, value in given.items():
+        if isinstance(value, dict):
+            changed += _changed_fields(value, default.get(key, {}), f"{prefix}{key}.")
+        elif value != default.get(key):
+            changed.append(f"{prefix}{key}")
+    return changed
+
+
+def from_colmap_options(options: MultiMatchOptions, matching_options=None, pairing_options=None,
+                        device=None) -> MultiMatchOptions:
+    """``options`` with what applies of ``pycolmap.match_exhaustive``'s own arguments, so that
+    a call to it runs unchanged as a call to :func:`match_database`.
+
+    Of ``matching_options`` (``pycolmap.FeatureMatchingOptions``) num_threads and
+    skip_geometric_verification mean the same here and are taken; every other field, the
+    ``pairing_options`` (``pycolmap.ExhaustivePairingOptions``) and a ``device`` tune
+    COLMAP's pair-by-pair matcher, so where they differ from their defaults a warning
+    names them as ignored. A num_threads set differently in both is a ValueError.
+    """
+    import pycolmap
+
+    ignored = []
+    if matching_options is not None:
+        given = matching_options.todict()
+        changed = _changed_fields(given, pycolmap.FeatureMatchingOptions().todict())
+        updates = {}
+        if "num_threads" in changed:
+            if options.num_threads not in (-1, given["num_threads"]):
+                raise ValueError(f"num_threads is {options.num_threads} in the options but "
+                                 f"{given['num_threads']} in matching_options: set one")
+            updates["num_threads"] = int(given["num_threads"])
+        if "skip_geometric_verification" in changed:
+            updates["skip_geometric_verification"] = bool(given["skip_geometric_verification"])
+        options = dataclasses.replace(options, **updates)
+        ignored += [f"matching_options.{name} (--SiftMatching.{name[5:]})"
+                    if name.startswith("sift.") else
+                    f"matching_options.{name} (--FeatureMatching.{name})"
+                    for name in changed if name not in _COLMAP_MATCHING_FIELDS]
+    if pairing_options is not None:
+        ignored += [f"pairing_options.{name} (--ExhaustiveMatching.{name})"
+                    for name in _changed_fields(pairing_options.todict(),
+                                                pycolmap.ExhaustivePairingOptions().todict())]
+    if device is not None and device not in (pycolmap.Device.auto, pycolmap.Device.cpu):
+        ignored.append(f"device={device.name}")
+    if ignored:
+        logger.warning("ignored, as they tune COLMAP's pair-by-pair matcher (this one matches "
+                       "all images at once on the CPU): %s", ", ".join(ignored))
+    return options
+
+
 def match_database(database_path: str | os.PathLike, options: MultiMatchOptions | None = None,
-                   verification_options=None) -> MatchSummary:
+                   verification_options=None, *, matching_options=None, pairing_options=None,
+                   device=None) -> MatchSummary:
     """Match all images of a COLMAP database at once and write the tracks back.
 
     The drop-in for ``pycolmap.match_exhaustive(database_path, ...)``: afterwards the
@@ -457,6 +516,10 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     options : MultiMatchOptions
     verification_options : pycolmap.TwoViewGeometryOptions, optional
         COLMAP's geometric verification options (its defaults if None).
+    matching_options, pairing_options, device : optional
+        ``pycolmap.match_exhaustive``'s own, accepted as keywords so that its calls run
+        unchanged: see :func:`from_colmap_options` (num_threads and
+        skip_geometric_verification apply; the rest is ignored with a warning).
 
     Returns
     -------
@@ -474,6 +537,11 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     from tqdm.auto import tqdm
 
     options = options or MultiMatchOptions()
+    if not isinstance(options, MultiMatchOptions):
+        raise TypeError(f"options must be a MultiMatchOptions, not {type(options).__name__}"
+                        + (": pass pycolmap's as matching_options=..." if
+                           type(options).__name__ == "FeatureMatchingOptions" else ""))
+    options = from_colmap_options(options, matching_options, pairing_options, device)
     options.check()
     total_start = time.perf_counter()
     timings: dict[str, float] = {}

@@ -230,6 +230,47 @@ def test_skip_geometric_verification_flag_and_colmap_alias(tmp_path, capsys):
             int(pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED)}
 
 
+def test_an_exhaustive_matcher_command_line_runs_unchanged(tmp_path, capsys, caplog):
+    """COLMAP's exhaustive_matcher flags are accepted: the threads are taken, the flags that
+    tune a pair-by-pair matcher are named in a warning as ignored, and the matches are those
+    of a run without them."""
+    from _helpers import make_synthetic_database
+
+    plain = make_synthetic_database(tmp_path / "plain.db").database_path
+    flagged = tmp_path / "flagged.db"
+    shutil.copy(plain, flagged)
+    assert main(["matcher", "--database_path", str(plain), "--no_progress"]) == 0
+    colmap_flags = ["--FeatureMatching.use_gpu", "1", "--FeatureMatching.gpu_index", "0",
+                    "--SiftMatching.max_ratio", "0.7", "--SiftMatching.cross_check", "0",
+                    "--FeatureMatching.type", "SIFT_LIGHTGLUE", "--ExhaustiveMatching.block_size",
+                    "20", "--SiftMatching.guided_matching", "1", "--FeatureMatching.num_threads",
+                    "1", "--FeatureMatching.max_num_matches", "32768"]
+    with caplog.at_level("WARNING", logger="colmap_multimatch"):
+        assert main(["matcher", "--database_path", str(flagged), "--no_progress",
+                     *colmap_flags]) == 0
+    warning = " ".join(r.getMessage() for r in caplog.records if "ignored" in r.getMessage())
+    for flag in ("--FeatureMatching.use_gpu", "--FeatureMatching.gpu_index",
+                 "--SiftMatching.max_ratio", "--SiftMatching.cross_check",
+                 "--FeatureMatching.type", "--ExhaustiveMatching.block_size",
+                 "--FeatureMatching.guided_matching"):
+        assert flag in warning, (flag, warning)
+    # Given at their defaults, or ours too: not ignored.
+    assert "max_num_matches" not in warning and "num_threads" not in warning
+    assert as_sets(read_raw_pairs(flagged)) == as_sets(read_raw_pairs(plain))
+    args = build_parser().parse_args(["matcher", "--database_path", "db",
+                                      "--SiftMatching.num_threads", "3"])
+    assert vars(args)["opt:num_threads"] == 3  # COLMAP 3's name of our num_threads
+
+
+def test_a_bad_colmap_flag_value_is_bad_usage(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["matcher", "--database_path", "db",
+                                   "--FeatureMatching.type", "NOPE"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--FeatureMatching.type" in err and "invalid choice" in err, err
+
+
 def test_missing_database(tmp_path, capsys):
     missing = tmp_path / "sub" / "missing.db"
     assert main(["matcher", "--database_path", str(missing), "--no_progress"]) == 1

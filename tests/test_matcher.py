@@ -382,6 +382,40 @@ def test_num_threads_limits_every_pool_during_the_match_and_restores_them(tmp_pa
     assert written[0] == written[1] and written[0]
 
 
+def test_pycolmap_match_exhaustives_arguments_are_taken_where_they_apply(tmp_path, monkeypatch,
+                                                                          caplog):
+    """A ``pycolmap.match_exhaustive(db, matching_options=..., pairing_options=...,
+    device=...)`` call runs unchanged as ``match_database``: num_threads and
+    skip_geometric_verification are taken, the fields of a pair-by-pair matcher are named
+    as ignored, a num_threads set differently in both is refused, and pycolmap's options
+    in the place of ours are a TypeError that says where they go."""
+    seen = _seen_at_knn_graph(monkeypatch, _thread_counts)
+    scene = make_synthetic_database(tmp_path / "drop_in.db", seed=4)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = 1
+    matching.skip_geometric_verification = True
+    matching.use_gpu = True
+    matching.sift.max_ratio = 0.7
+    pairing = pycolmap.ExhaustivePairingOptions()
+    pairing.block_size = 10
+    with pytest.raises(ValueError, match="num_threads"):
+        match_database(scene.database_path, options(num_threads=2), matching_options=matching)
+    with pytest.raises(TypeError, match="matching_options="):
+        match_database(scene.database_path, matching)
+    assert read_raw_pairs(scene.database_path) == {}
+    with caplog.at_level("WARNING", logger="colmap_multimatch"):
+        summary = match_database(scene.database_path, options(num_threads=-1),
+                                 matching_options=matching, pairing_options=pairing,
+                                 device=pycolmap.Device.cuda)
+    assert seen[-1][0] == 1  # numba's threads inside the k-NN stage
+    assert not summary.geometric_verification
+    warning = " ".join(r.getMessage() for r in caplog.records if "ignored" in r.getMessage())
+    for name in ("matching_options.use_gpu", "matching_options.sift.max_ratio",
+                 "pairing_options.block_size", "device=cuda"):
+        assert name in warning, (name, warning)
+    assert "num_threads" not in warning and "skip_geometric_verification" not in warning
+
+
 _CACHE_CHECK = """
 import sys
 sys.path.insert(0, sys.argv[1])

@@ -76,7 +76,9 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
     """All keypoints and descriptors of a COLMAP database.
 
     ``label`` names the database in messages (the user's path when reading a staged copy).
-    The features are read image by image into arrays allocated once for the whole
+    The images come in name order (``FeatureSet.image_ids`` gives their ids), so that the
+    matches do not depend on how the extraction numbered them. The features are read image
+    by image into arrays allocated once for the whole
     collection (never a list of per-image arrays and a stacked copy beside it). With
     ``max_memory_bytes`` > 0, descriptors that would take more than half of it go to a
     memory-mapped file at ``memmap_path`` instead (the caller removes it).
@@ -104,7 +106,10 @@ def read_feature_set(database_path: str | os.PathLike, *, label: str | os.PathLi
 def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
                       max_memory_bytes: int) -> FeatureSet:
     with open_database(database_path) as database:
-        images = sorted(database.read_all_images(), key=lambda image: image.image_id)
+        # In name order, not id order: COLMAP's threaded extraction numbers the images as
+        # they finish, and the matcher (the quantiser's sample, ties) follows the rows' order,
+        # so the same images would otherwise match a little differently from run to run.
+        images = sorted(database.read_all_images(), key=lambda image: image.name)
         if not images:
             raise ValueError(f"the database {name!r} holds no images: "
                              "run feature extraction first (colmap feature_extractor)")

@@ -269,19 +269,25 @@ def track_accuracy(labels, image_index, points, image_names, ground_truth,
 
 
 def component_labels(num_keypoints: dict[int, int],
-                     pair_matches: dict[tuple[int, int], np.ndarray]) -> np.ndarray:
+                     pair_matches: dict[tuple[int, int], np.ndarray],
+                     image_ids=None) -> np.ndarray:
     """Tracks of a pairwise matcher: connected components of its match graph.
 
-    Returns (N,) labels over the features of all images in image-id order (-1 for features
-    in no match), the order of :class:`~colmap_multimatch.features.FeatureSet` rows.
+    Returns (N,) labels over the features of all images, the images in the order of
+    ``image_ids`` (default: by id; pass a FeatureSet's ``image_ids`` for its rows, which
+    :func:`~colmap_multimatch.database.read_feature_set` gives in name order), keypoints
+    as stored; -1 for features in no match. Matches of images not in ``image_ids`` (a
+    FeatureSet's skipped images) are left out.
     """
-    image_ids = sorted(num_keypoints)
+    image_ids = sorted(num_keypoints) if image_ids is None else [int(i) for i in image_ids]
     offset, start = {}, 0
     for image_id in image_ids:
         offset[image_id] = start
         start += int(num_keypoints[image_id])
     rows, cols = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     for (id1, id2), matches in pair_matches.items():
+        if id1 not in offset or id2 not in offset:
+            continue
         matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
         rows.append(matches[:, 0] + offset[id1])
         cols.append(matches[:, 1] + offset[id2])
@@ -384,7 +390,8 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
             features = db.read_feature_set(database_path)
         written, correct = pairwise_match_accuracy(features, raw, ground_truth)
         total_inliers, correct_inliers = pairwise_match_accuracy(features, inliers, ground_truth)
-        tracks = track_accuracy(component_labels(num_keypoints, raw), features.image_index,
+        tracks = track_accuracy(component_labels(num_keypoints, raw, features.image_ids),
+                                features.image_index,
                                 features.keypoints[:, :2], features.image_names, ground_truth)
         errors = relative_pose_errors(best, ground_truth)
         row.update(raw_precision=correct / written if written else 0.0,

@@ -14,6 +14,7 @@ import pytest
 import colmap_multimatch
 import colmap_multimatch.database as cdb
 from _helpers import (
+    SAMPLE_SCENE,
     as_sets,
     assert_track_invariants,
     assert_written_matches_valid,
@@ -48,7 +49,7 @@ def test_read_feature_set_matches_the_database(synthetic):
     fs = read_feature_set(synthetic.database_path)
     database = pycolmap.Database.open(str(synthetic.database_path))
     try:
-        images = sorted(database.read_all_images(), key=lambda im: im.image_id)
+        images = sorted(database.read_all_images(), key=lambda im: im.name)
         assert fs.image_ids.tolist() == [im.image_id for im in images]
         assert fs.image_names == [im.name for im in images]
         assert fs.camera_ids.tolist() == [im.camera_id for im in images]
@@ -66,6 +67,57 @@ def test_read_feature_set_matches_the_database(synthetic):
     finally:
         database.close()
     assert fs.skipped_images == []
+
+
+def _renumbered(source, target):
+    """A copy of ``source``'s cameras, images, keypoints and descriptors in which the images
+    get their ids in reverse name order (as COLMAP's threaded extraction may number them)."""
+    given = pycolmap.Database.open(str(source))
+    made = pycolmap.Database.open(str(target))
+    try:
+        cameras = {c.camera_id: made.write_camera(c, use_camera_id=True)
+                   for c in given.read_all_cameras()}
+        for image in sorted(given.read_all_images(), key=lambda im: im.name, reverse=True):
+            image_id = made.write_image(pycolmap.Image(name=image.name,
+                                                       camera_id=cameras[image.camera_id]))
+            made.write_keypoints(image_id, np.asarray(given.read_keypoints(image.image_id)))
+            made.write_descriptors(image_id, given.read_descriptors(image.image_id))
+    finally:
+        given.close()
+        made.close()
+    return target
+
+
+def _named_matches(path) -> set:
+    with pycolmap.Database.open(str(path)) as database:
+        names = {im.image_id: im.name for im in database.read_all_images()}
+    out = set()
+    for (id1, id2), matches in read_raw_pairs(path).items():
+        (n1, c1), (n2, c2) = sorted([(names[id1], 0), (names[id2], 1)])
+        out |= {(n1, int(m[c1]), n2, int(m[c2])) for m in matches}
+    return out
+
+
+def test_the_matches_do_not_depend_on_how_the_images_are_numbered(box_db, tmp_path):
+    """Images are taken in name order, so a database whose images are numbered otherwise
+    (COLMAP's threaded extraction numbers them as they finish) gets the same matches: the
+    same image and keypoint pairs, whatever their ids (the sample scene's real features)."""
+    from colmap_multimatch.evaluate import evaluate_matches
+
+    other = _renumbered(box_db, tmp_path / "renumbered.db")
+    for path in (box_db, other):
+        match_database(path, options())
+    first, second = _named_matches(box_db), _named_matches(other)
+    assert first and first == second
+    # The evaluation pairs the written tracks with the features in the same image order.
+    # (Figures of the verified matches may differ a little: COLMAP's RANSAC sees a pair's
+    # two images in id order, here swapped.)
+    truth = pycolmap.Reconstruction(str(SAMPLE_SCENE / "gt_colmap"))
+    rows = [evaluate_matches(path, SAMPLE_SCENE / "images", tmp_path / f"sparse{i}", truth,
+                             progress=False)[0] for i, path in enumerate((box_db, other))]
+    for key in ("raw_precision", "correct_track_ratio", "matches_written", "pairs_written"):
+        assert rows[0][key] == rows[1][key], key
+    assert rows[1]["correct_track_ratio"] >= 0.9
 
 
 # --------------------------------------------------------------------------- bad input

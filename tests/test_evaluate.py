@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from _helpers import SAMPLE_SCENE
 from colmap_multimatch.evaluate import (
     best_model_auc,
+    component_labels,
     fundamental_from_ground_truth,
     pose_auc,
     relative_pose_errors,
@@ -175,6 +176,22 @@ def test_track_consistency_without_conflict_and_empty():
     assert (empty.num_tracks, empty.num_conflicted_tracks, empty.conflicted_share) == (0, 0, 0.0)
     assert track_consistency({}, {}).num_tracks == 0
 
+
+
+def test_component_labels_follow_the_given_image_order():
+    """By default the rows are the images by id; with ``image_ids`` (a FeatureSet's, which
+    read_feature_set gives in name order) the images in that order, and matches of images
+    left out of it are skipped."""
+    num_keypoints = {1: 2, 2: 3, 7: 1}
+    pairs = {(1, 2): np.array([[0, 2]]), (2, 7): np.array([[2, 0]]), (1, 7): np.array([[1, 0]])}
+    by_id = component_labels(num_keypoints, pairs)
+    # rows: image 1 (0-1), image 2 (2-4), image 7 (5): one component {1:0, 1:1, 2:2, 7:0}
+    assert by_id.tolist() == [0, 0, -1, -1, 0, 0]
+    reordered = component_labels(num_keypoints, pairs, image_ids=[7, 1, 2])
+    # rows: image 7 (0), image 1 (1-2), image 2 (3-5)
+    assert reordered.tolist() == [0, 0, 0, -1, -1, 0]
+    assert component_labels(num_keypoints, pairs, image_ids=[2, 7]).tolist() == [
+        -1, -1, 0, 0]  # image 1 left out, with its matches
 
 
 def test_collection_scores_score_each_scene_against_its_own_truth(box_scene):

@@ -138,18 +138,21 @@ def _colmap_options_from_args(args) -> dict:
     for dest, value in vars(args).items():
         if value is None or not dest.startswith("colmap:"):
             continue
-        kind, *parents, name = dest.split(":", 1)[1].split(".")
+        kind, path = dest.split(":", 1)[1].split(".", 1)
         key = f"{kind}_options"
         if key not in made:
             made[key] = (pycolmap.FeatureMatchingOptions() if kind == "matching"
                          else pycolmap.ExhaustivePairingOptions())
-        target = made[key]
-        for parent in parents:
-            target = getattr(target, parent)
-        current = getattr(target, name)
-        setattr(target, name, type(current).__members__[value]
-                if hasattr(type(current), "__members__") else _coerce(current, value))
+        _set_path(made[key], path, value)
     return made
+
+
+def _set_path(target, path: str, value) -> None:
+    """Set the field at dotted ``path`` below ``target`` to ``value`` as its type."""
+    *parents, name = path.split(".")
+    for parent in parents:
+        target = getattr(target, parent)
+    setattr(target, name, _coerce(getattr(target, name), value))
 
 
 def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
@@ -169,11 +172,7 @@ def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
                                           "--no_progress)", "overwrite": " (work is redone "
                                           "when stale; --redo forces it)"}.get(path, ""))
             continue
-        target = options if kind == "opt" else two_view
-        *parents, name = path.split(".")
-        for parent in parents:
-            target = getattr(target, parent)
-        setattr(target, name, _coerce(getattr(target, name), value))
+        _set_path(options if kind == "opt" else two_view, path, value)
     if args.no_progress:
         options.progress = False
     options.check()

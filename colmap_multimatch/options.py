@@ -580,9 +580,13 @@ def parse_bool(text) -> bool:
 
 
 def coerce(current, value):
-    """``value`` (a string from a command line or a file) as the type of ``current``."""
+    """``value`` (a string from a command line or a file) as the type of ``current``; a
+    pycolmap (pybind11) enum by its member's name, as COLMAP's flags give it."""
     if isinstance(current, bool):
         return parse_bool(value)
+    members = getattr(type(current), "__members__", None)
+    if members is not None and not isinstance(current, enum.Enum) and isinstance(value, str):
+        return members[value]
     return type(current)(value)
 
 

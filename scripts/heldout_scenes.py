@@ -44,10 +44,9 @@ def make_variant(scene_dir: Path, keep: slice, out: Path) -> int:
     for name in sorted(kept):
         (out / "images" / name).symlink_to((scene_dir / "images" / name).resolve())
     gt = scene_dir / "gt_colmap"
-    header = [line for line in (gt / "images.txt").read_text().splitlines()
-              if line.startswith("#")]
-    records = [r for r in _records((gt / "images.txt").read_text().splitlines())
-               if r[0].split()[9] in kept]
+    lines = (gt / "images.txt").read_text().splitlines()
+    header = [line for line in lines if line.startswith("#")]
+    records = [r for r in _records(lines) if r[0].split()[9] in kept]
     if len(records) != len(kept):
         raise SystemExit(f"{gt}: {len(kept)} images kept but {len(records)} poses found")
     cameras = {r[0].split()[8] for r in records}

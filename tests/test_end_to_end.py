@@ -186,11 +186,13 @@ def _twins_in_two_written_tracks(database_path: Path) -> int:
     from colmap_multimatch.tracks import twin_groups
 
     features = read_feature_set(database_path)
-    # component_labels' feature order: images by id, keypoints as stored.
-    assert np.all(np.diff(features.image_ids) > 0)
+    # component_labels' feature order: the images in the FeatureSet's order (by name since
+    # 65f9c0b; COLMAP's extraction may number them otherwise), keypoints as stored.
     assert np.array_equal(features.keypoint_index, np.concatenate(
         [np.arange(n) for n in np.diff(features.offsets)]))
-    labels = component_labels(keypoint_counts(database_path), read_raw_pairs(database_path))
+    labels = component_labels(keypoint_counts(database_path), read_raw_pairs(database_path),
+                              features.image_ids)
+    assert labels.shape == (features.num_features,)
     members, starts = twin_groups(features.keypoints, features.image_index)
     count = 0
     for a, b in zip(starts[:-1], starts[1:]):

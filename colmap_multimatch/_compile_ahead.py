@@ -11,10 +11,12 @@ imported from this very package's folder): it calls
 types the matcher passes (SIFT as stored: uint8 rows), which compiles the kernel into the
 shared cache while the matcher compiles and runs the stages before guided matching on the
 other core. Before guided matching the matcher waits for it (:meth:`CompileAhead.wait`), and
-numba then loads the kernel from the cache instead of compiling it.
+numba then loads the kernel from the cache instead of compiling it. The kernel compiles once
+per type of descriptor rows: uint8 (SIFT as stored) and float32 (learned descriptors such as
+ALIKED), so a first ALIKED run after SIFT runs gets the head start too.
 
-The second process is only a head start: if it fails, or the matcher's arguments have other
-types (float descriptors), the matcher compiles the kernel itself, as without it. It writes
+The second process is only a head start: if it fails, the matcher compiles the kernel
+itself, as without it. It writes
 nothing but numba's cache, it ends with the matcher (:meth:`CompileAhead.stop`, and on Linux
 when the matcher's process dies), and Ctrl-C reaches it with the rest of the process group.
 """
@@ -29,6 +31,8 @@ import subprocess
 import sys
 import time
 
+import numba
+
 logger = logging.getLogger(__name__)
 
 #: Longest wait for the second process before guided matching (it takes 15 to 25 s here);
@@ -36,22 +40,41 @@ logger = logging.getLogger(__name__)
 _MAX_WAIT_SECONDS = 300.0
 
 
-def numba_cache_cold(kernels) -> bool:
+#: The types of descriptor rows the matcher's kernels are called with.
+ROW_DTYPES = ("uint8", "float32")
+
+
+def _takes_rows(signature, rows_dtype) -> bool:
+    """Whether a compiled signature (a tuple of numba types) takes 2-D rows of the dtype."""
+    return any(isinstance(kind, numba.types.Array) and kind.ndim == 2
+               and str(kind.dtype) == rows_dtype for kind in signature)
+
+
+def numba_cache_cold(kernels, rows_dtype: str | None = None) -> bool:
     """Whether numba's cache holds machine code for none of ``kernels`` (numba dispatchers
     with ``cache=True``) for their current source: a fresh install, or changed sources, where
-    the first calls compile (the README gives the first run's time). False where numba's
-    cache cannot be read this way (nothing to warn about then)."""
+    the first calls compile (the README gives the first run's time). With ``rows_dtype``
+    ("uint8", "float32"), for none that takes descriptor rows of that type: a first run on
+    learned descriptors after SIFT runs compiles the kernels that take the rows again.
+    False where numba's cache cannot be read this way (nothing to warn about then)."""
     try:
-        return not any(kernel._cache._cache_file._load_index() for kernel in kernels)
+        for kernel in kernels:
+            signatures = [key[0] for key in kernel._cache._cache_file._load_index()]
+            if any(rows_dtype is None or _takes_rows(signature, rows_dtype)
+                   for signature in signatures):
+                return False
+        return True
     except Exception:  # numba's private cache API moved: say nothing rather than fail
         return False
 
 
-def tiny_guided_problem() -> dict:
+def tiny_guided_problem(rows_dtype: str = "uint8") -> dict:
     """Arguments of :func:`colmap_multimatch.guided.guided_matches` for two images of eight
-    features each, typed as the matcher types them (points float64, uint8 rows with float32 norms
-    as :class:`~colmap_multimatch.features.UnitRows`, int64 offsets, bool queries, int32 k-NN
-    lists, a :class:`~colmap_multimatch.geometry.PairGeometry`)."""
+    features each, typed as the matcher types them (points float64; uint8 rows with float32
+    norms as :class:`~colmap_multimatch.features.UnitRows`, SIFT as stored, or with
+    ``rows_dtype`` "float32" an array of float32 unit rows, a learned descriptor's; int64
+    offsets, bool queries, int32 k-NN lists, a
+    :class:`~colmap_multimatch.geometry.PairGeometry`)."""
     import numpy as np
 
     from .features import UnitRows
@@ -66,7 +89,11 @@ def tiny_guided_problem() -> dict:
     geometry = PairGeometry(num_images=2, keys=np.array([1], np.int64),
                             fundamentals=skew[None].copy(), num_inliers=np.array([16], np.int64))
     neighbours = np.full((count, 4), -1, index_dtype(count))
-    return dict(points=rng.uniform(0.0, 100.0, (count, 2)), descriptors=UnitRows(raw, norms),
+    if rows_dtype not in ROW_DTYPES:
+        raise ValueError(f"rows_dtype must be one of {ROW_DTYPES}, not {rows_dtype!r}")
+    descriptors = UnitRows(raw, norms) if rows_dtype == "uint8" else (raw / norms).astype(
+        np.float32)
+    return dict(points=rng.uniform(0.0, 100.0, (count, 2)), descriptors=descriptors,
                 offsets=np.array([0, 8, 16], np.int64), queries=np.ones(count, bool),
                 geometry=geometry, max_error=4.0, max_ratio=0.8, neighbours=neighbours,
                 max_listed=0, min_listed=-1, listed_on_band=True)
@@ -110,12 +137,15 @@ class CompileAhead:
             logger.debug("compiling ahead ended with %s", self.process.returncode)
 
 
-def start() -> CompileAhead | None:
+def start(rows_dtype: str = "uint8") -> CompileAhead | None:
     """Launch the second process where numba's cache holds no code for guided matching's
-    kernel; None where it does (or the process cannot start)."""
+    kernel on descriptor rows of ``rows_dtype``; None where it does (or the process cannot
+    start)."""
     from . import guided
 
-    if not numba_cache_cold([guided._guided_batch]):
+    if rows_dtype not in ROW_DTYPES:
+        raise ValueError(f"rows_dtype must be one of {ROW_DTYPES}, not {rows_dtype!r}")
+    if not numba_cache_cold([guided._guided_batch], rows_dtype):
         return None
     # This very package, first on the child's path: numba caches per source file, and the
     # working directory (first on the path of `python -m` or `-c`) may hold another copy
@@ -123,9 +153,10 @@ def start() -> CompileAhead | None:
     package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     source = guided._guided_batch.py_func.__code__.co_filename
     code = ("import sys; sys.path.insert(0, sys.argv[1]); "
-            "from colmap_multimatch._compile_ahead import main; main(sys.argv[2])")
+            "from colmap_multimatch._compile_ahead import main; main(*sys.argv[2:])")
     try:
-        process = subprocess.Popen([sys.executable, "-c", code, package_root, source],
+        process = subprocess.Popen([sys.executable, "-c", code, package_root, source,
+                                    rows_dtype],
                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                    stderr=subprocess.DEVNULL)
     except OSError as error:
@@ -146,16 +177,16 @@ def _end_with_parent() -> None:
         pass
 
 
-def main(source: str | None = None) -> None:
-    """Compile guided matching's kernel into numba's cache. ``source``: the file the matcher's
-    kernel comes from; another copy of the package here (exit status 3) would fill another
-    cache entry, so nothing is compiled then."""
+def main(source: str | None = None, rows_dtype: str = "uint8") -> None:
+    """Compile guided matching's kernel on descriptor rows of ``rows_dtype`` into numba's
+    cache. ``source``: the file the matcher's kernel comes from; another copy of the package
+    here (exit status 3) would fill another cache entry, so nothing is compiled then."""
     _end_with_parent()
     from . import guided
 
     if source is not None and guided._guided_batch.py_func.__code__.co_filename != source:
         sys.exit(3)
-    guided.guided_matches(**tiny_guided_problem())
+    guided.guided_matches(**tiny_guided_problem(rows_dtype))
 
 
 if __name__ == "__main__":

@@ -432,14 +432,39 @@ def _method_kernels(method: Method) -> list:
     return [_break_tree, geometry._nearest_per_image]
 
 
+def _rows_dtype(features: FeatureSet) -> str | None:
+    """The type of descriptor rows guided matching's kernel gets (:func:`guided.guided_matches`):
+    "uint8" for SIFT as stored, "float32" for unit rows (learned descriptors); None for any
+    other (its kernel compiles as it is called)."""
+    raw = getattr(features.descriptors, "raw", None)
+    dtype = str(np.dtype(raw.dtype if raw is not None else features.descriptors.dtype))
+    return dtype if dtype in _compile_ahead.ROW_DTYPES else None
+
+
+#: How the first-run warning names the descriptor rows.
+_ROW_KINDS = {"uint8": "SIFT (uint8)", "float32": "float32 (learned)"}
+
+
+def _guides(options: MultiMatchOptions) -> bool:
+    geometry = options.effective().geometry
+    return geometry.epipolar_gate and geometry.guided_matching
+
+
+def _kernels_cold(options: MultiMatchOptions, features: FeatureSet) -> bool:
+    """Whether this run compiles kernels: the method's (cold after an install), or guided
+    matching's for these descriptor rows (cold also for a first ALIKED run after SIFT's)."""
+    rows = _rows_dtype(features)
+    return numba_cache_cold(_method_kernels(options.method)) or (
+        _guides(options) and rows is not None
+        and numba_cache_cold([guided._guided_batch], rows))
+
+
 def _compiles_ahead(options: MultiMatchOptions, features: FeatureSet, client) -> bool:
     """Whether the run may compile guided matching's kernel in a second process
     (:mod:`colmap_multimatch._compile_ahead`): in this process (on Dask the workers compile),
-    with guided matching on, over SIFT rows as stored (the argument types it compiles for)."""
-    geometry = options.effective().geometry
-    raw = getattr(features.descriptors, "raw", None)
-    return (options.compile_ahead and client is None and geometry.epipolar_gate
-            and geometry.guided_matching and raw is not None and raw.dtype == np.uint8)
+    with guided matching on, over descriptor rows of a type it compiles for."""
+    return bool(options.compile_ahead and client is None and _guides(options)
+                and _rows_dtype(features) is not None)
 
 
 #: pycolmap.FeatureMatchingOptions fields that mean the same here (MultiMatchOptions' name).
@@ -565,11 +590,13 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         logger.info("read %d features from %d images", features.num_features,
                     features.num_images)
 
-        if numba_cache_cold(_method_kernels(options.method)):
-            logger.warning("first run since install: numba compiles the matcher's kernels "
-                           "once (about half a minute); later runs load them in under a second")
+        if _kernels_cold(options, features):
+            logger.warning("first run on %s descriptors since install: numba compiles the "
+                           "matcher's kernels once (about half a minute); later runs load them "
+                           "in under a second", _ROW_KINDS.get(_rows_dtype(features), "these"))
         # On a first run, guided matching's kernel compiles in a second process meanwhile.
-        ahead = _compile_ahead.start() if _compiles_ahead(options, features, client) else None
+        ahead = (_compile_ahead.start(_rows_dtype(features))
+                 if _compiles_ahead(options, features, client) else None)
         if ahead is not None:
             cleanup.callback(ahead.stop)
         logger.info("stage: neighbors")

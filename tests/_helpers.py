@@ -347,3 +347,27 @@ def huge_page_advice() -> bool:
     previous = setter(False)
     setter(previous)
     return bool(previous)
+
+
+def as_learned_descriptors(path, kind=None, images=None):
+    """Rewrite the database's descriptors (of ``images``, all if None) as a learned
+    extractor's (``kind``, ALIKED_N32 if None): float32 unit rows, which COLMAP stores as
+    their bytes (4 per value). The unit rows per image, as written."""
+    kind = pycolmap.FeatureExtractorType.ALIKED_N32 if kind is None else kind
+    database = pycolmap.Database.open(str(path))
+    written = {}
+    try:
+        stored = {image.image_id: database.read_descriptors(image.image_id)
+                  for image in database.read_all_images()}
+        database.clear_descriptors()
+        for image_id, descriptors in stored.items():
+            if images is None or image_id in images:
+                rows = np.asarray(descriptors.data, np.float32)
+                rows /= np.maximum(np.linalg.norm(rows, axis=1, keepdims=True), 1e-12)
+                descriptors = pycolmap.FeatureDescriptors.from_float(
+                    pycolmap.FeatureDescriptorsFloat(kind, np.ascontiguousarray(rows)))
+                written[image_id] = rows
+            database.write_descriptors(image_id, descriptors)
+    finally:
+        database.close()
+    return written

@@ -15,6 +15,7 @@ import colmap_multimatch
 import colmap_multimatch.database as cdb
 from _helpers import (
     SAMPLE_SCENE,
+    as_learned_descriptors,
     as_sets,
     assert_track_invariants,
     assert_written_matches_valid,
@@ -203,28 +204,6 @@ def test_database_with_mixed_descriptor_dimensions(tmp_path):
     assert read_raw_pairs(path) == {}
 
 
-def _as_learned_descriptors(path, kind=pycolmap.FeatureExtractorType.ALIKED_N32, images=None):
-    """Rewrite the database's descriptors as a learned extractor's: float32 unit rows, which
-    COLMAP stores as their bytes (4 per value). The unit rows per image, as written."""
-    database = pycolmap.Database.open(str(path))
-    written = {}
-    try:
-        stored = {image.image_id: database.read_descriptors(image.image_id)
-                  for image in database.read_all_images()}
-        database.clear_descriptors()
-        for image_id, descriptors in stored.items():
-            if images is None or image_id in images:
-                rows = np.asarray(descriptors.data, np.float32)
-                rows /= np.maximum(np.linalg.norm(rows, axis=1, keepdims=True), 1e-12)
-                descriptors = pycolmap.FeatureDescriptors.from_float(
-                    pycolmap.FeatureDescriptorsFloat(kind, np.ascontiguousarray(rows)))
-                written[image_id] = rows
-            database.write_descriptors(image_id, descriptors)
-    finally:
-        database.close()
-    return written
-
-
 def test_learned_descriptors_are_read_as_their_float_rows_and_matched_as_sift_is(tmp_path):
     """ALIKED's (and LoMa's) descriptors are stored as the bytes of float32 rows: read as
     float rows (128-D), not as 512 uint8 values, they match as the same rows stored as SIFT's
@@ -232,7 +211,7 @@ def test_learned_descriptors_are_read_as_their_float_rows_and_matched_as_sift_is
     sift = make_synthetic_database(tmp_path / "sift.db", seed=3).database_path
     learned = tmp_path / "aliked.db"
     shutil.copy(sift, learned)
-    rows = _as_learned_descriptors(learned)
+    rows = as_learned_descriptors(learned)
     database = pycolmap.Database.open(str(learned))
     assert np.asarray(database.read_descriptors(1).data).shape[1] == 4 * 128  # as bytes
     database.close()
@@ -253,7 +232,7 @@ def test_learned_descriptors_are_read_as_their_float_rows_and_matched_as_sift_is
 
 def test_descriptors_of_two_extractors_are_refused(tmp_path):
     path = make_synthetic_database(tmp_path / "mixed.db", num_frames=3).database_path
-    _as_learned_descriptors(path, images={2})
+    as_learned_descriptors(path, images={2})
     for call in (lambda: match_database(path, options()), lambda: read_feature_set(path)):
         with pytest.raises(ValueError) as info:
             call()

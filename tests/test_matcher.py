@@ -8,6 +8,7 @@ import pycolmap
 import pytest
 
 from _helpers import (
+    as_learned_descriptors,
     as_sets,
     assert_summary_agrees_with_database,
     assert_track_invariants,
@@ -424,12 +425,20 @@ from colmap_multimatch._compile_ahead import numba_cache_cold
 before = numba_cache_cold([tiny_kernel.twice])
 tiny_kernel.twice(3)
 print(before, numba_cache_cold([tiny_kernel.twice]))
+import numpy as np
+rows = np.ones((2, 3), np.uint8)
+def cold(dtype):
+    return numba_cache_cold([tiny_kernel.twice], dtype)
+print(cold("uint8"), end=" ")
+tiny_kernel.twice(rows)
+print(cold("uint8"), cold("float32"))
 """
 
 
 def test_numba_cache_cold_tells_a_fresh_cache_from_a_filled_one(tmp_path):
     """A kernel never compiled (an empty NUMBA_CACHE_DIR) is cold; once called, cached, in
-    that process and the next; after its source changes, cold again."""
+    that process and the next; after its source changes, cold again. Asked for a type of
+    descriptor rows, cold until it is called with 2-D rows of that type, and only for it."""
     import os
     import subprocess
     import sys
@@ -444,11 +453,11 @@ def test_numba_cache_cold_tells_a_fresh_cache_from_a_filled_one(tmp_path):
         assert child.returncode == 0, child.stderr[-2000:]
         return child.stdout.split()
 
-    assert run() == ["True", "False"]
-    assert run() == ["False", "False"]
+    assert run() == ["True", "False", "True", "False", "True"]
+    assert run() == ["False", "False", "False", "False", "True"]
     source.write_text("import numba\n\n@numba.njit(cache=True)\ndef twice(x):\n    return x + x\n")
     os.utime(source, (1, 1))  # another stamp, whatever the file system's time resolution
-    assert run() == ["True", "False"]
+    assert run() == ["True", "False", "True", "False", "True"]
 
 
 def test_a_first_run_says_that_numba_compiles_once(tmp_path, monkeypatch, caplog):
@@ -458,7 +467,21 @@ def test_a_first_run_says_that_numba_compiles_once(tmp_path, monkeypatch, caplog
     with caplog.at_level("WARNING", logger="colmap_multimatch"):  # compiled by now: cached
         match_database(make_synthetic_database(tmp_path / "warm.db").database_path, options())
     assert "numba compiles" not in caplog.text
-    monkeypatch.setattr(matcher_module, "numba_cache_cold", lambda kernels: True)
+    monkeypatch.setattr(matcher_module, "numba_cache_cold", lambda kernels, rows=None: True)
     with caplog.at_level("WARNING", logger="colmap_multimatch"):
         match_database(make_synthetic_database(tmp_path / "cold.db").database_path, options())
-    assert "first run since install: numba compiles" in caplog.text
+    assert "first run on SIFT (uint8) descriptors since install: numba compiles" in caplog.text
+    # Kernels cached for SIFT's rows only: a first run on a learned descriptor's float rows
+    # is told that it compiles, a SIFT run is not.
+    monkeypatch.setattr(matcher_module, "numba_cache_cold",
+                        lambda kernels, rows=None: rows == "float32")
+    for name, learned in (("sift.db", False), ("learned.db", True)):
+        path = make_synthetic_database(tmp_path / name).database_path
+        if learned:
+            as_learned_descriptors(path)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="colmap_multimatch"):
+            match_database(path, options())
+        assert ("first run on float32 (learned) descriptors since install" in caplog.text) \
+            == learned, caplog.text
+        assert ("numba compiles" in caplog.text) == learned

@@ -44,6 +44,11 @@ _MAX_WAIT_SECONDS = 300.0
 ROW_DTYPES = ("uint8", "float32")
 
 
+def _check_rows(rows_dtype: str) -> None:
+    if rows_dtype not in ROW_DTYPES:
+        raise ValueError(f"rows_dtype must be one of {ROW_DTYPES}, not {rows_dtype!r}")
+
+
 def _takes_rows(signature, rows_dtype) -> bool:
     """Whether a compiled signature (a tuple of numba types) takes 2-D rows of the dtype."""
     return any(isinstance(kind, numba.types.Array) and kind.ndim == 2
@@ -89,8 +94,7 @@ def tiny_guided_problem(rows_dtype: str = "uint8") -> dict:
     geometry = PairGeometry(num_images=2, keys=np.array([1], np.int64),
                             fundamentals=skew[None].copy(), num_inliers=np.array([16], np.int64))
     neighbours = np.full((count, 4), -1, index_dtype(count))
-    if rows_dtype not in ROW_DTYPES:
-        raise ValueError(f"rows_dtype must be one of {ROW_DTYPES}, not {rows_dtype!r}")
+    _check_rows(rows_dtype)
     descriptors = UnitRows(raw, norms) if rows_dtype == "uint8" else (raw / norms).astype(
         np.float32)
     return dict(points=rng.uniform(0.0, 100.0, (count, 2)), descriptors=descriptors,
@@ -143,8 +147,7 @@ def start(rows_dtype: str = "uint8") -> CompileAhead | None:
     start)."""
     from . import guided
 
-    if rows_dtype not in ROW_DTYPES:
-        raise ValueError(f"rows_dtype must be one of {ROW_DTYPES}, not {rows_dtype!r}")
+    _check_rows(rows_dtype)
     if not numba_cache_cold([guided._guided_batch], rows_dtype):
         return None
     # This very package, first on the child's path: numba caches per source file, and the

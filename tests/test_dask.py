@@ -8,6 +8,7 @@ import pytest
 from test_neighbors import clustered, quantised, stored_rows
 
 from _helpers import (
+    as_learned_descriptors,
     copy_database,
     exact_options,
     huge_page_advice,
@@ -122,19 +123,26 @@ def test_guided_matching_on_dask_is_the_in_process_search(client, monkeypatch):
             np.testing.assert_array_equal(theirs, mine)
 
 
-def test_match_database_on_a_local_cluster_writes_the_same_matches(box_db, tmp_path):
+@pytest.mark.parametrize("learned", [False, True], ids=["sift", "learned"])
+def test_match_database_on_a_local_cluster_writes_the_same_matches(box_db, tmp_path, learned):
+    """SIFT's uint8 rows, and a learned descriptor's float32 rows (other kernels, and Gram
+    matrices of floats on the workers' one BLAS thread): the same matches as in process."""
+    mine = copy_database(box_db, tmp_path / "here.db")
     other = copy_database(box_db, tmp_path / "dask.db")
+    if learned:
+        for path in (mine, other):
+            as_learned_descriptors(path)
     ivf = NeighborOptions(backend=NeighborBackend.IVF)  # the partitioned k-NN graph
-    here = match_database(box_db, exact_options(neighbors=ivf))
+    here = match_database(mine, exact_options(neighbors=ivf))
     there = match_database(other, exact_options(neighbors=ivf,
                                                 dask=DaskOptions(num_workers=2)))
     assert here.num_matches_written > 1000
     assert there.num_matches_written == here.num_matches_written
-    raw_here, raw_there = read_raw_pairs(box_db), read_raw_pairs(other)
+    raw_here, raw_there = read_raw_pairs(mine), read_raw_pairs(other)
     assert raw_here.keys() == raw_there.keys()
     for pair in raw_here:
         np.testing.assert_array_equal(raw_there[pair], raw_here[pair])
-    assert read_two_view_configs(other) == read_two_view_configs(box_db)
+    assert read_two_view_configs(other) == read_two_view_configs(mine)
     assert not list(tmp_path.glob("*dask*scratch*"))
 
 

@@ -450,21 +450,22 @@ def _guides(options: MultiMatchOptions) -> bool:
     return geometry.epipolar_gate and geometry.guided_matching
 
 
-def _kernels_cold(options: MultiMatchOptions, features: FeatureSet) -> bool:
+def _kernels_cold(options: MultiMatchOptions, rows: str | None) -> bool:
     """Whether this run compiles kernels: the method's (cold after an install), or guided
-    matching's for these descriptor rows (cold also for a first ALIKED run after SIFT's)."""
-    rows = _rows_dtype(features)
+    matching's for descriptor rows of type ``rows`` (:func:`_rows_dtype`; cold also for a
+    first ALIKED run after SIFT's)."""
     return numba_cache_cold(_method_kernels(options.method)) or (
         _guides(options) and rows is not None
         and numba_cache_cold([guided._guided_batch], rows))
 
 
-def _compiles_ahead(options: MultiMatchOptions, features: FeatureSet, client) -> bool:
+def _compiles_ahead(options: MultiMatchOptions, rows: str | None, client) -> bool:
     """Whether the run may compile guided matching's kernel in a second process
     (:mod:`colmap_multimatch._compile_ahead`): in this process (on Dask the workers compile),
-    with guided matching on, over descriptor rows of a type it compiles for."""
+    with guided matching on, over descriptor rows of a type it compiles for (``rows``,
+    :func:`_rows_dtype`)."""
     return bool(options.compile_ahead and client is None and _guides(options)
-                and _rows_dtype(features) is not None)
+                and rows is not None)
 
 
 #: pycolmap.FeatureMatchingOptions fields that mean the same here (MultiMatchOptions' name).
@@ -590,13 +591,13 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         logger.info("read %d features from %d images", features.num_features,
                     features.num_images)
 
-        if _kernels_cold(options, features):
+        rows = _rows_dtype(features)
+        if _kernels_cold(options, rows):
             logger.warning("first run on %s descriptors since install: numba compiles the "
                            "matcher's kernels once (about half a minute); later runs load them "
-                           "in under a second", _ROW_KINDS.get(_rows_dtype(features), "these"))
+                           "in under a second", _ROW_KINDS.get(rows, "these"))
         # On a first run, guided matching's kernel compiles in a second process meanwhile.
-        ahead = (_compile_ahead.start(_rows_dtype(features))
-                 if _compiles_ahead(options, features, client) else None)
+        ahead = _compile_ahead.start(rows) if _compiles_ahead(options, rows, client) else None
         if ahead is not None:
             cleanup.callback(ahead.stop)
         logger.info("stage: neighbors")

@@ -192,10 +192,10 @@ def _cmd_matcher(args) -> int:
 
 
 def _cmd_mapper(args) -> int:
-    from .mapping import incremental_mapping
+    from .mapping import map_database
 
-    _, models, seconds = incremental_mapping(args.database_path, args.image_path,
-                                             args.output_path, progress=not args.no_progress)
+    _, models, seconds = map_database(args.database_path, args.image_path, args.output_path,
+                                      args.mapper, progress=not args.no_progress)
     if not models:
         print("no model could be reconstructed", file=sys.stderr)
         return 1
@@ -211,7 +211,7 @@ def _cmd_reconstruct(args) -> int:
     options, two_view = _options_from_args(args)
     report = reconstruct(args.image_path, args.workspace_path, options=options,
                          extraction=_extraction_from_args(args), verification_options=two_view,
-                         ground_truth=args.ground_truth, redo=args.redo)
+                         ground_truth=args.ground_truth, redo=args.redo, mapper=args.mapper)
     print(report.summary())
     return 0
 
@@ -224,7 +224,7 @@ def _cmd_compare(args) -> int:
                      methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                      ground_truth=args.ground_truth, options=options,
                      verification_options=two_view, extraction=_extraction_from_args(args),
-                     redo=args.redo)
+                     redo=args.redo, mapper=args.mapper)
     print(report.summary())
     print(f"report: {Path(args.workspace_path) / 'report.md'}")
     return 0
@@ -242,6 +242,16 @@ def _add_extraction_flags(parser) -> None:
     parser.add_argument("--redo", action="store_true",
                         help="extract and match again even if the workspace has it")
     parser.add_argument("--no_progress", action="store_true", help="no progress bars")
+    _add_mapper_flag(parser)
+
+
+def _add_mapper_flag(parser) -> None:
+    """COLMAP's --mapper: which of pycolmap's mappers builds the model."""
+    parser.add_argument("--mapper", default="incremental", choices=["incremental", "global"],
+                        help="incremental: pycolmap.incremental_mapping (COLMAP's default); "
+                             "global: pycolmap.global_mapping (GLOMAP), after COLMAP's "
+                             "view-graph calibration of cameras without a focal-length prior, "
+                             "on a snapshot of the database (default incremental)")
 
 
 def _extraction_from_args(args) -> ExtractionOptions:
@@ -276,11 +286,13 @@ def build_parser() -> argparse.ArgumentParser:
     matcher.set_defaults(run=_cmd_matcher)
 
     mapper = commands.add_parser("mapper",
-                                 help="pycolmap incremental mapping of a matched database")
+                                 help="pycolmap's incremental or global mapping of a matched "
+                                      "database")
     mapper.add_argument("--database_path", required=True, type=Path)
     mapper.add_argument("--image_path", required=True, type=Path)
     mapper.add_argument("--output_path", required=True, type=Path)
     mapper.add_argument("--no_progress", action="store_true", help="no progress bars")
+    _add_mapper_flag(mapper)
     mapper.set_defaults(run=_cmd_mapper)
 
     rec = commands.add_parser(

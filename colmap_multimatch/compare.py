@@ -152,9 +152,13 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
             methods=METHODS, ground_truth: str | os.PathLike | None = None,
             options: MultiMatchOptions | None = None,
             extraction: ExtractionOptions | None = None, verification_options=None,
-            redo: bool = False, **legacy) -> CompareReport:
-    """Extract once, then match, verify and map with every method; report side by side."""
+            redo: bool = False, mapper="incremental", **legacy) -> CompareReport:
+    """Extract once, then match, verify and map with every method; report side by side.
+    ``mapper``: mapping.Mapper (incremental, COLMAP's default, or global)."""
     from . import __version__
+    from .mapping import Mapper
+
+    mapper = Mapper(mapper)
 
     total_start = time.perf_counter()
     # matplotlib takes ~0.4 s to import: load it while the methods run, not after them.
@@ -182,16 +186,18 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
         options={"matcher": options.effective().todict(),
                  "verification": verification_options.todict(),
                  "extraction": extraction.todict(), "random_seed": options.random_seed,
+                 "mapper": mapper.value,
                  "ground_truth": str(ground_truth) if ground_truth else None})
 
     with ws.open_workspace(workspace) as lock:
         _compare_in(lock, report, image_path, workspace, names, truth, methods, options,
-                    verification_options, extraction, redo=redo, total_start=total_start)
+                    verification_options, extraction, redo=redo, total_start=total_start,
+                    mapper=mapper)
     return report
 
 
 def _compare_in(lock, report, image_path, workspace, names, truth, methods, options,
-                verification_options, extraction, *, redo, total_start) -> None:
+                verification_options, extraction, *, redo, total_start, mapper) -> None:
     """compare()'s work, in the workspace it has locked."""
     features_path = workspace / "features.db"
     start = time.perf_counter()
@@ -215,7 +221,7 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
         _match(method, database_path, options, verification_options)
         seconds_matching = time.perf_counter() - start
         row, best = evaluate_matches(database_path, image_path, folder / "sparse", truth,
-                                     features=feature_set,
+                                     features=feature_set, mapper=mapper,
                                      progress=options.progress)
         row["seconds_matching"] = seconds_matching
         if truth is not None:

@@ -1,7 +1,10 @@
-"""Incremental mapping of a matched database (pycolmap.incremental_mapping) and its summary."""
+"""Mapping of a matched database: pycolmap's incremental mapper or its global mapper (GLOMAP),
+and the models' summaries."""
 
 from __future__ import annotations
 
+import contextlib
+import enum
 import logging
 import os
 import time
@@ -18,10 +21,18 @@ from .database import (
     image_ids_and_names,
     open_database,
     run_in_thread,
+    staged_copy,
     verified_image_pairs,
 )
 
 logger = logging.getLogger(__name__)
+
+
+class Mapper(str, enum.Enum):
+    """Which of COLMAP's mappers builds the model (COLMAP's ``--mapper`` values)."""
+
+    INCREMENTAL = "incremental"  #: pycolmap.incremental_mapping: image by image, bundle adjusted
+    GLOBAL = "global"  #: pycolmap.global_mapping (GLOMAP): rotation averaging, then positions
 
 
 @dataclass
@@ -207,3 +218,85 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
         models[position].write(str(folder))
         reconstructions[index] = models[position]
     return reconstructions
+
+
+def cameras_without_focal_prior(database_path: str | os.PathLike) -> list[int]:
+    """Ids of the database's cameras whose focal length is no prior (no EXIF focal length,
+    no calibration given): the global mapper then needs the view graph's calibration."""
+    with open_database(database_path) as database:
+        return sorted(camera.camera_id for camera in database.read_all_cameras()
+                      if not camera.has_prior_focal_length)
+
+
+def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLike,
+                   output_path: str | os.PathLike,
+                   options: pycolmap.GlobalPipelineOptions | None = None, *,
+                   calibrate: bool | None = None, progress: bool = True
+                   ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
+    """pycolmap's global mapper (GLOMAP) on a matched database; returns as
+    :func:`incremental_mapping` does, its models kept by the same rule (:func:`kept_models`).
+
+    The global mapper takes each camera's focal length as known. For cameras without a
+    focal-length prior it first needs COLMAP's view-graph calibration
+    (``pycolmap.calibrate_view_graph``: focal lengths from the fundamental matrices, the
+    two-view geometries upgraded to calibrated ones), which writes to the database. That is
+    done on a snapshot of the database (SQLite's backup API, under the run lock, removed on
+    every exit), so the user's database is only read. ``calibrate``: None (default) calibrates
+    when some camera has no prior (:func:`cameras_without_focal_prior`), True always, False
+    never. ``progress`` is accepted for symmetry; the global mapper reports no progress.
+    """
+    del progress  # pycolmap.global_mapping has no per-image callback
+    with open_database(database_path) as database:
+        num_images = database.num_images()
+        num_verified = count_verified_pairs(database)
+    if num_verified == 0:
+        raise ValueError(f"{str(database_path)!r} has no two-view geometries: run the matcher "
+                         "first (colmap-multimatch matcher --database_path ...)")
+    output = Path(output_path)
+    output.mkdir(parents=True, exist_ok=True)
+    options = options or pycolmap.GlobalPipelineOptions()
+    if calibrate is None:
+        calibrate = bool(cameras_without_focal_prior(database_path))
+    start = time.perf_counter()
+    with contextlib.ExitStack() as stack:
+        source = Path(database_path)
+        if calibrate:
+            source = stack.enter_context(staged_copy(source)).path
+            calibration = pycolmap.ViewGraphCalibrationOptions()
+            if options.random_seed >= 0:
+                calibration.random_seed = options.random_seed
+            ok: list = []
+            run_in_thread(lambda: ok.append(pycolmap.calibrate_view_graph(str(source),
+                                                                          calibration)))
+            logger.info("view-graph calibration %s in %.1f s",
+                        "done" if ok[0] else "failed (focal lengths kept)",
+                        time.perf_counter() - start)
+        scratch = stack.enter_context(_signals.temporary_directory(dir=output,
+                                                                  prefix=".global-"))
+        result: list = []
+        run_in_thread(lambda: result.append(pycolmap.global_mapping(
+            str(source), str(image_path), scratch, options=options)))
+        models = [m for m in result[0].values() if m.num_reg_images()]
+        models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
+        registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
+        kept = kept_models(registered, num_images, options.min_model_size)
+        reconstructions = {}
+        for index, position in enumerate(kept):
+            folder = output / str(index)
+            folder.mkdir(parents=True, exist_ok=True)
+            models[position].write(str(folder))
+            reconstructions[index] = models[position]
+    seconds = time.perf_counter() - start
+    summaries = [summarize_model(index, rec, num_images) for index, rec in reconstructions.items()]
+    summaries.sort(key=lambda s: (-s.num_registered_images, -s.num_points3D))
+    return reconstructions, summaries, seconds
+
+
+def map_database(database_path: str | os.PathLike, image_path: str | os.PathLike,
+                 output_path: str | os.PathLike, mapper: Mapper | str = Mapper.INCREMENTAL, *,
+                 progress: bool = True
+                 ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
+    """:func:`incremental_mapping` or :func:`global_mapping` with COLMAP's default options."""
+    mapper = Mapper(mapper)
+    run = incremental_mapping if mapper is Mapper.INCREMENTAL else global_mapping
+    return run(database_path, image_path, output_path, progress=progress)

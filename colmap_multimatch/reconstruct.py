@@ -209,8 +209,12 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
                 options: MultiMatchOptions | None = None,
                 extraction: ExtractionOptions | None = None, verification_options=None,
                 ground_truth: str | os.PathLike | None = None, redo: bool = False,
-                **legacy) -> ReconstructReport:
-    """Image folder -> features -> multi-image matching -> incremental mapping -> report.
+                mapper="incremental", **legacy) -> ReconstructReport:
+    """Image folder -> features -> multi-image matching -> mapping -> report.
+
+    ``mapper`` is mapping.Mapper: incremental (pycolmap.incremental_mapping, COLMAP's
+    default) or global (pycolmap.global_mapping, after the view graph's calibration for
+    cameras without a focal-length prior).
 
     Features and matches already in the workspace are reused only when what made them still
     holds (the images' content, the extraction and matcher options; ``state.json``). The
@@ -225,8 +229,9 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
     from . import __version__
     from . import workspace as ws
     from .evaluate import best_model_auc
-    from .mapping import incremental_mapping
+    from .mapping import Mapper, map_database
 
+    mapper = Mapper(mapper)
     options = options or MultiMatchOptions()
     options.check()
     extraction = ExtractionOptions.from_legacy(extraction, legacy, "reconstruct")
@@ -246,7 +251,8 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
             versions={"colmap_multimatch": __version__, "pycolmap": pycolmap.__version__,
                       "python": platform.python_version()},
             options={"matcher": record["matcher"], "verification": record["verification"],
-                     "extraction": extraction.todict(), "random_seed": options.random_seed})
+                     "extraction": extraction.todict(), "random_seed": options.random_seed,
+                     "mapper": mapper.value})
 
         start = time.perf_counter()
         existed = database_path.exists()
@@ -286,13 +292,13 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
 
         staging = lock.staged("sparse")
         logger.info("stage: mapping")
-        reconstructions, models, seconds = incremental_mapping(
-            database_path, image_path, staging, progress=options.progress)
+        reconstructions, models, seconds = map_database(
+            database_path, image_path, staging, mapper, progress=options.progress)
         report.timings["mapping"] = seconds
         report.models = [m.todict() for m in models]
         if not models:
             raise NoModelError(
-                "incremental mapping built no model from the "
+                f"{mapper.value} mapping built no model from the "
                 f"{report.match.get('num_verified_pairs', '?')} verified image pairs; the "
                 f"previous model, if any, is kept in {str(sparse)!r}")
         if truth is not None:

@@ -44,6 +44,35 @@ _EXHAUSTIVE = ("import sys, pycolmap\n"
                "options.ransac.random_seed = 0\n"
                "pycolmap.match_exhaustive(sys.argv[1], verification_options=options)\n")
 
+#: COLMAP's vocab-tree matcher as a user runs it (``colmap vocab_tree_matcher``): argv is the
+#: database, the tree (scripts/build_vocab_tree.py) and VocabTreePairingOptions.num_images.
+_VOCABTREE = ("import sys, pycolmap\n"
+              "pycolmap.logging.minloglevel = 2\n"
+              "options = pycolmap.TwoViewGeometryOptions()\n"
+              "options.ransac.random_seed = 0\n"
+              "pairing = pycolmap.VocabTreePairingOptions()\n"
+              "pairing.vocab_tree_path = sys.argv[2]\n"
+              "pairing.num_images = int(sys.argv[3])\n"
+              "pycolmap.match_vocabtree(sys.argv[1], pairing_options=pairing,\n"
+              "                         verification_options=options)\n")
+
+#: ``vocabtree`` (COLMAP's default, 100 retrieved images per image) or ``vocabtreeN``.
+_VOCABTREE_METHOD = re.compile(r"vocabtree(\d*)$")
+BASELINES = ("exhaustive",)
+
+
+def is_baseline(method: str) -> bool:
+    """COLMAP's own matchers (exhaustive, vocabtree[N]), as opposed to ours."""
+    return method in BASELINES or _VOCABTREE_METHOD.match(method) is not None
+
+
+def vocabtree_num_images(method: str) -> int | None:
+    """VocabTreePairingOptions.num_images of a ``vocabtree[N]`` method (None: not one)."""
+    found = _VOCABTREE_METHOD.match(method)
+    if found is None:
+        return None
+    return int(found.group(1)) if found.group(1) else \
+        pycolmap.VocabTreePairingOptions().num_images
 
 #: Runs a command's Python code and reports the process's own peak memory (VmHWM: the high
 #: water mark of this program's address space, not of the forked benchmark before exec).
@@ -61,10 +90,11 @@ _PEAK = ("import atexit, runpy, sys\n"
          "    exec(compile(target, '<command>', 'exec'), {'__name__': '__main__'})\n")
 
 
-def timed_process(command: list[str]) -> tuple[float, float, str]:
+def timed_process(command: list[str], *, check: bool = True) -> tuple[float, float, str]:
     """Wall seconds from start to exit, peak memory (MiB) and stdout of one child process:
     what the user waits for, imports and JIT loading included. ``command`` is
-    ``[python, "-m", module, args...]`` or ``[python, "-c", code, args...]``."""
+    ``[python, "-m", module, args...]`` or ``[python, "-c", code, args...]``. A failed
+    process raises RuntimeError with its stderr, unless ``check`` is False."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         start = time.perf_counter()
         child = subprocess.run([command[0], "-c", _PEAK, *command[1:]], stdout=out, stderr=err,
@@ -73,15 +103,23 @@ def timed_process(command: list[str]) -> tuple[float, float, str]:
         out.seek(0)
         err.seek(0)
         errors = err.read()
-        if child.returncode != 0:
+        if child.returncode != 0 and check:
             raise RuntimeError(f"{' '.join(command[:5])} failed:\n{errors[-3000:]}")
         peaks = re.findall(r"PEAK_KIB (\d+)", errors)
         return seconds, (int(peaks[-1]) / 1024.0 if peaks else float("nan")), out.read()
 
 
-def matcher_command(method: str, database: Path, options: dict) -> list[str]:
+def matcher_command(method: str, database: Path, options: dict,
+                    vocab_tree: Path | None = None) -> list[str]:
     if method == "exhaustive":
         return [sys.executable, "-c", _EXHAUSTIVE, str(database)]
+    num_images = vocabtree_num_images(method)
+    if num_images is not None:
+        if vocab_tree is None:
+            raise ValueError(f"method {method} needs a vocabulary tree (--vocab_tree, or "
+                             "scripts/build_vocab_tree.py)")
+        return [sys.executable, "-c", _VOCABTREE, str(database), str(vocab_tree),
+                str(num_images)]
     flags = [item for key, value in options.items() for item in (f"--{key}", str(value))]
     return [sys.executable, "-m", "colmap_multimatch", "matcher", "--database_path",
             str(database), "--no_progress", "--method", method, *flags]
@@ -121,7 +159,7 @@ def warm_up(features: Path, methods: list[str], work_dir: Path, options: dict,
     (the compile cost, reported beside the results) under ``"scene": label``."""
     first = {"scene": label}
     for method in methods:
-        if method == "exhaustive":
+        if is_baseline(method):
             continue
         folder = work_dir / "warm_up" / method
         first[method] = match_copy(method, features, folder, options)[1]
@@ -138,15 +176,32 @@ def first_runs_line(first: dict) -> str:
             f"second): {runs}.\n")
 
 
-def match_copy(method: str, features: Path, folder: Path, options: dict
-               ) -> tuple[Path, float, float, str]:
+def match_copy(method: str, features: Path, folder: Path, options: dict,
+               vocab_tree: Path | None = None) -> tuple[Path, float, float, str]:
     """A matcher run as a user runs it, on a fresh copy of ``features`` in an emptied
     ``folder``: (the copy, wall seconds, peak MiB, stdout) of :func:`timed_process`."""
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     database = folder / "database.db"
     shutil.copyfile(features, database)
-    return (database, *timed_process(matcher_command(method, database, options)))
+    return (database, *timed_process(matcher_command(method, database, options, vocab_tree)))
+
+
+def map_copy(database: Path, image_path: Path, output: Path, mapper: str
+             ) -> tuple[dict, float, float]:
+    """``colmap-multimatch mapper --mapper MAPPER`` on a matched database as a user runs it
+    (a child process, timed from start to exit; the same mapper after every matcher): the
+    models read back ({index: pycolmap.Reconstruction}; none when it built none, exit 1),
+    wall seconds and peak MiB."""
+    shutil.rmtree(output, ignore_errors=True)
+    command = [sys.executable, "-m", "colmap_multimatch", "mapper", "--database_path",
+               str(database), "--image_path", str(image_path), "--output_path", str(output),
+               "--mapper", mapper, "--no_progress"]
+    seconds, peak, _ = timed_process(command, check=False)
+    models = ({int(folder.name): pycolmap.Reconstruction(str(folder))
+               for folder in sorted(output.iterdir()) if folder.name.isdigit()}
+              if output.is_dir() else {})
+    return models, seconds, peak
 
 
 def image_names(database: Path) -> dict[int, str]:

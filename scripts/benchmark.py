@@ -31,9 +31,10 @@ from pathlib import Path
 
 import pycolmap
 
-from colmap_multimatch.evaluate import evaluate_matches
+from colmap_multimatch.evaluate import evaluate_matches, pose_auc, relative_pose_errors
 from colmap_multimatch.options import ExtractionOptions
 from colmap_multimatch.reconstruct import extract_features
+from colmap_multimatch.vocab_tree import build_vocab_tree
 
 SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing", "scan37"]
 
@@ -227,17 +228,21 @@ def paired_ratio(seconds: list[float], reference: list[float]) -> float:
 
 
 def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, ground_truth,
-              options: dict, repeats: int = 1) -> list[dict]:
+              options: dict, repeats: int = 1, vocab_tree: Path | None = None,
+              mappers=("incremental",)) -> list[dict]:
     """Each method's row for one scene. The matchers run ``repeats`` times in turn (A B C A B
     C ...), each run on a fresh copy, so that a drift of the machine's speed falls on all of
     them alike; a row's times are the medians over its runs and its ratio to the first
     method the median of the ratios run by run (paired). The matches of the last run (the
-    same every run: every matcher is seeded) are mapped and evaluated."""
+    same every run: every matcher is seeded) are mapped by each of ``mappers`` (a timed child
+    process each) and evaluated; the row's model figures are the first mapper's, and
+    ``mapping`` holds every mapper's seconds, registered images, AUC@5 and matching +
+    mapping end to end."""
     runs: dict[str, list[dict]] = {method: [] for method in methods}
     for _ in range(repeats):
         for method in methods:
             database, seconds, peak_mib, stdout = match_copy(method, features, work / method,
-                                                             options)
+                                                             options, vocab_tree)
             stages = stage_seconds(stdout)
             runs[method].append({"database": database, "seconds": seconds, "peak": peak_mib,
                                  "stages": stages,
@@ -249,12 +254,27 @@ def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, 
     for method in methods:
         own = runs[method]
         # Everything but the time and memory: the same evaluation as `compare` (evaluate.py).
-        row, _ = evaluate_matches(own[-1]["database"], image_path, work / method / "sparse",
-                                  ground_truth)
+        seconds_matching = statistics.median(r["seconds"] for r in own)
+        mapping = {}
+        for mapper in mappers:
+            models, seconds_mapping, _ = map_copy(own[-1]["database"], image_path,
+                                                  work / method / f"sparse_{mapper}", mapper)
+            if not mapping:
+                # Everything but the time and memory: the same evaluation as `compare`.
+                row, best = evaluate_matches(own[-1]["database"], image_path, None, ground_truth,
+                                             models=(models, seconds_mapping))
+            else:
+                best = max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+            errors = relative_pose_errors(best, ground_truth)
+            mapping[mapper] = {"seconds": seconds_mapping,
+                               "seconds_end_to_end": seconds_matching + seconds_mapping,
+                               "registered": best.num_reg_images() if best else 0,
+                               "auc5": pose_auc(errors, (5,))[5]}
+        row["mapping"] = mapping
         shares = [run["verification_share"] for run in own]
         stages = {name: statistics.median(run["stages"][name] for run in own)
                   for name in own[0]["stages"]}
-        row.update(method=method, seconds_process=statistics.median(r["seconds"] for r in own),
+        row.update(method=method, seconds_process=seconds_matching,
                    seconds_runs=[run["seconds"] for run in own],
                    seconds_verification=stages.get("verification"), stage_seconds=stages,
                    verification_share=(statistics.median(shares) if None not in shares
@@ -281,6 +301,15 @@ def main(argv=None) -> int:
                              "0.0067; lower = more features); use its own --cache_dir")
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value, e.g. QuickMatch.rho_edge=0.8")
+    parser.add_argument("--mappers", nargs="+", default=["incremental"],
+                        choices=["incremental", "global"],
+                        help="mappers run after every matcher (the table's model figures are "
+                             "the first's)")
+    parser.add_argument("--vocab_tree", type=Path, default=None,
+                        help="the tree of the vocabtreeN methods (scripts/build_vocab_tree.py); "
+                             "default: trained on --vocab_tree_training into the cache")
+    parser.add_argument("--vocab_tree_training", nargs="+", default=["castle-P19"],
+                        help="shared scenes the default tree is trained on (never benchmarked)")
     parser.add_argument("--repeats", type=int, default=1,
                         help="runs of every matcher per scene, in turn; the table gives medians")
     parser.add_argument("--output", type=output_file, default=None,
@@ -294,6 +323,19 @@ def main(argv=None) -> int:
     pycolmap.logging.minloglevel = 2
     options = dict(item.split("=", 1) for item in args.option)
     results = []
+    tree = args.vocab_tree
+    if tree is None and any(vocabtree_num_images(m) is not None for m in args.methods):
+        overlap = sorted(set(args.vocab_tree_training) & set(args.scenes))
+        if overlap:
+            parser.error(f"--vocab_tree_training {overlap} is also benchmarked: train the tree "
+                         "on other images")
+        cache = args.cache_dir or args.work_dir
+        tree = cache / f"vocab_tree_{'_'.join(args.vocab_tree_training)}.bin"
+        if not tree.exists():
+            summary = build_vocab_tree([extract(args.datasets / scene, cache,
+                                                args.sift_peak_threshold)
+                                        for scene in args.vocab_tree_training], tree)
+            print(summary.summary() + " (not counted in matching)", flush=True)
     first_runs = warm_up(extract(args.datasets / args.scenes[0], args.cache_dir or args.work_dir,
                                  args.sift_peak_threshold),
                          args.methods, args.work_dir, options, args.scenes[0])
@@ -303,7 +345,8 @@ def main(argv=None) -> int:
         features = extract(scene_dir, args.cache_dir or args.work_dir, args.sift_peak_threshold)
         ground_truth = pycolmap.Reconstruction(str(scene_dir / "gt_colmap"))
         for row in run_scene(args.methods, features, args.work_dir / scene,
-                             scene_dir / "images", ground_truth, options, args.repeats):
+                             scene_dir / "images", ground_truth, options, args.repeats,
+                             tree, args.mappers):
             row["scene"] = scene
             results.append(row)
             print(ROW.format(*cells(row)), flush=True)
@@ -371,7 +414,7 @@ def criteria(results: list[dict], imports: dict[str, float]) -> list[str]:
         if reference is None:
             continue
         for method, r in rows.items():
-            if method == "exhaustive":
+            if is_baseline(method):
                 continue
             auc, ref_auc = r["auc"]["5"], reference["auc"]["5"]
             margin = AUC_MARGIN.get(scene, -0.5)
@@ -411,10 +454,30 @@ def markdown_table(results: list[dict], imports: dict[str, float]) -> str:
     for r in results:
         lines.append("| " + " | ".join(cells(r)) + " |")
     lines.append("")
+    if any(len(r.get("mapping", {})) > 1 or "vocabtree" in r["method"] for r in results):
+        lines += mapping_lines(results) + [""]
     lines.append(f"Import, median of 5 processes: `import pycolmap` {imports['pycolmap']:.2f} s, "
                  f"`import colmap_multimatch` {imports['colmap_multimatch']:.2f} s, "
                  f"`from colmap_multimatch import match_database` {imports['matcher']:.2f} s.")
     return "\n".join(lines) + "\n"
+
+
+def mapping_lines(results: list[dict]) -> list[str]:
+    """Matching + mapping per scene, matcher and mapper (whole processes each), with the
+    ratio to the exhaustive matcher + incremental mapping of the same scene."""
+    lines = ["| scene | matcher | mapper | matching s | mapping s | end to end s | "
+             "/ exhaustive + incremental | registered | AUC@5 |", "|" + "---|" * 9]
+    base = {r["scene"]: r["mapping"]["incremental"]["seconds_end_to_end"] for r in results
+            if r["method"] == "exhaustive" and "incremental" in r.get("mapping", {})}
+    for r in results:
+        for mapper, m in r.get("mapping", {}).items():
+            ratio = (f"{m['seconds_end_to_end'] / base[r['scene']]:.2f}x"
+                     if r["scene"] in base else "-")
+            lines.append(f"| {r['scene']} | {r['method']} | {mapper} | "
+                         f"{r['seconds_process']:.2f} | {m['seconds']:.2f} | "
+                         f"{m['seconds_end_to_end']:.2f} | {ratio} | "
+                         f"{m['registered']}/{r['images']} | {m['auc5']:.1f} |")
+    return lines
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""How the whole matcher process grows with the collection, against the exhaustive matcher.
+"""How the whole matcher process grows with the collection, against COLMAP's matchers.
 
 For each image count, a synthetic collection (colmap_multimatch.synthetic: scenes of
 --images_per_scene images along trajectories, each 3D point in a handful of views, SIFT-like
@@ -8,12 +8,20 @@ descriptors with view-to-view noise, repeated structure, clutter) is written onc
 (``python -m colmap_multimatch matcher``, seeded ``pycolmap.match_exhaustive``): wall time
 from start to exit (COLMAP's verification included), peak memory, and the precision and
 recall of the written and of the verified matches against the ground truth. The exhaustive
-matcher runs only up to --exhaustive_max_images (its cost is quadratic). Before the timed
-runs, each of our methods runs once untimed on the smallest collection (at most 100 images):
-numba's compile after an install (``first_runs`` in the JSON). At the end, the growth
-exponent of our time in the number of features (least squares on log-log).
+matcher runs only up to --exhaustive_max_images (its cost is quadratic), the vocab-tree
+matcher (``vocabtreeN`` in --methods: pycolmap.match_vocabtree retrieving N images per
+image) up to --vocabtree_max_images; its tree is trained on a second collection of
+--vocab_tree_training_images images with seed --seed + 1 (other scenes, other descriptors).
+With --mappers, each matched database is then mapped (``colmap-multimatch mapper --mapper
+...``, a timed child process): registered images, AUC@5 against the collection's gt_colmap,
+and matching + mapping end to end. Before the timed runs, each of our methods runs once
+untimed on the smallest collection (at most 100 images): numba's compile after an install
+(``first_runs`` in the JSON). At the end, the growth exponent of each matcher's time in the
+number of features (least squares on log-log), from which a baseline's time at a size it
+did not run is extrapolated.
 
     python scripts/scaling.py --num_images 100 300 1000 3000 --work_dir scaling_work
+        [--methods quickmatch vocabtree50] [--mappers global]
 """
 
 from __future__ import annotations
@@ -28,32 +36,57 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark import cross_scene_pairs, image_names, match_copy, output_file, warm_up  # noqa: E402
+import pycolmap  # noqa: E402
+from benchmark import (  # noqa: E402
+    cross_scene_pairs,
+    image_names,
+    is_baseline,
+    map_copy,
+    match_copy,
+    output_file,
+    vocabtree_num_images,
+    warm_up,
+)
 
 from colmap_multimatch import database as cmdb  # noqa: E402
+from colmap_multimatch.evaluate import pose_auc, relative_pose_errors  # noqa: E402
 from colmap_multimatch.synthetic import (  # noqa: E402
     load_point_ids,
     match_precision_recall,
     synthesize_collection,
 )
+from colmap_multimatch.vocab_tree import build_vocab_tree  # noqa: E402
 
 
-def collection(work: Path, num_images: int, args) -> Path:
-    folder = work / f"synthetic_{num_images}_{args.features_per_image}_{args.seed}"
+def collection(work: Path, num_images: int, args, seed: int | None = None) -> Path:
+    seed = args.seed if seed is None else seed
+    folder = work / f"synthetic_{num_images}_{args.features_per_image}_{seed}"
     database = folder / "database.db"
     if not database.exists():
         shutil.rmtree(folder, ignore_errors=True)
         synthesize_collection(folder / ".database.db.partial", num_images=num_images,
                               features_per_image=args.features_per_image,
-                              images_per_scene=args.images_per_scene, seed=args.seed,
+                              images_per_scene=args.images_per_scene, seed=seed,
                               progress=True)
         (folder / ".database.db.partial").rename(database)
     return database
 
 
-def run(method: str, source: Path, work: Path, point_ids: dict, options: dict) -> dict:
+def training_tree(work: Path, args) -> tuple[Path, dict]:
+    """The vocab-tree baseline's tree, trained once on a second collection (seed + 1)."""
+    source = collection(work, args.vocab_tree_training_images, args, seed=args.seed + 1)
+    tree = source.parent / f"vocab_tree_{args.num_visual_words}.bin"
+    record = tree.with_suffix(".json")
+    if not (tree.exists() and record.exists()):
+        summary = build_vocab_tree([source], tree, num_visual_words=args.num_visual_words)
+        record.write_text(json.dumps(vars(summary), indent=2))
+    return tree, json.loads(record.read_text())
+
+
+def run(method: str, source: Path, work: Path, point_ids: dict, options: dict,
+        vocab_tree: Path | None = None, mappers=()) -> dict:
     folder = work / method
-    database, seconds, peak, _ = match_copy(method, source, folder, options)
+    database, seconds, peak, _ = match_copy(method, source, folder, options, vocab_tree)
     raw = cmdb.read_raw_matches(database)
     _, inliers = cmdb.read_verified_matches(database)
     precision, recall, written = match_precision_recall(point_ids, raw)
@@ -62,7 +95,20 @@ def run(method: str, source: Path, work: Path, point_ids: dict, options: dict) -
            "precision_written": precision, "recall_written": recall,
            "inlier_matches": verified, "precision_verified": v_precision,
            "recall_verified": v_recall, "verified_pairs": len(inliers),
-           "cross_scene_verified_pairs": cross_scene_pairs(image_names(database), inliers)}
+           "cross_scene_verified_pairs": cross_scene_pairs(image_names(database), inliers),
+           "mapping": {}}
+    if mappers:
+        truth = pycolmap.Reconstruction(str(source.parent / "gt_colmap"))
+    for mapper in mappers:
+        models, seconds_mapping, peak_mapping = map_copy(database, source.parent,
+                                                         folder / f"sparse_{mapper}", mapper)
+        best = max(models.values(), key=lambda m: m.num_reg_images(), default=None)
+        row["mapping"][mapper] = {
+            "seconds": seconds_mapping, "peak_mib": peak_mapping,
+            "seconds_end_to_end": seconds + seconds_mapping, "models": len(models),
+            "registered": sum(m.num_reg_images() for m in models.values()),
+            "largest_model": best.num_reg_images() if best else 0,
+            "auc5_largest_model": pose_auc(relative_pose_errors(best, truth), (5,))[5]}
     shutil.rmtree(folder)
     return row
 
@@ -75,6 +121,12 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--methods", nargs="+", default=["quickmatch"])
     parser.add_argument("--exhaustive_max_images", type=int, default=300)
+    parser.add_argument("--vocabtree_max_images", type=int, default=300,
+                        help="the vocabtreeN methods run up to this many images")
+    parser.add_argument("--vocab_tree_training_images", type=int, default=100)
+    parser.add_argument("--num_visual_words", type=int, default=4096)
+    parser.add_argument("--mappers", nargs="*", default=[], choices=["incremental", "global"],
+                        help="map every matched database with these mappers (default none)")
     parser.add_argument("--work_dir", type=Path, default=Path("scaling_work"))
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value")
@@ -84,6 +136,13 @@ def main(argv=None) -> int:
     rows = []
     header = ("images", "features", "method", "process s", "peak MiB", "precision", "recall",
               "verified precision", "verified recall", "cross-scene pairs")
+    tree, tree_info = None, None
+    if any(vocabtree_num_images(m) is not None for m in args.methods):
+        tree, tree_info = training_tree(args.work_dir, args)
+        print(f"vocabulary tree: {tree_info['num_visual_words']} words from "
+              f"{tree_info['num_images']} images of seed {args.seed + 1} "
+              f"({tree_info['num_descriptors']} descriptors), built in "
+              f"{tree_info['seconds']:.0f} s (not counted in matching)", flush=True)
     # numba's compile on the first run after an install, untimed, on a small collection
     smallest = min([*args.num_images, 100])
     first_runs = warm_up(collection(args.work_dir, smallest, args), args.methods, args.work_dir,
@@ -93,27 +152,37 @@ def main(argv=None) -> int:
         source = collection(args.work_dir, n, args)
         point_ids = load_point_ids(source.parent)
         features = int(sum(len(v) for v in point_ids.values()))
-        methods = list(args.methods)
+        methods = [m for m in args.methods if not is_baseline(m)
+                   or (vocabtree_num_images(m) is not None and n <= args.vocabtree_max_images)]
         if n <= args.exhaustive_max_images:
             methods.append("exhaustive")
         for method in methods:
-            row = run(method, source, args.work_dir / f"run_{n}", point_ids, options)
+            row = run(method, source, args.work_dir / f"run_{n}", point_ids, options, tree,
+                      args.mappers)
             row.update(images=n, features=features)
             rows.append(row)
+            mapped = "".join(f" | {mapper} mapping {m['seconds']:.1f} s, end to end "
+                             f"{m['seconds_end_to_end']:.1f} s, {m['registered']} registered "
+                             f"in {m['models']} models, AUC@5 {m['auc5_largest_model']:.1f}"
+                             for mapper, m in row["mapping"].items())
             print(f"{n} | {features} | {method} | {row['seconds']:.1f} | {row['peak_mib']:.0f} | "
                   f"{row['precision_written']:.3f} | {row['recall_written']:.3f} | "
                   f"{row['precision_verified']:.3f} | {row['recall_verified']:.3f} | "
-                  f"{row['cross_scene_verified_pairs']}", flush=True)
+                  f"{row['cross_scene_verified_pairs']}{mapped}", flush=True)
     fits = {}
     for method in {r["method"] for r in rows}:
         points = [(math.log(r["features"]), math.log(r["seconds"])) for r in rows
                   if r["method"] == method]
         if len(points) >= 2:
             x, y = np.array(points).T
-            fits[method] = float(np.polyfit(x, y, 1)[0])
-            print(f"{method}: time grows as (features)^{fits[method]:.2f}")
+            slope, intercept = np.polyfit(x, y, 1)
+            fits[method] = float(slope)
+            largest = max(r["features"] for r in rows)
+            print(f"{method}: time grows as (features)^{slope:.2f}; at {largest} features "
+                  f"{math.exp(intercept + slope * math.log(largest)):.0f} s (fitted)")
     if args.output:
-        results = {"rows": rows, "exponents": fits, "first_runs": first_runs}
+        results = {"rows": rows, "exponents": fits, "first_runs": first_runs,
+                   "vocab_tree": tree_info}
         args.output.write_text(json.dumps(results, indent=2))
     return 0
 

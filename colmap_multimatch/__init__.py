@@ -20,6 +20,10 @@ __version__ = "0.2.0"
 _EXPORTS = {
     "DatabaseNotEmptyError": ".database",
     "FeatureSet": ".features",
+    "Mapper": ".mapping",
+    "global_mapping": ".mapping",
+    "incremental_mapping": ".mapping",
+    "map_database": ".mapping",
     "MatchSummary": ".matcher",
     "match_database": ".matcher",
     "match_features": ".matcher",
@@ -34,6 +38,7 @@ _EXPORTS = {
     "NeighborOptions": ".options",
     "QuickMatchOptions": ".options",
     "SelectionPayoff": ".options",
+    "build_vocab_tree": ".vocab_tree",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

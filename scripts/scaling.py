@@ -75,10 +75,13 @@ def collection(work: Path, num_images: int, args, seed: int | None = None) -> Pa
 def training_tree(work: Path, args) -> tuple[Path, dict]:
     """The vocab-tree baseline's tree, trained once on a second collection (seed + 1)."""
     source = collection(work, args.vocab_tree_training_images, args, seed=args.seed + 1)
-    tree = source.parent / f"vocab_tree_{args.num_visual_words}.bin"
+    tree = source.parent / (f"vocab_tree_{args.num_visual_words}_"
+                            f"{args.vocab_tree_descriptors_per_image}.bin")
     record = tree.with_suffix(".json")
     if not (tree.exists() and record.exists()):
-        summary = build_vocab_tree([source], tree, num_visual_words=args.num_visual_words)
+        summary = build_vocab_tree([source], tree, num_visual_words=args.num_visual_words,
+                                   max_descriptors_per_image=args.vocab_tree_descriptors_per_image,
+                                   seed=args.seed + 1)
         record.write_text(json.dumps(vars(summary), indent=2))
     return tree, json.loads(record.read_text())
 
@@ -125,6 +128,9 @@ def main(argv=None) -> int:
                         help="the vocabtreeN methods run up to this many images")
     parser.add_argument("--vocab_tree_training_images", type=int, default=100)
     parser.add_argument("--num_visual_words", type=int, default=4096)
+    parser.add_argument("--vocab_tree_descriptors_per_image", type=int, default=2000,
+                        help="the tree is trained on a seeded sample of each training image's "
+                             "descriptors (-1: all)")
     parser.add_argument("--mappers", nargs="*", default=[], choices=["incremental", "global"],
                         help="map every matched database with these mappers (default none)")
     parser.add_argument("--work_dir", type=Path, default=Path("scaling_work"))

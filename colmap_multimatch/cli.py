@@ -195,7 +195,8 @@ def _cmd_mapper(args) -> int:
     from .mapping import map_database
 
     _, models, seconds = map_database(args.database_path, args.image_path, args.output_path,
-                                      args.mapper, progress=not args.no_progress)
+                                      args.mapper, **_mapping_from_args(args),
+                                      progress=not args.no_progress)
     if not models:
         print("no model could be reconstructed", file=sys.stderr)
         return 1
@@ -211,7 +212,8 @@ def _cmd_reconstruct(args) -> int:
     options, two_view = _options_from_args(args)
     report = reconstruct(args.image_path, args.workspace_path, options=options,
                          extraction=_extraction_from_args(args), verification_options=two_view,
-                         ground_truth=args.ground_truth, redo=args.redo, mapper=args.mapper)
+                         ground_truth=args.ground_truth, redo=args.redo, mapper=args.mapper,
+                         mapping=_mapping_from_args(args))
     print(report.summary())
     return 0
 
@@ -224,7 +226,7 @@ def _cmd_compare(args) -> int:
                      methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                      ground_truth=args.ground_truth, options=options,
                      verification_options=two_view, extraction=_extraction_from_args(args),
-                     redo=args.redo, mapper=args.mapper)
+                     redo=args.redo, mapper=args.mapper, mapping=_mapping_from_args(args))
     print(report.summary())
     print(f"report: {Path(args.workspace_path) / 'report.md'}")
     return 0
@@ -246,12 +248,41 @@ def _add_extraction_flags(parser) -> None:
 
 
 def _add_mapper_flag(parser) -> None:
-    """COLMAP's --mapper: which of pycolmap's mappers builds the model."""
+    """COLMAP's --mapper, which of pycolmap's mappers builds the model, and the global
+    mapper's options (--GlobalMapper.NAME, pycolmap.GlobalPipelineOptions' fields)."""
+    from .mapping import GLOBAL_MAPPER_SKIPPED, GLOBAL_PIPELINE_FIELDS, default_global_options
+
     parser.add_argument("--mapper", default="incremental", choices=["incremental", "global"],
                         help="incremental: pycolmap.incremental_mapping (COLMAP's default); "
-                             "global: pycolmap.global_mapping (GLOMAP), after COLMAP's "
-                             "view-graph calibration of cameras without a focal-length prior, "
-                             "on a snapshot of the database (default incremental)")
+                             "global: pycolmap.global_mapping (GLOMAP) (default incremental)")
+    group = parser.add_argument_group("GlobalMapper options (--mapper global)")
+    group.add_argument("--view_graph_calibration", default="auto", choices=["auto", "1", "0"],
+                       help="run COLMAP's view-graph calibration (focal lengths from the "
+                            "fundamental matrices) before global mapping, on a snapshot of the "
+                            "database: 1 always, 0 never, auto when a camera has no "
+                            "focal-length prior (default auto)")
+    defaults = default_global_options()
+    for name in GLOBAL_PIPELINE_FIELDS:
+        _add_field(group, f"--GlobalMapper.{name}", f"glob:{name}", getattr(defaults, name))
+    for name, value in defaults.mapper.todict().items():
+        if name in GLOBAL_MAPPER_SKIPPED or isinstance(value, dict):
+            continue
+        _add_field(group, f"--GlobalMapper.{name}", f"glob:mapper.{name}", value)
+
+
+def _mapping_from_args(args) -> dict:
+    """map_database's ``options`` and ``calibrate`` from --mapper global's flags (none for
+    the incremental mapper, which runs with COLMAP's defaults)."""
+    if args.mapper != "global":
+        return {}
+    from .mapping import default_global_options
+
+    options = default_global_options()
+    for dest, value in vars(args).items():
+        if value is not None and dest.startswith("glob:"):
+            _set_path(options, dest[5:], value)
+    calibrate = {"auto": None, "1": True, "0": False}[args.view_graph_calibration]
+    return {"options": options, "calibrate": calibrate}
 
 
 def _extraction_from_args(args) -> ExtractionOptions:

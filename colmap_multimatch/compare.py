@@ -152,9 +152,11 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
             methods=METHODS, ground_truth: str | os.PathLike | None = None,
             options: MultiMatchOptions | None = None,
             extraction: ExtractionOptions | None = None, verification_options=None,
-            redo: bool = False, mapper="incremental", **legacy) -> CompareReport:
+            redo: bool = False, mapper="incremental", mapping: dict | None = None,
+            **legacy) -> CompareReport:
     """Extract once, then match, verify and map with every method; report side by side.
-    ``mapper``: mapping.Mapper (incremental, COLMAP's default, or global)."""
+    ``mapper``: mapping.Mapper (incremental, COLMAP's default, or global); ``mapping``:
+    mapping.map_database's ``options`` and ``calibrate``."""
     from . import __version__
     from .mapping import Mapper
 
@@ -192,12 +194,13 @@ def compare(image_path: str | os.PathLike, workspace_path: str | os.PathLike, *,
     with ws.open_workspace(workspace) as lock:
         _compare_in(lock, report, image_path, workspace, names, truth, methods, options,
                     verification_options, extraction, redo=redo, total_start=total_start,
-                    mapper=mapper)
+                    mapper=mapper, mapping=mapping or {})
     return report
 
 
 def _compare_in(lock, report, image_path, workspace, names, truth, methods, options,
-                verification_options, extraction, *, redo, total_start, mapper) -> None:
+                verification_options, extraction, *, redo, total_start, mapper,
+                mapping) -> None:
     """compare()'s work, in the workspace it has locked."""
     features_path = workspace / "features.db"
     start = time.perf_counter()
@@ -222,6 +225,8 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
         seconds_matching = time.perf_counter() - start
         row, best = evaluate_matches(database_path, image_path, folder / "sparse", truth,
                                      features=feature_set, mapper=mapper,
+                                     mapping_options=mapping.get("options"),
+                                     calibrate=mapping.get("calibrate"),
                                      progress=options.progress)
         row["seconds_matching"] = seconds_matching
         if truth is not None:

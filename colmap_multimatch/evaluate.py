@@ -326,7 +326,7 @@ def pairwise_match_accuracy(features, pair_matches: dict[tuple[int, int], np.nda
 
 def evaluate_matches(database_path, image_path, output_path, ground_truth=None, *,
                      features=None, mapping_options=None, progress: bool = False,
-                     mapper="incremental", models=None) -> dict:
+                     mapper="incremental", models=None, calibrate=None) -> dict:
     """One matcher's result on a matched database: the per-method row of ``compare`` and of
     ``scripts/benchmark.py`` (which adds only what needs a child process: time, memory).
 
@@ -351,7 +351,8 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
       ``pose_errors_deg`` (relative-pose errors of the largest model, see pose_auc).
 
     ``features`` is the database's FeatureSet if already read. ``mapper`` names the mapper
-    (mapping.Mapper: incremental, or global with ``mapping_options`` as its pipeline's);
+    (mapping.Mapper: incremental, or global with ``mapping_options`` as its pipeline's and
+    ``calibrate`` as mapping.global_mapping's);
     ``models`` = ({index: Reconstruction}, seconds) of a mapping already run (the benchmark
     maps in a child process) replaces the mapping here.
 
@@ -360,7 +361,7 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
     (row, model) : the figures (dict), and the largest pycolmap.Reconstruction (or None).
     """
     from . import database as db
-    from .mapping import Mapper, global_mapping, incremental_mapping, summarize_model
+    from .mapping import map_database, summarize_model
 
     num_keypoints, inliers = db.read_verified_matches(database_path)
     raw = db.read_raw_matches(database_path)
@@ -382,9 +383,9 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
                          for index, rec in reconstructions.items()),
                         key=lambda s: (-s.num_registered_images, -s.num_points3D))
     else:
-        run = incremental_mapping if Mapper(mapper) is Mapper.INCREMENTAL else global_mapping
-        reconstructions, models, seconds = run(database_path, image_path, output_path,
-                                               options=mapping_options, progress=progress)
+        reconstructions, models, seconds = map_database(
+            database_path, image_path, output_path, mapper, options=mapping_options,
+            calibrate=calibrate, progress=progress)
     best_model = models[0] if models else None
     best = reconstructions[best_model.index] if best_model else None
     row.update(models=len(models), seconds_mapping=seconds,

@@ -228,6 +228,22 @@ def cameras_without_focal_prior(database_path: str | os.PathLike) -> list[int]:
                       if not camera.has_prior_focal_length)
 
 
+#: GlobalPipelineOptions fields the command line takes as --GlobalMapper.NAME (the pipeline's,
+#: then its mapper's scalar fields; the mapper's seed and threads are the pipeline's).
+GLOBAL_PIPELINE_FIELDS = ("min_num_matches", "min_model_size", "multiple_models",
+                          "random_seed", "num_threads", "decompose_relative_pose",
+                          "ignore_watermarks")
+GLOBAL_MAPPER_SKIPPED = ("num_threads", "random_seed", "image_path", "ba_gpu_index")
+
+
+def default_global_options() -> pycolmap.GlobalPipelineOptions:
+    """pycolmap's GlobalPipelineOptions with this package's defaults: seeded (random_seed 0,
+    as the matcher is), so that one database maps to one model."""
+    options = pycolmap.GlobalPipelineOptions()
+    options.random_seed = 0
+    return options
+
+
 def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLike,
                    output_path: str | os.PathLike,
                    options: pycolmap.GlobalPipelineOptions | None = None, *,
@@ -254,7 +270,9 @@ def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLi
                          "first (colmap-multimatch matcher --database_path ...)")
     output = Path(output_path)
     output.mkdir(parents=True, exist_ok=True)
-    options = options or pycolmap.GlobalPipelineOptions()
+    options = options or default_global_options()
+    options.mapper.random_seed = options.random_seed
+    options.mapper.num_threads = options.num_threads
     if calibrate is None:
         calibrate = bool(cameras_without_focal_prior(database_path))
     start = time.perf_counter()
@@ -294,9 +312,14 @@ def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLi
 
 def map_database(database_path: str | os.PathLike, image_path: str | os.PathLike,
                  output_path: str | os.PathLike, mapper: Mapper | str = Mapper.INCREMENTAL, *,
-                 progress: bool = True
+                 options=None, calibrate: bool | None = None, progress: bool = True
                  ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
-    """:func:`incremental_mapping` or :func:`global_mapping` with COLMAP's default options."""
+    """:func:`incremental_mapping` (``options``: IncrementalPipelineOptions) or
+    :func:`global_mapping` (``options``: GlobalPipelineOptions, default
+    :func:`default_global_options`; ``calibrate`` as there)."""
     mapper = Mapper(mapper)
-    run = incremental_mapping if mapper is Mapper.INCREMENTAL else global_mapping
-    return run(database_path, image_path, output_path, progress=progress)
+    if mapper is Mapper.INCREMENTAL:
+        return incremental_mapping(database_path, image_path, output_path, options,
+                                   progress=progress)
+    return global_mapping(database_path, image_path, output_path, options,
+                          calibrate=calibrate, progress=progress)

@@ -209,12 +209,14 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
                 options: MultiMatchOptions | None = None,
                 extraction: ExtractionOptions | None = None, verification_options=None,
                 ground_truth: str | os.PathLike | None = None, redo: bool = False,
-                mapper="incremental", **legacy) -> ReconstructReport:
+                mapper="incremental", mapping: dict | None = None,
+                **legacy) -> ReconstructReport:
     """Image folder -> features -> multi-image matching -> mapping -> report.
 
     ``mapper`` is mapping.Mapper: incremental (pycolmap.incremental_mapping, COLMAP's
     default) or global (pycolmap.global_mapping, after the view graph's calibration for
-    cameras without a focal-length prior).
+    cameras without a focal-length prior); ``mapping`` holds mapping.map_database's
+    ``options`` and ``calibrate`` (the command line's --GlobalMapper.* flags).
 
     Features and matches already in the workspace are reused only when what made them still
     holds (the images' content, the extraction and matcher options; ``state.json``). The
@@ -293,7 +295,8 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
         staging = lock.staged("sparse")
         logger.info("stage: mapping")
         reconstructions, models, seconds = map_database(
-            database_path, image_path, staging, mapper, progress=options.progress)
+            database_path, image_path, staging, mapper, **(mapping or {}),
+            progress=options.progress)
         report.timings["mapping"] = seconds
         report.models = [m.todict() for m in models]
         if not models:

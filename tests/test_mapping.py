@@ -141,3 +141,22 @@ def test_a_tree_needs_enough_sift_descriptors(box_features_db, tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 1
     assert result.stderr.strip().count("\n") == 0 and "does not exist" in result.stderr
+
+
+def test_global_mapper_flags_reach_pycolmaps_options():
+    from colmap_multimatch.cli import _mapping_from_args, build_parser
+
+    base = ["mapper", "--database_path", "db", "--image_path", "i", "--output_path", "o"]
+    args = build_parser().parse_args(base + ["--mapper", "global", "--view_graph_calibration",
+                                             "0", "--GlobalMapper.ba_num_iterations", "1",
+                                             "--GlobalMapper.min_num_matches", "30",
+                                             "--GlobalMapper.skip_retriangulation"])
+    mapping = _mapping_from_args(args)
+    assert mapping["calibrate"] is False
+    options = mapping["options"]
+    assert options.mapper.ba_num_iterations == 1 and options.mapper.skip_retriangulation
+    assert options.min_num_matches == 30
+    assert options.random_seed == 0  # seeded by default, as the matcher is
+    default = _mapping_from_args(build_parser().parse_args(base + ["--mapper", "global"]))
+    assert default["calibrate"] is None and default["options"].mapper.ba_num_iterations == 3
+    assert _mapping_from_args(build_parser().parse_args(base)) == {}

@@ -256,11 +256,12 @@ def _add_mapper_flag(parser) -> None:
                         help="incremental: pycolmap.incremental_mapping (COLMAP's default); "
                              "global: pycolmap.global_mapping (GLOMAP) (default incremental)")
     group = parser.add_argument_group("GlobalMapper options (--mapper global)")
-    group.add_argument("--view_graph_calibration", default="auto", choices=["auto", "1", "0"],
+    group.add_argument("--view_graph_calibration", default="0", choices=["auto", "1", "0"],
                        help="run COLMAP's view-graph calibration (focal lengths from the "
                             "fundamental matrices) before global mapping, on a snapshot of the "
-                            "database: 1 always, 0 never, auto when a camera has no "
-                            "focal-length prior (default auto)")
+                            "database: 1 always, 0 never (bundle adjustment refines the focal "
+                            "lengths), auto when a camera has no focal-length prior "
+                            "(default 0)")
     defaults = default_global_options()
     for name in GLOBAL_PIPELINE_FIELDS:
         _add_field(group, f"--GlobalMapper.{name}", f"glob:{name}", getattr(defaults, name))

@@ -226,7 +226,7 @@ def _compare_in(lock, report, image_path, workspace, names, truth, methods, opti
         row, best = evaluate_matches(database_path, image_path, folder / "sparse", truth,
                                      features=feature_set, mapper=mapper,
                                      mapping_options=mapping.get("options"),
-                                     calibrate=mapping.get("calibrate"),
+                                     calibrate=mapping.get("calibrate", False),
                                      progress=options.progress)
         row["seconds_matching"] = seconds_matching
         if truth is not None:

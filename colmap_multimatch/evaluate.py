@@ -326,7 +326,7 @@ def pairwise_match_accuracy(features, pair_matches: dict[tuple[int, int], np.nda
 
 def evaluate_matches(database_path, image_path, output_path, ground_truth=None, *,
                      features=None, mapping_options=None, progress: bool = False,
-                     mapper="incremental", models=None, calibrate=None) -> dict:
+                     mapper="incremental", models=None, calibrate=False) -> dict:
     """One matcher's result on a matched database: the per-method row of ``compare`` and of
     ``scripts/benchmark.py`` (which adds only what needs a child process: time, memory).
 

@@ -236,30 +236,43 @@ GLOBAL_PIPELINE_FIELDS = ("min_num_matches", "min_model_size", "multiple_models"
 GLOBAL_MAPPER_SKIPPED = ("num_threads", "random_seed", "image_path", "ba_gpu_index")
 
 
+#: The global mapper's track selection: before global positioning and bundle adjustment,
+#: tracks are kept until every image has this many (GLOMAP's
+#: ``track_required_tracks_per_view``; COLMAP's default keeps all). Retriangulation then
+#: brings every correspondence back, so the model keeps its points. Chosen by measurement
+#: (docs/mapping.md).
+GLOBAL_REQUIRED_TRACKS_PER_VIEW = 50
+
+
 def default_global_options() -> pycolmap.GlobalPipelineOptions:
     """pycolmap's GlobalPipelineOptions with this package's defaults: seeded (random_seed 0,
-    as the matcher is), so that one database maps to one model."""
+    as the matcher is), so that one database maps to one model, and
+    :data:`GLOBAL_REQUIRED_TRACKS_PER_VIEW` tracks per image selected for positioning and
+    bundle adjustment."""
     options = pycolmap.GlobalPipelineOptions()
     options.random_seed = 0
+    options.mapper.track_required_tracks_per_view = GLOBAL_REQUIRED_TRACKS_PER_VIEW
     return options
 
 
 def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLike,
                    output_path: str | os.PathLike,
                    options: pycolmap.GlobalPipelineOptions | None = None, *,
-                   calibrate: bool | None = None, progress: bool = True
+                   calibrate: bool | None = False, progress: bool = True
                    ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
     """pycolmap's global mapper (GLOMAP) on a matched database; returns as
     :func:`incremental_mapping` does, its models kept by the same rule (:func:`kept_models`).
 
-    The global mapper takes each camera's focal length as known. For cameras without a
-    focal-length prior it first needs COLMAP's view-graph calibration
+    The global mapper starts from each camera's focal length (the prior, or COLMAP's guess
+    from the image size) and refines it in bundle adjustment. COLMAP advises its view-graph
+    calibration first for cameras without a focal-length prior
     (``pycolmap.calibrate_view_graph``: focal lengths from the fundamental matrices, the
-    two-view geometries upgraded to calibrated ones), which writes to the database. That is
-    done on a snapshot of the database (SQLite's backup API, under the run lock, removed on
-    every exit), so the user's database is only read. ``calibrate``: None (default) calibrates
-    when some camera has no prior (:func:`cameras_without_focal_prior`), True always, False
-    never. ``progress`` is accepted for symmetry; the global mapper reports no progress.
+    two-view geometries upgraded to calibrated ones); it writes to the database, so it runs on
+    a snapshot (SQLite's backup API, under the run lock, removed on every exit) and the
+    user's database is only read. ``calibrate``: False (default: measured to lose images on
+    wide-baseline scenes, docs/mapping.md) never, True always, None when some camera has no
+    prior (:func:`cameras_without_focal_prior`). ``progress`` is accepted for symmetry; the
+    global mapper reports no progress.
     """
     del progress  # pycolmap.global_mapping has no per-image callback
     with open_database(database_path) as database:
@@ -312,7 +325,7 @@ def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLi
 
 def map_database(database_path: str | os.PathLike, image_path: str | os.PathLike,
                  output_path: str | os.PathLike, mapper: Mapper | str = Mapper.INCREMENTAL, *,
-                 options=None, calibrate: bool | None = None, progress: bool = True
+                 options=None, calibrate: bool | None = False, progress: bool = True
                  ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
     """:func:`incremental_mapping` (``options``: IncrementalPipelineOptions) or
     :func:`global_mapping` (``options``: GlobalPipelineOptions, default

@@ -61,15 +61,23 @@ def test_global_mapper_registers_the_scene_and_only_reads_the_database(matched_b
     assert staged_leftovers(tmp_path) == []
 
 
-def test_global_mapping_calibrates_only_cameras_without_a_focal_prior(matched_box, tmp_path,
-                                                                      caplog):
+def test_global_mapping_calibrates_on_request_or_for_cameras_without_a_focal_prior(
+        matched_box, tmp_path, caplog):
     database = copy_database(matched_box, tmp_path / "database.db")
     assert cameras_without_focal_prior(database) == [1]  # PNG renders: no EXIF focal length
     with caplog.at_level(logging.INFO, logger="colmap_multimatch.mapping"):
-        _, summaries, _ = global_mapping(database, SAMPLE_SCENE / "images", tmp_path / "a",
+        _, summaries, _ = global_mapping(database, SAMPLE_SCENE / "images", tmp_path / "d",
                                          progress=False)
-    assert "view-graph calibration" in caplog.text
+    assert "view-graph calibration" not in caplog.text  # off by default
     assert summaries and summaries[0].num_registered_images >= 9
+    for calibrate in (True, None):  # always; where a camera has no prior
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="colmap_multimatch.mapping"):
+            _, summaries, _ = global_mapping(database, SAMPLE_SCENE / "images",
+                                             tmp_path / f"c{calibrate}", calibrate=calibrate,
+                                             progress=False)
+        assert "view-graph calibration" in caplog.text
+        assert summaries and summaries[0].num_registered_images >= 9
 
     with pycolmap.Database.open(str(database)) as db:
         camera = db.read_camera(1)
@@ -78,7 +86,8 @@ def test_global_mapping_calibrates_only_cameras_without_a_focal_prior(matched_bo
     assert cameras_without_focal_prior(database) == []
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="colmap_multimatch.mapping"):
-        global_mapping(database, SAMPLE_SCENE / "images", tmp_path / "b", progress=False)
+        global_mapping(database, SAMPLE_SCENE / "images", tmp_path / "b", calibrate=None,
+                       progress=False)
     assert "view-graph calibration" not in caplog.text
 
 
@@ -158,5 +167,6 @@ def test_global_mapper_flags_reach_pycolmaps_options():
     assert options.min_num_matches == 30
     assert options.random_seed == 0  # seeded by default, as the matcher is
     default = _mapping_from_args(build_parser().parse_args(base + ["--mapper", "global"]))
-    assert default["calibrate"] is None and default["options"].mapper.ba_num_iterations == 3
+    assert default["calibrate"] is False and default["options"].mapper.ba_num_iterations == 3
+    assert default["options"].mapper.track_required_tracks_per_view == 50
     assert _mapping_from_args(build_parser().parse_args(base)) == {}

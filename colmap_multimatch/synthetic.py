@@ -206,3 +206,26 @@ def match_precision_recall(point_ids: dict[int, np.ndarray],
     precision = correct / total if total else 0.0
     recall = correct / possible if possible else 0.0
     return precision, recall, total
+
+
+def pair_recall(point_ids: dict[int, np.ndarray], pairs, min_shared: int = 15
+                ) -> tuple[float, int]:
+    """Share of the image pairs that see at least ``min_shared`` common 3D points (COLMAP's
+    default minimum of inliers) found among ``pairs`` (``(image_id1, image_id2)``, either
+    order: e.g. the verified pairs); and how many such true pairs there are."""
+    from scipy.sparse import csr_matrix
+
+    ids = sorted(point_ids)
+    rows, cols = [], []
+    for row, image_id in enumerate(ids):
+        seen = np.unique(point_ids[image_id][point_ids[image_id] >= 0])
+        rows.append(np.full(len(seen), row))
+        cols.append(seen)
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    incidence = csr_matrix((np.ones(len(rows), dtype=np.int32), (rows, cols)),
+                           shape=(len(ids), int(cols.max()) + 1 if len(cols) else 1))
+    shared = (incidence @ incidence.T).tocoo()
+    keep = (shared.row < shared.col) & (shared.data >= min_shared)
+    true = {(ids[a], ids[b]) for a, b in zip(shared.row[keep], shared.col[keep])}
+    found = {(min(a, b), max(a, b)) for a, b in pairs}
+    return (len(true & found) / len(true) if true else 0.0), len(true)

@@ -53,6 +53,7 @@ from colmap_multimatch.evaluate import pose_auc, relative_pose_errors  # noqa: E
 from colmap_multimatch.synthetic import (  # noqa: E402
     load_point_ids,
     match_precision_recall,
+    pair_recall,
     synthesize_collection,
 )
 from colmap_multimatch.vocab_tree import build_vocab_tree  # noqa: E402
@@ -100,6 +101,7 @@ def run(method: str, source: Path, work: Path, point_ids: dict, options: dict,
            "recall_verified": v_recall, "verified_pairs": len(inliers),
            "cross_scene_verified_pairs": cross_scene_pairs(image_names(database), inliers),
            "mapping": {}}
+    row["pair_recall_verified"], row["true_pairs"] = pair_recall(point_ids, inliers)
     if mappers:
         truth = pycolmap.Reconstruction(str(source.parent / "gt_colmap"))
     for mapper in mappers:
@@ -141,7 +143,8 @@ def main(argv=None) -> int:
     options = dict(item.split("=", 1) for item in args.option)
     rows = []
     header = ("images", "features", "method", "process s", "peak MiB", "precision", "recall",
-              "verified precision", "verified recall", "cross-scene pairs")
+              "verified precision", "verified recall", "verified pair recall",
+              "cross-scene pairs")
     tree, tree_info = None, None
     if any(vocabtree_num_images(m) is not None for m in args.methods):
         tree, tree_info = training_tree(args.work_dir, args)
@@ -174,6 +177,7 @@ def main(argv=None) -> int:
             print(f"{n} | {features} | {method} | {row['seconds']:.1f} | {row['peak_mib']:.0f} | "
                   f"{row['precision_written']:.3f} | {row['recall_written']:.3f} | "
                   f"{row['precision_verified']:.3f} | {row['recall_verified']:.3f} | "
+                  f"{row['pair_recall_verified']:.3f} of {row['true_pairs']} | "
                   f"{row['cross_scene_verified_pairs']}{mapped}", flush=True)
     fits = {}
     for method in {r["method"] for r in rows}:

@@ -13,6 +13,7 @@ from colmap_multimatch.database import read_raw_matches, read_verified_matches
 from colmap_multimatch.synthetic import (
     load_point_ids,
     match_precision_recall,
+    pair_recall,
     synthesize_collection,
 )
 
@@ -135,6 +136,14 @@ def test_precision_recall_definition_on_a_hand_made_case():
     matches = {(1, 2): np.array([[0, 1], [1, 0], [3, 2]]), (1, 3): np.array([[0, 3]])}
     precision, recall, total = match_precision_recall(ids, matches)
     assert total == 4 and precision == 3 / 4 and recall == 3 / 5
+
+
+def test_pair_recall_counts_the_pairs_that_share_enough_points():
+    ids = {1: np.array([0, 1, 2, -1]), 2: np.array([1, 0, 5, 2]), 3: np.array([7, 8, 9, 0])}
+    # Shared points: 1-2 three (0, 1, 2), 1-3 one, 2-3 one.
+    assert pair_recall(ids, [(2, 1)], min_shared=3) == (1.0, 1)
+    assert pair_recall(ids, [(1, 3)], min_shared=3) == (0.0, 1)
+    assert pair_recall(ids, [(1, 3), (3, 2)], min_shared=1) == (2 / 3, 3)
 
 
 def test_an_existing_database_is_not_overwritten(collection):

@@ -139,6 +139,8 @@ def main(argv=None) -> int:
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value")
     parser.add_argument("--output", type=output_file, default=None)
+    parser.add_argument("--markdown", type=output_file, default=None,
+                        help="matching and mapping per size as a Markdown table")
     args = parser.parse_args(argv)
     options = dict(item.split("=", 1) for item in args.option)
     rows = []
@@ -179,7 +181,7 @@ def main(argv=None) -> int:
                   f"{row['precision_verified']:.3f} | {row['recall_verified']:.3f} | "
                   f"{row['pair_recall_verified']:.3f} of {row['true_pairs']} | "
                   f"{row['cross_scene_verified_pairs']}{mapped}", flush=True)
-    fits = {}
+    fits, fitted = {}, {}
     for method in {r["method"] for r in rows}:
         points = [(math.log(r["features"]), math.log(r["seconds"])) for r in rows
                   if r["method"] == method]
@@ -188,13 +190,47 @@ def main(argv=None) -> int:
             slope, intercept = np.polyfit(x, y, 1)
             fits[method] = float(slope)
             largest = max(r["features"] for r in rows)
+            fitted[method] = (largest, math.exp(intercept + slope * math.log(largest)))
             print(f"{method}: time grows as (features)^{slope:.2f}; at {largest} features "
-                  f"{math.exp(intercept + slope * math.log(largest)):.0f} s (fitted)")
+                  f"{fitted[method][1]:.0f} s (fitted)")
+    table = markdown_table(rows, fitted)
+    print(table)
     if args.output:
         results = {"rows": rows, "exponents": fits, "first_runs": first_runs,
                    "vocab_tree": tree_info}
         args.output.write_text(json.dumps(results, indent=2))
+    if args.markdown:
+        args.markdown.write_text(table)
     return 0
+
+
+def markdown_table(rows: list[dict], fitted: dict) -> str:
+    """One line per size, matcher and mapper: matching, mapping and end-to-end seconds, the
+    verified matches' precision and image-pair recall, images registered and AUC@5; then,
+    for a matcher that did not run at the largest size, its fitted matching time there."""
+    header = ["images", "matcher", "mapper", "matching s", "mapping s", "end to end s",
+              "verified precision", "verified pair recall", "registered", "AUC@5"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        base = [str(r["images"]), r["method"]]
+        quality = [f"{r['precision_verified']:.3f}", f"{r['pair_recall_verified']:.3f}"]
+        for mapper, m in (r["mapping"] or {"-": None}).items():
+            if m is None:
+                lines.append("| " + " | ".join(base + ["-", f"{r['seconds']:.1f}", "-", "-"]
+                                                 + quality + ["-", "-"]) + " |")
+                continue
+            lines.append("| " + " | ".join(
+                base + [mapper, f"{r['seconds']:.1f}", f"{m['seconds']:.1f}",
+                        f"{m['seconds_end_to_end']:.1f}"] + quality
+                + [f"{m['registered']}/{r['images']}", f"{m['auc5_largest_model']:.1f}"]) + " |")
+    if rows:
+        largest = max(r["images"] for r in rows)
+        ran = {r["method"] for r in rows if r["images"] == largest}
+        for method, (_, seconds) in sorted(fitted.items()):
+            if method not in ran:
+                lines.append(f"| {largest} | {method} | - | {seconds:.0f} (fitted) | - | - | "
+                             "- | - | - | - |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

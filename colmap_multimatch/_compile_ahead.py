@@ -3,7 +3,7 @@
 numba compiles each kernel the first time a process calls it (and caches the machine code for
 later runs), on one core, under a lock that lets one thread of a process compile at a time.
 On a fresh install that is most of the first run: about 35 s of fountain-P11's 40 s, and
-guided matching's kernel (:func:`colmap_multimatch.guided._guided_batch`, with the band
+guided matching's kernel (:func:`colmap_multimatch.guided.guided_batch`, with the band
 search it inlines) is about 15 s of it, compiled last. So where numba's cache has no code for
 that kernel, :func:`start` launches a second Python process (this module's :func:`main`,
 imported from this very package's folder): it calls
@@ -93,13 +93,13 @@ def tiny_guided_problem(rows_dtype: str = "uint8") -> dict:
     skew = np.array([[0.0, -1.0, 0.5], [1.0, 0.0, -0.25], [-0.5, 0.25, 0.0]])
     geometry = PairGeometry(num_images=2, keys=np.array([1], np.int64),
                             fundamentals=skew[None].copy(), num_inliers=np.array([16], np.int64))
-    neighbours = np.full((count, 4), -1, index_dtype(count))
+    neighbors = np.full((count, 4), -1, index_dtype(count))
     _check_rows(rows_dtype)
     descriptors = UnitRows(raw, norms) if rows_dtype == "uint8" else (raw / norms).astype(
         np.float32)
     return dict(points=rng.uniform(0.0, 100.0, (count, 2)), descriptors=descriptors,
                 offsets=np.array([0, 8, 16], np.int64), queries=np.ones(count, bool),
-                geometry=geometry, max_error=4.0, max_ratio=0.8, neighbours=neighbours,
+                geometry=geometry, max_error=4.0, max_ratio=0.8, neighbors=neighbors,
                 max_listed=0, min_listed=-1, listed_on_band=True)
 
 
@@ -148,13 +148,13 @@ def start(rows_dtype: str = "uint8") -> CompileAhead | None:
     from . import guided
 
     _check_rows(rows_dtype)
-    if not numba_cache_cold([guided._guided_batch], rows_dtype):
+    if not numba_cache_cold([guided.guided_batch], rows_dtype):
         return None
     # This very package, first on the child's path: numba caches per source file, and the
     # working directory (first on the path of `python -m` or `-c`) may hold another copy
     # (a checkout installed with `pip install .`, run from the checkout).
     package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    source = guided._guided_batch.py_func.__code__.co_filename
+    source = guided.guided_batch.py_func.__code__.co_filename
     code = ("import sys; sys.path.insert(0, sys.argv[1]); "
             "from colmap_multimatch._compile_ahead import main; main(*sys.argv[2:])")
     try:
@@ -187,9 +187,61 @@ def main(source: str | None = None, rows_dtype: str = "uint8") -> None:
     _end_with_parent()
     from . import guided
 
-    if source is not None and guided._guided_batch.py_func.__code__.co_filename != source:
+    if source is not None and guided.guided_batch.py_func.__code__.co_filename != source:
         sys.exit(3)
     guided.guided_matches(**tiny_guided_problem(rows_dtype))
+
+
+
+def method_kernels(method) -> list:
+    """The numba kernels every run of ``method`` calls (geometry's with the epipolar gate):
+    each module lists its own in ``KERNELS``."""
+    from . import geometry, union_find
+    from .game import dynamics
+    from .options import Method
+
+    own = dynamics.KERNELS if method == Method.GAME else union_find.KERNELS
+    return [*own, *geometry.KERNELS]
+
+
+def descriptor_rows_dtype(features) -> str | None:
+    """The type of descriptor rows guided matching's kernel gets from a FeatureSet:
+    "uint8" for SIFT as stored, "float32" for unit rows (learned descriptors); None for any
+    other (its kernel compiles as it is called)."""
+    import numpy as np
+
+    raw = getattr(features.descriptors, "raw", None)
+    dtype = str(np.dtype(raw.dtype if raw is not None else features.descriptors.dtype))
+    return dtype if dtype in ROW_DTYPES else None
+
+
+#: How the first-run warning names the descriptor rows.
+ROW_KINDS = {"uint8": "SIFT (uint8)", "float32": "float32 (learned)"}
+
+
+def runs_guided_matching(options) -> bool:
+    """Whether a run with these MultiMatchOptions calls guided matching's kernel."""
+    geometry = options.effective().geometry
+    return geometry.epipolar_gate and geometry.guided_matching
+
+
+def kernels_cold(options, rows: str | None) -> bool:
+    """Whether this run compiles kernels: the method's (cold after an install), or guided
+    matching's for descriptor rows of type ``rows`` (:func:`descriptor_rows_dtype`; cold
+    also for a first ALIKED run after SIFT's)."""
+    from . import guided
+
+    return numba_cache_cold(method_kernels(options.method)) or (
+        runs_guided_matching(options) and rows is not None
+        and numba_cache_cold(guided.KERNELS, rows))
+
+
+def compiles_ahead(options, rows: str | None, client) -> bool:
+    """Whether the run may compile guided matching's kernel in a second process: in this
+    process (on Dask the workers compile), with guided matching on, over descriptor rows of
+    a type it compiles for (``rows``, :func:`descriptor_rows_dtype`)."""
+    return bool(options.compile_ahead and client is None and runs_guided_matching(options)
+                and rows is not None)
 
 
 if __name__ == "__main__":

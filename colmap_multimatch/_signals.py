@@ -97,3 +97,11 @@ def received() -> int | None:
 def exit_status(default: int = 130) -> int:
     signum = received()
     return 128 + int(signum) if signum is not None else default
+
+
+def checked(update):
+    """A progress callback ``update(n)`` that is also a :func:`checkpoint`."""
+    def call(n=1):
+        update(n)
+        checkpoint()
+    return call

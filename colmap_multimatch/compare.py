@@ -299,7 +299,7 @@ def _cloud_distances(clouds: dict[str, np.ndarray]) -> dict[str, float]:
         return {}
     names = list(clouds)
     o3d = _open3d()
-    if o3d is None:  # the same nearest-neighbour distance, from scipy
+    if o3d is None:  # the same nearest-neighbor distance, from scipy
         from scipy.spatial import cKDTree
 
         trees = {n: cKDTree(clouds[n]) for n in names}

@@ -8,7 +8,7 @@ other's epipolar line (and between images without an estimated geometry), so tha
 multi-feature is a set of features that agree in appearance *and* in every pairwise
 epipolar constraint.
 
-graph (k-NN) -> putative_matches (mutual nearest neighbours, Lowe ratio) ->
+graph (k-NN) -> putative_matches (mutual nearest neighbors, Lowe ratio) ->
 estimate_pair_geometry (RANSAC per image pair) -> epipolar_gate (inside the games).
 """
 
@@ -24,7 +24,7 @@ import numba
 import numpy as np
 
 from . import _signals
-from .neighbors import scan_neighbours
+from .neighbors import scan_neighbors
 
 logger = logging.getLogger(__name__)
 
@@ -103,11 +103,11 @@ class PairGeometry:
 
 
 @numba.njit(cache=True)
-def _nearest_per_image(graph_indices, graph_distances, image_index, num_images, max_ratio,
+def nearest_per_image(graph_indices, graph_distances, image_index, num_images, max_ratio,
                        begin, end):
     """For every feature a in [begin, end) and image j != image(a) in its k-NN list: a's
-    nearest neighbour b in j, kept when d(a, b) / (distance to a's next neighbour in j) <
-    max_ratio. Where the list holds no second neighbour in j, its last distance bounds the
+    nearest neighbor b in j, kept when d(a, b) / (distance to a's next neighbor in j) <
+    max_ratio. Where the list holds no second neighbor in j, its last distance bounds the
     ratio from below."""
     k = graph_indices.shape[1]
     out_a = np.empty((end - begin) * k, np.int64)
@@ -119,7 +119,7 @@ def _nearest_per_image(graph_indices, graph_distances, image_index, num_images, 
     touched = np.empty(k, np.int64)
     count = 0
     for a in range(begin, end):
-        seen, last = scan_neighbours(graph_indices, graph_distances, image_index, a, first,
+        seen, last = scan_neighbors(graph_indices, graph_distances, image_index, a, first,
                                      first_d, second_d, touched)
         for s in range(seen):
             image = touched[s]
@@ -136,7 +136,7 @@ def _nearest_per_image(graph_indices, graph_distances, image_index, num_images, 
 
 def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
                      chunk: int = 100_000, return_distances: bool = False):
-    """Cross-image mutual nearest neighbours that pass Lowe's ratio test, from the k-NN graph.
+    """Cross-image mutual nearest neighbors that pass Lowe's ratio test, from the k-NN graph.
 
     What COLMAP's exhaustive matcher keeps before verification (cross-check, ``max_ratio``),
     without searching again: both directions are read off the graph.
@@ -153,7 +153,7 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
     parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))]
     for begin in range(0, image_index.shape[0], chunk):  # bounded scratch memory
         end = min(begin + chunk, image_index.shape[0])
-        parts.append(_nearest_per_image(graph.indices, graph.distances, image_index,
+        parts.append(nearest_per_image(graph.indices, graph.distances, image_index,
                                         num_images, float(max_ratio), begin, end))
     a, b, d = (np.concatenate(column) for column in zip(*parts))
     n = np.int64(max(image_index.shape[0], 1))
@@ -335,7 +335,7 @@ def epipolar_error(points, keys, fundamentals, num_images, fa, fb, image_a, imag
 
 
 @numba.njit(cache=True, parallel=True)
-def _gate_neighbours(indices, distances, image_index, points, num_images, keys, fundamentals,
+def _gate_neighbors(indices, distances, image_index, points, num_images, keys, fundamentals,
                      max_error, keep_without_geometry):
     num_points, k = indices.shape
     out_indices = np.full_like(indices, -1)
@@ -357,17 +357,17 @@ def _gate_neighbours(indices, distances, image_index, points, num_images, keys, 
     return out_indices, out_distances
 
 
-def gate_neighbours(indices: np.ndarray, distances: np.ndarray, image_index: np.ndarray,
+def gate_neighbors(indices: np.ndarray, distances: np.ndarray, image_index: np.ndarray,
                     points: np.ndarray, geometry: PairGeometry, max_error: float, *,
                     keep_without_geometry: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """The k-NN lists without the cross-image neighbours that break the epipolar gate.
+    """The k-NN lists without the cross-image neighbors that break the epipolar gate.
 
-    A neighbour in another image is dropped where the two images have an estimated geometry
+    A neighbor in another image is dropped where the two images have an estimated geometry
     and the pair's symmetric epipolar distance exceeds ``max_error`` pixels. Between images
-    without a geometry neighbours stay: the putative matches of a wide-baseline pair can be
+    without a geometry neighbors stay: the putative matches of a wide-baseline pair can be
     too few for RANSAC while tracks still join its views; such a pair's matches are written
     only if the tracks give it a geometry (:func:`complete_view_graph`); with
-    ``keep_without_geometry=False`` they are dropped too. Kept neighbours keep their order,
+    ``keep_without_geometry=False`` they are dropped too. Kept neighbors keep their order,
     moved to the front.
 
     Returns
@@ -375,7 +375,7 @@ def gate_neighbours(indices: np.ndarray, distances: np.ndarray, image_index: np.
     indices : (N, k), -1 padded, of the lists' integer dtype; distances : (N, k) float32,
     inf padded
     """
-    return _gate_neighbours(np.ascontiguousarray(indices), np.asarray(distances, np.float32),
+    return _gate_neighbors(np.ascontiguousarray(indices), np.asarray(distances, np.float32),
                             np.asarray(image_index, np.int64), np.asarray(points, np.float64),
                             np.int64(geometry.num_images), geometry.keys,
                             geometry.fundamentals, float(max_error), bool(keep_without_geometry))
@@ -523,3 +523,7 @@ def epipolar_gate(payoff: np.ndarray, hypotheses: np.ndarray, image_index: np.nd
                    geometry.keys, geometry.fundamentals,
                    float(max_error))
     return payoff
+
+
+#: The numba kernels every run with the epipolar gate calls.
+KERNELS = (nearest_per_image,)

@@ -10,7 +10,7 @@ the pencil of epipolar lines, not by testing all of j: :func:`_band_index`), the
 descriptor among them kept if it passes Lowe's ratio test against the second nearest in the
 band and is mutual (the nearest in the band of i back). Both directions of each pair; the
 matches then extend the tracks under the tree breaking's EC2 and EC3
-(:func:`colmap_multimatch.quickmatch.extend_tracks`).
+(:func:`colmap_multimatch.union_find.extend_tracks`).
 
 Where a feature's k-NN list already holds more than ``max_listed`` features of image j
 (``Geometry.guided_max_listed``, 0 by default), the graph did compare it with j and the
@@ -39,13 +39,18 @@ wrong guided matches (measured in docs/experiments.md).
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numba
 import numpy as np
 
+from . import _signals
 from .neighbors import index_dtype, unit_distance2
-from .tracks import top_pairs_per_image
+from .tracks import drop_short_tracks, top_pairs_per_image
+from .union_find import extend_tracks
+
+logger = logging.getLogger(__name__)
 
 #: Image pairs per kernel call (bounded per-call output: their queries).
 _PAIRS_PER_BATCH = 512
@@ -93,8 +98,8 @@ def _epipolar_line(f, lower_is_a, x, y):
 
 
 @numba.njit(cache=True)
-def _listed_in_band(a, image_b, f, lower_is_a, points, neighbours, image_index, max_error):
-    """Whether one of feature a's k nearest neighbours in image_b lies within max_error
+def _listed_in_band(a, image_b, f, lower_is_a, points, neighbors, image_index, max_error):
+    """Whether one of feature a's k nearest neighbors in image_b lies within max_error
     (symmetric epipolar distance) of a: a candidate the geometry admits, which the tracks
     did not take."""
     x, y = points[a, 0], points[a, 1]
@@ -102,8 +107,8 @@ def _listed_in_band(a, image_b, f, lower_is_a, points, neighbours, image_index, 
     norm = math.hypot(l0, l1)
     if norm < 1e-12:
         return False
-    for t in range(neighbours.shape[1]):
-        b = neighbours[a, t]
+    for t in range(neighbors.shape[1]):
+        b = neighbors[a, t]
         if b < 0 or image_index[b] != image_b:
             continue
         if _on_band(f, lower_is_a, x, y, l0, l1, l2, norm, points[b, 0], points[b, 1],
@@ -259,8 +264,8 @@ def _nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
 
 
 @numba.njit(cache=True, parallel=True)
-def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, offsets,
-                  query_offsets, query_features, max_error, max_ratio2, neighbours,
+def guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, offsets,
+                  query_offsets, query_features, max_error, max_ratio2, neighbors,
                   image_index, max_listed, min_listed, on_band, out_offsets, out_a, out_b,
                   out_d):
     """Guided matches of the pairs ``pair_rows`` (one pair per thread)."""
@@ -282,12 +287,12 @@ def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
             for q in range(query_offsets[ia], query_offsets[ia + 1]):
                 a = query_features[q]
                 out_a[slot] = -1
-                listed = (_listed(neighbours, image_index, a, ib)
+                listed = (_listed(neighbors, image_index, a, ib)
                           if max_listed >= 0 or min_listed >= 0 else 0)
                 if (listed > min_listed
                         and (max_listed < 0 or listed <= max_listed
                              or (on_band and _listed_in_band(a, ib, f, direction == 0,
-                                                             points, neighbours, image_index,
+                                                             points, neighbors, image_index,
                                                              max_error)))):
                     b, d1, d2 = _nearest_in_band(a, f, direction == 0, points, raw, norms,
                                                  max_error, there)
@@ -302,11 +307,11 @@ def _guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms,
 
 
 @numba.njit(cache=True)
-def _listed(neighbours, image_index, a, image):
-    """How many of feature a's k nearest neighbours are in ``image``."""
+def _listed(neighbors, image_index, a, image):
+    """How many of feature a's k nearest neighbors are in ``image``."""
     count = 0
-    for t in range(neighbours.shape[1]):
-        c = neighbours[a, t]
+    for t in range(neighbors.shape[1]):
+        c = neighbors[a, t]
         if c >= 0 and image_index[c] == image:
             count += 1
     return count
@@ -324,7 +329,7 @@ def strongest_pairs(geometry, max_pairs: int) -> np.ndarray:
 
 
 def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,
-                   geometry, *, max_error: float, max_ratio: float, neighbours=None,
+                   geometry, *, max_error: float, max_ratio: float, neighbors=None,
                    max_listed: int = -1, min_listed: int = -1, listed_on_band: bool = False,
                    max_pairs: int = -1, progress=None, client=None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -347,7 +352,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     max_ratio : float
         Lowe's ratio of the nearest to the second nearest descriptor distance in the band
         (no second feature in the band: no match).
-    neighbours : (N, k) int, optional
+    neighbors : (N, k) int, optional
         The k-NN graph's lists; with ``max_listed`` >= 0 a query looks into another image
         only if its list holds at most ``max_listed`` features of that image, or, with
         ``listed_on_band``, one within its epipolar band there; with ``min_listed`` >= 0
@@ -376,9 +381,9 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     offsets = np.asarray(offsets, np.int64)
     queries = np.asarray(queries, bool)
     image_index = np.repeat(np.arange(offsets.size - 1, dtype=np.int64), np.diff(offsets))
-    if neighbours is None:
-        neighbours, max_listed, min_listed = np.zeros((0, 1), index_dtype(0)), -1, -1
-    neighbours = np.asarray(neighbours)
+    if neighbors is None:
+        neighbors, max_listed, min_listed = np.zeros((0, 1), index_dtype(0)), -1, -1
+    neighbors = np.asarray(neighbors)
     keys = geometry.keys
     n = np.int64(geometry.num_images)
     searched = strongest_pairs(geometry, max_pairs)
@@ -389,7 +394,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     settings = (float(max_error), float(max_ratio) ** 2, int(max_listed), int(min_listed),
                 bool(listed_on_band))
     if client is None:
-        context = _Context(points, raw, norms, offsets, queries, neighbours, image_index)
+        context = _Context(points, raw, norms, offsets, queries, neighbors, image_index)
         results = (context.search(keys, rows, n, geometry.fundamentals, *settings)
                    for rows in batches)
     else:
@@ -397,7 +402,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
 
         results = map_tasks(guided_pairs, (_partition(rows, keys, n, geometry.fundamentals,
                                                       points, raw, norms, offsets, queries,
-                                                      neighbours, image_index, settings)
+                                                      neighbors, image_index, settings)
                                            for rows in batches), client)
     found_a, found_b, found_d = [], [], []
     for rows, (a, b, d) in zip(batches, results):
@@ -415,10 +420,10 @@ class _Context:
     """The features of a set of images and their queries, searched pair by pair
     (:meth:`search`): the whole collection in this process, or a Dask task's images."""
 
-    def __init__(self, points, raw, norms, offsets, queries, neighbours, image_index):
+    def __init__(self, points, raw, norms, offsets, queries, neighbors, image_index):
         self.points, self.raw, self.norms = points, raw, norms
         self.offsets = offsets
-        self.neighbours, self.image_index = neighbours, image_index
+        self.neighbors, self.image_index = neighbors, image_index
         self.query_features = np.flatnonzero(queries)  # in input order, as matches come out
         self.query_offsets = np.searchsorted(self.query_features, offsets).astype(np.int64)
 
@@ -432,33 +437,33 @@ class _Context:
         out_a = np.empty(total, np.int64)
         out_b = np.empty(total, np.int64)
         out_d = np.empty(total, np.float32)
-        _guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
+        guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
                       self.offsets, self.query_offsets, self.query_features, max_error,
-                      max_ratio2, self.neighbours, self.image_index, max_listed, min_listed,
+                      max_ratio2, self.neighbors, self.image_index, max_listed, min_listed,
                       on_band, out_offsets, out_a, out_b, out_d)
         kept = out_a >= 0
         return out_a[kept], out_b[kept], out_d[kept]
 
 
-def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbours,
+def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbors,
                  members, max_error, max_ratio2, max_listed, min_listed, on_band):
     """One Dask task of guided matching: a batch of image pairs over the features of their
     images only (rows ``members`` of the collection, images renumbered in order). Pure.
 
-    ``keys`` are the pairs as local images (lower * L + higher), ``neighbours`` each
+    ``keys`` are the pairs as local images (lower * L + higher), ``neighbors`` each
     feature's k-NN list as local rows (-1 for features of other images). Returns the
     matches as collection rows, exactly those the in-process search finds for these pairs.
     """
     num_images = np.int64(offsets.size - 1)
     local_index = np.repeat(np.arange(num_images, dtype=np.int64), np.diff(offsets))
-    context = _Context(points, raw, norms, offsets, queries, neighbours, local_index)
+    context = _Context(points, raw, norms, offsets, queries, neighbors, local_index)
     a, b, d = context.search(keys, np.arange(keys.size, dtype=np.int64), num_images,
                              fundamentals, max_error, max_ratio2, max_listed, min_listed,
                              on_band)
     return members[a], members[b], d
 
 
-def _partition(rows, keys, n, fundamentals, points, raw, norms, offsets, queries, neighbours,
+def _partition(rows, keys, n, fundamentals, points, raw, norms, offsets, queries, neighbors,
                image_index, settings) -> tuple:
     """The arguments of :func:`guided_pairs` for the pairs ``rows``: their images' features
     (in the collection's order, so ties break as in-process), pairs as local images."""
@@ -469,14 +474,53 @@ def _partition(rows, keys, n, fundamentals, points, raw, norms, offsets, queries
     members = np.concatenate([np.arange(offsets[i], offsets[i + 1]) for i in images])
     local_offsets = np.r_[0, np.cumsum(counts)].astype(np.int64)
     local_keys = local[keys[rows] // n] * images.size + local[keys[rows] % n]
-    if neighbours.shape[0]:
+    if neighbors.shape[0]:
         # The lists as local rows (members is sorted); -1 for features of other images.
-        listed = neighbours[members]
+        listed = neighbors[members]
         at = np.minimum(np.searchsorted(members, listed), members.size - 1)
         local_listed = np.where((listed >= 0) & (members[at] == listed), at,
                                 -1).astype(listed.dtype)
     else:
-        local_listed = np.zeros((0, 1), neighbours.dtype)
+        local_listed = np.zeros((0, 1), neighbors.dtype)
     return (local_keys, np.ascontiguousarray(fundamentals[rows]), points[members],
             raw[members], norms[members], local_offsets, queries[members], local_listed,
             members, *settings)
+
+
+def extend_tracks_by_guided_matching(features, labels: np.ndarray, gate, options,
+                                     neighbors, client=None) -> np.ndarray:
+    """The tracks ``labels`` of a FeatureSet extended by guided matching of the features in
+    none (:func:`guided_matches` under the gate's geometries), nearest matches first; then, with
+    ``Geometry.guided_extend_max_listed`` above ``guided_max_listed``, a second pass over the
+    features still in none, into the images their k-NN lists hold a few look-alikes of,
+    whose matches only extend tracks."""
+    from tqdm.auto import tqdm
+
+    first = options.geometry.guided_max_listed
+    second = options.geometry.guided_extend_max_listed
+    passes = [(first, -1, options.geometry.guided_listed_on_band,
+               options.geometry.guided_new_tracks)]
+    if neighbors is not None and first >= 0 and (second < 0 or second > first):
+        passes.append((second, first, False, False))
+    with tqdm(total=gate.geometry.num_pairs * len(passes), desc="guided matching",
+              unit="pair", disable=not options.progress, leave=False) as bar:
+        for max_listed, min_listed, on_band, new_tracks in passes:
+            a, b, distances = guided_matches(
+                gate.points, features.descriptors, features.offsets, labels < 0,
+                gate.geometry, max_error=gate.max_error,
+                max_ratio=options.geometry.guided_max_ratio, neighbors=neighbors,
+                max_listed=max_listed, min_listed=min_listed, listed_on_band=on_band,
+                max_pairs=options.geometry.guided_max_num_pairs,
+                progress=_signals.checked(bar.update),
+                client=client)
+            order = np.lexsort((b, a, distances))
+            logger.info("guided matching (listed %d to %d): %d matches of %d features in no "
+                        "track", min_listed + 1, max_listed, a.size, int((labels < 0).sum()))
+            labels = extend_tracks(labels, a[order], b[order], features.image_index,
+                                   num_images=features.num_images, gate=gate,
+                                   max_hops=options.track_max_hops, new_tracks=new_tracks)
+    return drop_short_tracks(labels, options.min_track_length)
+
+
+#: Guided matching's numba kernel (compiled ahead in a second process on a first run).
+KERNELS = (guided_batch,)

@@ -1,8 +1,8 @@
-"""The nearest-neighbour graph over all descriptors (faiss underneath).
+"""The nearest-neighbor graph over all descriptors (faiss underneath).
 
 QuickMatch needs two things from the descriptor space (Tron et al. 2017, section 4.4, point 5):
-the k nearest neighbours of every descriptor across the whole collection, and every
-descriptor's distance to its nearest neighbour in its own image (the distinctiveness d_ik of
+the k nearest neighbors of every descriptor across the whole collection, and every
+descriptor's distance to its nearest neighbor in its own image (the distinctiveness d_ik of
 Eq. 1 and 3).
 """
 
@@ -35,7 +35,7 @@ MAX_DISTINCTIVENESS = math.sqrt(2.0)
 
 def index_dtype(num_points: int) -> np.dtype:
     """dtype of a k-NN graph's indices over ``num_points`` descriptors: int32 for fewer than
-    2^31 - 1 descriptors (every row and the -1 of a missing neighbour fit; about 260 000
+    2^31 - 1 descriptors (every row and the -1 of a missing neighbor fit; about 260 000
     images of 8 000 features), else int64. Half the bytes of the lists, which QuickMatch
     keeps from the k-NN stage to the end of the tracks (docs/scale.md)."""
     return np.dtype(np.int32 if num_points < np.iinfo(np.int32).max else np.int64)
@@ -48,7 +48,7 @@ class NeighborGraph:
     Attributes
     ----------
     indices : (N, k) int32 (int64 from 2^31 - 1 descriptors on, :func:`index_dtype`)
-        Neighbours of each descriptor, nearest first, itself excluded; -1 where fewer exist.
+        Neighbors of each descriptor, nearest first, itself excluded; -1 where fewer exist.
     distances : (N, k) float32
         Euclidean distances to them (inf where the index is -1).
     distinctiveness : (N,) float32
@@ -226,7 +226,7 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     return NeighborGraph(kept_idx, kept_dist, distinctiveness)
 
 
-#: Buckets of squared distance (unit vectors: [0, 4]) of :func:`_cells_neighbours`'
+#: Buckets of squared distance (unit vectors: [0, 4]) of :func:`_cells_neighbors`'
 #: selection; 128 per unit, a power of two: d * _PER_UNIT is exact.
 _BUCKETS = 512
 _PER_UNIT = np.float32(_BUCKETS / 4.0)
@@ -265,14 +265,14 @@ def _select_smallest(keys, n, k):
 
 
 @numba.njit(cache=True, parallel=True)
-def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
+def _cells_neighbors(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
                       squared_norms, scale, image_of, member_ids, indices, distances,
                       distinctiveness):
     """The k nearest listed descriptors of every query of a group of cells (sorted, itself
     left out; ties: the earlier listed), and its nearest listed descriptor of the same
     image, from each cell's Gram matrix (``grams[gram_start[c]:]``, row-major queries x
     listed, each product times both rows' ``scale``); one cell per thread (numba's; a
-    pool's thread takes a group with :func:`_cells_neighbours_serial`). Queries and
+    pool's thread takes a group with :func:`_cells_neighbors_serial`). Queries and
     listed descriptors are rows of the group's block (``member_ids`` maps them to the
     collection's); the results go to row ``query_start[c] + r`` of the outputs.
 
@@ -286,29 +286,29 @@ def _cells_neighbours(grams, gram_start, cell_queries, query_start, cell_listed,
     histogram and the integer minimum for distinctiveness, 0.68x of that on the 100-image
     synthetic collection's groups."""
     for c in numba.prange(query_start.shape[0] - 1):
-        _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_listed,
+        _cell_neighbors(c, grams, gram_start, cell_queries, query_start, cell_listed,
                          listed_start, squared_norms, scale, image_of, member_ids, indices,
                          distances, distinctiveness)
 
 
 @numba.njit(cache=True, nogil=True)
-def _cells_neighbours_serial(grams, gram_start, cell_queries, query_start, cell_listed,
+def _cells_neighbors_serial(grams, gram_start, cell_queries, query_start, cell_listed,
                              listed_start, squared_norms, scale, image_of, member_ids, indices,
                              distances, distinctiveness):
-    """:func:`_cells_neighbours` on the calling thread, the GIL released: for a pool of
+    """:func:`_cells_neighbors` on the calling thread, the GIL released: for a pool of
     threads each taking whole groups (numba's work-queue threading layer, the one this
     package uses, takes no parallel launches from two threads at once)."""
     for c in range(query_start.shape[0] - 1):
-        _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_listed,
+        _cell_neighbors(c, grams, gram_start, cell_queries, query_start, cell_listed,
                          listed_start, squared_norms, scale, image_of, member_ids, indices,
                          distances, distinctiveness)
 
 
 @numba.njit(cache=True, nogil=True)
-def _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
+def _cell_neighbors(c, grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
                      squared_norms, scale, image_of, member_ids, indices, distances,
                      distinctiveness):
-    """Cell ``c``'s queries of :func:`_cells_neighbours`."""
+    """Cell ``c``'s queries of :func:`_cells_neighbors`."""
     k = indices.shape[1]
     queries = cell_queries[query_start[c]:query_start[c + 1]]
     listed = cell_listed[listed_start[c]:listed_start[c + 1]]
@@ -384,7 +384,7 @@ def _cell_neighbours(c, grams, gram_start, cell_queries, query_start, cell_liste
         distinctiveness[out] = math.sqrt(own_float[0]) if own < _INF_BITS else np.inf
 
 
-def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.ndarray,
+def group_neighbors(block: np.ndarray, member_ids: np.ndarray, image_of: np.ndarray,
                      cell_queries: np.ndarray, query_start: np.ndarray,
                      cell_listed: np.ndarray, listed_start: np.ndarray, k: int,
                      norms: np.ndarray | None = None, scale: np.ndarray | None = None,
@@ -412,8 +412,8 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
     -------
     indices (Q, k) int32 (:func:`index_dtype` of the largest member row + 1),
     distances (Q, k) float32, distinctiveness (Q,) float32
-        For the queries in the order of ``cell_queries``; neighbours as collection rows;
-        inf where no neighbour (or no same-image descriptor) is listed.
+        For the queries in the order of ``cell_queries``; neighbors as collection rows;
+        inf where no neighbor (or no same-image descriptor) is listed.
     """
     sizes_q = np.diff(query_start)
     sizes_l = np.diff(listed_start)
@@ -434,7 +434,7 @@ def group_neighbours(block: np.ndarray, member_ids: np.ndarray, image_of: np.nda
                       index_dtype(int(member_ids.max()) + 1 if member_ids.size else 0))
     distances = np.full((num_queries, k), np.inf, np.float32)
     distinctiveness = np.full(num_queries, np.inf, np.float32)
-    kernel = _cells_neighbours_serial if serial else _cells_neighbours
+    kernel = _cells_neighbors_serial if serial else _cells_neighbors
     kernel(grams, gram_start, cell_queries, query_start, cell_listed, listed_start,
            squared_norms, scale, image_of, member_ids, indices, distances, distinctiveness)
     return indices, distances, distinctiveness
@@ -524,8 +524,8 @@ def _join_threads(client, num_groups: int) -> int:
 
 
 def _serial_groups(*args):
-    """:func:`group_neighbours` with its kernel on the calling thread (a pool's thread)."""
-    return group_neighbours(*args, serial=True)
+    """:func:`group_neighbors` with its kernel on the calling thread (a pool's thread)."""
+    return group_neighbors(*args, serial=True)
 
 
 def _one_blas_thread():
@@ -541,7 +541,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     """Approximate k-NN graph by an inverted-file self-join.
 
     A k-means quantiser (faiss) splits the space into cells; every descriptor is listed in
-    its ``ivf_assignments`` nearest cells and looks for neighbours among the descriptors
+    its ``ivf_assignments`` nearest cells and looks for neighbors among the descriptors
     listed in its own nearest cell, with one dense distance matrix (BLAS) per cell. This
     is the all-pairs form of an IVF search with nprobe = ivf_assignments, several times
     faster than querying an IVF index point by point. Distinctiveness comes from the
@@ -549,7 +549,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     listed, it is searched exactly in the image.
 
     The rows are assigned to their cells in blocks (:func:`assign_cells`) and the cells
-    joined in groups of about 16 M distances (:func:`group_neighbours`), one partition
+    joined in groups of about 16 M distances (:func:`group_neighbors`), one partition
     each: here a group per thread of a pool (:func:`_join_threads`), or as Dask tasks on
     ``client``, with the same result.
     """
@@ -645,7 +645,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     position = None if whole else np.empty(num_points, np.int64)
 
     def partition(group):
-        """The arguments of group_neighbours for the cells of ``group``. For a Dask task,
+        """The arguments of group_neighbors for the cells of ``group``. For a Dask task,
         the block of its members with the cells' queries and listed descriptors as rows of
         it; here, the whole collection as the block (no copy; the same distances)."""
         first, last = group
@@ -672,7 +672,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     threads = _join_threads(client, len(groups))
     pooled = threads > 1
     with _one_blas_thread() if pooled else contextlib.nullcontext():
-        results = map_tasks(_serial_groups if pooled else group_neighbours,
+        results = map_tasks(_serial_groups if pooled else group_neighbors,
                             (partition(g) for g in groups), client, threads=threads,
                             window=threads + 1 if pooled else None)
         for (first, last), (found_i, found_d, found_s) in zip(groups, results):
@@ -689,7 +689,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     # found from 0.73 to 0.90 (docs/experiments.md).
     if options.ivf_reverse_edges:
         _add_reverse_edges(indices, distances, distinctiveness, image_of)
-    # Descriptors whose own image had no listed neighbour: exact search within the image.
+    # Descriptors whose own image had no listed neighbor: exact search within the image.
     missing = np.flatnonzero(~np.isfinite(distinctiveness))
     for image in np.unique(image_of[missing]):
         start, stop = offsets[image], offsets[image + 1]
@@ -709,7 +709,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
 @numba.njit(cache=True, parallel=True)
 def _reverse_offers(indices, distances, kth, distinctiveness, image_of, num_parts, slots,
                     sources, source_distances):
-    """The edges q -> b that offer b a reverse edge (nearer than b's k-th neighbour, or
+    """The edges q -> b that offer b a reverse edge (nearer than b's k-th neighbor, or
     than its distinctiveness within one image), row by row in the order of q. With
     ``sources`` empty they are counted (``slots[b] += 1``); else written at ``slots[b]``,
     b's next free entry (advanced). Each of ``num_parts`` ranges of rows b is one
@@ -737,7 +737,7 @@ def _reverse_offers(indices, distances, kth, distinctiveness, image_of, num_part
 def _reverse_merge(indices, distances, distinctiveness, image_of, starts, sources,
                    source_distances):
     """Row b takes its offers q, in order: a new edge b -> q where nearer than its k-th
-    neighbour and not listed (ties keep the earlier entry); one within its image also
+    neighbor and not listed (ties keep the earlier entry); one within its image also
     bounds its distinctiveness."""
     k = indices.shape[1]
     for b in numba.prange(indices.shape[0]):
@@ -769,7 +769,7 @@ def _add_reverse_edges(indices: np.ndarray, distances: np.ndarray,
     becomes the k nearest of its own list and of the q whose lists hold b (the top-k of the
     graph made symmetric), whatever the thread schedule: offers in the order of q, ties
     keep the earlier entry. A reverse edge within one image also bounds b's
-    distinctiveness. The offers (those nearer than b's k-th neighbour or, within its image,
+    distinctiveness. The offers (those nearer than b's k-th neighbor or, within its image,
     than its distinctiveness; 8 bytes each) are all gathered from the lists as given
     before any row takes them."""
     num_points = indices.shape[0]
@@ -794,11 +794,11 @@ def _add_reverse_edges(indices: np.ndarray, distances: np.ndarray,
 
 
 @numba.njit(cache=True)
-def scan_neighbours(graph_indices, graph_distances, image_index, feature, first, first_d,
+def scan_neighbors(graph_indices, graph_distances, image_index, feature, first, first_d,
                     second_d, touched):
     """Per image, the nearest and second-nearest distance in ``feature``'s k-NN list.
 
-    Fills ``first[j]`` (nearest neighbour in image j), ``first_d[j]`` and ``second_d[j]``
+    Fills ``first[j]`` (nearest neighbor in image j), ``first_d[j]`` and ``second_d[j]``
     (inf where the list holds one) for the images j it meets, listed in ``touched[:count]``;
     the caller resets ``first`` to -1 and ``second_d`` to inf there afterwards. Returns
     (count, last), last = the list's largest distance, a lower bound of any distance beyond it.

@@ -33,7 +33,7 @@ class Method(str, enum.Enum):
 
 
 class NeighborBackend(str, enum.Enum):
-    """How the k-nearest-neighbour graph is searched (faiss underneath)."""
+    """How the k-nearest-neighbor graph is searched (faiss underneath)."""
 
     AUTO = "auto"  # exact up to Neighbors.exact_max_features, IVF above
     EXACT = "exact"  # faiss IndexFlatL2: brute force, exact
@@ -96,10 +96,10 @@ def _require(condition: bool, name: str, value: Any, allowed: str) -> None:
 
 @dataclass(kw_only=True)
 class NeighborOptions(_Options):
-    """The k-nearest-neighbour graph over all descriptors of the collection."""
+    """The k-nearest-neighbor graph over all descriptors of the collection."""
 
     num_neighbors: int = _opt(30,
-        "Neighbours per descriptor, across all images (QuickMatch section 4.4, point 5).")
+        "Neighbors per descriptor, across all images (QuickMatch section 4.4, point 5).")
     backend: NeighborBackend = _opt(NeighborBackend.AUTO,
         "exact: faiss brute force; ivf: approximate inverted-file self-join; auto: exact up to "
         "exact_max_features")
@@ -113,7 +113,7 @@ class NeighborOptions(_Options):
                                 "the self-join).")
     ivf_reverse_edges: bool = _opt(False, "IVF: add every found edge q -> b to b's list as "
                                    "well (b -> q) where it is among b's nearest: more of the "
-                                   "exact graph's mutual nearest neighbours (0.73 -> 0.90 on "
+                                   "exact graph's mutual nearest neighbors (0.73 -> 0.90 on "
                                    "the mixed collection's rings), no distance computed "
                                    "again; off: on scan37 21% more matches, the same "
                                    "accuracy, COLMAP's verification 26% of the time.")
@@ -147,7 +147,7 @@ class QuickMatchOptions(_Options):
     max_hops: int = _opt(4,
         "With the epipolar gate: two images of one track whose pair has no geometry must be at "
         "most this many image pairs with a geometry apart in the view graph (2: they share a "
-        "neighbour), so that a repeated texture does not chain distant places into one track "
+        "neighbor), so that a repeated texture does not chain distant places into one track "
         "(whose pairs then fail RANSAC). 0 = no limit.")
 
     def check(self) -> None:
@@ -176,7 +176,7 @@ class GeometryOptions(_Options):
     epipolar_max_error: float = _opt(3.0, "Largest symmetric epipolar distance, in pixels, of "
                                      "two features in one track.")
     max_ratio: float = _opt(0.9, "Putative matches the geometries are estimated from: "
-                            "cross-image mutual nearest neighbours below this Lowe ratio "
+                            "cross-image mutual nearest neighbors below this Lowe ratio "
                             "(looser than COLMAP's 0.8: only RANSAC sees them; wide-baseline "
                             "pairs keep enough inliers).")
     max_error: float = _opt(1.5, "RANSAC inlier threshold of the geometries, in pixels.")
@@ -213,7 +213,7 @@ class GeometryOptions(_Options):
     guided_new_tracks: bool = _opt(True, "Guided matches of two features in no track make "
                                    "new tracks; 0 = guided matches only extend tracks.")
     guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
-                                  "image only where its k nearest neighbours hold at most this "
+                                  "image only where its k nearest neighbors hold at most this "
                                   "many features of that image (0: only where the k-NN graph, "
                                   "diluted by the rest of the collection, never compared the "
                                   "two; 1: also where one look-alike there crowded the true "
@@ -243,7 +243,7 @@ class GeometryOptions(_Options):
                                    "epipolar band (COLMAP's max_ratio for SIFT).")
     rematch_outside_share: float = _opt(0.5, "A component of the view graph (images joined "
                                         "by two-view geometries) where more than this share "
-                                        "of its features' 5 nearest neighbours lie outside "
+                                        "of its features' 5 nearest neighbors lie outside "
                                         "it (unrelated scenes of one collection crowding "
                                         "them) is matched again on its own, as if it were the "
                                         "collection; 1 = never. Needs the epipolar gate.")
@@ -316,7 +316,7 @@ class GameOptions(_Options):
                                   "end (7% more matches on fountain-P11, 34% on scan37).")
     hypothesis_ratio: float = _opt(0.2, "Share p of each image's features closest to the query "
                                    "that enter its game (paper: 20%), among the k-NN graph's "
-                                   "neighbours of the query.")
+                                   "neighbors of the query.")
     max_hypotheses_per_image: int = _opt(3, "Cap on the hypotheses of one image per game.")
     query_share: float = _opt(0.5, "Share of the query in the selection game's starting "
                               "population (the rest even on the other hypotheses), so that "
@@ -542,6 +542,12 @@ class MultiMatchOptions(_Options):
         self.quickmatch.check()
         self.game.check()
         self.dask.check()
+
+    @property
+    def track_max_hops(self) -> int:
+        """The view-graph reach of a track that guided matching, track merging or the twins
+        extend or join: QuickMatch's ``max_hops``; none (0) for the game."""
+        return self.quickmatch.max_hops if self.method == Method.QUICKMATCH else 0
 
     def effective(self) -> MultiMatchOptions:
         """The options the matcher runs with: the game's preset applied (the paper's setting

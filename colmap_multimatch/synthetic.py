@@ -2,7 +2,7 @@
 
 :func:`synthesize_collection` writes a COLMAP database of ``num_images`` images laid out as
 real captures are: several unrelated scenes (a camera trajectory each, sideways along a wall
-with relief), so that each 3D point is seen by a handful of neighbouring images (about
+with relief), so that each 3D point is seen by a handful of neighboring images (about
 ``views_per_point``), not by all of them as in ``pycolmap.synthesize_dataset``. Per image:
 
 - the projections of the visible 3D points (pixel noise ``keypoint_noise``), with SIFT-like

@@ -403,7 +403,7 @@ def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.nda
     With a ``gate`` (:class:`~colmap_multimatch.geometry.EpipolarGate`) a union must also
     keep every pair of the joined track within its images' epipolar geometry (EC3).
     """
-    from .quickmatch import merge_edges
+    from .union_find import merge_edges
 
     num_features = image_index.shape[0]
     if num_features == 0 or members.shape[0] == 0:

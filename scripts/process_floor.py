@@ -38,9 +38,9 @@ stamp("cv2")
 from colmap_multimatch import matcher  # noqa: E402, F401
 
 stamp("colmap_multimatch.matcher")
-from colmap_multimatch.quickmatch import _find  # noqa: E402
+from colmap_multimatch.union_find import find_root  # noqa: E402
 
-_find(np.arange(4, dtype=np.int64), 1)  # numba's registries, loaded by its first kernel
+find_root(np.arange(4, dtype=np.int64), 1)  # numba's registries, loaded by its first kernel
 stamp("first cached kernel")
 print(" ".join(f"{name} {t - stamps[i][1]:.3f}" for i, (name, t) in enumerate(stamps[1:])),
       f"total {stamps[-1][1] - stamps[0][1]:.3f}")

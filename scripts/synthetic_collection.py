@@ -6,7 +6,7 @@
 
 Beside the database: gt_colmap/ (every image's pose) and ground_truth.npz (the 3D point of
 every keypoint). Cameras follow one trajectory per scene along a wall with relief, so each 3D
-point is seen by about --views_per_point neighbouring images; descriptors are SIFT-like uint8
+point is seen by about --views_per_point neighboring images; descriptors are SIFT-like uint8
 with view-to-view noise, plus repeated-structure distractors and unmatched clutter.
 """
 

@@ -36,7 +36,7 @@ def options(**kwargs) -> MultiMatchOptions:
 
 
 def exact_options(**kwargs) -> MultiMatchOptions:
-    """As :func:`options`, with the exact nearest-neighbour backend."""
+    """As :func:`options`, with the exact nearest-neighbor backend."""
     kwargs.setdefault("neighbors", NeighborOptions(backend=NeighborBackend.EXACT))
     return options(**kwargs)
 

@@ -16,16 +16,16 @@ from colmap_multimatch import _compile_ahead, guided, match_database
 
 
 def _recording_guided_batch(monkeypatch) -> list[tuple]:
-    """Replace guided._guided_batch by a wrapper that records numba's types of each call's
+    """Replace guided.guided_batch by a wrapper that records numba's types of each call's
     arguments and calls the kernel."""
-    kernel = guided._guided_batch
+    kernel = guided.guided_batch
     calls: list[tuple] = []
 
     def recorded(*args):
         calls.append(tuple(numba.typeof(a) for a in args))
         return kernel(*args)
 
-    monkeypatch.setattr(guided, "_guided_batch", recorded)
+    monkeypatch.setattr(guided, "guided_batch", recorded)
     return calls
 
 
@@ -64,7 +64,7 @@ from colmap_multimatch import _compile_ahead, guided
 os.chdir(sys.argv[1])  # a folder with another colmap_multimatch: not the one to compile
 rows, other = sys.argv[2], sys.argv[3]
 def cold(dtype=rows):
-    return _compile_ahead.numba_cache_cold([guided._guided_batch], dtype)
+    return _compile_ahead.numba_cache_cold([guided.guided_batch], dtype)
 stopped = _compile_ahead.start(rows)
 stopped.stop()  # at once: still importing, nothing compiled
 print(stopped.process.returncode, cold())

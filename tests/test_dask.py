@@ -108,11 +108,11 @@ def test_guided_matching_on_dask_is_the_in_process_search(client, monkeypatch):
     geometry = PairGeometry.from_pairs(4, [(0, 1), (0, 2), (3, 1), (3, 2)], [f, f, f, f],
                                        [90, 60, 80, 70])
     queries = rng.random(4 * n) < 0.6
-    neighbours = rng.integers(-1, 4 * n, (4 * n, 6))
+    neighbors = rng.integers(-1, 4 * n, (4 * n, 6))
     monkeypatch.setattr(guided, "_PAIRS_PER_BATCH", 1)  # one task per image pair
-    for settings in ({}, {"neighbours": neighbours, "max_listed": 0},  # the default
-                     {"neighbours": neighbours, "max_listed": 1},
-                     {"neighbours": neighbours, "max_listed": 0, "listed_on_band": True},
+    for settings in ({}, {"neighbors": neighbors, "max_listed": 0},  # the default
+                     {"neighbors": neighbors, "max_listed": 1},
+                     {"neighbors": neighbors, "max_listed": 0, "listed_on_band": True},
                      {"max_pairs": 1}):
         here = guided.guided_matches(points, descriptors, offsets, queries, geometry,
                                      max_error=3.0, max_ratio=0.8, **settings)

@@ -129,7 +129,7 @@ def test_ratio_payoff_is_lowes_ratio_from_the_graph():
     """With a k-NN list long enough to hold every feature, the ratio of every pair is the
     brute-force Lowe ratio, the larger of both directions."""
     from colmap_multimatch import NeighborOptions
-    from colmap_multimatch.game import _ratio_matrix
+    from colmap_multimatch.game import ratio_matrix
 
     rng = np.random.default_rng(3)
     descriptors = _unit(rng.normal(size=(12, 16)))
@@ -139,7 +139,7 @@ def test_ratio_payoff_is_lowes_ratio_from_the_graph():
     hypotheses = np.array([[0, 1, 5, 6, 9]])
     distance = np.linalg.norm(descriptors[hypotheses[0]][:, None]
                               - descriptors[hypotheses[0]][None], axis=2)[None]
-    ratio = _ratio_matrix(hypotheses, distance.astype(np.float64), graph.indices,
+    ratio = ratio_matrix(hypotheses, distance.astype(np.float64), graph.indices,
                           graph.distances.astype(np.float64), images, 3, 2, 0.0)[0]
     for i, a in enumerate(hypotheses[0]):
         for j, b in enumerate(hypotheses[0]):
@@ -228,7 +228,7 @@ def test_selection_hypotheses_respect_the_cap_and_availability():
 
 def _hypotheses_by_hand(queries, indices, image_index, counts, ratio, cap, available):
     """selection_hypotheses' rule, one feature at a time: the query, then each available
-    listed neighbour whose image has had fewer than min(ceil(ratio * K_i), cap) candidates
+    listed neighbor whose image has had fewer than min(ceil(ratio * K_i), cap) candidates
     before it in the row (the query included)."""
     rows = []
     for query in queries:

@@ -200,8 +200,8 @@ def _gate_of_two_views(rng, n=60):
     return points, image_index, EpipolarGate(points, geometry, 3.0), wrong
 
 
-def test_gate_neighbours_drops_only_neighbours_that_break_a_geometry():
-    from colmap_multimatch.geometry import gate_neighbours
+def test_gate_neighbors_drops_only_neighbors_that_break_a_geometry():
+    from colmap_multimatch.geometry import gate_neighbors
 
     rng = np.random.default_rng(7)
     points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
@@ -212,7 +212,7 @@ def test_gate_neighbours_drops_only_neighbours_that_break_a_geometry():
     all_indices = np.full((30, 4), -1)
     all_distances = np.full((30, 4), np.inf, np.float32)
     all_indices[0], all_distances[0] = indices[0], distances[0]
-    kept, kept_distances = gate_neighbours(all_indices, all_distances, image_index, points,
+    kept, kept_distances = gate_neighbors(all_indices, all_distances, image_index, points,
                                            gate.geometry, gate.max_error)
     assert kept[0].tolist() == [10, 20, 1, -1]
     np.testing.assert_allclose(kept_distances[0, :3], [0.2, 0.3, 0.4])

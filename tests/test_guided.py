@@ -15,8 +15,8 @@ from colmap_multimatch.evaluate import component_labels
 from colmap_multimatch.geometry import EpipolarGate, PairGeometry, symmetric_epipolar_distance
 from colmap_multimatch.guided import guided_matches, strongest_pairs
 from colmap_multimatch.options import GeometryOptions, NeighborOptions
-from colmap_multimatch.quickmatch import extend_tracks
 from colmap_multimatch.synthetic import match_precision_recall, synthesize_collection
+from colmap_multimatch.union_find import extend_tracks
 
 
 def _unit(x):
@@ -209,23 +209,23 @@ def _searched_everywhere():
     return points, descriptors, offsets, geometry, queries, everywhere
 
 
-def test_a_query_whose_neighbours_saw_the_other_image_is_not_searched_there():
+def test_a_query_whose_neighbors_saw_the_other_image_is_not_searched_there():
     points, descriptors, offsets, geometry, queries, everywhere = _searched_everywhere()
     n = offsets[1]
     # Lists: the first half of the queries list a feature of image 1, the rest only their own.
-    neighbours = np.full((points.shape[0], 3), -1, np.int64)
-    neighbours[: n // 2, 0] = n
-    neighbours[n // 2: n, 0] = 0
+    neighbors = np.full((points.shape[0], 3), -1, np.int64)
+    neighbors[: n // 2, 0] = n
+    neighbors[n // 2: n, 0] = 0
     a, _, _ = guided_matches(points, descriptors, offsets, queries, geometry, max_error=3.0,
-                             max_ratio=0.8, neighbours=neighbours, max_listed=0)
+                             max_ratio=0.8, neighbors=neighbors, max_listed=0)
     assert set(a.tolist()) == {x for x in everywhere.tolist() if x >= n // 2}
     a_one, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
-                                 max_error=3.0, max_ratio=0.8, neighbours=neighbours,
+                                 max_error=3.0, max_ratio=0.8, neighbors=neighbors,
                                  max_listed=1)
     assert set(a_one.tolist()) == set(everywhere.tolist())
     # The second pass (min_listed 0): exactly the queries the first left out.
     a_second, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
-                                    max_error=3.0, max_ratio=0.8, neighbours=neighbours,
+                                    max_error=3.0, max_ratio=0.8, neighbors=neighbors,
                                     max_listed=1, min_listed=0)
     assert set(a_second.tolist()) == {x for x in everywhere.tolist() if x < n // 2}
 
@@ -236,14 +236,14 @@ def test_listed_on_band_searches_where_a_listed_feature_lies_on_the_epipolar_ban
     # Every query lists one feature of image 1: for the first half one far off its epipolar
     # line (the graph saw image 1 and found nothing the geometry admits), for the rest its
     # own true match, on the line (a candidate the tracks did not take).
-    neighbours = np.full((points.shape[0], 3), -1, np.int64)
-    neighbours[n:, 0] = 0
+    neighbors = np.full((points.shape[0], 3), -1, np.int64)
+    neighbors[n:, 0] = 0
     for a in range(n):
         errors = _band_errors(points, geometry.fundamentals[0], np.full(n, a),
                               np.arange(n, 2 * n))
-        neighbours[a, 0] = n + (int(np.argmax(errors)) if a < n // 2 else a)
+        neighbors[a, 0] = n + (int(np.argmax(errors)) if a < n // 2 else a)
         assert (errors.max() > 30.0) if a < n // 2 else (errors[a] <= 3.0)
-    settings = dict(max_error=3.0, max_ratio=0.8, neighbours=neighbours, max_listed=0)
+    settings = dict(max_error=3.0, max_ratio=0.8, neighbors=neighbors, max_listed=0)
     off, _, _ = guided_matches(points, descriptors, offsets, queries, geometry, **settings)
     assert off.size == 0  # every query's list saw image 1
     on, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
@@ -354,7 +354,7 @@ def test_two_tracks_join_where_the_share_of_agreeing_cross_pairs_suffices():
     assert not joined(0.5, np.array([0, 0, 1, 1, 1]))  # image 1 twice
 
 def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
-    """5 neighbours per feature over 24 images: the k-NN lists miss views of many points
+    """5 neighbors per feature over 24 images: the k-NN lists miss views of many points
     (as a large collection's lists do); guided matching writes more of the true
     correspondences, as precisely."""
     collection = synthesize_collection(tmp_path / "synthetic" / "database.db", num_images=24,

@@ -30,15 +30,18 @@ from colmap_multimatch import (
     MatchSummary,
     NeighborBackend,
     NeighborOptions,
+    _compile_ahead,
     match_database,
     match_features,
+    merging,
+    pipeline,
 )
-from colmap_multimatch import matcher as matcher_module
 from colmap_multimatch.database import read_feature_set, read_verified_matches
 from colmap_multimatch.evaluate import track_consistency
 from colmap_multimatch.geometry import estimate_view_graph
-from colmap_multimatch.matcher import _crowded_components, _distinct_edges, _edges_between_tracks
+from colmap_multimatch.merging import edges_between_tracks, ratio_test_edges
 from colmap_multimatch.neighbors import knn_graph
+from colmap_multimatch.pipeline import find_crowded_components
 
 
 def test_synthesized_views_of_a_point_have_identical_descriptors(tmp_path):
@@ -115,8 +118,8 @@ def test_match_database_writes_what_match_features_finds(tmp_path):
     assert summary.num_matches_written == sum(v * k * (k - 1) // 2 for k, v in hist.items())
     assert summary.mean_track_length == pytest.approx(
         summary.num_features_in_tracks / summary.num_tracks)
-    assert set(summary.timings) >= {"read", "neighbors", "matching", "write", "verification",
-                                    "total"}
+    assert list(summary.timings) == ["read", *map(pipeline.stage_name, pipeline.STAGES),
+                                     "write", "verification", "total"]
     text = summary.summary()
     assert f"tracks: {summary.num_tracks}" in text
     assert summary.todict()["mean_track_length"] == pytest.approx(summary.mean_track_length)
@@ -248,10 +251,10 @@ def test_a_crowded_scene_is_matched_again_as_if_it_were_alone(tmp_path):
     graph = knn_graph(both.descriptors, both.offsets,
                       NeighborOptions(backend=NeighborBackend.EXACT, num_neighbors=10))
     gate = estimate_view_graph(both, graph, GeometryOptions())
-    component, found = _crowded_components(gate.geometry, graph.indices, both.image_index, 0.5)
+    component, found = find_crowded_components(gate.geometry, graph.indices, both.image_index, 0.5)
     assert np.unique(component[:alone.num_images]).size == 1
     assert component[0] in found
-    _, none = _crowded_components(gate.geometry, graph.indices, both.image_index, 0.99)
+    _, none = find_crowded_components(gate.geometry, graph.indices, both.image_index, 0.99)
     assert none.size == 0
 
 
@@ -276,7 +279,7 @@ def test_track_merging_takes_only_edges_that_pass_the_ratio_test_both_ways():
     def passes(a, b, ratio=0.8):
         a, b = np.array([a]), np.array([b])
         distance = ((rows[a] - rows[b]) ** 2).sum(axis=1)
-        return bool(_distinct_edges(features, lists, a, b, distance, ratio)[0])
+        return bool(ratio_test_edges(features, lists, a, b, distance, ratio)[0])
 
     assert not passes(0, 1)              # c is within |a - b| / 0.8 of a
     assert passes(0, 1, ratio=0.95)      # ... but not within |a - b| / 0.95: 0.10 / 0.11 < 0.95
@@ -293,7 +296,7 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
     rng = np.random.default_rng(3)
     labels = rng.integers(-1, 40, 500)
     lists = rng.integers(-1, 500, (500, 6))
-    a, b = _edges_between_tracks(lists, labels, 3)
+    a, b = edges_between_tracks(lists, labels, 3)
     rows, columns = np.nonzero(np.ones((500, 3), bool))
     heads = lists[rows, columns]
     expected = ((labels[rows] >= 0) & (heads >= 0) & (labels[np.maximum(heads, 0)] >= 0)
@@ -301,7 +304,7 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
     assert sorted(zip(a, b)) == sorted(zip(rows[expected], heads[expected]))
     assert a.dtype == b.dtype == np.int64 and a.size > 0
     # With singletons, also the edges of a feature in no track to one in a track, and back.
-    a1, b1 = _edges_between_tracks(lists, labels, 3, singletons=True)
+    a1, b1 = edges_between_tracks(lists, labels, 3, singletons=True)
     own, other = labels[rows], np.where(heads >= 0, labels[np.maximum(heads, 0)], -1)
     expected1 = (heads >= 0) & ((own >= 0) | (other >= 0)) & (own != other)
     assert sorted(zip(a1, b1)) == sorted(zip(rows[expected1], heads[expected1]))
@@ -314,8 +317,8 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
 
     kept = even(a, b)
     assert 0 < kept.sum() < a.size  # the filter can fail either way
-    monkeypatch.setattr(matcher_module, "_EDGE_ROWS", 64)
-    a2, b2 = _edges_between_tracks(lists, labels, 3, admits=even)
+    monkeypatch.setattr(merging, "EDGE_ROWS", 64)
+    a2, b2 = edges_between_tracks(lists, labels, 3, admits=even)
     np.testing.assert_array_equal(a2, a[kept])
     np.testing.assert_array_equal(b2, b[kept])
 
@@ -324,13 +327,13 @@ def _seen_at_knn_graph(monkeypatch, probe) -> list:
     """A list that gets ``probe()`` each time match_database enters its k-NN stage: the
     process's state while it matches."""
     seen = []
-    knn = matcher_module.knn_graph
+    knn = pipeline.knn_graph
 
     def spying_knn(*args, **kwargs):
         seen.append(probe())
         return knn(*args, **kwargs)
 
-    monkeypatch.setattr(matcher_module, "knn_graph", spying_knn)
+    monkeypatch.setattr(pipeline, "knn_graph", spying_knn)
     return seen
 
 
@@ -467,13 +470,14 @@ def test_a_first_run_says_that_numba_compiles_once(tmp_path, monkeypatch, caplog
     with caplog.at_level("WARNING", logger="colmap_multimatch"):  # compiled by now: cached
         match_database(make_synthetic_database(tmp_path / "warm.db").database_path, options())
     assert "numba compiles" not in caplog.text
-    monkeypatch.setattr(matcher_module, "numba_cache_cold", lambda kernels, rows=None: True)
+    monkeypatch.setattr(_compile_ahead, "start", lambda rows: None)  # the warning alone
+    monkeypatch.setattr(_compile_ahead, "numba_cache_cold", lambda kernels, rows=None: True)
     with caplog.at_level("WARNING", logger="colmap_multimatch"):
         match_database(make_synthetic_database(tmp_path / "cold.db").database_path, options())
     assert "first run on SIFT (uint8) descriptors since install: numba compiles" in caplog.text
     # Kernels cached for SIFT's rows only: a first run on a learned descriptor's float rows
     # is told that it compiles, a SIFT run is not.
-    monkeypatch.setattr(matcher_module, "numba_cache_cold",
+    monkeypatch.setattr(_compile_ahead, "numba_cache_cold",
                         lambda kernels, rows=None: rows == "float32")
     for name, learned in (("sift.db", False), ("learned.db", True)):
         path = make_synthetic_database(tmp_path / name).database_path

@@ -13,7 +13,7 @@ from colmap_multimatch.neighbors import (
     MAX_DISTINCTIVENESS,
     _add_reverse_edges,
     assign_cells,
-    group_neighbours,
+    group_neighbors,
     knn_graph,
 )
 
@@ -82,7 +82,7 @@ def test_exact_graph_equals_brute_force():
     n = fs.num_features
     assert graph.indices.shape == (n, k) and graph.distances.shape == (n, k)
     assert graph.indices.dtype == np.int32  # the lists in half the bytes (index_dtype)
-    assert not (graph.indices == np.arange(n)[:, None]).any(), "a point is its own neighbour"
+    assert not (graph.indices == np.arange(n)[:, None]).any(), "a point is its own neighbor"
     expected_idx = np.argsort(d, axis=1, kind="stable")[:, :k]
     expected_dist = np.take_along_axis(d, expected_idx, axis=1)
     np.testing.assert_allclose(graph.distances, expected_dist, atol=1e-5)
@@ -94,7 +94,7 @@ def test_exact_graph_equals_brute_force():
     assert graph.distinctiveness[fs.offsets[2]] == pytest.approx(MAX_DISTINCTIVENESS)
 
 
-def test_exact_graph_pads_when_fewer_points_than_neighbours():
+def test_exact_graph_pads_when_fewer_points_than_neighbors():
     rng = np.random.default_rng(1)
     fs = FeatureSet.from_arrays([random_unit(rng, 2), random_unit(rng, 3)])
     graph = knn_graph(fs.descriptors, fs.offsets,
@@ -121,9 +121,9 @@ def test_exact_graph_with_duplicates():
         np.testing.assert_allclose(graph.distances[row], 0.0, atol=1e-6)
 
 
-def test_exact_graph_with_more_duplicates_than_neighbours():
+def test_exact_graph_with_more_duplicates_than_neighbors():
     """12 identical descriptors (one per image), k = 5: the query itself is never among its
-    neighbours, even where the search returned 6 other copies and not the query."""
+    neighbors, even where the search returned 6 other copies and not the query."""
     fs = FeatureSet.from_arrays([np.ones((1, 8))] * 12)
     graph = knn_graph(fs.descriptors, fs.offsets,
                       NeighborOptions(num_neighbors=5, backend=NeighborBackend.EXACT))
@@ -175,7 +175,7 @@ def test_ivf_graph_is_a_valid_approximation_and_deterministic():
     _, own = brute_force(fs.descriptors, fs.offsets)
     assert (graph.distinctiveness >= own - 1e-5).all()
     assert (graph.distinctiveness <= MAX_DISTINCTIVENESS + 1e-6).all()
-    # On well separated clusters, the nearest neighbour (a copy of the same centre in
+    # On well separated clusters, the nearest neighbor (a copy of the same centre in
     # another image) is found for most points.
     exact = knn_graph(fs.descriptors, fs.offsets,
                       NeighborOptions(num_neighbors=k, backend=NeighborBackend.EXACT))
@@ -184,7 +184,7 @@ def test_ivf_graph_is_a_valid_approximation_and_deterministic():
 
 
 def test_a_group_of_cells_lists_the_k_nearest_by_distance_then_position_as_all_pairs_do():
-    """group_neighbours (one partition of the IVF join) against every listed descriptor
+    """group_neighbors (one partition of the IVF join) against every listed descriptor
     compared with every query of its cell in numpy, with the kernel's float32 operations:
     the same k nearest, ties (duplicate rows) to the earlier listed, the query itself left
     out, -1 / inf past the listed, and the nearest listed of the query's own image."""
@@ -208,7 +208,7 @@ def test_a_group_of_cells_lists_the_k_nearest_by_distance_then_position_as_all_p
     query_start = np.r_[0, np.cumsum(sizes_q)].astype(np.int64)
     listed_start = np.r_[0, np.cumsum(sizes_l)].astype(np.int64)
     cell_queries, cell_listed = np.concatenate(queries), np.concatenate(listed)
-    indices, distances, own = group_neighbours(block, member_ids, image_of, cell_queries,
+    indices, distances, own = group_neighbors(block, member_ids, image_of, cell_queries,
                                                query_start, cell_listed, listed_start, k,
                                                norms, scale)
     ties = 0
@@ -260,7 +260,7 @@ def test_cells_are_the_nearest_centroids_in_float64_ties_to_the_lower_cell():
 
 
 def test_reverse_edges_make_the_graph_symmetric_top_k():
-    """After the IVF join, every edge q -> b nearer than b's k-th neighbour is in b's list
+    """After the IVF join, every edge q -> b nearer than b's k-th neighbor is in b's list
     too (nothing found is lost to b), each list sorted, without duplicates or itself; and
     a reverse edge within one image bounds b's distinctiveness."""
     rng = np.random.default_rng(8)
@@ -285,7 +285,7 @@ def test_reverse_edges_make_the_graph_symmetric_top_k():
     for row in indices:
         found = row[row >= 0]
         assert np.unique(found).size == found.size
-    # The lists only gain nearer neighbours, and the option gives this very graph.
+    # The lists only gain nearer neighbors, and the option gives this very graph.
     assert (distances <= given.distances).all()
     with_them = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
         num_neighbors=k, backend=NeighborBackend.IVF, ivf_reverse_edges=True), seed=1)
@@ -473,7 +473,7 @@ def test_pair_distances_of_stored_rows_are_those_of_the_unit_rows():
 _BOUNDS_CHECKED_JOIN = """
 import numpy as np
 from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
-from colmap_multimatch.neighbors import group_neighbours, knn_graph
+from colmap_multimatch.neighbors import group_neighbors, knn_graph
 rng = np.random.default_rng(0)
 builder = FeatureSet.builder([300] * 8, 128, raw_dtype=np.uint8)  # rows as the reader keeps them
 for image in range(8):
@@ -486,7 +486,7 @@ rows = np.arange(600)
 cells = (np.array([0, 250, 600]), np.array([0, 400, 900]))
 listed = np.r_[rows[:400], rows[100:]]
 for serial in (False, True):  # one cell per thread, and a pool's thread
-    group_neighbours(block, rows, rows // 300, rows, cells[0], listed, cells[1], 8,
+    group_neighbors(block, rows, rows // 300, rows, cells[0], listed, cells[1], 8,
                      serial=serial)
 print("in bounds", int((graph.indices >= 0).sum()))
 """

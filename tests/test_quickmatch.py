@@ -400,8 +400,8 @@ def test_tree_breaking_keeps_clusters_apart_that_break_a_geometry():
 
 
 def test_gated_tree_is_build_tree_on_the_gated_lists():
-    """quickmatch's one-pass gated tree is the tree of gate_neighbours' lists."""
-    from colmap_multimatch.geometry import gate_neighbours
+    """quickmatch's one-pass gated tree is the tree of gate_neighbors' lists."""
+    from colmap_multimatch.geometry import gate_neighbors
     from colmap_multimatch.neighbors import NeighborGraph
     from colmap_multimatch.quickmatch import build_tree, gated_tree
 
@@ -412,7 +412,7 @@ def test_gated_tree_is_build_tree_on_the_gated_lists():
     distances = np.sort(rng.random((n, k)).astype(np.float32), axis=1)
     distances[indices < 0] = np.inf
     rank = rng.permutation(n)
-    gated_lists = gate_neighbours(indices, distances, image_index, points, gate.geometry,
+    gated_lists = gate_neighbors(indices, distances, image_index, points, gate.geometry,
                                   gate.max_error)
     expected = build_tree(NeighborGraph(*gated_lists, np.ones(n, np.float32)), image_index, rank)
     found = gated_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
@@ -494,7 +494,7 @@ def test_view_graph_reach_counts_pairs_with_a_geometry():
     """A chain 0-1-2-3 of geometries and image 4 without any: reach within max_hops, and
     an image the view graph does not place reaches every image."""
     from colmap_multimatch.geometry import EpipolarGate, PairGeometry
-    from colmap_multimatch.quickmatch import view_graph_reach
+    from colmap_multimatch.union_find import view_graph_reach
 
     eye = np.eye(3)
     geometry = PairGeometry.from_pairs(5, [(0, 1), (1, 2), (2, 3)], [eye] * 3, [30] * 3)

@@ -25,7 +25,7 @@ def collection(tmp_path_factory):
                                  images_per_scene=12, seed=3)
 
 
-def test_each_point_is_seen_by_a_handful_of_neighbouring_views(collection):
+def test_each_point_is_seen_by_a_handful_of_neighboring_views(collection):
     ids = np.concatenate([v[v >= 0] for v in collection.point_ids.values()])
     _, views = np.unique(ids, return_counts=True)
     assert 3 <= views.mean() <= 9  # as in real captures, not all points in all images

@@ -53,10 +53,10 @@ multi-features become are made in :mod:`colmap_multimatch.tracks`.
 from ..tracks import disjoint_labels, labels_to_members, merged_labels
 from .dynamics import GameResult, gaussian_payoff, replicator_dynamics
 from .selection import (
-    _ratio_matrix,
     knn_radius_order,
     one_per_image,
     play_selection_games,
+    ratio_matrix,
     select_multi_features,
     selection_hypotheses,
 )
@@ -71,4 +71,4 @@ __all__ = ["GameResult", "disjoint_labels", "gaussian_payoff", "knn_radius_order
            "labels_to_members", "members_to_table", "merged_labels", "multi_feature_variance",
            "one_per_image", "play_selection_games", "replicator_dynamics",
            "select_multi_features", "selection_hypotheses", "validate_multi_features",
-           "validation_partners", "_ratio_matrix"]
+           "validation_partners", "ratio_matrix"]

@@ -82,7 +82,7 @@ def replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
         x *= 1.0 + perturbation * rng.uniform(-1.0, 1.0, x.shape)
     total = x.sum(axis=1, keepdims=True)
     x = np.divide(x, total, out=np.zeros_like(x), where=total > 0)
-    iterations = _replicator_batch(np.ascontiguousarray(payoff), x, int(max_iterations),
+    iterations = replicator_batch(np.ascontiguousarray(payoff), x, int(max_iterations),
                                    float(tolerance))
     support = (x > support_threshold) & valid
     if single:
@@ -95,7 +95,7 @@ _EXTINCT = 1e-15
 
 
 @numba.njit(cache=True, parallel=True)
-def _replicator_batch(payoff, x, max_iterations, tolerance):
+def replicator_batch(payoff, x, max_iterations, tolerance):
     """Eq. 1 on every game of the batch, in place on x; each game stops on its own.
 
     A share below _EXTINCT is set to 0 and its strategy leaves the sums: from there it could
@@ -149,3 +149,7 @@ def _replicator_batch(payoff, x, max_iterations, tolerance):
 def gaussian_payoff(distance: np.ndarray, sigma: float) -> np.ndarray:
     """1 / (sigma sqrt(2 pi)) exp(-d^2 / (2 sigma^2)) (Eq. 2 and 5)."""
     return np.exp(-np.square(distance) / (2.0 * sigma * sigma)) / (sigma * math.sqrt(2 * math.pi))
+
+
+#: The numba kernels every game run calls (compiled ahead, warmed by the tests).
+KERNELS = (replicator_batch,)

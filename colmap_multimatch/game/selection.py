@@ -1,4 +1,4 @@
-"""Multi-feature selection games (section III-A): hypotheses among a query's neighbours,
+"""Multi-feature selection games (section III-A): hypotheses among a query's neighbors,
 payoffs, the games played in batches, the evolved populations reduced to one feature per
 image."""
 
@@ -10,10 +10,10 @@ import math
 import numba
 import numpy as np
 
-from ..geometry import EpipolarGate, epipolar_gate, gate_neighbours
-from ..neighbors import NeighborGraph, scan_neighbours
+from ..geometry import EpipolarGate, epipolar_gate, gate_neighbors
+from ..neighbors import NeighborGraph, scan_neighbors
 from ..options import GameOptions, SelectionPayoff
-from .dynamics import _replicator_batch, gaussian_payoff, replicator_dynamics  # noqa: F401
+from .dynamics import gaussian_payoff, replicator_batch, replicator_dynamics  # noqa: F401
 
 logger = logging.getLogger(__name__)
 
@@ -21,7 +21,7 @@ logger = logging.getLogger(__name__)
 def knn_radius_order(graph_distances: np.ndarray, k: int) -> np.ndarray:
     """Features from least to most dense by k-NN density d_k(x) = k / |B_k(x)|.
 
-    |B_k(x)| grows with the distance to the k-th neighbour, so the order is by that distance,
+    |B_k(x)| grows with the distance to the k-th neighbor, so the order is by that distance,
     largest first (ties by index). Parameters: graph_distances (N, >= k) sorted rows.
     """
     k = max(1, min(k, graph_distances.shape[1]))
@@ -36,7 +36,7 @@ def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_i
     """Hypotheses of each selection game, as a padded (Q, n) array of features (-1 = none).
 
     The query itself and, from every image, its ceil(ratio * K_i) (at most ``cap``) closest
-    features among the query's k nearest neighbours; ``available`` removes used features.
+    features among the query's k nearest neighbors; ``available`` removes used features.
     """
     per_image_cap = np.minimum(np.ceil(ratio * np.asarray(counts)).astype(np.int64), cap)
     if available is None:
@@ -50,7 +50,7 @@ def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_i
 
 @numba.njit(cache=True)
 def _hypotheses(queries, graph_indices, image_index, per_image_cap, available):
-    """Kernel of :func:`selection_hypotheses`: each row's query, then its listed neighbours
+    """Kernel of :func:`selection_hypotheses`: each row's query, then its listed neighbors
     in list order while their image has had fewer than its cap (the query counting for
     its own image); (Q, k + 1) padded with -1 and the widest row's length."""
     num_queries = queries.shape[0]
@@ -86,13 +86,13 @@ def _hypotheses(queries, graph_indices, image_index, per_image_cap, available):
 
 
 @numba.njit(cache=True, parallel=True)
-def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_index,
+def ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_index,
                   num_images, chunks, sigma):
     """Lowe's ratio of every hypothesis pair of every game, from the k-NN graph.
 
-    r(a -> b) = d(a, b) / e, with e the distance from a to its nearest neighbour in b's image
+    r(a -> b) = d(a, b) / e, with e the distance from a to its nearest neighbor in b's image
     other than b: its second nearest there if b is its nearest, its nearest if not. Where the
-    k-NN list of a holds no (other) neighbour in b's image, e is the list's last distance, a
+    k-NN list of a holds no (other) neighbor in b's image, e is the list's last distance, a
     lower bound of the true one: the ratio errs towards rejecting. Returns the larger of both
     directions; inf within an image and on padding. With ``sigma`` > 0 it returns the payoff
     exp(-r^2 / (2 sigma^2)) instead (0 within an image and on padding), in the same pass.
@@ -102,7 +102,7 @@ def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_in
     out = np.full((num_games, n, n), np.inf)
     step = (num_games + chunks - 1) // chunks
     for chunk in numba.prange(chunks):
-        first = np.full(num_images, -1, np.int64)  # per image: nearest neighbour of a
+        first = np.full(num_images, -1, np.int64)  # per image: nearest neighbor of a
         first_d = np.zeros(num_images)
         second_d = np.full(num_images, np.inf)
         touched = np.empty(k, np.int64)
@@ -111,7 +111,7 @@ def _ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_in
                 fa = hypotheses[q, a]
                 if fa < 0:
                     continue
-                count, last = scan_neighbours(graph_indices, graph_distances, image_index, fa,
+                count, last = scan_neighbors(graph_indices, graph_distances, image_index, fa,
                                               first, first_d, second_d, touched)
                 for b in range(n):
                     fb = hypotheses[q, b]
@@ -206,7 +206,7 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
 
     Without ``graph`` the Gaussian is of the descriptor distance (Eq. 2 as printed). With a
     k-NN ``graph`` (``indices``, ``distances``) it is of Lowe's distance ratio of each pair
-    (see :func:`_ratio_matrix`), without the normalising constant, which only rescales the
+    (see :func:`ratio_matrix`), without the normalising constant, which only rescales the
     game. With ``query_share`` > 0 the dynamics start from a population holding that share on
     the query (column 0) and the rest evenly on the other hypotheses: the ESS found is then
     the one in whose basin the query lies, the multi-feature of the query's point, rather
@@ -232,7 +232,7 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
         payoff[images[:, :, None] == images[:, None, :]] = 0.0  # same image, diagonal too
         payoff *= valid[:, :, None] & valid[:, None, :]
     else:  # zero within an image and on padding already
-        payoff = _ratio_matrix(hypotheses.astype(np.int64), distance,
+        payoff = ratio_matrix(hypotheses.astype(np.int64), distance,
                                graph.indices, graph.distances, np.asarray(image_index, np.int64),
                                int(num_images if num_images is not None
                                    else image_index.max() + 1),
@@ -324,16 +324,16 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     order = knn_radius_order(graph.distances, options.density_neighbors)
     all_members, all_cohesion = [], []
 
-    neighbour_lists = graph.indices
+    neighbor_lists = graph.indices
     if gate is not None:
         # A feature the gate keeps from the query has no payoff with it: it cannot be in the
         # query's multi-feature, so it does not enter the game (smaller, faster games).
-        neighbour_lists, _ = gate_neighbours(graph.indices, graph.distances, image_index,
+        neighbor_lists, _ = gate_neighbors(graph.indices, graph.distances, image_index,
                                              gate.points, gate.geometry, gate.max_error,
                                              keep_without_geometry=False)
 
     def play(queries, available=None):
-        hypotheses = selection_hypotheses(queries, neighbour_lists, image_index, counts,
+        hypotheses = selection_hypotheses(queries, neighbor_lists, image_index, counts,
                                           ratio=options.hypothesis_ratio,
                                           cap=options.max_hypotheses_per_image,
                                           available=available)

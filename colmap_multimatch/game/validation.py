@@ -206,7 +206,7 @@ def validation_partners(table: np.ndarray, count: int, *, min_shared: int, seed:
 
     Partners are drawn at random (seeded) among the multi-features sharing at least
     ``min_shared`` images with it. Random, not nearest: the scale-based payoff compares the
-    distance between two 3D points across views, and for neighbouring points that distance
+    distance between two 3D points across views, and for neighboring points that distance
     drowns in the noise of the feature scales (measured: README, "game").
     """
     num_tracks, num_images = table.shape

@@ -16,7 +16,7 @@ import os
 from collections.abc import Iterator
 
 
-def _setter():
+def madvise_setter():
     try:
         from numpy._core.multiarray import _set_madvise_hugepage
     except ImportError:  # numpy < 2
@@ -30,7 +30,7 @@ def _setter():
 def use_base_pages() -> bool | None:
     """Turn numpy's huge-page advice off for this process, unless the user chose with
     ``NUMPY_MADVISE_HUGEPAGE``; returns the previous setting (None: left as it was)."""
-    setter = _setter()
+    setter = madvise_setter()
     if setter is None or "NUMPY_MADVISE_HUGEPAGE" in os.environ:
         return None
     return bool(setter(False))
@@ -44,4 +44,4 @@ def base_pages() -> Iterator[None]:
         yield
     finally:
         if previous is not None:
-            _setter()(previous)
+            madvise_setter()(previous)

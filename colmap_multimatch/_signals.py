@@ -18,19 +18,20 @@ import shutil
 import signal
 import tempfile
 
-_received: list[int] = []
+#: The signals received so far, in order (the first decides the exit status).
+received_signals: list[int] = []
 HANDLED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def _record(signum, frame) -> None:
-    _received.append(signum)
+    received_signals.append(signum)
 
 
 _state = {"deferring": 0, "raised": False}
 
 
 def _interrupt(signum, frame) -> None:
-    _received.append(signum)
+    received_signals.append(signum)
     for other in HANDLED:
         signal.signal(other, _record)
     if not _state["deferring"]:
@@ -40,9 +41,9 @@ def _interrupt(signum, frame) -> None:
 
 def checkpoint() -> None:
     """Raise the KeyboardInterrupt of a signal received while deferred (once)."""
-    if _received and not _state["raised"]:
+    if received_signals and not _state["raised"]:
         _state["raised"] = True
-        raise KeyboardInterrupt(signal.Signals(_received[0]).name)
+        raise KeyboardInterrupt(signal.Signals(received_signals[0]).name)
 
 
 @contextlib.contextmanager
@@ -91,7 +92,7 @@ def settle() -> None:
 
 def received() -> int | None:
     """The first signal received, or None."""
-    return _received[0] if _received else None
+    return received_signals[0] if received_signals else None
 
 
 def exit_status(default: int = 130) -> int:

@@ -155,7 +155,7 @@ def _set_path(target, path: str, value) -> None:
     setattr(target, name, _coerce(getattr(target, name), value))
 
 
-def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
+def options_from_args(args) -> tuple[MultiMatchOptions, object]:
     import pycolmap
 
     options = MultiMatchOptions()
@@ -164,7 +164,7 @@ def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
         if value is None or ":" not in dest:
             continue
         kind, path = dest.split(":", 1)
-        if kind in ("ext", "colmap"):  # _extraction_from_args, _colmap_options_from_args
+        if kind in ("ext", "colmap"):  # extraction_from_args, _colmap_options_from_args
             continue
         if kind == "deprecated":
             logger.warning("--%s does nothing for %s and will be removed in 0.3%s", path,
@@ -184,7 +184,7 @@ def _options_from_args(args) -> tuple[MultiMatchOptions, object]:
 def _cmd_matcher(args) -> int:
     from .matcher import match_database
 
-    options, two_view = _options_from_args(args)
+    options, two_view = options_from_args(args)
     summary = match_database(args.database_path, options, verification_options=two_view,
                              **_colmap_options_from_args(args))
     print(summary.summary())
@@ -195,7 +195,7 @@ def _cmd_mapper(args) -> int:
     from .mapping import map_database
 
     _, models, seconds = map_database(args.database_path, args.image_path, args.output_path,
-                                      args.mapper, **_mapping_from_args(args),
+                                      args.mapper, **mapping_from_args(args),
                                       progress=not args.no_progress)
     if not models:
         print("no model could be reconstructed", file=sys.stderr)
@@ -209,11 +209,11 @@ def _cmd_mapper(args) -> int:
 def _cmd_reconstruct(args) -> int:
     from .reconstruct import reconstruct
 
-    options, two_view = _options_from_args(args)
+    options, two_view = options_from_args(args)
     report = reconstruct(args.image_path, args.workspace_path, options=options,
-                         extraction=_extraction_from_args(args), verification_options=two_view,
+                         extraction=extraction_from_args(args), verification_options=two_view,
                          ground_truth=args.ground_truth, redo=args.redo, mapper=args.mapper,
-                         mapping=_mapping_from_args(args))
+                         mapping=mapping_from_args(args))
     print(report.summary())
     return 0
 
@@ -221,12 +221,12 @@ def _cmd_reconstruct(args) -> int:
 def _cmd_compare(args) -> int:
     from .compare import compare  # first: it loads open3d before pycolmap
 
-    options, two_view = _options_from_args(args)
+    options, two_view = options_from_args(args)
     report = compare(args.image_path, args.workspace_path,
                      methods=[m.strip() for m in args.methods.split(",") if m.strip()],
                      ground_truth=args.ground_truth, options=options,
-                     verification_options=two_view, extraction=_extraction_from_args(args),
-                     redo=args.redo, mapper=args.mapper, mapping=_mapping_from_args(args))
+                     verification_options=two_view, extraction=extraction_from_args(args),
+                     redo=args.redo, mapper=args.mapper, mapping=mapping_from_args(args))
     print(report.summary())
     print(f"report: {Path(args.workspace_path) / 'report.md'}")
     return 0
@@ -271,7 +271,7 @@ def _add_mapper_flag(parser) -> None:
         _add_field(group, f"--GlobalMapper.{name}", f"glob:mapper.{name}", value)
 
 
-def _mapping_from_args(args) -> dict:
+def mapping_from_args(args) -> dict:
     """map_database's ``options`` and ``calibrate`` from --mapper global's flags (none for
     the incremental mapper, which runs with COLMAP's defaults)."""
     if args.mapper != "global":
@@ -286,7 +286,7 @@ def _mapping_from_args(args) -> dict:
     return {"options": options, "calibrate": calibrate}
 
 
-def _extraction_from_args(args) -> ExtractionOptions:
+def extraction_from_args(args) -> ExtractionOptions:
     extraction = ExtractionOptions()
     for dest, value in vars(args).items():
         if value is not None and dest.startswith("ext:"):

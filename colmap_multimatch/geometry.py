@@ -164,7 +164,7 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
     return a[keep], b[keep]
 
 
-def _fundamental(points_a, points_b, max_error, confidence, max_iterations, min_num_inliers):
+def fit_fundamental(points_a, points_b, max_error, confidence, max_iterations, min_num_inliers):
     """(F, inlier count) of one image pair's matches by OpenCV's USAC MAGSAC, or None."""
     import cv2
 
@@ -190,9 +190,9 @@ def _fundamental(points_a, points_b, max_error, confidence, max_iterations, min_
 
 def _fundamentals(points_a, points_b, bounds, max_error, confidence, max_iterations,
                   min_num_inliers):
-    """:func:`_fundamental` of a batch of image pairs (rows ``bounds[i]:bounds[i + 1]``);
+    """:func:`fit_fundamental` of a batch of image pairs (rows ``bounds[i]:bounds[i + 1]``);
     a Dask task."""
-    return [_fundamental(points_a[s:e], points_b[s:e], max_error, confidence, max_iterations,
+    return [fit_fundamental(points_a[s:e], points_b[s:e], max_error, confidence, max_iterations,
                          min_num_inliers) for s, e in zip(bounds[:-1], bounds[1:])]
 
 
@@ -238,7 +238,7 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
 
     def estimate(run):
         start, end = run
-        return _fundamental(points[a[start:end]], points[b[start:end]], max_error, confidence,
+        return fit_fundamental(points[a[start:end]], points[b[start:end]], max_error, confidence,
                             max_iterations, min_num_inliers)
 
     workers = num_threads if num_threads and num_threads > 0 else (os.cpu_count() or 1)

@@ -6,7 +6,7 @@ match among them and ends in no track, although its pair's geometry is known. Gu
 matching (Hartley and Zisserman, section 11.9; COLMAP's ``guided_matching``) looks for it
 where it must be: for every image pair (i, j) with a fundamental matrix and every feature of
 i in no track, the features of j within the gate's band around its epipolar line (found in
-the pencil of epipolar lines, not by testing all of j: :func:`_band_index`), the nearest
+the pencil of epipolar lines, not by testing all of j: :func:`band_index`), the nearest
 descriptor among them kept if it passes Lowe's ratio test against the second nearest in the
 band and is mutual (the nearest in the band of i back). Both directions of each pair; the
 matches then extend the tracks under the tree breaking's EC2 and EC3
@@ -54,13 +54,13 @@ logger = logging.getLogger(__name__)
 
 #: Image pairs per kernel call (bounded per-call output: their queries).
 _PAIRS_PER_BATCH = 512
-#: Rings of distance from the epipole of :func:`_band_index` (each sqrt(2) nearer than the
+#: Rings of distance from the epipole of :func:`band_index` (each sqrt(2) nearer than the
 #: last; the last ring takes the rest).
 _NUM_RINGS = 24
 
 
 @numba.njit(cache=True)
-def _band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
+def band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
     """:func:`colmap_multimatch.geometry.symmetric_epipolar_distance` of a at (x, y) and b
     at (xb, yb) under F = f, given a's line (l0, l1, l2) in b's image, its norm
     max(hypot(l0, l1), 1e-12) and one_sided = |l . b|: the same operations in the same
@@ -79,10 +79,10 @@ def _band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
 
 @numba.njit(cache=True)
 def _on_band(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, max_error):
-    """Whether b at (xb, yb) lies within max_error of a at (x, y) (:func:`_band_error`;
+    """Whether b at (xb, yb) lies within max_error of a at (x, y) (:func:`band_error`;
     the one-sided distance in b, at most twice the symmetric one, tested first: cheap)."""
     one_sided = abs(l0 * xb + l1 * yb + l2)
-    return one_sided <= 2.0 * max_error * line_norm and _band_error(
+    return one_sided <= 2.0 * max_error * line_norm and band_error(
         f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided) <= max_error
 
 
@@ -118,7 +118,7 @@ def _listed_in_band(a, image_b, f, lower_is_a, points, neighbors, image_index, m
 
 
 @numba.njit(cache=True)
-def _band_index(points, raw, norms, first, last, f, lower_is_a):
+def band_index(points, raw, norms, first, last, f, lower_is_a):
     """The features of one image of a pair (rows first:last), indexed for band searches
     from the other image: for a in the lower image (``lower_is_a``) its epipolar lines F a,
     else F^T a.
@@ -197,9 +197,9 @@ def _band_index(points, raw, norms, first, last, f, lower_is_a):
 
 
 @numba.njit(cache=True)
-def _nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
+def nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
     """Nearest and second nearest descriptor (squared distances) of feature a among the
-    features of the other image of the pair (``index``, :func:`_band_index`) within
+    features of the other image of the pair (``index``, :func:`band_index`) within
     max_error (symmetric epipolar distance) of a: (b, d1, d2), b a row of the input (ties:
     the lower row)."""
     (p, q, e, e_max, size, rows, angles, starts, rho_low, reach, sorted_points, sorted_raw,
@@ -275,9 +275,9 @@ def guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, 
         f = fundamentals[row]
         # Each image's features indexed for searches from the other (both directions and
         # the mutual test's way back).
-        in_higher = _band_index(points, raw, norms, offsets[higher], offsets[higher + 1], f,
+        in_higher = band_index(points, raw, norms, offsets[higher], offsets[higher + 1], f,
                                 True)
-        in_lower = _band_index(points, raw, norms, offsets[lower], offsets[lower + 1], f,
+        in_lower = band_index(points, raw, norms, offsets[lower], offsets[lower + 1], f,
                                False)
         slot = out_offsets[p]
         for direction in range(2):
@@ -294,11 +294,11 @@ def guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, 
                              or (on_band and _listed_in_band(a, ib, f, direction == 0,
                                                              points, neighbors, image_index,
                                                              max_error)))):
-                    b, d1, d2 = _nearest_in_band(a, f, direction == 0, points, raw, norms,
+                    b, d1, d2 = nearest_in_band(a, f, direction == 0, points, raw, norms,
                                                  max_error, there)
                     # No second candidate in the band: nothing to test the ratio on.
                     if b >= 0 and d2 < np.inf and d1 <= max_ratio2 * d2:
-                        back, _, _ = _nearest_in_band(b, f, direction == 1, points, raw,
+                        back, _, _ = nearest_in_band(b, f, direction == 1, points, raw,
                                                       norms, max_error, back_here)
                         if back == a:
                             out_a[slot], out_b[slot] = a, b

@@ -16,11 +16,11 @@ import numpy as np
 import pycolmap
 
 from . import _signals
+from .background import run_in_thread
 from .database import (
     count_verified_pairs,
     image_ids_and_names,
     open_database,
-    run_in_thread,
     staged_copy,
     verified_image_pairs,
 )

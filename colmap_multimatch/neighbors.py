@@ -510,7 +510,7 @@ def _exact_rows(descriptors) -> np.ndarray | None:
     return squared
 
 
-def _join_threads(client, num_groups: int) -> int:
+def join_threads(client, num_groups: int) -> int:
     """Threads of the in-process IVF join: as many as numba's, each taking whole groups on
     one core; 1 on Dask (its workers are the parallelism) or for one group.
 
@@ -550,7 +550,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
 
     The rows are assigned to their cells in blocks (:func:`assign_cells`) and the cells
     joined in groups of about 16 M distances (:func:`group_neighbors`), one partition
-    each: here a group per thread of a pool (:func:`_join_threads`), or as Dask tasks on
+    each: here a group per thread of a pool (:func:`join_threads`), or as Dask tasks on
     ``client``, with the same result.
     """
     from .cluster import map_tasks
@@ -669,7 +669,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
 
     num_images = len(offsets) - 1
     reported = 0
-    threads = _join_threads(client, len(groups))
+    threads = join_threads(client, len(groups))
     pooled = threads > 1
     with _one_blas_thread() if pooled else contextlib.nullcontext():
         results = map_tasks(_serial_groups if pooled else group_neighbors,
@@ -688,7 +688,7 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
     # mixed collection it raises the share of the exact graph's mutual ratio-test matches
     # found from 0.73 to 0.90 (docs/experiments.md).
     if options.ivf_reverse_edges:
-        _add_reverse_edges(indices, distances, distinctiveness, image_of)
+        add_reverse_edges(indices, distances, distinctiveness, image_of)
     # Descriptors whose own image had no listed neighbor: exact search within the image.
     missing = np.flatnonzero(~np.isfinite(distinctiveness))
     for image in np.unique(image_of[missing]):
@@ -763,7 +763,7 @@ def _reverse_merge(indices, distances, distinctiveness, image_of, starts, source
             distances[b, u] = d
 
 
-def _add_reverse_edges(indices: np.ndarray, distances: np.ndarray,
+def add_reverse_edges(indices: np.ndarray, distances: np.ndarray,
                        distinctiveness: np.ndarray, image_of: np.ndarray) -> None:
     """Every edge q -> b of the k-NN lists offered to b as b -> q, in place: b's row
     becomes the k nearest of its own list and of the q whose lists hold b (the top-k of the

@@ -17,6 +17,7 @@ from pathlib import Path
 import pycolmap
 
 from . import database as db
+from .background import run_with_progress
 from .matcher import MatchSummary, match_database
 from .options import ExtractionOptions, MultiMatchOptions
 
@@ -85,7 +86,7 @@ def extract_features(image_path: Path, database_path: Path,
     # The database's own run lock: one writer, and a dead run's staged file is removed.
     with db.RunLock(database_path) as lock:
         staged = lock.staged("extracting")
-        db.run_with_progress(
+        run_with_progress(
             lambda: pycolmap.extract_features(str(staged), str(image_path), camera_mode=mode,
                                               reader_options=reader,
                                               extraction_options=options,

@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colmap_multimatch import MultiMatchOptions, NeighborBackend, NeighborOptions
+from colmap_multimatch import FeatureSet, MultiMatchOptions, NeighborBackend, NeighborOptions
+from colmap_multimatch.evaluate import symmetric_epipolar_distance
+from colmap_multimatch.geometry import PairGeometry
 
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent
@@ -343,7 +345,7 @@ def huge_page_advice() -> bool:
     """numpy's huge-page advice for large arrays in this process (colmap_multimatch._pages)."""
     from colmap_multimatch import _pages
 
-    setter = _pages._setter()
+    setter = _pages.madvise_setter()
     previous = setter(False)
     setter(previous)
     return bool(previous)
@@ -371,3 +373,46 @@ def as_learned_descriptors(path, kind=None, images=None):
     finally:
         database.close()
     return written
+
+
+def random_unit(rng, n, dim=32):
+    x = rng.random((n, dim)).astype(np.float32)  # non-negative, like SIFT
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def clustered(rng, num_images=6, num_clusters=60, dim=32, noise=0.02):
+    """Per image one noisy copy of every cluster centre (shuffled), as unit rows."""
+    centres = random_unit(rng, num_clusters, dim)
+    per_image = []
+    for _ in range(num_images):
+        x = centres[rng.permutation(num_clusters)] + rng.normal(0, noise, (num_clusters, dim))
+        per_image.append(x.astype(np.float32))
+    return FeatureSet.from_arrays(per_image)
+
+
+def stored_rows(raw):
+    """uint8 rows as the database reader keeps them (UnitRows: the values and their norms)."""
+    builder = FeatureSet.builder([raw.shape[0]], raw.shape[1], raw_dtype=np.uint8)
+    builder.add(0, raw)
+    return builder.descriptors
+
+
+def quantised(descriptors):
+    """Float rows as uint8 values over their range, as SIFT's are stored."""
+    x = np.asarray(descriptors, np.float64)
+    return np.round((x - x.min()) / (x.max() - x.min()) * 255).astype(np.uint8)
+
+
+def gate_of_two_views(rng, n=60):
+    """Two views of n points (image 0, image 1) and a third, unrelated image 2 of n points;
+    the true geometry of (0, 1) only."""
+    from colmap_multimatch.geometry import EpipolarGate
+
+    p0, p1, F = two_views(rng, n)
+    p2 = rng.uniform([0, 0], [640, 480], (n, 2))
+    points = np.vstack([p0, p1, p2])
+    image_index = np.repeat(np.arange(3), n)
+    geometry = PairGeometry.from_pairs(3, [(0, 1)], [F], [n])
+    # The view-1 point farthest from feature 0's epipolar line: its wrong match.
+    wrong = n + int(np.argmax(symmetric_epipolar_distance(F, np.repeat(p0[:1], n, 0), p1)))
+    return points, image_index, EpipolarGate(points, geometry, 3.0), wrong

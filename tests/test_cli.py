@@ -300,7 +300,7 @@ def test_interrupt_exits_130_and_writes_nothing(synthetic, monkeypatch, capsys):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cdb, "_write_pair", interrupted)
+    monkeypatch.setattr(cdb.staging, "write_pair", interrupted)
     code = main(["matcher", "--database_path", str(synthetic.database_path), "--no_progress"])
     assert code == 130
     assert "interrupted" in one_line(capsys.readouterr().err)
@@ -318,13 +318,13 @@ def test_an_interrupt_that_surfaces_as_another_error_exits_as_interrupted(synthe
     import colmap_multimatch.database as cdb
     from colmap_multimatch import _signals
 
-    monkeypatch.setattr(_signals, "_received", [])
+    monkeypatch.setattr(_signals, "received_signals", [])
 
     def signalled_then_failed(*args, **kwargs):
-        _signals._received.append(signal.SIGTERM)  # what the handler records
+        _signals.received_signals.append(signal.SIGTERM)  # what the handler records
         raise RuntimeError("Cannot import the C++ backend pycolmap._core.")
 
-    monkeypatch.setattr(cdb, "_write_pair", signalled_then_failed)
+    monkeypatch.setattr(cdb.staging, "write_pair", signalled_then_failed)
     code = main(["matcher", "--database_path", str(synthetic.database_path), "--no_progress"])
     assert code == 128 + signal.SIGTERM
     assert "interrupted" in one_line(capsys.readouterr().err)
@@ -450,12 +450,12 @@ def test_importing_the_package_loads_no_heavy_module():
 
 
 def test_flags_that_moved_to_the_geometry_section_still_work():
-    from colmap_multimatch.cli import _options_from_args, build_parser
+    from colmap_multimatch.cli import build_parser, options_from_args
 
     args = build_parser().parse_args(["matcher", "--database_path", "db.db",
                                       "--Game.epipolar_gate", "0",
                                       "--Game.geometry_min_num_inliers", "30"])
-    options, _ = _options_from_args(args)
+    options, _ = options_from_args(args)
     assert not options.geometry.epipolar_gate and options.geometry.min_num_inliers == 30
     options = options_from_dict("game", {"Game.geometry_max_ratio": "0.8"})
     assert options.geometry.max_ratio == 0.8
@@ -480,10 +480,10 @@ def test_flags_that_do_nothing_warn_for_a_release(caplog):
     parser = build_parser()
     args = parser.parse_args(["reconstruct", "--image_path", "i", "--workspace_path", "w",
                               "--overwrite"])
-    from colmap_multimatch.cli import _options_from_args
+    from colmap_multimatch.cli import options_from_args
 
     with caplog.at_level("WARNING"):
-        _options_from_args(args)
+        options_from_args(args)
     assert "--overwrite does nothing for reconstruct" in caplog.text
 
 
@@ -493,15 +493,15 @@ def test_extraction_flags_are_generated_from_the_options():
                               "--ImageReader.single_camera_per_folder", "1",
                               "--SiftExtraction.max_num_features", "500",
                               "--FeatureExtraction.max_image_size", "-1"])
-    from colmap_multimatch.cli import _extraction_from_args, _options_from_args
+    from colmap_multimatch.cli import extraction_from_args, options_from_args
 
-    extraction = _extraction_from_args(args)
+    extraction = extraction_from_args(args)
     assert extraction.single_camera_per_folder and extraction.max_num_features == 500
     assert extraction.max_image_size == -1
     import pycolmap
 
     assert extraction.camera_mode == pycolmap.CameraMode.PER_FOLDER
-    _options_from_args(args)  # the extraction flags are not matcher options
+    options_from_args(args)  # the extraction flags are not matcher options
     with pytest.raises(ValueError, match="camera_model"):
         ExtractionOptions(camera_model="NO_SUCH_MODEL").check()
 

@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_neighbors import clustered, quantised, stored_rows
 
 from _helpers import (
     as_learned_descriptors,
+    clustered,
     copy_database,
     exact_options,
     huge_page_advice,
+    quantised,
     read_raw_pairs,
     read_two_view_configs,
+    stored_rows,
     two_views,
 )
 from colmap_multimatch import (

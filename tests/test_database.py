@@ -367,7 +367,7 @@ def test_failure_midway_leaves_database_as_it_was(synthetic, monkeypatch, where,
     before_sha = sha256(path)
     calls = []
     if where == "write_pair":
-        original = cdb._write_pair
+        original = cdb.write_pair
 
         def failing(*args, **kwargs):
             calls.append(args[1:3])
@@ -375,13 +375,13 @@ def test_failure_midway_leaves_database_as_it_was(synthetic, monkeypatch, where,
                 raise error("stop after three pairs")
             original(*args, **kwargs)
 
-        monkeypatch.setattr(cdb, "_write_pair", failing)
+        monkeypatch.setattr(cdb.staging, "write_pair", failing)
     else:
         def failing(*args, **kwargs):
             calls.append(args)
             raise error("verification fails")
 
-        monkeypatch.setattr(cdb, "verify", failing)
+        monkeypatch.setattr(cdb.staging, "verify", failing)
 
     with pytest.raises(error):
         match_database(path, exact_options(overwrite=prefilled))
@@ -399,7 +399,7 @@ def test_failure_then_success(synthetic, monkeypatch):
         raise KeyboardInterrupt
 
     with monkeypatch.context() as m:
-        m.setattr(cdb, "_write_pair", failing)
+        m.setattr(cdb.staging, "write_pair", failing)
         with pytest.raises(KeyboardInterrupt):
             match_database(path, exact_options(skip_geometric_verification=True))
     summary = match_database(path, exact_options(skip_geometric_verification=True))
@@ -555,18 +555,19 @@ def test_progress_bar_never_opens_the_database_while_pycolmap_writes(monkeypatch
     """pycolmap links its own SQLite: a second copy (Python's sqlite3) opening and closing
     the file during a pycolmap pipeline releases pycolmap's locks and can reset its WAL
     index (a SIGBUS in geometric verification was measured). The bar only shows time."""
+    import sqlite3
     import time
 
-    import colmap_multimatch.database as database
+    from colmap_multimatch.background import run_with_progress
 
     opened = []
-    monkeypatch.setattr(database.sqlite3, "connect", lambda *a, **k: opened.append(a))
+    monkeypatch.setattr(sqlite3, "connect", lambda *a, **k: opened.append(a))
     ran = []
-    database.run_with_progress(lambda: (time.sleep(1.2), ran.append(True)), total=3,
+    run_with_progress(lambda: (time.sleep(1.2), ran.append(True)), total=3,
                                desc="test", unit="rows", progress=True)
     assert ran == [True] and opened == []
     with pytest.raises(ZeroDivisionError):  # errors of the call reach the caller
-        database.run_with_progress(lambda: 1 / 0, total=1, desc="test", unit="rows")
+        run_with_progress(lambda: 1 / 0, total=1, desc="test", unit="rows")
 
 
 def test_descriptors_past_the_memory_budget_are_memory_mapped_and_the_file_removed(box_db,

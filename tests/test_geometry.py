@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from _helpers import two_views
+from _helpers import gate_of_two_views, two_views
 from colmap_multimatch.evaluate import symmetric_epipolar_distance
 from colmap_multimatch.game import play_selection_games
 from colmap_multimatch.geometry import (
@@ -185,26 +185,11 @@ def test_without_any_two_view_geometry_the_game_warns_and_finds_nothing(caplog):
     assert (labels >= 0).sum() >= 0.5 * labels.size  # the descriptors do match
 
 
-def _gate_of_two_views(rng, n=60):
-    """Two views of n points (image 0, image 1) and a third, unrelated image 2 of n points;
-    the true geometry of (0, 1) only."""
-    from colmap_multimatch.geometry import EpipolarGate
-
-    p0, p1, F = two_views(rng, n)
-    p2 = rng.uniform([0, 0], [640, 480], (n, 2))
-    points = np.vstack([p0, p1, p2])
-    image_index = np.repeat(np.arange(3), n)
-    geometry = PairGeometry.from_pairs(3, [(0, 1)], [F], [n])
-    # The view-1 point farthest from feature 0's epipolar line: its wrong match.
-    wrong = n + int(np.argmax(symmetric_epipolar_distance(F, np.repeat(p0[:1], n, 0), p1)))
-    return points, image_index, EpipolarGate(points, geometry, 3.0), wrong
-
-
 def test_gate_neighbors_drops_only_neighbors_that_break_a_geometry():
     from colmap_multimatch.geometry import gate_neighbors
 
     rng = np.random.default_rng(7)
-    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    points, image_index, gate, wrong = gate_of_two_views(rng, 10)
     # Feature 0 (image 0): its true match 10, a wrong one (image 1), 20 (image 2, no
     # geometry: kept), 1 (own image: kept).
     indices = np.array([[wrong, 10, 20, 1]])
@@ -265,11 +250,11 @@ def test_a_failed_ransac_call_is_retried_once_then_gives_no_geometry(monkeypatch
     again (same geometry); every time, the pair has none and the run goes on."""
     import cv2
 
-    from colmap_multimatch.geometry import _fundamental
+    from colmap_multimatch.geometry import fit_fundamental
 
     rng = np.random.default_rng(4)
     p0, p1, _ = two_views(rng, 60)
-    expected = _fundamental(p0, p1, 1.5, 0.9999, 2000, 15)
+    expected = fit_fundamental(p0, p1, 1.5, 0.9999, 2000, 15)
     assert expected is not None
     real = cv2.findFundamentalMat
     calls = []
@@ -283,10 +268,10 @@ def test_a_failed_ransac_call_is_retried_once_then_gives_no_geometry(monkeypatch
         return find
 
     monkeypatch.setattr(cv2, "findFundamentalMat", failing(1))
-    again = _fundamental(p0, p1, 1.5, 0.9999, 2000, 15)
+    again = fit_fundamental(p0, p1, 1.5, 0.9999, 2000, 15)
     assert len(calls) == 2 and again is not None
     np.testing.assert_allclose(again[0], expected[0])
     assert again[1] == expected[1]
     calls.clear()
     monkeypatch.setattr(cv2, "findFundamentalMat", failing(2))
-    assert _fundamental(p0, p1, 1.5, 0.9999, 2000, 15) is None and len(calls) == 2
+    assert fit_fundamental(p0, p1, 1.5, 0.9999, 2000, 15) is None and len(calls) == 2

@@ -115,7 +115,7 @@ def test_the_band_test_is_the_gates_measure_to_the_last_bit():
                 line = [f[0, r] * x + f[1, r] * y + f[2, r] for r in range(3)]
             l0, l1, l2 = line
             one_sided = abs(l0 * points[b, 0] + l1 * points[b, 1] + l2)
-            mine = guided._band_error(f, lower_is_a, x, y, l0, l1, l2,
+            mine = guided.band_error(f, lower_is_a, x, y, l0, l1, l2,
                                       max(np.hypot(l0, l1), 1e-12), points[b, 0],
                                       points[b, 1], one_sided)
             gate = symmetric_epipolar_distance(points, fundamentals, 0, a, b, a_image,
@@ -145,7 +145,7 @@ def test_the_band_search_finds_what_testing_every_feature_finds_wherever_the_epi
         norms = np.sqrt((raw.astype(np.float64) ** 2).sum(1))
         offsets = np.array([0, n, 2 * n])
         f = fundamentals[0]
-        indices = [guided._band_index(points, raw, norms, offsets[i], offsets[i + 1], f,
+        indices = [guided.band_index(points, raw, norms, offsets[i], offsets[i + 1], f,
                                       i == 1) for i in range(2)]
         found = in_band = 0
         for a in range(2 * n):
@@ -161,7 +161,7 @@ def test_the_band_search_finds_what_testing_every_feature_finds_wherever_the_epi
             xy = (rows[band] * rows[a]).sum(1)
             d = np.maximum(xx / (norms[a] * norms[a]) + yy / (norms[band] * norms[band])
                            - 2.0 * xy / (norms[a] * norms[band]), 0.0)
-            best, d1, d2 = guided._nearest_in_band(a, f, image_a == 0, points, raw, norms,
+            best, d1, d2 = guided.nearest_in_band(a, f, image_a == 0, points, raw, norms,
                                                    max_error, indices[1 - image_a])
             if band.size == 0:
                 assert (best, d1, d2) == (-1, np.inf, np.inf)

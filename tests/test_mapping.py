@@ -153,20 +153,20 @@ def test_a_tree_needs_enough_sift_descriptors(box_features_db, tmp_path):
 
 
 def test_global_mapper_flags_reach_pycolmaps_options():
-    from colmap_multimatch.cli import _mapping_from_args, build_parser
+    from colmap_multimatch.cli import build_parser, mapping_from_args
 
     base = ["mapper", "--database_path", "db", "--image_path", "i", "--output_path", "o"]
     args = build_parser().parse_args(base + ["--mapper", "global", "--view_graph_calibration",
                                              "0", "--GlobalMapper.ba_num_iterations", "1",
                                              "--GlobalMapper.min_num_matches", "30",
                                              "--GlobalMapper.skip_retriangulation"])
-    mapping = _mapping_from_args(args)
+    mapping = mapping_from_args(args)
     assert mapping["calibrate"] is False
     options = mapping["options"]
     assert options.mapper.ba_num_iterations == 1 and options.mapper.skip_retriangulation
     assert options.min_num_matches == 30
     assert options.random_seed == 0  # seeded by default, as the matcher is
-    default = _mapping_from_args(build_parser().parse_args(base + ["--mapper", "global"]))
+    default = mapping_from_args(build_parser().parse_args(base + ["--mapper", "global"]))
     assert default["calibrate"] is False and default["options"].mapper.ba_num_iterations == 3
     assert default["options"].mapper.track_required_tracks_per_view == 50
-    assert _mapping_from_args(build_parser().parse_args(base)) == {}
+    assert mapping_from_args(build_parser().parse_args(base)) == {}

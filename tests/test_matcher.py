@@ -345,7 +345,7 @@ def test_the_match_runs_in_base_pages_and_restores_numpys_setting(tmp_path, monk
 
     seen = _seen_at_knn_graph(monkeypatch, huge_page_advice)
     monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE", raising=False)
-    setter = _pages._setter()
+    setter = _pages.madvise_setter()
     for before in (True, False):
         setter(before)
         scene = make_synthetic_database(tmp_path / f"pages_{before}.db")

@@ -7,43 +7,16 @@ import dataclasses
 import numpy as np
 import pytest
 
+from _helpers import clustered, quantised, random_unit, stored_rows
 from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions, neighbors
 from colmap_multimatch.features import UnitRows, keypoints_from_colmap
 from colmap_multimatch.neighbors import (
     MAX_DISTINCTIVENESS,
-    _add_reverse_edges,
+    add_reverse_edges,
     assign_cells,
     group_neighbors,
     knn_graph,
 )
-
-
-def random_unit(rng, n, dim=32):
-    x = rng.random((n, dim)).astype(np.float32)  # non-negative, like SIFT
-    return x / np.linalg.norm(x, axis=1, keepdims=True)
-
-
-def clustered(rng, num_images=6, num_clusters=60, dim=32, noise=0.02):
-    """Per image one noisy copy of every cluster centre (shuffled), as unit rows."""
-    centres = random_unit(rng, num_clusters, dim)
-    per_image = []
-    for _ in range(num_images):
-        x = centres[rng.permutation(num_clusters)] + rng.normal(0, noise, (num_clusters, dim))
-        per_image.append(x.astype(np.float32))
-    return FeatureSet.from_arrays(per_image)
-
-
-def stored_rows(raw):
-    """uint8 rows as the database reader keeps them (UnitRows: the values and their norms)."""
-    builder = FeatureSet.builder([raw.shape[0]], raw.shape[1], raw_dtype=np.uint8)
-    builder.add(0, raw)
-    return builder.descriptors
-
-
-def quantised(descriptors):
-    """Float rows as uint8 values over their range, as SIFT's are stored."""
-    x = np.asarray(descriptors, np.float64)
-    return np.round((x - x.min()) / (x.max() - x.min()) * 255).astype(np.uint8)
 
 
 def brute_force(descriptors, offsets):
@@ -271,7 +244,7 @@ def test_reverse_edges_make_the_graph_symmetric_top_k():
     indices, distances = given.indices.copy(), given.distances.copy()
     distinctiveness = given.distinctiveness.copy()
     image_of = fs.image_index.astype(np.int64)
-    _add_reverse_edges(indices, distances, distinctiveness, image_of)
+    add_reverse_edges(indices, distances, distinctiveness, image_of)
     assert (indices != given.indices).any()  # the join alone was not symmetric
     listed = {(b, q) for b in range(indices.shape[0]) for q in indices[b] if q >= 0}
     for q in range(indices.shape[0]):
@@ -433,11 +406,11 @@ def test_the_in_process_join_on_threads_finds_the_one_thread_graph():
     threads = numba.get_num_threads()
     try:
         numba.set_num_threads(1)
-        assert neighbors._join_threads(None, 5) == 1
+        assert neighbors.join_threads(None, 5) == 1
         alone = knn_graph(descriptors, fs.offsets, ivf, seed=3)
     finally:
         numba.set_num_threads(threads)
-    assert neighbors._join_threads(None, 5) == min(threads, 5) > 1
+    assert neighbors.join_threads(None, 5) == min(threads, 5) > 1
     pooled = knn_graph(descriptors, fs.offsets, ivf, seed=3)
     assert (alone.indices >= 0).mean() > 0.99
     np.testing.assert_array_equal(pooled.indices, alone.indices)

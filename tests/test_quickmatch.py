@@ -7,9 +7,14 @@ import math
 
 import numpy as np
 import pytest
-from test_geometry import _gate_of_two_views
 
-from _helpers import assert_track_invariants, exact_options, options, track_precision_recall
+from _helpers import (
+    assert_track_invariants,
+    exact_options,
+    gate_of_two_views,
+    options,
+    track_precision_recall,
+)
 from colmap_multimatch import (
     FeatureSet,
     NeighborBackend,
@@ -378,7 +383,7 @@ def test_tree_breaking_keeps_clusters_apart_that_break_a_geometry():
     from colmap_multimatch.quickmatch import break_tree
 
     rng = np.random.default_rng(8)
-    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    points, image_index, gate, wrong = gate_of_two_views(rng, 10)
     true = 10 if wrong != 10 else 11
     parent = np.full(30, -1)
     distance = np.full(30, np.inf, np.float32)
@@ -406,7 +411,7 @@ def test_gated_tree_is_build_tree_on_the_gated_lists():
     from colmap_multimatch.quickmatch import build_tree, gated_tree
 
     rng = np.random.default_rng(9)
-    points, image_index, gate, _ = _gate_of_two_views(rng, 10)
+    points, image_index, gate, _ = gate_of_two_views(rng, 10)
     n, k = image_index.size, 6
     indices = rng.integers(-1, n, (n, k))  # random lists: same-image, gated, -1 entries
     distances = np.sort(rng.random((n, k)).astype(np.float32), axis=1)
@@ -430,7 +435,7 @@ def test_extra_edges_merge_after_the_tree_under_ec2_and_ec3_but_not_ec1():
     """The completion edges join what EC1 cut, but never two features of one image, nor a
     feature that breaks a geometry."""
     rng = np.random.default_rng(8)
-    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    points, image_index, gate, wrong = gate_of_two_views(rng, 10)
     true = 10 if wrong != 10 else 11
     parent = np.full(30, -1)
     distance = np.full(30, np.inf, np.float32)
@@ -453,7 +458,7 @@ def test_verified_matches_are_the_putative_matches_within_a_geometry_nearest_fir
     from colmap_multimatch.geometry import EpipolarGate
 
     rng = np.random.default_rng(7)
-    points, image_index, gate, wrong = _gate_of_two_views(rng, 10)
+    points, image_index, gate, wrong = gate_of_two_views(rng, 10)
     true = 10 if wrong != 10 else 11
     putative = (np.array([0, 0, 0, 1]), np.array([wrong, 20, true, 11 if true == 10 else 10]),
                 np.array([0.1, 0.2, 0.4, 0.3], np.float32))

@@ -250,7 +250,8 @@ def test_a_failure_inside_the_commit_rolls_everything_back(synthetic, monkeypatc
     match_database(path, exact_options(skip_geometric_verification=True, min_track_length=3))
     before, before_sha = read_table_dump(path), sha256(path)
     # The third table fails after the first two were replaced inside the transaction.
-    monkeypatch.setattr(cdb, "_WRITTEN_TABLES", ("matches", "two_view_geometries", "nothing"))
+    monkeypatch.setattr(cdb.staging, "WRITTEN_TABLES",
+                        ("matches", "two_view_geometries", "nothing"))
     with pytest.raises(sqlite3.OperationalError):
         match_database(path, exact_options(overwrite=True))
     assert read_table_dump(path) == before

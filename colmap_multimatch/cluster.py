@@ -3,7 +3,7 @@
 :func:`connect` gives a ``distributed.Client`` (a local cluster of worker processes, or the
 cluster a scheduler address names) or None; :func:`map_tasks` runs a pure function over a
 sequence of argument tuples, on that client or here, and yields the results in order. The
-stages that use it (``neighbors._ivf_graph``: one task per block of rows the quantiser
+stages that use it (``neighbors.ivf_graph``: one task per block of rows the quantiser
 assigns to cells, then one per group of cells;
 ``geometry.estimate_pair_geometry`` and ``guided.guided_matches``: one task per batch of
 image pairs) compute exactly what they compute in-process, so the tracks do not depend on

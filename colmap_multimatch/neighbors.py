@@ -181,7 +181,7 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
         backend = (NeighborBackend.EXACT if num_points <= options.exact_max_features
                    else NeighborBackend.IVF)
     if backend == NeighborBackend.IVF:
-        return _ivf_graph(descriptors, offsets, options, seed=seed, progress=progress,
+        return ivf_graph(descriptors, offsets, options, seed=seed, progress=progress,
                           client=client)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)  # faiss takes it whole
 
@@ -536,60 +536,70 @@ def _one_blas_thread():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
-               seed: int, progress=None, client=None) -> NeighborGraph:
-    """Approximate k-NN graph by an inverted-file self-join.
+@dataclass
+class JoinRows:
+    """The rows the IVF join computes its distances on. ``exact``: uint8 rows (SIFT as
+    stored), whose Gram matrices are of the stored values, exact, each product scaled by
+    both rows' 1 / norm (``squared`` their squared values' sums, ``scale`` 1 / norm); else
+    float32 unit rows. ``whole``: one float32 array of all rows that every group reads (in
+    process and small enough), or None (each group converts the block of its members)."""
 
-    A k-means quantiser (faiss) splits the space into cells; every descriptor is listed in
-    its ``ivf_assignments`` nearest cells and looks for neighbors among the descriptors
-    listed in its own nearest cell, with one dense distance matrix (BLAS) per cell. This
-    is the all-pairs form of an IVF search with nprobe = ivf_assignments, several times
-    faster than querying an IVF index point by point. Distinctiveness comes from the
-    same distance matrices (nearest listed descriptor of the same image); where none is
-    listed, it is searched exactly in the image.
+    descriptors: object
+    exact: bool
+    whole: np.ndarray | None
+    squared: np.ndarray | None
+    scale: np.ndarray | None
 
-    The rows are assigned to their cells in blocks (:func:`assign_cells`) and the cells
-    joined in groups of about 16 M distances (:func:`group_neighbors`), one partition
-    each: here a group per thread of a pool (:func:`join_threads`), or as Dask tasks on
-    ``client``, with the same result.
-    """
-    from .cluster import map_tasks
 
+def join_rows(descriptors, client) -> JoinRows:
+    """The :class:`JoinRows` of ``descriptors`` for a join here (``client`` None) or on Dask."""
     num_points, dim = descriptors.shape
-    # uint8 rows (SIFT as stored): Gram matrices of the stored values, exact, each product
-    # scaled by both rows' 1 / norm; any other descriptors: their float32 unit rows.
-    squared_all = _exact_rows(descriptors)
-    exact = squared_all is not None
-    scale_all = (1.0 / np.asarray(descriptors.norms, np.float32).ravel()).astype(np.float32) \
-        if exact else None
-    whole_block = None  # in-process and small enough: one float32 array every group reads
+    squared = _exact_rows(descriptors)
+    exact = squared is not None
+    scale = ((1.0 / np.asarray(descriptors.norms, np.float32).ravel()).astype(np.float32)
+             if exact else None)
+    whole = None
     if (client is None and isinstance(descriptors, UnitRows)
             and not isinstance(descriptors.raw, np.memmap)
             and num_points * dim * 4 <= _WHOLE_MAX_BYTES):
         # Converted once, instead of each group converting its members again (each row is
         # listed in ivf_assignments cells).
         if exact:
-            whole_block = descriptors.raw.astype(np.float32)
+            whole = descriptors.raw.astype(np.float32)
         else:
-            descriptors = whole_block = np.asarray(descriptors)
+            descriptors = whole = np.asarray(descriptors)
     elif client is None and isinstance(descriptors, np.ndarray):
-        whole_block = descriptors
-    k = options.num_neighbors
-    num_lists = int(max(1, min(num_points // 8, round(options.ivf_lists_per_sqrt
-                                                        * math.sqrt(num_points)))))
+        whole = descriptors
+    if whole is not None and not exact:
+        squared = np.einsum("ij,ij->i", whole, whole)
+        scale = np.ones(num_points, np.float32)
+    return JoinRows(descriptors, exact, whole, squared, scale)
+
+
+def train_quantiser(descriptors, num_lists: int, seed: int) -> np.ndarray:
+    """(num_lists, D) float32 centroids of faiss's k-means on a seeded sample of 16 rows
+    per cell, 5 iterations."""
+    num_points, dim = descriptors.shape
     rng = np.random.default_rng(seed)
     sample = descriptors[rng.choice(num_points, size=min(num_points, 16 * num_lists),
                                     replace=False)]
     kmeans = faiss.Kmeans(dim, num_lists, niter=5, seed=int(seed) + 1,
                           max_points_per_centroid=16, min_points_per_centroid=1)
     kmeans.train(sample)
-    assignments = min(options.ivf_assignments, num_lists)
-    # (N, m) nearest cells, in blocks of rows, each block one task (assign_cells): here,
-    # or on Dask's workers (uint8 rows sent as stored).
+    return np.ascontiguousarray(kmeans.centroids, dtype=np.float32)
+
+
+def assign_rows(descriptors, centroids: np.ndarray, assignments: int, *, progress=None,
+                client=None) -> np.ndarray:
+    """(N, assignments) int64: every row's nearest cells, nearest first, in blocks of rows,
+    each block one task (:func:`assign_cells`): here, or on Dask's workers (uint8 rows
+    sent as stored)."""
+    from .cluster import map_tasks
+
+    num_points = descriptors.shape[0]
     cells = np.empty((num_points, assignments), np.int64)
     bounds = list(range(0, num_points, _SEARCH_ROWS))[1:]
     blocks = list(zip([0, *bounds], [*bounds, num_points]))
-    centroids = np.ascontiguousarray(kmeans.centroids, dtype=np.float32)
 
     def assignment_block(start, stop):
         if client is not None and isinstance(descriptors, UnitRows):
@@ -604,92 +614,143 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
             progress(0)
     if progress:
         progress(1)
+    return cells
+
+
+@dataclass
+class InvertedLists:
+    """Cell c lists the rows ``listed[list_start[c]:list_start[c + 1]]`` (every row in its
+    ``ivf_assignments`` nearest cells) and queries the rows
+    ``query_order[query_start[c]:query_start[c + 1]]`` (every row in its nearest cell)."""
+
+    listed: np.ndarray
+    list_start: np.ndarray
+    query_order: np.ndarray
+    query_start: np.ndarray
+
+    @property
+    def num_lists(self) -> int:
+        return self.list_start.size - 1
+
+
+def inverted_lists(cells: np.ndarray, num_lists: int) -> InvertedLists:
+    """The :class:`InvertedLists` of the (N, m) nearest ``cells`` of every row."""
+    num_points, assignments = cells.shape
     listed_cells = cells.ravel()
     listed_points = np.repeat(np.arange(num_points), assignments)
     order = np.argsort(listed_cells, kind="stable")
     listed_cells, listed_points = listed_cells[order], listed_points[order]
     del order
     list_start = np.searchsorted(listed_cells, np.arange(num_lists + 1))
-    home = cells[:, 0].copy()  # not a view: the (N, m) cells are freed below
-    del cells, listed_cells
+    home = cells[:, 0].copy()  # not a view: the caller frees the (N, m) cells
+    del listed_cells
     query_order = np.argsort(home, kind="stable")
     query_start = np.searchsorted(home[query_order], np.arange(num_lists + 1))
-    image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)).astype(np.int64)
+    return InvertedLists(listed_points, list_start, query_order, query_start)
 
-    indices = np.full((num_points, k), -1, index_dtype(num_points))
-    distances = np.full((num_points, k), np.inf, np.float32)
-    distinctiveness = np.full(num_points, np.inf, np.float32)
-    sizes_q = np.diff(query_start)
-    sizes_l = np.diff(list_start)
-    # Cells in groups of about 16 M Gram entries (64 MiB).
+
+#: Gram entries (queries x listed rows) per group of cells at most: 16 M, 64 MiB.
+GROUP_GRAM_ENTRIES = 16_000_000
+
+
+def cell_groups(lists: InvertedLists) -> list[tuple[int, int]]:
+    """Consecutive cells [first, last) in groups of at most GROUP_GRAM_ENTRIES distances
+    (a cell larger than that alone): one partition of the join each."""
+    sizes_q = np.diff(lists.query_start)
+    sizes_l = np.diff(lists.list_start)
     groups = []
     group_end = 0
-    while group_end < num_lists:
+    while group_end < lists.num_lists:
         group_start = group_end
         budget = 0
-        while group_end < num_lists and (budget == 0 or budget + sizes_q[group_end]
-                                          * sizes_l[group_end] <= 16_000_000):
+        while group_end < lists.num_lists and (
+                budget == 0 or budget + sizes_q[group_end] * sizes_l[group_end]
+                <= GROUP_GRAM_ENTRIES):
             budget += int(sizes_q[group_end] * sizes_l[group_end])
             group_end += 1
         groups.append((group_start, group_end))
+    return groups
 
-    # With whole_block every group reads it (no copy), its norms and scales made once;
-    # otherwise (on Dask, or rows kept as stored past _WHOLE_MAX_BYTES) a group gets the
-    # block of its members, converted.
-    whole = whole_block is not None
-    if whole and not exact:
-        squared_all = np.einsum("ij,ij->i", whole_block, whole_block)
-        scale_all = np.ones(num_points, np.float32)
-    all_rows = np.arange(num_points)
-    marked = None if whole else np.zeros(num_points, bool)
-    position = None if whole else np.empty(num_points, np.int64)
 
-    def partition(group):
-        """The arguments of group_neighbors for the cells of ``group``. For a Dask task,
-        the block of its members with the cells' queries and listed descriptors as rows of
-        it; here, the whole collection as the block (no copy; the same distances)."""
+class GroupArguments:
+    """The arguments of :func:`group_neighbors` for a group of cells. With the whole rows
+    (:class:`JoinRows`) every group reads them (no copy; the same distances); otherwise
+    (on Dask, or rows kept as stored past _WHOLE_MAX_BYTES) a group gets the block of its
+    members, converted, with the cells' queries and listed rows as rows of it."""
+
+    def __init__(self, rows: JoinRows, lists: InvertedLists, image_of: np.ndarray, k: int):
+        self.rows, self.lists, self.image_of, self.k = rows, lists, image_of, k
+        num_points = image_of.size
+        self.all_rows = np.arange(num_points)
+        whole = rows.whole is not None
+        self.marked = None if whole else np.zeros(num_points, bool)
+        self.position = None if whole else np.empty(num_points, np.int64)
+
+    def __call__(self, group: tuple[int, int]) -> tuple:
+        rows, lists, k = self.rows, self.lists, self.k
         first, last = group
-        listed = listed_points[list_start[first]:list_start[last]]
-        queries = query_order[query_start[first]:query_start[last]]
-        cells = (query_start[first:last + 1] - query_start[first],
-                 list_start[first:last + 1] - list_start[first])
-        if whole:
-            return (whole_block, all_rows, image_of, queries, cells[0], listed, cells[1], k,
-                    squared_all, scale_all)
+        listed = lists.listed[lists.list_start[first]:lists.list_start[last]]
+        queries = lists.query_order[lists.query_start[first]:lists.query_start[last]]
+        cells = (lists.query_start[first:last + 1] - lists.query_start[first],
+                 lists.list_start[first:last + 1] - lists.list_start[first])
+        if rows.whole is not None:
+            return (rows.whole, self.all_rows, self.image_of, queries, cells[0], listed,
+                    cells[1], k, rows.squared, rows.scale)
         # Every query is listed in its own (nearest) cell, so the members are the listed
         # rows: marked in a scratch array rather than sorted (np.unique), in row order.
+        marked, position = self.marked, self.position
         marked[listed] = True
         members = np.flatnonzero(marked)
         marked[members] = False
         position[members] = np.arange(members.size)
-        block = descriptors.raw[members].astype(np.float32) if exact else descriptors[members]
-        known = (squared_all[members], scale_all[members]) if exact else ()  # else: the block's
-        return (block, members, image_of[members], position[queries], cells[0],
+        if rows.exact:
+            block = rows.descriptors.raw[members].astype(np.float32)
+            known = (rows.squared[members], rows.scale[members])
+        else:
+            block, known = rows.descriptors[members], ()  # norms: the block's
+        return (block, members, self.image_of[members], position[queries], cells[0],
                 position[listed], cells[1], k, *known)
 
-    num_images = len(offsets) - 1
+
+def join_cells(rows: JoinRows, lists: InvertedLists, image_of: np.ndarray, k: int,
+               num_images: int, *, progress=None, client=None) -> tuple:
+    """(indices, distances, distinctiveness) of every row: each group of cells
+    (:func:`cell_groups`) joined by :func:`group_neighbors`, a group per thread of a pool
+    (:func:`join_threads`) or as Dask tasks on ``client``, with the same result; -1 where
+    fewer than k neighbors were found, inf distinctiveness where no row of its own image."""
+    from .cluster import map_tasks
+
+    num_points = image_of.size
+    indices = np.full((num_points, k), -1, index_dtype(num_points))
+    distances = np.full((num_points, k), np.inf, np.float32)
+    distinctiveness = np.full(num_points, np.inf, np.float32)
+    groups = cell_groups(lists)
+    arguments = GroupArguments(rows, lists, image_of, k)
     reported = 0
     threads = join_threads(client, len(groups))
     pooled = threads > 1
     with _one_blas_thread() if pooled else contextlib.nullcontext():
         results = map_tasks(_serial_groups if pooled else group_neighbors,
-                            (partition(g) for g in groups), client, threads=threads,
+                            (arguments(g) for g in groups), client, threads=threads,
                             window=threads + 1 if pooled else None)
         for (first, last), (found_i, found_d, found_s) in zip(groups, results):
-            rows = query_order[query_start[first]:query_start[last]]
-            indices[rows], distances[rows], distinctiveness[rows] = found_i, found_d, found_s
+            queries = lists.query_order[lists.query_start[first]:lists.query_start[last]]
+            indices[queries], distances[queries], distinctiveness[queries] = \
+                found_i, found_d, found_s
             if progress:  # the bar counts images: the share of cells done, in images
-                units = round(last / num_lists * num_images) - reported
+                units = round(last / lists.num_lists * num_images) - reported
                 reported += units
                 progress(units)
     indices[~np.isfinite(distances)] = -1
-    # The join finds b for query q only where q's home cell lists b; the reverse edge is
-    # then known too, and it may be added to b's list (no distance computed again): on the
-    # mixed collection it raises the share of the exact graph's mutual ratio-test matches
-    # found from 0.73 to 0.90 (docs/experiments.md).
-    if options.ivf_reverse_edges:
-        add_reverse_edges(indices, distances, distinctiveness, image_of)
-    # Descriptors whose own image had no listed neighbor: exact search within the image.
+    return indices, distances, distinctiveness
+
+
+def fill_distinctiveness(descriptors, offsets: np.ndarray, image_of: np.ndarray,
+                         distinctiveness: np.ndarray) -> None:
+    """Where the join listed no other row of a descriptor's own image (inf), its
+    distinctiveness by an exact search within the image (MAX_DISTINCTIVENESS for an image
+    of one feature); then every value capped at MAX_DISTINCTIVENESS. In place."""
+    dim = descriptors.shape[1]
     missing = np.flatnonzero(~np.isfinite(distinctiveness))
     for image in np.unique(image_of[missing]):
         start, stop = offsets[image], offsets[image + 1]
@@ -703,6 +764,43 @@ def _ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOp
         dist = np.where(idx == (rows - start)[:, None], np.inf, dist)
         distinctiveness[rows] = dist.min(axis=1)
     np.minimum(distinctiveness, MAX_DISTINCTIVENESS, out=distinctiveness)
+
+
+def ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
+              seed: int, progress=None, client=None) -> NeighborGraph:
+    """Approximate k-NN graph by an inverted-file self-join.
+
+    A k-means quantiser (faiss) splits the space into cells; every descriptor is listed in
+    its ``ivf_assignments`` nearest cells and looks for neighbors among the descriptors
+    listed in its own nearest cell, with one dense distance matrix (BLAS) per cell. This
+    is the all-pairs form of an IVF search with nprobe = ivf_assignments, several times
+    faster than querying an IVF index point by point. Distinctiveness comes from the
+    same distance matrices (nearest listed descriptor of the same image); where none is
+    listed, it is searched exactly in the image.
+
+        rows -> train_quantiser -> assign_rows -> inverted_lists -> join_cells
+             -> add_reverse_edges (ivf_reverse_edges) -> fill_distinctiveness
+    """
+    num_points = descriptors.shape[0]
+    rows = join_rows(descriptors, client)
+    descriptors = rows.descriptors
+    num_lists = int(max(1, min(num_points // 8, round(options.ivf_lists_per_sqrt
+                                                        * math.sqrt(num_points)))))
+    centroids = train_quantiser(descriptors, num_lists, seed)
+    cells = assign_rows(descriptors, centroids, min(options.ivf_assignments, num_lists),
+                        progress=progress, client=client)
+    lists = inverted_lists(cells, num_lists)
+    del cells
+    image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)).astype(np.int64)
+    indices, distances, distinctiveness = join_cells(
+        rows, lists, image_of, options.num_neighbors, len(offsets) - 1, progress=progress,
+        client=client)
+    del lists, rows
+    # The join finds b for query q only where q's home cell lists b; the reverse edge is
+    # then known too, and it may be added to b's list (no distance computed again).
+    if options.ivf_reverse_edges:
+        add_reverse_edges(indices, distances, distinctiveness, image_of)
+    fill_distinctiveness(descriptors, offsets, image_of, distinctiveness)
     return NeighborGraph(indices, distances, distinctiveness)
 
 

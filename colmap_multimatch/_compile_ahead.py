@@ -2,9 +2,9 @@
 
 numba compiles each kernel the first time a process calls it (and caches the machine code for
 later runs), on one core, under a lock that lets one thread of a process compile at a time.
-On a fresh install that is most of the first run: about 35 s of fountain-P11's 40 s, and
-guided matching's kernel (:func:`colmap_multimatch.guided.guided_batch`, with the band
-search it inlines) is about 15 s of it, compiled last. So where numba's cache has no code for
+On a fresh install that is most of the first run, and guided matching's kernel
+(:func:`colmap_multimatch.guided.guided_batch`, with the band search it inlines) is the
+largest part of it, compiled last. So where numba's cache has no code for
 that kernel, :func:`start` launches a second Python process (this module's :func:`main`,
 imported from this very package's folder): it calls
 :func:`colmap_multimatch.guided.guided_matches` on a two-image problem of the very argument
@@ -221,8 +221,8 @@ ROW_KINDS = {"uint8": "SIFT (uint8)", "float32": "float32 (learned)"}
 
 def runs_guided_matching(options) -> bool:
     """Whether a run with these MultiMatchOptions calls guided matching's kernel."""
-    geometry = options.effective().geometry
-    return geometry.epipolar_gate and geometry.guided_matching
+    effective = options.effective()
+    return effective.geometry.epipolar_gate and effective.guided.enabled
 
 
 def kernels_cold(options, rows: str | None) -> bool:

@@ -80,10 +80,15 @@ def _add_matcher_options(parser: argparse.ArgumentParser, exclude=("progress",))
         sub = getattr(defaults, attribute)
         group = parser.add_argument_group(f"{section} options")
         for f in dataclasses.fields(sub):
-            old = _MOVED.get(f"{attribute}.{f.name}", [])
-            note = f" (also accepted as {', '.join(old)}, its name in 0.1)" if old else ""
             _add_field(group, f"--{section}.{f.name}", f"opt:{attribute}.{f.name}",
-                       getattr(sub, f.name), f.metadata.get("help", "") + note, aliases=old)
+                       getattr(sub, f.name), f.metadata.get("help", ""))
+            for flag in _MOVED.get(f"{attribute}.{f.name}", []):  # an old name, hidden
+                default = getattr(sub, f.name)
+                parser.add_argument(flag, dest=f"moved:{attribute}.{f.name}:{flag}",
+                                    type=parse_bool if isinstance(default, bool)
+                                    else type(default), nargs="?" if isinstance(default, bool)
+                                    else None, const=True if isinstance(default, bool)
+                                    else None, default=None, help=argparse.SUPPRESS)
     import pycolmap
 
     two_view = pycolmap.TwoViewGeometryOptions()
@@ -172,6 +177,14 @@ def options_from_args(args) -> tuple[MultiMatchOptions, object]:
                                           "--no_progress)", "overwrite": " (work is redone "
                                           "when stale; --redo forces it)"}.get(path, ""))
             continue
+        if kind == "moved":
+            path, flag = path.split(":", 1)
+            section = next(k for k, v in _SECTIONS.items() if v == path.split(".")[0])
+            new_flag = f"--{section}.{path.split('.', 1)[1]}"
+            logger.warning("%s is deprecated: use %s", flag, new_flag)
+            if getattr(args, f"opt:{path}", None) is not None:
+                continue  # the new flag, given too, wins
+            kind = "opt"
         _set_path(options if kind == "opt" else two_view, path, value)
     if args.no_progress:
         options.progress = False

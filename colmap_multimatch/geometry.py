@@ -213,8 +213,7 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
         RANSAC inlier threshold in pixels.
     max_iterations : int
         RANSAC iteration cap per pair. Pairs that share no scene run to it, so it bounds the
-        cost of the unrelated pairs (2000: the same geometries as 10 000 on the shared
-        scenes at a fifth of the time, docs/experiments.md).
+        cost of the unrelated pairs.
     num_threads : int
         Image pairs estimated at once (OpenCV releases the GIL); -1 = all cores.
     client : distributed.Client, optional

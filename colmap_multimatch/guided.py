@@ -13,26 +13,20 @@ matches then extend the tracks under the tree breaking's EC2 and EC3
 (:func:`colmap_multimatch.union_find.extend_tracks`).
 
 Where a feature's k-NN list already holds more than ``max_listed`` features of image j
-(``Geometry.guided_max_listed``, 0 by default), the graph did compare it with j and the
+(``GuidedMatching.max_listed``, 0 by default), the graph did compare it with j and the
 tree and track completion had their chance: j is not searched again. In a small collection
-that is most queries (fountain-P11: 0.24 s instead of 2.0 s); in a large or mixed one, where
-the lists are spread over the whole collection, it is few. One listed feature of j is often
-a look-alike that crowded the true match out of the list: searching there too (1) finds it
-(recall 0.973 -> 0.983 on the 1000-image synthetic collection), but on real scenes it adds
-matches of a little lower precision and true points that the mapper then pays for (the
-mixed collection's scan37 model 13% more points; docs/scale.md): an option.
-With ``listed_on_band``, j is searched all the same where one of the listed features lies
-within the epipolar band: a candidate the geometry admits that the tracks did not take (on
-the synthetic collection, half of such features belong to repeated structure, a look-alike
-elsewhere in the scene). It raised the synthetic collection's recall from 0.961 to 0.977
-(with max_listed 0), but on real scenes it adds matches of lower precision (docs/scale.md):
-off by default.
+that is most queries; in a large or mixed one, where the lists are spread over the whole
+collection, it is few. One listed feature of j is often a look-alike that crowded the true
+match out of the list: searching there too (1) finds it, and adds matches of a little lower
+precision on real scenes: an option (docs/scale.md). With ``listed_on_band``, j is searched
+all the same where one of the listed features lies within the epipolar band: a candidate
+the geometry admits that the tracks did not take (often repeated structure, a look-alike
+elsewhere in the scene); off by default for the same reason.
 
 Only each image's strongest pairs are searched (``max_pairs``, by RANSAC inliers,
-:func:`strongest_pairs`): in a dense view graph (scan37: 939 of 1 176 pairs, 12k features per
-image) searching every pair costs more than the rest of the matcher, and the weak,
-wide-baseline pairs, whose fundamental matrices are the least accurate, give most of the
-wrong guided matches (measured in docs/experiments.md).
+:func:`strongest_pairs`): in a dense view graph searching every pair costs more than the
+rest of the matcher, and the weak, wide-baseline pairs, whose fundamental matrices are the
+least accurate, give most of the wrong guided matches (docs/experiments.md).
 
     tracks + view graph (F per pair) -> guided_matches -> extend_tracks -> tracks
 """
@@ -491,15 +485,15 @@ def extend_tracks_by_guided_matching(features, labels: np.ndarray, gate, options
                                      neighbors, client=None) -> np.ndarray:
     """The tracks ``labels`` of a FeatureSet extended by guided matching of the features in
     none (:func:`guided_matches` under the gate's geometries), nearest matches first; then, with
-    ``Geometry.guided_extend_max_listed`` above ``guided_max_listed``, a second pass over the
+    ``GuidedMatching.extend_max_listed`` above ``max_listed``, a second pass over the
     features still in none, into the images their k-NN lists hold a few look-alikes of,
     whose matches only extend tracks."""
     from tqdm.auto import tqdm
 
-    first = options.geometry.guided_max_listed
-    second = options.geometry.guided_extend_max_listed
-    passes = [(first, -1, options.geometry.guided_listed_on_band,
-               options.geometry.guided_new_tracks)]
+    first = options.guided.max_listed
+    second = options.guided.extend_max_listed
+    passes = [(first, -1, options.guided.listed_on_band,
+               options.guided.new_tracks)]
     if neighbors is not None and first >= 0 and (second < 0 or second > first):
         passes.append((second, first, False, False))
     with tqdm(total=gate.geometry.num_pairs * len(passes), desc="guided matching",
@@ -508,9 +502,9 @@ def extend_tracks_by_guided_matching(features, labels: np.ndarray, gate, options
             a, b, distances = guided_matches(
                 gate.points, features.descriptors, features.offsets, labels < 0,
                 gate.geometry, max_error=gate.max_error,
-                max_ratio=options.geometry.guided_max_ratio, neighbors=neighbors,
+                max_ratio=options.guided.max_ratio, neighbors=neighbors,
                 max_listed=max_listed, min_listed=min_listed, listed_on_band=on_band,
-                max_pairs=options.geometry.guided_max_num_pairs,
+                max_pairs=options.guided.max_num_pairs,
                 progress=_signals.checked(bar.update),
                 client=client)
             order = np.lexsort((b, a, distances))

@@ -24,28 +24,25 @@ logger = logging.getLogger(__name__)
 def merge_tracks(features: FeatureSet, labels: np.ndarray, gate: EpipolarGate,
                    neighbors: np.ndarray, options: MultiMatchOptions) -> np.ndarray:
     """Tracks of one 3D point that the clustering or guided matching left apart, joined: a
-    k-NN edge (b among the ``Geometry.merge_num_neighbors`` nearest descriptors of a) between
+    k-NN edge (b among the ``TrackMerging.num_neighbors`` nearest descriptors of a) between
     two tracks, within a geometry of the completed view graph, joins them where the union
-    still holds one feature per image (EC2) and ``Geometry.merge_min_agreement`` of its
+    still holds one feature per image (EC2) and ``TrackMerging.min_agreement`` of its
     cross pairs with a geometry agree with it (EC3 relaxed); nearest edges first. An edge
     is a candidate only where it passes Lowe's ratio test both ways on the k-NN lists
-    (``Geometry.merge_max_ratio``, :func:`ratio_test_edges`): repeated structure lists two
+    (``TrackMerging.max_ratio``, :func:`ratio_test_edges`): repeated structure lists two
     look-alikes of one image, a split track one feature of each.
 
-    With ``Geometry.merge_singletons`` a feature in no track joins a track by the same
-    test (no two such features make one): on the synthetic collection most of what a
-    second guided pass finds is the very feature of the image that the k-NN list holds,
-    in a track lacking the query's image, which the tree did not join (docs/scale.md).
+    With ``TrackMerging.singletons`` a feature in no track joins a track by the same
+    test (no two such features make one): the feature a k-NN list holds, in a track
+    lacking the query's image, that the tree did not join.
 
-    After guided matching, which makes new tracks of two features in none where the
-    point's track lacks both images: on the synthetic collection the two features of a
-    true correspondence lie in different tracks 1.5% of the time after merging on the
-    putative matches before guided matching, 0.5% after this (docs/experiments.md)."""
-    a, b = edges_between_tracks(neighbors, labels, options.geometry.merge_num_neighbors,
+    It runs after guided matching, which makes new tracks of two features in none where
+    the point's track lacks both images."""
+    a, b = edges_between_tracks(neighbors, labels, options.merging.num_neighbors,
                                  admits=lambda a, b: gate.admits(a, b, features.image_index),
-                                 singletons=options.geometry.merge_singletons)
+                                 singletons=options.merging.singletons)
     distances = pair_distances(features.descriptors, a, b)
-    ratio = options.geometry.merge_max_ratio
+    ratio = options.merging.max_ratio
     if ratio < 1:
         keep = (ratio_test_edges(features, neighbors, a, b, distances, ratio)
                 & ratio_test_edges(features, neighbors, b, a, distances, ratio))
@@ -114,8 +111,8 @@ def edges_between_tracks(neighbors: np.ndarray, labels: np.ndarray, k: int,
 def join_tracks(features: FeatureSet, labels: np.ndarray, a: np.ndarray, b: np.ndarray,
                    gate: EpipolarGate, options: MultiMatchOptions) -> np.ndarray:
     """Edges (a, b) join the tracks of their features, in order, where the union holds one
-    feature per image (EC2) and ``Geometry.merge_min_agreement`` of its cross pairs with a
+    feature per image (EC2) and ``TrackMerging.min_agreement`` of its cross pairs with a
     geometry agree (EC3 relaxed); no new tracks. Track merging's and the twins' join."""
     return extend_tracks(labels, a, b, features.image_index, num_images=features.num_images,
                          gate=gate, max_hops=options.track_max_hops, new_tracks=False,
-                         min_agreement=options.geometry.merge_min_agreement)
+                         min_agreement=options.merging.min_agreement)

@@ -281,10 +281,7 @@ def _cells_neighbors(grams, gram_start, cell_queries, query_start, cell_listed, 
     that reaches k (a superset of the k nearest; in the rare case a sampled histogram's bound
     keeps fewer, the full histogram's), and those sorted by (distance, position) as 64-bit
     keys: the float's bits (non-negative: ordered as integers) above the position. The same
-    lists as keeping a sorted top k while scanning, in 0.65x its time on fountain-P11's
-    groups and 0.76x on the mixed collection's (docs/experiments.md); the sampled
-    histogram and the integer minimum for distinctiveness, 0.68x of that on the 100-image
-    synthetic collection's groups."""
+    lists as keeping a sorted top k while scanning, in less time (docs/experiments.md)."""
     for c in numba.prange(query_start.shape[0] - 1):
         _cell_neighbors(c, grams, gram_start, cell_queries, query_start, cell_listed,
                          listed_start, squared_norms, scale, image_of, member_ids, indices,
@@ -481,8 +478,8 @@ def assign_cells(centroids: np.ndarray, rows, norms: np.ndarray | None,
     of each row, (R, assignments) int64. Pure (a Dask task).
 
     faiss's flat search proposes a few more (its float32 distances come from BLAS, whose
-    summation order follows the thread count: 3 rows in 262 144 of the mixed collection
-    rank their 4th and 5th cells otherwise on one thread than on two) and they are ranked
+    summation order follows the thread count: a few rows rank their last cells otherwise
+    on one thread than on two) and they are ranked
     again exactly (:func:`_nearest_cells`): the same cells in this process and on a worker.
     ``rows`` are float32 unit rows, or with ``norms`` uint8 rows as stored, normalised here
     as :class:`UnitRows` normalises them (the very floats the caller's process has).

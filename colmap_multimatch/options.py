@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -104,19 +105,17 @@ class NeighborOptions(_Options):
         "exact: faiss brute force; ivf: approximate inverted-file self-join; auto: exact up to "
         "exact_max_features")
     exact_max_features: int = _opt(30_000,
-        "With backend=auto, collections up to this many features are searched exactly: the "
-        "same graph whatever the seed or the collection around them (the inverted file's "
-        "quantiser moves templeSparseRing's AUC@5 by 4 from seed to seed, docs/experiments.md).")
+        "With backend=auto, collections up to this many features are searched exactly (the "
+        "same graph whatever the seed or the collection around them), larger ones by the "
+        "inverted file.")
     ivf_lists_per_sqrt: float = _opt(3.0,
         "IVF: k-means cells per sqrt(number of features).")
     ivf_assignments: int = _opt(4, "IVF: cells each descriptor is listed in (the nprobe of "
                                 "the self-join).")
     ivf_reverse_edges: bool = _opt(False, "IVF: add every found edge q -> b to b's list as "
-                                   "well (b -> q) where it is among b's nearest: more of the "
-                                   "exact graph's mutual nearest neighbors (0.73 -> 0.90 on "
-                                   "the mixed collection's rings), no distance computed "
-                                   "again; off: on scan37 21% more matches, the same "
-                                   "accuracy, COLMAP's verification 26% of the time.")
+                                   "well (b -> q) where it is among b's nearest (no distance "
+                                   "computed again): more of the exact graph's mutual "
+                                   "nearest neighbors, and more matches to verify.")
 
     def check(self) -> None:
         _require(isinstance(self.num_neighbors, int) and self.num_neighbors >= 1,
@@ -185,69 +184,6 @@ class GeometryOptions(_Options):
                                 "common).")
     max_iterations: int = _opt(2000, "RANSAC iterations per image pair at most (pairs that "
                                "share no scene run to the cap).")
-    guided_matching: bool = _opt(True, "After the tracks, match the features no track took "
-                                 "along the epipolar lines of every image pair with a "
-                                 "geometry (mutual nearest descriptor within "
-                                 "epipolar_max_error, guided_max_ratio), and extend the tracks "
-                                 "with those matches (as COLMAP's guided_matching); needs the "
-                                 "epipolar gate.")
-    merge_tracks: bool = _opt(True, "After guided matching, join two tracks that a k-NN "
-                              "edge (one feature among the other's merge_num_neighbors "
-                              "nearest descriptors) within a geometry links, where the union "
-                              "keeps one feature per image and merge_min_agreement of its "
-                              "cross pairs agree with the geometries: one 3D point the "
-                              "clustering or guided matching split; needs the epipolar gate.")
-    merge_singletons: bool = _opt(True, "Track merging also joins a feature in no track to "
-                                  "a track by the same k-NN edge test (never two such "
-                                  "features into a new track); 0 = tracks only.")
-    merge_num_neighbors: int = _opt(5, "Track merging: the head of each feature's k-NN list "
-                                    "whose edges are the candidates (at most "
-                                    "Neighbors.num_neighbors).")
-    merge_min_agreement: float = _opt(0.5, "Track merging: the share of the two tracks' "
-                                      "cross pairs with a geometry that must agree with it "
-                                      "(1 = all, as the clustering's EC3).")
-    merge_max_ratio: float = _opt(0.8, "Track merging: Lowe's ratio test both ways on the "
-                                  "k-NN lists: an edge a-b is a candidate only where b is "
-                                  "nearer to a than this ratio times any other feature of b's "
-                                  "image in a's list, and a to b likewise (1 = no test).")
-    guided_new_tracks: bool = _opt(True, "Guided matches of two features in no track make "
-                                   "new tracks; 0 = guided matches only extend tracks.")
-    guided_max_listed: int = _opt(0, "Guided matching looks for a feature's match in another "
-                                  "image only where its k nearest neighbors hold at most this "
-                                  "many features of that image (0: only where the k-NN graph, "
-                                  "diluted by the rest of the collection, never compared the "
-                                  "two; 1: also where one look-alike there crowded the true "
-                                  "match out of the list); -1 = everywhere.")
-    guided_extend_max_listed: int = _opt(0, "A second guided pass over the features still "
-                                         "in no track, into the images where their k-NN "
-                                         "lists hold more than guided_max_listed but at most "
-                                         "this many features (1: a look-alike that crowded "
-                                         "the true match out of the list); what it finds only "
-                                         "extends tracks, no new tracks. More recall in large "
-                                         "collections, a slower matcher and mapper on small "
-                                         "ones (docs/scale.md); -1 = every image. At most "
-                                         "guided_max_listed: no second pass.")
-    guided_listed_on_band: bool = _opt(False, "Guided matching also looks where one of the "
-                                       "features listed there lies within the feature's "
-                                       "epipolar band (a candidate the geometry admits that "
-                                       "the tracks did not take): more recall under repeated "
-                                       "structure, more matches of lower precision.")
-    guided_max_num_pairs: int = _opt(8, "Guided matching searches only the image pairs "
-                                     "among the guided_max_num_pairs with the most RANSAC "
-                                     "inliers of either of their images (its cost then grows "
-                                     "with the images, not with a dense view graph's pairs; "
-                                     "weak pairs' lines also give most wrong guided matches); "
-                                     "-1 = all pairs.")
-    guided_max_ratio: float = _opt(0.8, "Lowe ratio of guided matching: nearest to second "
-                                   "nearest descriptor distance among the features within the "
-                                   "epipolar band (COLMAP's max_ratio for SIFT).")
-    rematch_outside_share: float = _opt(0.5, "A component of the view graph (images joined "
-                                        "by two-view geometries) where more than this share "
-                                        "of its features' 5 nearest neighbors lie outside "
-                                        "it (unrelated scenes of one collection crowding "
-                                        "them) is matched again on its own, as if it were the "
-                                        "collection; 1 = never. Needs the epipolar gate.")
-
     def check(self) -> None:
         _require(self.epipolar_max_error > 0, "epipolar_max_error", self.epipolar_max_error, "> 0")
         _require(0 < self.max_ratio <= 1, "max_ratio", self.max_ratio, "in (0, 1]")
@@ -255,22 +191,91 @@ class GeometryOptions(_Options):
         _require(self.min_num_inliers >= 8, "min_num_inliers", self.min_num_inliers,
                  ">= 8 (the 8-point fundamental matrix)")
         _require(self.max_iterations >= 1, "max_iterations", self.max_iterations, ">= 1")
-        _require(self.guided_max_listed >= -1, "guided_max_listed", self.guided_max_listed,
+
+
+@dataclass(kw_only=True)
+class GuidedMatchingOptions(_Options):
+    """Guided matching: after the tracks, the features no track took matched along the
+    epipolar lines of the image pairs with a geometry (COLMAP's ``guided_matching``), and
+    the tracks extended with those matches. Needs the epipolar gate."""
+
+    enabled: bool = _opt(True, "Match the features in no track along the epipolar lines of "
+                         "every image pair with a geometry (mutual nearest descriptor within "
+                         "Geometry.epipolar_max_error, max_ratio) and extend the tracks with "
+                         "those matches.")
+    new_tracks: bool = _opt(True, "Guided matches of two features in no track make new "
+                            "tracks; 0 = guided matches only extend tracks.")
+    max_listed: int = _opt(0, "Look for a feature's match in another image only where its k "
+                           "nearest neighbors hold at most this many features of that image "
+                           "(0: only where the k-NN graph never compared the two; 1: also "
+                           "where one look-alike there may have crowded the true match out "
+                           "of the list); -1 = everywhere.")
+    extend_max_listed: int = _opt(0, "A second pass over the features still in no track, "
+                                  "into the images where their k-NN lists hold more than "
+                                  "max_listed but at most this many features; what it finds "
+                                  "only extends tracks. -1 = every image; at most max_listed: "
+                                  "no second pass.")
+    listed_on_band: bool = _opt(False, "Also look where one of the features listed there lies "
+                                "within the feature's epipolar band (a candidate the geometry "
+                                "admits that the tracks did not take).")
+    max_num_pairs: int = _opt(8, "Search only the image pairs among the max_num_pairs with "
+                              "the most RANSAC inliers of either of their images (the cost "
+                              "grows with the images, not with a dense view graph's pairs); "
+                              "-1 = all pairs.")
+    max_ratio: float = _opt(0.8, "Lowe ratio: nearest to second nearest descriptor distance "
+                            "among the features within the epipolar band.")
+
+    def check(self) -> None:
+        _require(self.max_listed >= -1, "max_listed", self.max_listed, ">= -1")
+        _require(self.extend_max_listed >= -1, "extend_max_listed", self.extend_max_listed,
                  ">= -1")
-        _require(self.guided_extend_max_listed >= -1, "guided_extend_max_listed",
-                 self.guided_extend_max_listed, ">= -1")
-        _require(self.guided_max_num_pairs >= -1, "guided_max_num_pairs",
-                 self.guided_max_num_pairs, ">= -1")
-        _require(0 < self.merge_min_agreement <= 1, "merge_min_agreement",
-                 self.merge_min_agreement, "in (0, 1]")
-        _require(0 < self.merge_max_ratio <= 1, "merge_max_ratio", self.merge_max_ratio,
+        _require(self.max_num_pairs >= -1, "max_num_pairs", self.max_num_pairs, ">= -1")
+        _require(0 < self.max_ratio <= 1, "max_ratio", self.max_ratio, "in (0, 1]")
+
+
+@dataclass(kw_only=True)
+class TrackMergingOptions(_Options):
+    """Track merging: two tracks of one 3D point that the clustering or guided matching
+    left apart, joined along a k-NN edge within a two-view geometry. Needs the epipolar
+    gate."""
+
+    enabled: bool = _opt(True, "Join two tracks that a k-NN edge (one feature among the "
+                         "other's num_neighbors nearest descriptors) within a geometry links, "
+                         "where the union keeps one feature per image and min_agreement of "
+                         "its cross pairs agree with the geometries.")
+    singletons: bool = _opt(True, "Also join a feature in no track to a track by the same "
+                            "test (never two such features into a new track); 0 = tracks "
+                            "only.")
+    num_neighbors: int = _opt(5, "The head of each feature's k-NN list whose edges are the "
+                              "candidates (at most Neighbors.num_neighbors).")
+    min_agreement: float = _opt(0.5, "The share of the two tracks' cross pairs with a "
+                                "geometry that must agree with it (1 = all, as the "
+                                "clustering's EC3).")
+    max_ratio: float = _opt(0.8, "Lowe's ratio test both ways on the k-NN lists: an edge a-b "
+                            "is a candidate only where b is nearer to a than this ratio times "
+                            "any other feature of b's image in a's list, and a to b likewise "
+                            "(1 = no test).")
+
+    def check(self) -> None:
+        _require(0 < self.min_agreement <= 1, "min_agreement", self.min_agreement,
                  "in (0, 1]")
-        _require(self.merge_num_neighbors >= 1, "merge_num_neighbors",
-                 self.merge_num_neighbors, ">= 1")
-        _require(0 < self.guided_max_ratio <= 1, "guided_max_ratio", self.guided_max_ratio,
-                 "in (0, 1]")
-        _require(0 <= self.rematch_outside_share <= 1, "rematch_outside_share",
-                 self.rematch_outside_share, "in [0, 1]")
+        _require(0 < self.max_ratio <= 1, "max_ratio", self.max_ratio, "in (0, 1]")
+        _require(self.num_neighbors >= 1, "num_neighbors", self.num_neighbors, ">= 1")
+
+
+@dataclass(kw_only=True)
+class RematchingOptions(_Options):
+    """Re-matching crowded components: a part of the view graph whose k-NN lists other
+    scenes' descriptors crowd is matched again on its own. Needs the epipolar gate."""
+
+    outside_share: float = _opt(0.5, "A component of the view graph (images joined by "
+                                "two-view geometries) where more than this share of its "
+                                "features' 5 nearest neighbors lie outside it is matched "
+                                "again on its own, as if it were the collection; 1 = never.")
+
+    def check(self) -> None:
+        _require(0 <= self.outside_share <= 1, "outside_share", self.outside_share,
+                 "in [0, 1]")
 
 
 @dataclass(kw_only=True)
@@ -309,11 +314,10 @@ class GameOptions(_Options):
                                       "until every feature is in a multi-feature or has been a "
                                       "query (2000 tracks are too few for SfM).")
     withdraw_matched: bool = _opt(True, "With play_until_exhausted: features taken by a "
-                                  "multi-feature stop being hypotheses of later games (0.93x "
-                                  "the time on fountain-P11; the fragments it leaves are "
-                                  "joined by Geometry.merge_tracks); 0 = every game sees every "
-                                  "feature, as in the paper, and overlaps are resolved at the "
-                                  "end (7% more matches on fountain-P11, 34% on scan37).")
+                                  "multi-feature stop being hypotheses of later games (the "
+                                  "fragments it leaves are joined by track merging); 0 = every "
+                                  "game sees every feature, as in the paper, and overlaps are "
+                                  "resolved at the end.")
     hypothesis_ratio: float = _opt(0.2, "Share p of each image's features closest to the query "
                                    "that enter its game (paper: 20%), among the k-NN graph's "
                                    "neighbors of the query.")
@@ -484,6 +488,9 @@ class MultiMatchOptions(_Options):
     method: Method = _opt(Method.QUICKMATCH, "Multi-image matching method")
     neighbors: NeighborOptions = field(default_factory=NeighborOptions)
     geometry: GeometryOptions = field(default_factory=GeometryOptions)
+    guided: GuidedMatchingOptions = field(default_factory=GuidedMatchingOptions)
+    merging: TrackMergingOptions = field(default_factory=TrackMergingOptions)
+    rematching: RematchingOptions = field(default_factory=RematchingOptions)
     quickmatch: QuickMatchOptions = field(default_factory=QuickMatchOptions)
     game: GameOptions = field(default_factory=GameOptions)
     dask: DaskOptions = field(default_factory=DaskOptions)
@@ -493,8 +500,7 @@ class MultiMatchOptions(_Options):
         "One observation per keypoint: SIFT gives a keypoint a descriptor per dominant "
         "orientation, and where these twins lie in different tracks, only the longest track "
         "keeps its twin (the mapper would triangulate the point once per track from the "
-        "same pixels); what else the shorter tracks saw joins the longest under EC2 and EC3 "
-        "(docs/experiments.md).")
+        "same pixels); what else the shorter tracks saw joins the longest under EC2 and EC3.")
     max_pairs_per_image: int = _opt(15,
         "Matches are written for each image's max_pairs_per_image image pairs with the most "
         "track matches, and a maximum spanning forest of the pairs, so that no set of images "
@@ -520,8 +526,7 @@ class MultiMatchOptions(_Options):
     compile_ahead: bool = _opt(True,
         "On a first run (numba's cache without guided matching's kernel), compile that "
         "kernel in a second process while this one compiles and runs the stages before it "
-        "(fountain-P11's first run: about 39 s -> 26 s; later runs load the cache and start "
-        "no process).")
+        "(later runs load the cache and start no process).")
 
     def check(self) -> None:
         _require(isinstance(self.method, Method), "method", self.method,
@@ -539,6 +544,9 @@ class MultiMatchOptions(_Options):
         _require(self.busy_timeout >= 0, "busy_timeout", self.busy_timeout, ">= 0 seconds")
         self.neighbors.check()
         self.geometry.check()
+        self.guided.check()
+        self.merging.check()
+        self.rematching.check()
         self.quickmatch.check()
         self.game.check()
         self.dask.check()
@@ -561,14 +569,29 @@ class MultiMatchOptions(_Options):
 
 #: Option sections: the command line's and options_from_dict's name -> field of
 #: MultiMatchOptions (``--QuickMatch.rho_edge`` sets ``options.quickmatch.rho_edge``).
-SECTIONS = {"Neighbors": "neighbors", "Geometry": "geometry", "QuickMatch": "quickmatch",
-            "Game": "game", "Dask": "dask"}
-#: Flags of 0.1 that moved (Game -> Geometry), still accepted: new key -> old flags.
+SECTIONS = {"Neighbors": "neighbors", "Geometry": "geometry",
+            "GuidedMatching": "guided", "TrackMerging": "merging", "Rematching": "rematching",
+            "QuickMatch": "quickmatch", "Game": "game", "Dask": "dask"}
+#: Flags that moved, still accepted with a deprecation warning: new key -> old flags
+#: (0.1's Game -> Geometry; 0.3's Geometry -> GuidedMatching, TrackMerging, Rematching).
 MOVED_FLAGS = {"geometry.epipolar_gate": ["--Game.epipolar_gate"],
                "geometry.epipolar_max_error": ["--Game.epipolar_max_error"],
                "geometry.max_ratio": ["--Game.geometry_max_ratio"],
                "geometry.max_error": ["--Game.geometry_max_error"],
-               "geometry.min_num_inliers": ["--Game.geometry_min_num_inliers"]}
+               "geometry.min_num_inliers": ["--Game.geometry_min_num_inliers"],
+               "guided.enabled": ["--Geometry.guided_matching"],
+               "guided.new_tracks": ["--Geometry.guided_new_tracks"],
+               "guided.max_listed": ["--Geometry.guided_max_listed"],
+               "guided.extend_max_listed": ["--Geometry.guided_extend_max_listed"],
+               "guided.listed_on_band": ["--Geometry.guided_listed_on_band"],
+               "guided.max_num_pairs": ["--Geometry.guided_max_num_pairs"],
+               "guided.max_ratio": ["--Geometry.guided_max_ratio"],
+               "merging.enabled": ["--Geometry.merge_tracks"],
+               "merging.singletons": ["--Geometry.merge_singletons"],
+               "merging.num_neighbors": ["--Geometry.merge_num_neighbors"],
+               "merging.min_agreement": ["--Geometry.merge_min_agreement"],
+               "merging.max_ratio": ["--Geometry.merge_max_ratio"],
+               "rematching.outside_share": ["--Geometry.rematch_outside_share"]}
 
 
 def parse_bool(text) -> bool:
@@ -616,9 +639,12 @@ def options_from_dict(method: str, values: dict) -> MultiMatchOptions:
     moved = {flag[2:]: new for new, flags in MOVED_FLAGS.items() for flag in flags}
     explicit_game = set()
     for key, value in values.items():
-        if key in moved:  # 0.1's name
+        if key in moved:  # an old name
             section, name = moved[key].split(".")
-            key = f"{next(k for k, v in SECTIONS.items() if v == section)}.{name}"
+            new_key = f"{next(k for k, v in SECTIONS.items() if v == section)}.{name}"
+            logging.getLogger("colmap_multimatch").warning(
+                "matcher option %s is deprecated: use %s", key, new_key)
+            key = new_key
         section, _, name = key.rpartition(".")
         if section and section not in SECTIONS:
             raise ValueError(f"unknown matcher option {key!r}: sections are {sorted(SECTIONS)}")

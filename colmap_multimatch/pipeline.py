@@ -104,9 +104,9 @@ class Run:
     def keeps_neighbor_lists(self) -> bool:
         """Whether a stage after the tracks reads the k-NN lists: guided matching, track
         merging and re-matching crowded components (all with the epipolar gate)."""
-        g = self.options.geometry
-        return g.epipolar_gate and (g.guided_matching or g.merge_tracks
-                                    or g.rematch_outside_share < 1)
+        o = self.options
+        return o.geometry.epipolar_gate and (o.guided.enabled or o.merging.enabled
+                                             or o.rematching.outside_share < 1)
 
 
 def build_neighbor_graph(run: Run) -> None:
@@ -181,7 +181,7 @@ def complete_tracks(run: Run) -> None:
     """With the epipolar gate: the view graph completed with the geometries the tracks
     give (:func:`~.geometry.complete_view_graph`), then the tracks extended by guided
     matching where the k-NN lists show a feature was not compared with an image
-    (``Geometry.guided_matching``), tracks of one point joined (``Geometry.merge_tracks``)
+    (``GuidedMatching.enabled``), tracks of one point joined (``TrackMerging.enabled``)
     and a keypoint's twins in two tracks joined (``twin_keypoints``)."""
     if run.gate is None:
         return
@@ -190,12 +190,12 @@ def complete_tracks(run: Run) -> None:
     gate = geometry.complete_view_graph(run.gate, first, second, features.image_index,
                                         options.geometry, min_num_inliers=run.min_num_inliers,
                                         num_threads=options.num_threads, client=run.client)
-    if options.geometry.guided_matching:
+    if options.guided.enabled:
         if run.before_guided_matching is not None:
             run.before_guided_matching()
         labels = extend_tracks_by_guided_matching(features, labels, gate, options,
                                                   run.neighbors, run.client)
-    if options.geometry.merge_tracks and run.neighbors is not None:
+    if options.merging.enabled and run.neighbors is not None:
         labels = merge_tracks(features, labels, gate, run.neighbors, options)
     if options.twin_keypoints:
         labels, (a, b) = drop_twin_duplicates(labels, features.keypoints, features.image_index,
@@ -243,7 +243,7 @@ def find_crowded_components(view_graph: geometry.PairGeometry, neighbors: np.nda
 
 
 def rematch_crowded_components(run: Run) -> None:
-    """Every crowded component of the view graph (``Geometry.rematch_outside_share``,
+    """Every crowded component of the view graph (``Rematching.outside_share``,
     :func:`find_crowded_components`) matched again on its own: the stages up to
     :func:`complete_tracks` run on its images as if they were the whole collection, and
     their tracks and geometries replace the component's. In a collection of unrelated
@@ -252,12 +252,12 @@ def rematch_crowded_components(run: Run) -> None:
     they have. The k-NN lists are freed."""
     neighbors, run.neighbors = run.neighbors, None
     features, options, gate = run.features, run.options, run.gate
-    if (gate is None or neighbors is None or options.geometry.rematch_outside_share >= 1
+    if (gate is None or neighbors is None or options.rematching.outside_share >= 1
             or features.num_images < 3):  # a crowded component has 2 images, not all
         return
     component, crowded = find_crowded_components(gate.geometry, neighbors,
                                                  features.image_index,
-                                                 options.geometry.rematch_outside_share)
+                                                 options.rematching.outside_share)
     logger.info("view graph: %d components of two or more images, %d crowded (matched again "
                 "on their own)", int((np.bincount(component) >= 2).sum()), crowded.size)
     if not crowded.size:

@@ -14,7 +14,7 @@ With the epipolar gate (ours, not the paper's): the tree runs along neighbors wi
 gate, merges also obey EC3 (every two features of a track agree with their pair's geometry),
 and after the tree the view graph's putative matches within their pair's geometry are merged,
 nearest first, under EC2 and EC3 (``QuickMatchOptions.complete_tracks``): they carry what EC1
-cuts on wide baselines (templeSparseRing: 13 -> 16 of 16 images registered).
+cuts on wide baselines.
 
 Choices where the paper is silent: density ties are broken by feature index, so the tree is
 acyclic even for identical descriptors; a feature whose own image holds an identical

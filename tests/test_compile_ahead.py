@@ -103,11 +103,11 @@ def test_the_matcher_starts_it_only_where_the_options_allow(tmp_path, monkeypatc
         return None
 
     monkeypatch.setattr(_compile_ahead, "start", start)
-    from colmap_multimatch import GeometryOptions
+    from colmap_multimatch.options import GuidedMatchingOptions
 
     for i, (opts, expected) in enumerate([
             (options(compile_ahead=False), 0),
-            (options(geometry=GeometryOptions(guided_matching=False)), 0),
+            (options(guided=GuidedMatchingOptions(enabled=False)), 0),
             (options(), 1)]):
         asked.clear()
         match_database(make_synthetic_database(tmp_path / f"{i}.db").database_path, opts)

@@ -14,7 +14,7 @@ from colmap_multimatch.database import read_raw_matches
 from colmap_multimatch.evaluate import component_labels
 from colmap_multimatch.geometry import EpipolarGate, PairGeometry, symmetric_epipolar_distance
 from colmap_multimatch.guided import guided_matches, strongest_pairs
-from colmap_multimatch.options import GeometryOptions, NeighborOptions
+from colmap_multimatch.options import GuidedMatchingOptions, NeighborOptions, TrackMergingOptions
 from colmap_multimatch.synthetic import match_precision_recall, synthesize_collection
 from colmap_multimatch.union_find import extend_tracks
 
@@ -364,7 +364,7 @@ def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
         database = tmp_path / f"guided_{guided}.db"
         shutil.copyfile(collection.database_path, database)
         match_database(database, options(neighbors=NeighborOptions(num_neighbors=5),
-                                          geometry=GeometryOptions(guided_matching=guided)))
+                                          guided=GuidedMatchingOptions(enabled=guided)))
         precision, recall, _ = match_precision_recall(collection.point_ids,
                                                       read_raw_matches(database))
         return precision, recall
@@ -375,7 +375,7 @@ def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
 
 
 def test_the_second_guided_pass_only_extends_tracks(tmp_path):
-    """guided_extend_max_listed 1 searches where a query's short k-NN list holds one feature
+    """GuidedMatching.extend_max_listed 1 searches where a query's short k-NN list holds one feature
     of the other image: more true correspondences, but no new track (no new 3D point)."""
     collection = synthesize_collection(tmp_path / "synthetic" / "database.db", num_images=24,
                                        features_per_image=1500, images_per_scene=12, seed=3)
@@ -385,7 +385,8 @@ def test_the_second_guided_pass_only_extends_tracks(tmp_path):
         shutil.copyfile(collection.database_path, database)
         match_database(database, options(
             neighbors=NeighborOptions(num_neighbors=5),
-            geometry=GeometryOptions(merge_tracks=False, guided_extend_max_listed=extend)))
+            merging=TrackMergingOptions(enabled=False),
+            guided=GuidedMatchingOptions(extend_max_listed=extend)))
         matches = read_raw_matches(database)
         return matches, match_precision_recall(collection.point_ids, matches)
 

@@ -30,6 +30,7 @@ from colmap_multimatch import (
     MatchSummary,
     NeighborBackend,
     NeighborOptions,
+    RematchingOptions,
     _compile_ahead,
     match_database,
     match_features,
@@ -233,7 +234,7 @@ def test_a_crowded_scene_is_matched_again_as_if_it_were_alone(tmp_path):
     def run(features, share):
         return match_features(features, exact_options(
             neighbors=NeighborOptions(backend=NeighborBackend.EXACT, num_neighbors=10),
-            geometry=GeometryOptions(rematch_outside_share=share)))
+            rematching=RematchingOptions(outside_share=share)))
 
     reference = run(alone, 0.5)
     assert track_precision_recall(reference, truth) == (1.0, 1.0)
@@ -259,7 +260,7 @@ def test_a_crowded_scene_is_matched_again_as_if_it_were_alone(tmp_path):
 
 
 def test_track_merging_takes_only_edges_that_pass_the_ratio_test_both_ways():
-    """Lowe's ratio on the k-NN lists (Geometry.merge_max_ratio): an edge a -> b is dropped
+    """Lowe's ratio on the k-NN lists (TrackMerging.max_ratio): an edge a -> b is dropped
     where a's list holds another feature of b's image within |a - b| / ratio (repeated
     structure), kept where the list holds none or only farther ones."""
     from types import SimpleNamespace

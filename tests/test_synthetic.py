@@ -93,17 +93,17 @@ def test_the_matcher_scored_against_the_ground_truth(collection, tmp_path):
 
 
 
-def _matched_with(collection, folder, **geometry):
+def _matched_with(collection, folder, **merging):
     """(precision, recall, summary) of match_database on a copy of the collection with
-    these GeometryOptions changed."""
+    these TrackMergingOptions changed."""
     import shutil
     from dataclasses import replace
 
-    database = folder / ("_".join(f"{k}_{v}" for k, v in geometry.items()) + ".db")
+    database = folder / ("_".join(f"{k}_{v}" for k, v in merging.items()) + ".db")
     shutil.copyfile(collection.database_path, database)
     opts = options()
-    summary = match_database(database, replace(opts, geometry=replace(opts.geometry,
-                                                                      **geometry)))
+    summary = match_database(database, replace(opts, merging=replace(opts.merging,
+                                                                     **merging)))
     precision, recall, _ = match_precision_recall(collection.point_ids,
                                                   read_raw_matches(database))
     return precision, recall, summary
@@ -112,19 +112,19 @@ def _matched_with(collection, folder, **geometry):
 def test_track_merging_joins_split_points_without_losing_precision(collection, tmp_path):
     """Merging the tracks that a k-NN edge within a geometry links (the default) finds more
     of the true correspondences than the tracks alone, as precisely."""
-    p_off, r_off, off = _matched_with(collection, tmp_path, merge_tracks=False)
-    p_on, r_on, on = _matched_with(collection, tmp_path, merge_tracks=True)
+    p_off, r_off, off = _matched_with(collection, tmp_path, enabled=False)
+    p_on, r_on, on = _matched_with(collection, tmp_path, enabled=True)
     assert on.num_tracks < off.num_tracks  # tracks were joined
     assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, (p_off, r_off, p_on, r_on)
 
 
 def test_track_merging_takes_features_in_no_track_in_without_new_tracks(collection,
                                                                        tmp_path):
-    """Geometry.merge_singletons (the default): a feature in no track joins a track by
+    """TrackMerging.singletons (the default): a feature in no track joins a track by
     merging's k-NN edge test; more features in tracks and more true correspondences, as
     precisely, and no new track (two features alone never make one)."""
-    p_off, r_off, off = _matched_with(collection, tmp_path, merge_singletons=False)
-    p_on, r_on, on = _matched_with(collection, tmp_path, merge_singletons=True)
+    p_off, r_off, off = _matched_with(collection, tmp_path, singletons=False)
+    p_on, r_on, on = _matched_with(collection, tmp_path, singletons=True)
     assert on.num_features_in_tracks > off.num_features_in_tracks
     assert on.num_tracks <= off.num_tracks
     assert r_on > r_off and p_on >= min(p_off, 0.99) - 0.002, (p_off, r_off, p_on, r_on)

@@ -172,7 +172,7 @@ def _row_dot(rows, i, j):
 def _hypothesis_distances(rows, scale, hypotheses):
     """Kernel of :func:`hypothesis_distances`, one game per iteration: the games' own
     distances (n^2 / 2 dot products each) in place of a gathered (Q, n, D) copy and a
-    batched matrix product (fountain-P11: 0.53 s of the selection games' 1.5 s)."""
+    batched matrix product."""
     num_games, n = hypotheses.shape
     out = np.zeros((num_games, n, n))
     for q in numba.prange(num_games):

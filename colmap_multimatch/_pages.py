@@ -2,9 +2,9 @@
 
 numpy asks the kernel for transparent huge pages (2 MiB) for every array of 4 MiB or more.
 The matcher's large arrays are short-lived and written once or twice, and where a huge page
-is slow to back (virtual machines; docs/experiments.md) they cost more than they give. The matcher turns them off for its call, and in the workers
-of the local Dask cluster it starts, unless ``NUMPY_MADVISE_HUGEPAGE`` names the user's
-choice.
+is slow to back (virtual machines; docs/experiments.md) they cost more than they give.
+The matcher turns them off for its call, and in the workers of the local Dask cluster it
+starts, unless ``NUMPY_MADVISE_HUGEPAGE`` names the user's choice.
 """
 
 from __future__ import annotations

@@ -20,211 +20,28 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
-import shutil
 import statistics
-import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import pycolmap
 
+from colmap_multimatch.benchmarking import (
+    SCENES,
+    extract,
+    first_runs_line,
+    is_baseline,
+    map_copy,
+    match_copy,
+    output_file,
+    paired_ratio,
+    scene_vocab_tree,
+    stage_seconds,
+    timed_process,
+    vocabtree_num_images,
+    warm_up,
+)
 from colmap_multimatch.evaluate import evaluate_matches, pose_auc, relative_pose_errors
-from colmap_multimatch.options import ExtractionOptions
-from colmap_multimatch.reconstruct import extract_features
-from colmap_multimatch.vocab_tree import build_vocab_tree
-
-SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing", "scan37"]
-
-#: The exhaustive matcher as a user runs it, RANSAC seeded as ours is (random_seed 0).
-_EXHAUSTIVE = ("import sys, pycolmap\n"
-               "pycolmap.logging.minloglevel = 2\n"
-               "options = pycolmap.TwoViewGeometryOptions()\n"
-               "options.ransac.random_seed = 0\n"
-               "pycolmap.match_exhaustive(sys.argv[1], verification_options=options)\n")
-
-#: COLMAP's vocab-tree matcher as a user runs it (``colmap vocab_tree_matcher``): argv is the
-#: database, the tree (scripts/build_vocab_tree.py) and VocabTreePairingOptions.num_images.
-_VOCABTREE = ("import sys, pycolmap\n"
-              "pycolmap.logging.minloglevel = 2\n"
-              "options = pycolmap.TwoViewGeometryOptions()\n"
-              "options.ransac.random_seed = 0\n"
-              "pairing = pycolmap.VocabTreePairingOptions()\n"
-              "pairing.vocab_tree_path = sys.argv[2]\n"
-              "pairing.num_images = int(sys.argv[3])\n"
-              "pycolmap.match_vocabtree(sys.argv[1], pairing_options=pairing,\n"
-              "                         verification_options=options)\n")
-
-#: ``vocabtree`` (COLMAP's default, 100 retrieved images per image) or ``vocabtreeN``.
-_VOCABTREE_METHOD = re.compile(r"vocabtree(\d*)$")
-BASELINES = ("exhaustive",)
-
-
-def is_baseline(method: str) -> bool:
-    """COLMAP's own matchers (exhaustive, vocabtree[N]), as opposed to ours."""
-    return method in BASELINES or _VOCABTREE_METHOD.match(method) is not None
-
-
-def vocabtree_num_images(method: str) -> int | None:
-    """VocabTreePairingOptions.num_images of a ``vocabtree[N]`` method (None: not one)."""
-    found = _VOCABTREE_METHOD.match(method)
-    if found is None:
-        return None
-    return int(found.group(1)) if found.group(1) else \
-        pycolmap.VocabTreePairingOptions().num_images
-
-#: Runs a command's Python code and reports the process's own peak memory (VmHWM: the high
-#: water mark of this program's address space, not of the forked benchmark before exec).
-_PEAK = ("import atexit, runpy, sys\n"
-         "def peak():\n"
-         "    with open('/proc/self/status') as status:\n"
-         "        line = next(l for l in status if l.startswith('VmHWM'))\n"
-         "    sys.stderr.write('PEAK_KIB ' + line.split()[1] + '\\n')\n"
-         "atexit.register(peak)\n"
-         "kind, target = sys.argv[1], sys.argv[2]\n"
-         "sys.argv = [target] + sys.argv[3:]\n"
-         "if kind == '-m':\n"
-         "    runpy.run_module(target, run_name='__main__', alter_sys=True)\n"
-         "else:\n"
-         "    exec(compile(target, '<command>', 'exec'), {'__name__': '__main__'})\n")
-
-
-def timed_process(command: list[str], *, check: bool = True) -> tuple[float, float, str]:
-    """Wall seconds from start to exit, peak memory (MiB) and stdout of one child process:
-    what the user waits for, imports and JIT loading included. ``command`` is
-    ``[python, "-m", module, args...]`` or ``[python, "-c", code, args...]``. A failed
-    process raises RuntimeError with its stderr, unless ``check`` is False."""
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        start = time.perf_counter()
-        child = subprocess.run([command[0], "-c", _PEAK, *command[1:]], stdout=out, stderr=err,
-                               text=True)
-        seconds = time.perf_counter() - start
-        out.seek(0)
-        err.seek(0)
-        errors = err.read()
-        if child.returncode != 0 and check:
-            raise RuntimeError(f"{' '.join(command[:5])} failed:\n{errors[-3000:]}")
-        peaks = re.findall(r"PEAK_KIB (\d+)", errors)
-        return seconds, (int(peaks[-1]) / 1024.0 if peaks else float("nan")), out.read()
-
-
-def matcher_command(method: str, database: Path, options: dict,
-                    vocab_tree: Path | None = None) -> list[str]:
-    if method == "exhaustive":
-        return [sys.executable, "-c", _EXHAUSTIVE, str(database)]
-    num_images = vocabtree_num_images(method)
-    if num_images is not None:
-        if vocab_tree is None:
-            raise ValueError(f"method {method} needs a vocabulary tree (--vocab_tree, or "
-                             "scripts/build_vocab_tree.py)")
-        return [sys.executable, "-c", _VOCABTREE, str(database), str(vocab_tree),
-                str(num_images)]
-    flags = [item for key, value in options.items() for item in (f"--{key}", str(value))]
-    return [sys.executable, "-m", "colmap_multimatch", "matcher", "--database_path",
-            str(database), "--no_progress", "--method", method, *flags]
-
-
-def output_file(value: str) -> Path:
-    """An argparse type for a file a script writes when it ends: its folder is made now, so
-    that a missing folder cannot lose a long run's results at the last step."""
-    path = Path(value)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return path
-
-
-def extract(scene_dir: Path, cache: Path, peak_threshold: float | None = None) -> Path:
-    """SIFT features of a scene (pycolmap's defaults: full size, one camera), cached."""
-    features = cache / scene_dir.name / "features.db"
-    if not features.exists():
-        features.parent.mkdir(parents=True, exist_ok=True)
-        extraction = ExtractionOptions(max_image_size=-1)
-        if peak_threshold is not None:
-            extraction.peak_threshold = peak_threshold
-        extract_features(scene_dir / "images", features, extraction, progress=False)
-    return features
-
-
-def stage_seconds(stdout: str) -> dict[str, float]:
-    """The matcher's own per-stage seconds from its summary's ``time:`` line."""
-    line = next((line for line in stdout.splitlines() if line.startswith("time: ")), "")
-    return {name: float(value) for name, value in re.findall(r"(\w+) ([0-9.]+) s", line)}
-
-
-def warm_up(features: Path, methods: list[str], work_dir: Path, options: dict,
-            label: str) -> dict:
-    """Run each of our methods once on a copy of ``features``, untimed in the results: numba
-    compiles its kernels on the first run after an install or a code change and caches them;
-    the timed runs are what a user waits for from then on. Returns the first runs' seconds
-    (the compile cost, reported beside the results) under ``"scene": label``."""
-    first = {"scene": label}
-    for method in methods:
-        if is_baseline(method):
-            continue
-        folder = work_dir / "warm_up" / method
-        first[method] = match_copy(method, features, folder, options)[1]
-        shutil.rmtree(folder)
-        print(f"first run of {method} on {label} (numba compiling or loading its cache): "
-              f"{first[method]:.1f} s", flush=True)
-    return first
-
-
-def first_runs_line(first: dict) -> str:
-    runs = ", ".join(f"{m} {s:.1f} s" for m, s in first.items() if m != "scene")
-    return (f"\nFirst run on {first['scene']} before the table's (numba compiles its kernels "
-            f"once per install and caches them; an already warm cache loads in about a "
-            f"second): {runs}.\n")
-
-
-def match_copy(method: str, features: Path, folder: Path, options: dict,
-               vocab_tree: Path | None = None) -> tuple[Path, float, float, str]:
-    """A matcher run as a user runs it, on a fresh copy of ``features`` in an emptied
-    ``folder``: (the copy, wall seconds, peak MiB, stdout) of :func:`timed_process`."""
-    shutil.rmtree(folder, ignore_errors=True)
-    folder.mkdir(parents=True)
-    database = folder / "database.db"
-    shutil.copyfile(features, database)
-    return (database, *timed_process(matcher_command(method, database, options, vocab_tree)))
-
-
-def map_copy(database: Path, image_path: Path, output: Path, mapper: str
-             ) -> tuple[dict, float, float]:
-    """``colmap-multimatch mapper --mapper MAPPER`` on a matched database as a user runs it
-    (a child process, timed from start to exit; the same mapper after every matcher): the
-    models read back ({index: pycolmap.Reconstruction}; none when it built none, exit 1),
-    wall seconds and peak MiB."""
-    shutil.rmtree(output, ignore_errors=True)
-    command = [sys.executable, "-m", "colmap_multimatch", "mapper", "--database_path",
-               str(database), "--image_path", str(image_path), "--output_path", str(output),
-               "--mapper", mapper, "--no_progress"]
-    seconds, peak, _ = timed_process(command, check=False)
-    models = ({int(folder.name): pycolmap.Reconstruction(str(folder))
-               for folder in sorted(output.iterdir()) if folder.name.isdigit()}
-              if output.is_dir() else {})
-    return models, seconds, peak
-
-
-def image_names(database: Path) -> dict[int, str]:
-    """{image id: name} of a database."""
-    import sqlite3
-
-    connection = sqlite3.connect(f"file:{database}?mode=ro", uri=True)
-    try:
-        return dict(connection.execute("SELECT image_id, name FROM images"))
-    finally:
-        connection.close()
-
-
-def cross_scene_pairs(names: dict[int, str], pairs) -> int:
-    """Image pairs ``(id1, id2)`` whose images lie in different scenes (the names' folders)."""
-    scene = {i: name.split("/", 1)[0] for i, name in names.items()}
-    return sum(1 for i1, i2 in pairs if scene[i1] != scene[i2])
-
-
-def paired_ratio(seconds: list[float], reference: list[float]) -> float:
-    """Median of the run-by-run ratios of two methods' times (runs taken in turn)."""
-    return statistics.median(a / b for a, b in zip(seconds, reference))
 
 
 def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, ground_truth,
@@ -325,17 +142,13 @@ def main(argv=None) -> int:
     results = []
     tree = args.vocab_tree
     if tree is None and any(vocabtree_num_images(m) is not None for m in args.methods):
-        overlap = sorted(set(args.vocab_tree_training) & set(args.scenes))
-        if overlap:
-            parser.error(f"--vocab_tree_training {overlap} is also benchmarked: train the tree "
-                         "on other images")
-        cache = args.cache_dir or args.work_dir
-        tree = cache / f"vocab_tree_{'_'.join(args.vocab_tree_training)}.bin"
-        if not tree.exists():
-            summary = build_vocab_tree([extract(args.datasets / scene, cache,
-                                                args.sift_peak_threshold)
-                                        for scene in args.vocab_tree_training], tree)
-            print(summary.summary() + " (not counted in matching)", flush=True)
+        tree, info = scene_vocab_tree(args.datasets, args.cache_dir or args.work_dir,
+                                      args.vocab_tree_training, args.scenes,
+                                      peak_threshold=args.sift_peak_threshold)
+        print(f"vocabulary tree: {info['num_visual_words']} words trained on "
+              f"{', '.join(info['scenes'])} ({info['num_images']} images, "
+              f"{info['num_descriptors']} descriptors) in {info['seconds']:.0f} s "
+              "(not counted in matching)", flush=True)
     first_runs = warm_up(extract(args.datasets / args.scenes[0], args.cache_dir or args.work_dir,
                                  args.sift_peak_threshold),
                          args.methods, args.work_dir, options, args.scenes[0])

@@ -15,34 +15,24 @@ sending the partitions, collecting the results).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
-import sqlite3
 import statistics
 import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark import SCENES, extract, matcher_command, output_file, timed_process  # noqa: E402
+from colmap_multimatch.benchmarking import (
+    SCENES,
+    extract,
+    matcher_command,
+    output_file,
+    timed_process,
+)
+from colmap_multimatch.benchmarking import matches_digest as digest
 
 RUNS = {"in-process": {}, "dask 1 worker": {"Dask.num_workers": 1},
         "dask 2 workers": {"Dask.num_workers": 2}}
-
-
-def digest(database: Path) -> str:
-    """SHA-256 of the matches and two-view geometries, in pair order."""
-    sha = hashlib.sha256()
-    connection = sqlite3.connect(f"file:{database}?mode=ro", uri=True)
-    try:
-        for table, columns in (("matches", "pair_id, rows, cols, data"),
-                               ("two_view_geometries", "pair_id, rows, cols, data, config")):
-            for row in connection.execute(f"SELECT {columns} FROM {table} ORDER BY pair_id"):
-                sha.update(repr(row).encode())
-    finally:
-        connection.close()
-    return sha.hexdigest()
 
 
 def check(name: str, features: Path, work: Path, repeats: int, runs=tuple(RUNS)) -> dict:

@@ -4,9 +4,9 @@
 On the bundled sample scene, each round starts one command as a user would (``python -m
 colmap_multimatch matcher`` on a copy of a features database, or ``reconstruct --redo`` on a
 workspace that is empty or holds a previous model), waits until the command's log reaches
-the round's stage (start-up, read, neighbors, matching, write, verification, commit;
-extraction, mapping, swap), then a random delay more, sends SIGKILL, SIGTERM or SIGINT,
-and checks:
+the round's stage (start-up, read, the pipeline's build_neighbor_graph, make_tracks and
+complete_tracks, write, verification, commit; extraction, mapping, swap), then a random
+delay more, sends SIGKILL, SIGTERM or SIGINT, and checks:
 
 - ``PRAGMA integrity_check`` is ok;
 - the database is byte-identical to before, or completely matched (as many matches and
@@ -43,9 +43,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 SCENE = REPO / "sample_scenes" / "box"
 SIGNALS = [signal.SIGKILL, signal.SIGTERM, signal.SIGINT]
-STAGES = {"matcher": ["start-up", "read", "neighbors", "matching", "write", "verification",
-                      "commit"],
-          "reconstruct": ["start-up", "extraction", "matching", "verification", "mapping",
+STAGES = {"matcher": ["start-up", "read", "build_neighbor_graph", "make_tracks",
+                      "complete_tracks", "write", "verification", "commit"],
+          "reconstruct": ["start-up", "extraction", "make_tracks", "verification", "mapping",
                           "swap"]}
 
 
@@ -96,7 +96,6 @@ def last_stage(stderr: str) -> str:
 
 def prepare(work: Path) -> dict:
     """A features database, a reference matched copy and a reference workspace."""
-    sys.path.insert(0, str(REPO))
     import pycolmap
 
     from colmap_multimatch.reconstruct import extract_features

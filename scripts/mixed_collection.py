@@ -31,61 +31,22 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pycolmap  # noqa: E402
-from benchmark import (  # noqa: E402
+
+from colmap_multimatch import database as cmdb  # noqa: E402
+from colmap_multimatch.benchmarking import (  # noqa: E402
     SCENES,
     cross_scene_pairs,
-    extract,
     image_names,
     map_copy,
     match_copy,
+    mixed_collection,
     output_file,
+    scene_vocab_tree,
     vocabtree_num_images,
     warm_up,
 )
-
-from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.evaluate import collection_scores  # noqa: E402
-from colmap_multimatch.options import ExtractionOptions  # noqa: E402
-from colmap_multimatch.reconstruct import IMAGE_EXTENSIONS, extract_features  # noqa: E402
-from colmap_multimatch.vocab_tree import build_vocab_tree  # noqa: E402
-
-
-def build(datasets: Path, work: Path, scenes: list[str]) -> Path:
-    images = work / "images"
-    for scene in scenes:
-        target = images / scene
-        target.mkdir(parents=True, exist_ok=True)
-        for source in sorted((datasets / scene / "images").iterdir()):
-            link = target / source.name
-            if source.suffix.lower() in IMAGE_EXTENSIONS and not link.exists():
-                link.symlink_to(source.resolve())
-    features = work / "features.db"
-    if not features.exists():
-        extract_features(images, features, ExtractionOptions(max_image_size=-1,
-                                                             single_camera_per_folder=True),
-                         progress=False)
-    return features
-
-
-def training_tree(datasets: Path, work: Path, scenes: list[str], matched: list[str],
-                  num_visual_words: int) -> tuple[Path, dict]:
-    """The vocab-tree baseline's tree, trained on ``scenes`` (never one of ``matched``), built
-    once into ``work``; and what it was trained on (images, descriptors, words, seconds)."""
-    overlap = sorted(set(scenes) & set(matched))
-    if overlap:
-        raise SystemExit(f"--vocab_tree_training {overlap} is also matched: train the tree on "
-                         "other images, as a downloaded tree would be")
-    tree = work / f"vocab_tree_{'_'.join(scenes)}_{num_visual_words}.bin"
-    record = tree.with_suffix(".json")
-    if tree.exists() and record.exists():
-        return tree, json.loads(record.read_text())
-    databases = [extract(datasets / scene, work / "training") for scene in scenes]
-    summary = build_vocab_tree(databases, tree, num_visual_words=num_visual_words)
-    info = {**vars(summary), "scenes": scenes}
-    record.write_text(json.dumps(info, indent=2))
-    return tree, info
 
 
 def main(argv=None) -> int:
@@ -119,12 +80,12 @@ def main(argv=None) -> int:
     pycolmap.logging.minloglevel = 2
     args.work_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    features = build(args.datasets, args.work_dir, args.scenes)
+    features = mixed_collection(args.datasets, args.work_dir, args.scenes)
     print(f"collection: {sum(1 for _ in (args.work_dir / 'images').rglob('*.*'))} images, "
           f"features ready in {time.perf_counter() - start:.0f} s", flush=True)
     tree, tree_info = args.vocab_tree, None
     if tree is None and any(vocabtree_num_images(m) is not None for m in args.methods):
-        tree, tree_info = training_tree(args.datasets, args.work_dir, args.vocab_tree_training,
+        tree, tree_info = scene_vocab_tree(args.datasets, args.work_dir, args.vocab_tree_training,
                                         args.scenes, args.num_visual_words)
         print(f"vocabulary tree: {tree_info['num_visual_words']} words trained on "
               f"{', '.join(tree_info['scenes'])} ({tree_info['num_images']} images, "

@@ -34,10 +34,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 import pycolmap  # noqa: E402
-from benchmark import (  # noqa: E402
+
+from colmap_multimatch import database as cmdb  # noqa: E402
+from colmap_multimatch.benchmarking import (  # noqa: E402
     cross_scene_pairs,
     image_names,
     is_baseline,
@@ -47,8 +47,6 @@ from benchmark import (  # noqa: E402
     vocabtree_num_images,
     warm_up,
 )
-
-from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.evaluate import pose_auc, relative_pose_errors  # noqa: E402
 from colmap_multimatch.synthetic import (  # noqa: E402
     load_point_ids,

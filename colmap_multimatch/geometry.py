@@ -303,7 +303,7 @@ def pair_row(keys, num_images, image_a, image_b):
 
 
 @numba.njit(cache=True)
-def symmetric_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b):
+def pair_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b):
     """Mean of both point-to-epipolar-line distances of features fa (image_a) and fb
     (image_b) under the pair's F (which maps the lower image's points)."""
     p, q = np.int64(fa), np.int64(fb)  # one integer type (a prange index is unsigned)
@@ -330,7 +330,7 @@ def epipolar_error(points, keys, fundamentals, num_images, fa, fb, image_a, imag
     row = pair_row(keys, num_images, image_a, image_b)
     if row < 0:
         return -1.0
-    return symmetric_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b)
+    return pair_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b)
 
 
 @numba.njit(cache=True, parallel=True)

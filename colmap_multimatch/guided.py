@@ -24,7 +24,7 @@ the geometry admits that the tracks did not take (often repeated structure, a lo
 elsewhere in the scene); off by default for the same reason.
 
 Only each image's strongest pairs are searched (``max_pairs``, by RANSAC inliers,
-:func:`strongest_pairs`): in a dense view graph searching every pair costs more than the
+:func:`strongest_geometry_pairs`): in a dense view graph searching every pair costs more than the
 rest of the matcher, and the weak, wide-baseline pairs, whose fundamental matrices are the
 least accurate, give most of the wrong guided matches (docs/experiments.md).
 
@@ -55,7 +55,7 @@ _NUM_RINGS = 24
 
 @numba.njit(cache=True)
 def band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
-    """:func:`colmap_multimatch.geometry.symmetric_epipolar_distance` of a at (x, y) and b
+    """:func:`colmap_multimatch.geometry.pair_epipolar_distance` of a at (x, y) and b
     at (xb, yb) under F = f, given a's line (l0, l1, l2) in b's image, its norm
     max(hypot(l0, l1), 1e-12) and one_sided = |l . b|: the same operations in the same
     order, so the very same float (the gate's measure), without recomputing a's line."""
@@ -311,7 +311,7 @@ def _listed(neighbors, image_index, a, image):
     return count
 
 
-def strongest_pairs(geometry, max_pairs: int) -> np.ndarray:
+def strongest_geometry_pairs(geometry, max_pairs: int) -> np.ndarray:
     """Rows of the image pairs among the ``max_pairs`` with the most RANSAC inliers of
     either of their images (:func:`colmap_multimatch.tracks.top_pairs_per_image`), sorted;
     all rows with ``max_pairs`` < 0."""
@@ -353,7 +353,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
         only if it holds more than ``min_listed`` of them (a second pass over the queries
         a first one with ``max_listed`` = ``min_listed`` did not search).
     max_pairs : int
-        Only the image pairs :func:`strongest_pairs` keeps are searched (< 0: all).
+        Only the image pairs :func:`strongest_geometry_pairs` keeps are searched (< 0: all).
     progress : callable, optional
         Called with the number of image pairs done after each batch (all pairs, searched or
         not, are counted).
@@ -380,7 +380,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     neighbors = np.asarray(neighbors)
     keys = geometry.keys
     n = np.int64(geometry.num_images)
-    searched = strongest_pairs(geometry, max_pairs)
+    searched = strongest_geometry_pairs(geometry, max_pairs)
     if progress is not None and searched.size < keys.size:
         progress(keys.size - searched.size)
     batches = [searched[start:start + _PAIRS_PER_BATCH]

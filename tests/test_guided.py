@@ -12,8 +12,8 @@ from _helpers import options, two_views
 from colmap_multimatch import guided, match_database
 from colmap_multimatch.database import read_raw_matches
 from colmap_multimatch.evaluate import component_labels
-from colmap_multimatch.geometry import EpipolarGate, PairGeometry, symmetric_epipolar_distance
-from colmap_multimatch.guided import guided_matches, strongest_pairs
+from colmap_multimatch.geometry import EpipolarGate, PairGeometry, pair_epipolar_distance
+from colmap_multimatch.guided import guided_matches, strongest_geometry_pairs
 from colmap_multimatch.options import GuidedMatchingOptions, NeighborOptions, TrackMergingOptions
 from colmap_multimatch.synthetic import match_precision_recall, synthesize_collection
 from colmap_multimatch.union_find import extend_tracks
@@ -118,7 +118,7 @@ def test_the_band_test_is_the_gates_measure_to_the_last_bit():
             mine = guided.band_error(f, lower_is_a, x, y, l0, l1, l2,
                                       max(np.hypot(l0, l1), 1e-12), points[b, 0],
                                       points[b, 1], one_sided)
-            gate = symmetric_epipolar_distance(points, fundamentals, 0, a, b, a_image,
+            gate = pair_epipolar_distance(points, fundamentals, 0, a, b, a_image,
                                                1 - a_image)
             assert mine == gate
 
@@ -151,7 +151,7 @@ def test_the_band_search_finds_what_testing_every_feature_finds_wherever_the_epi
         for a in range(2 * n):
             image_a = int(a >= n)
             other = np.arange(offsets[1 - image_a], offsets[2 - image_a])
-            errors = np.array([symmetric_epipolar_distance(points, fundamentals, 0, a, b,
+            errors = np.array([pair_epipolar_distance(points, fundamentals, 0, a, b,
                                                            image_a, 1 - image_a)
                                for b in other])
             band = other[errors <= max_error]
@@ -252,7 +252,7 @@ def test_listed_on_band_searches_where_a_listed_feature_lies_on_the_epipolar_ban
     assert set(on.tolist()) == {x for x in everywhere.tolist() if x >= n // 2}
 
 
-def test_strongest_pairs_keeps_each_images_best_pairs_by_inliers():
+def test_strongest_geometry_pairs_keeps_each_images_best_pairs_by_inliers():
     rng = np.random.default_rng(5)
     num_images = 9
     pairs = [(i, j) for i in range(num_images) for j in range(i + 1, num_images)
@@ -260,7 +260,7 @@ def test_strongest_pairs_keeps_each_images_best_pairs_by_inliers():
     inliers = rng.integers(15, 40, len(pairs))  # ties included
     geometry = PairGeometry.from_pairs(num_images, pairs, np.tile(np.eye(3), (len(pairs), 1, 1)),
                                        inliers)
-    assert strongest_pairs(geometry, -1).tolist() == list(range(len(pairs)))
+    assert strongest_geometry_pairs(geometry, -1).tolist() == list(range(len(pairs)))
     n = geometry.num_images
     lower, higher = geometry.keys // n, geometry.keys % n
     for budget in (0, 1, 2, 4, 100):
@@ -269,7 +269,7 @@ def test_strongest_pairs_keeps_each_images_best_pairs_by_inliers():
             rows = [r for r in range(geometry.num_pairs) if image in (lower[r], higher[r])]
             rows.sort(key=lambda r: (-geometry.num_inliers[r], r))
             expected.update(rows[:budget])
-        assert strongest_pairs(geometry, budget).tolist() == sorted(expected)
+        assert strongest_geometry_pairs(geometry, budget).tolist() == sorted(expected)
 
 
 def test_guided_matching_searches_only_the_strongest_pairs():

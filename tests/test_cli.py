@@ -461,6 +461,31 @@ def test_flags_that_moved_to_the_geometry_section_still_work():
     assert options.geometry.max_ratio == 0.8
 
 
+def test_stage_flags_that_left_the_geometry_section_still_work_with_a_warning(caplog):
+    """--Geometry.guided_*, merge_* and rematch_* moved to their stages' sections: the old
+    flags and option keys still set the same option, say which flag replaces them, and a
+    new flag given beside its old name wins."""
+    from colmap_multimatch.cli import build_parser, options_from_args
+
+    old = ["--Geometry.guided_max_num_pairs", "3", "--Geometry.merge_tracks", "0",
+           "--Geometry.rematch_outside_share", "1"]
+    with caplog.at_level("WARNING", logger="colmap_multimatch"):
+        options, _ = options_from_args(build_parser().parse_args(
+            ["matcher", "--database_path", "db.db", *old]))
+    assert options.guided.max_num_pairs == 3
+    assert options.merging.enabled is False and options.rematching.outside_share == 1
+    assert "--Geometry.merge_tracks is deprecated: use --TrackMerging.enabled" in caplog.text
+    both, _ = options_from_args(build_parser().parse_args(
+        ["matcher", "--database_path", "db.db", "--Geometry.guided_max_num_pairs", "3",
+         "--GuidedMatching.max_num_pairs", "5"]))
+    assert both.guided.max_num_pairs == 5
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="colmap_multimatch"):
+        keyed = options_from_dict("quickmatch", {"Geometry.guided_max_ratio": "0.7"})
+    assert keyed.guided.max_ratio == 0.7
+    assert "use GuidedMatching.max_ratio" in caplog.text
+
+
 def test_preset_paper_with_a_flag_it_fixes_is_a_conflict(synthetic, capsys):
     before = sha256(synthetic.database_path)
     code = main(["matcher", "--database_path", str(synthetic.database_path), "--method", "game",

@@ -29,11 +29,14 @@ from colmap_multimatch import (
     ExtractionOptions,
     GameOptions,
     GeometryOptions,
+    GuidedMatchingOptions,
     Method,
     MultiMatchOptions,
     NeighborBackend,
     NeighborOptions,
     QuickMatchOptions,
+    RematchingOptions,
+    TrackMergingOptions,
 )
 from colmap_multimatch.cli import build_parser, main, options_from_dict
 from colmap_multimatch.options import SECTIONS, SelectionPayoff
@@ -109,7 +112,9 @@ def test_command_help_exits_zero(command, capsys):
         # Every option field has its flag.
         defaults = MultiMatchOptions()
         sections = {"Neighbors": NeighborOptions, "QuickMatch": QuickMatchOptions,
-                    "Game": GameOptions, "Geometry": GeometryOptions, "Dask": DaskOptions}
+                    "Game": GameOptions, "Geometry": GeometryOptions, "Dask": DaskOptions,
+                    "GuidedMatching": GuidedMatchingOptions, "TrackMerging": TrackMergingOptions,
+                    "Rematching": RematchingOptions}
         assert {name: type(getattr(defaults, attribute)) for name, attribute
                 in SECTIONS.items()} == sections
         for section, cls in sections.items():

@@ -72,14 +72,17 @@ def _start_matcher(path: Path, *extra: str) -> subprocess.Popen:
 
 
 def _wait_for_stage(child: subprocess.Popen, stage: str, timeout: float = 120) -> list[str]:
-    """Read the child's log until it reports ``stage``; the lines read."""
+    """Read the child's log until it reports ``stage``; the lines read. Fails where the log
+    ends or the timeout passes first (a renamed stage must not make the test vacuous)."""
     lines = []
     deadline = time.monotonic() + timeout
     for line in child.stderr:
         lines.append(line)
-        if f"stage: {stage}" in line or time.monotonic() > deadline:
+        if f"stage: {stage}" in line:
+            return lines
+        if time.monotonic() > deadline:
             break
-    return lines
+    pytest.fail(f"the child never reported 'stage: {stage}':\n{''.join(lines)[-2000:]}")
 
 
 @pytest.fixture
@@ -111,7 +114,7 @@ def test_a_signal_during_verification_cleans_up_and_exits_128_plus_n(slow_db, si
 
 def test_a_killed_runs_leftovers_are_removed_by_the_next_run(box_db):
     child = _start_matcher(box_db)
-    _wait_for_stage(child, "matching")
+    _wait_for_stage(child, "make_tracks")
     child.kill()
     child.communicate(timeout=60)
     left = staged_leftovers(box_db.parent)

@@ -148,7 +148,7 @@ def start(rows_dtype: str = "uint8") -> CompileAhead | None:
     from . import guided
 
     _check_rows(rows_dtype)
-    if not numba_cache_cold([guided.guided_batch], rows_dtype):
+    if not numba_cache_cold(guided.KERNELS, rows_dtype):
         return None
     # This very package, first on the child's path: numba caches per source file, and the
     # working directory (first on the path of `python -m` or `-c`) may hold another copy

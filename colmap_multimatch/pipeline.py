@@ -73,7 +73,7 @@ class Run:
     features: FeatureSet
     options: MultiMatchOptions
     #: COLMAP's minimum of verified matches per pair (:func:`min_num_inliers`).
-    min_num_inliers: int = 15
+    min_num_inliers: int
     #: A dask.distributed Client for the heavy stages, or None (in this process).
     client: object = None
     #: Called with the number of images done while the k-NN graph is built.

@@ -3,11 +3,11 @@
 numba compiles each kernel the first time a process calls it (and caches the machine code for
 later runs), on one core, under a lock that lets one thread of a process compile at a time.
 On a fresh install that is most of the first run, and guided matching's kernel
-(:func:`colmap_multimatch.guided.guided_batch`, with the band search it inlines) is the
+(:func:`colmap_multimatch.guided.match_guided_batch`, with the band search it inlines) is the
 largest part of it, compiled last. So where numba's cache has no code for
 that kernel, :func:`start` launches a second Python process (this module's :func:`main`,
 imported from this very package's folder): it calls
-:func:`colmap_multimatch.guided.guided_matches` on a two-image problem of the very argument
+:func:`colmap_multimatch.guided.match_guided` on a two-image problem of the very argument
 types the matcher passes (SIFT as stored: uint8 rows), which compiles the kernel into the
 shared cache while the matcher compiles and runs the stages before guided matching on the
 other core. Before guided matching the matcher waits for it (:meth:`CompileAhead.wait`), and
@@ -55,7 +55,7 @@ def _takes_rows(signature, rows_dtype) -> bool:
                and str(kind.dtype) == rows_dtype for kind in signature)
 
 
-def numba_cache_cold(kernels, rows_dtype: str | None = None) -> bool:
+def is_numba_cache_cold(kernels, rows_dtype: str | None = None) -> bool:
     """Whether numba's cache holds machine code for none of ``kernels`` (numba dispatchers
     with ``cache=True``) for their current source: a fresh install, or changed sources, where
     the first calls compile (the README gives the first run's time). With ``rows_dtype``
@@ -73,8 +73,8 @@ def numba_cache_cold(kernels, rows_dtype: str | None = None) -> bool:
         return False
 
 
-def tiny_guided_problem(rows_dtype: str = "uint8") -> dict:
-    """Arguments of :func:`colmap_multimatch.guided.guided_matches` for two images of eight
+def make_tiny_guided_problem(rows_dtype: str = "uint8") -> dict:
+    """Arguments of :func:`colmap_multimatch.guided.match_guided` for two images of eight
     features each, typed as the matcher types them (points float64; uint8 rows with float32
     norms as :class:`~colmap_multimatch.features.UnitRows`, SIFT as stored, or with
     ``rows_dtype`` "float32" an array of float32 unit rows, a learned descriptor's; int64
@@ -84,7 +84,7 @@ def tiny_guided_problem(rows_dtype: str = "uint8") -> dict:
 
     from .features import UnitRows
     from .geometry import PairGeometry
-    from .neighbors import index_dtype
+    from .neighbors import choose_index_dtype
 
     rng = np.random.default_rng(0)
     count = 16
@@ -93,7 +93,7 @@ def tiny_guided_problem(rows_dtype: str = "uint8") -> dict:
     skew = np.array([[0.0, -1.0, 0.5], [1.0, 0.0, -0.25], [-0.5, 0.25, 0.0]])
     geometry = PairGeometry(num_images=2, keys=np.array([1], np.int64),
                             fundamentals=skew[None].copy(), num_inliers=np.array([16], np.int64))
-    neighbors = np.full((count, 4), -1, index_dtype(count))
+    neighbors = np.full((count, 4), -1, choose_index_dtype(count))
     _check_rows(rows_dtype)
     descriptors = UnitRows(raw, norms) if rows_dtype == "uint8" else (raw / norms).astype(
         np.float32)
@@ -148,13 +148,13 @@ def start(rows_dtype: str = "uint8") -> CompileAhead | None:
     from . import guided
 
     _check_rows(rows_dtype)
-    if not numba_cache_cold(guided.KERNELS, rows_dtype):
+    if not is_numba_cache_cold(guided.KERNELS, rows_dtype):
         return None
     # This very package, first on the child's path: numba caches per source file, and the
     # working directory (first on the path of `python -m` or `-c`) may hold another copy
     # (a checkout installed with `pip install .`, run from the checkout).
     package_root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    source = guided.guided_batch.py_func.__code__.co_filename
+    source = guided.match_guided_batch.py_func.__code__.co_filename
     code = ("import sys; sys.path.insert(0, sys.argv[1]); "
             "from colmap_multimatch._compile_ahead import main; main(*sys.argv[2:])")
     try:
@@ -187,13 +187,13 @@ def main(source: str | None = None, rows_dtype: str = "uint8") -> None:
     _end_with_parent()
     from . import guided
 
-    if source is not None and guided.guided_batch.py_func.__code__.co_filename != source:
+    if source is not None and guided.match_guided_batch.py_func.__code__.co_filename != source:
         sys.exit(3)
-    guided.guided_matches(**tiny_guided_problem(rows_dtype))
+    guided.match_guided(**make_tiny_guided_problem(rows_dtype))
 
 
 
-def method_kernels(method) -> list:
+def list_method_kernels(method) -> list:
     """The numba kernels every run of ``method`` calls (geometry's with the epipolar gate):
     each module lists its own in ``KERNELS``."""
     from . import geometry, union_find
@@ -204,7 +204,7 @@ def method_kernels(method) -> list:
     return [*own, *geometry.KERNELS]
 
 
-def descriptor_rows_dtype(features) -> str | None:
+def find_descriptor_rows_dtype(features) -> str | None:
     """The type of descriptor rows guided matching's kernel gets from a FeatureSet:
     "uint8" for SIFT as stored, "float32" for unit rows (learned descriptors); None for any
     other (its kernel compiles as it is called)."""
@@ -225,21 +225,21 @@ def runs_guided_matching(options) -> bool:
     return effective.geometry.epipolar_gate and effective.guided.enabled
 
 
-def kernels_cold(options, rows: str | None) -> bool:
+def are_kernels_cold(options, rows: str | None) -> bool:
     """Whether this run compiles kernels: the method's (cold after an install), or guided
-    matching's for descriptor rows of type ``rows`` (:func:`descriptor_rows_dtype`; cold
+    matching's for descriptor rows of type ``rows`` (:func:`find_descriptor_rows_dtype`; cold
     also for a first ALIKED run after SIFT's)."""
     from . import guided
 
-    return numba_cache_cold(method_kernels(options.method)) or (
+    return is_numba_cache_cold(list_method_kernels(options.method)) or (
         runs_guided_matching(options) and rows is not None
-        and numba_cache_cold(guided.KERNELS, rows))
+        and is_numba_cache_cold(guided.KERNELS, rows))
 
 
-def compiles_ahead(options, rows: str | None, client) -> bool:
+def should_compile_ahead(options, rows: str | None, client) -> bool:
     """Whether the run may compile guided matching's kernel in a second process: in this
     process (on Dask the workers compile), with guided matching on, over descriptor rows of
-    a type it compiles for (``rows``, :func:`descriptor_rows_dtype`)."""
+    a type it compiles for (``rows``, :func:`find_descriptor_rows_dtype`)."""
     return bool(options.compile_ahead and client is None and runs_guided_matching(options)
                 and rows is not None)
 

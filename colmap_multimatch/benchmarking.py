@@ -21,7 +21,8 @@ from pathlib import Path
 
 import pycolmap
 
-from .database import image_ids_and_names
+from ._deprecation import deprecated_aliases
+from .database import read_image_ids_and_names
 from .options import ExtractionOptions
 from .reconstruct import IMAGE_EXTENSIONS, extract_features
 from .vocab_tree import build_vocab_tree
@@ -62,7 +63,7 @@ def is_baseline(method: str) -> bool:
     return method in BASELINES or _VOCABTREE_METHOD.match(method) is not None
 
 
-def vocabtree_num_images(method: str) -> int | None:
+def parse_vocabtree_num_images(method: str) -> int | None:
     """VocabTreePairingOptions.num_images of a ``vocabtree[N]`` method (None: not one)."""
     found = _VOCABTREE_METHOD.match(method)
     if found is None:
@@ -87,7 +88,7 @@ _PEAK = ("import atexit, runpy, sys\n"
          "    exec(compile(target, '<command>', 'exec'), {'__name__': '__main__'})\n")
 
 
-def timed_process(command: list[str], *, check: bool = True) -> tuple[float, float, str]:
+def time_process(command: list[str], *, check: bool = True) -> tuple[float, float, str]:
     """Wall seconds from start to exit, peak memory (MiB) and stdout of one child process:
     what the user waits for, imports and JIT loading included. ``command`` is
     ``[python, "-m", module, args...]`` or ``[python, "-c", code, args...]``. A failed
@@ -106,11 +107,11 @@ def timed_process(command: list[str], *, check: bool = True) -> tuple[float, flo
         return seconds, (int(peaks[-1]) / 1024.0 if peaks else float("nan")), out.read()
 
 
-def matcher_command(method: str, database: Path, options: dict,
-                    vocab_tree: Path | None = None) -> list[str]:
+def build_matcher_command(method: str, database: Path, options: dict,
+                          vocab_tree: Path | None = None) -> list[str]:
     if method == "exhaustive":
         return [sys.executable, "-c", _EXHAUSTIVE, str(database)]
-    num_images = vocabtree_num_images(method)
+    num_images = parse_vocabtree_num_images(method)
     if num_images is not None:
         if vocab_tree is None:
             raise ValueError(f"method {method} needs a vocabulary tree (--vocab_tree, or "
@@ -122,7 +123,7 @@ def matcher_command(method: str, database: Path, options: dict,
             str(database), "--no_progress", "--method", method, *flags]
 
 
-def output_file(value: str) -> Path:
+def parse_output_file(value: str) -> Path:
     """An argparse type for a file a script writes when it ends: its folder is made now, so
     that a missing folder cannot lose a long run's results at the last step."""
     path = Path(value)
@@ -142,7 +143,7 @@ def extract(scene_dir: Path, cache: Path, peak_threshold: float | None = None) -
     return features
 
 
-def stage_seconds(stdout: str) -> dict[str, float]:
+def parse_stage_seconds(stdout: str) -> dict[str, float]:
     """The matcher's own per-stage seconds from its summary's ``time:`` line."""
     line = next((line for line in stdout.splitlines() if line.startswith("time: ")), "")
     return {name: float(value) for name, value in re.findall(r"(\w+) ([0-9.]+) s", line)}
@@ -166,7 +167,7 @@ def warm_up(features: Path, methods: list[str], work_dir: Path, options: dict,
     return first
 
 
-def first_runs_line(first: dict) -> str:
+def format_first_runs(first: dict) -> str:
     runs = ", ".join(f"{m} {s:.1f} s" for m, s in first.items() if m != "scene")
     return (f"\nFirst run on {first['scene']} before the table's (numba compiles its kernels "
             f"once per install and caches them; an already warm cache loads in about a "
@@ -176,12 +177,12 @@ def first_runs_line(first: dict) -> str:
 def match_copy(method: str, features: Path, folder: Path, options: dict,
                vocab_tree: Path | None = None) -> tuple[Path, float, float, str]:
     """A matcher run as a user runs it, on a fresh copy of ``features`` in an emptied
-    ``folder``: (the copy, wall seconds, peak MiB, stdout) of :func:`timed_process`."""
+    ``folder``: (the copy, wall seconds, peak MiB, stdout) of :func:`time_process`."""
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     database = folder / "database.db"
     shutil.copyfile(features, database)
-    return (database, *timed_process(matcher_command(method, database, options, vocab_tree)))
+    return (database, *time_process(build_matcher_command(method, database, options, vocab_tree)))
 
 
 def map_copy(database: Path, image_path: Path, output: Path, mapper: str
@@ -194,30 +195,30 @@ def map_copy(database: Path, image_path: Path, output: Path, mapper: str
     command = [sys.executable, "-m", "colmap_multimatch", "mapper", "--database_path",
                str(database), "--image_path", str(image_path), "--output_path", str(output),
                "--mapper", mapper, "--no_progress"]
-    seconds, peak, _ = timed_process(command, check=False)
+    seconds, peak, _ = time_process(command, check=False)
     models = ({int(folder.name): pycolmap.Reconstruction(str(folder))
                for folder in sorted(output.iterdir()) if folder.name.isdigit()}
               if output.is_dir() else {})
     return models, seconds, peak
 
 
-def image_names(database: Path) -> dict[int, str]:
+def map_image_ids_to_names(database: Path) -> dict[int, str]:
     """{image id: name} of a database, read without writing to it."""
-    return dict(image_ids_and_names(database))
+    return dict(read_image_ids_and_names(database))
 
 
-def cross_scene_pairs(names: dict[int, str], pairs) -> int:
+def count_cross_scene_pairs(names: dict[int, str], pairs) -> int:
     """Image pairs ``(id1, id2)`` whose images lie in different scenes (the names' folders)."""
     scene = {i: name.split("/", 1)[0] for i, name in names.items()}
     return sum(1 for i1, i2 in pairs if scene[i1] != scene[i2])
 
 
-def paired_ratio(seconds: list[float], reference: list[float]) -> float:
+def compute_paired_ratio(seconds: list[float], reference: list[float]) -> float:
     """Median of the run-by-run ratios of two methods' times (runs taken in turn)."""
     return statistics.median(a / b for a, b in zip(seconds, reference))
 
 
-def matches_digest(database: Path,
+def digest_matches(database: Path,
                    tables: tuple[str, ...] = ("matches", "two_view_geometries")) -> str:
     """SHA-256 of a database's ``tables`` (the matches, and the two-view geometries COLMAP's
     verification wrote), rows in pair order: equal digests, the same matches."""
@@ -235,7 +236,7 @@ def matches_digest(database: Path,
     return sha.hexdigest()
 
 
-def mixed_collection(datasets: Path, work: Path, scenes: list[str]) -> Path:
+def build_mixed_collection(datasets: Path, work: Path, scenes: list[str]) -> Path:
     """The shared ``scenes`` as one image folder, ``work/images/<scene>/`` (links to the
     datasets' images), and its SIFT features database ``work/features.db`` (one camera per
     folder, full size), extracted once."""
@@ -255,9 +256,9 @@ def mixed_collection(datasets: Path, work: Path, scenes: list[str]) -> Path:
     return features
 
 
-def scene_vocab_tree(datasets: Path, work: Path, scenes: list[str], matched: list[str],
-                     num_visual_words: int = 4096, peak_threshold: float | None = None
-                     ) -> tuple[Path, dict]:
+def build_scene_vocab_tree(datasets: Path, work: Path, scenes: list[str], matched: list[str],
+                           num_visual_words: int = 4096, peak_threshold: float | None = None
+                           ) -> tuple[Path, dict]:
     """The vocab-tree baseline's tree, trained on the shared ``scenes`` (never one of
     ``matched``: SystemExit), built once into ``work``; and what it was trained on (images,
     descriptors, words, seconds)."""
@@ -275,3 +276,6 @@ def scene_vocab_tree(datasets: Path, work: Path, scenes: list[str], matched: lis
     info = {**vars(summary), "scenes": scenes}
     record.write_text(json.dumps(info, indent=2))
     return tree, info
+
+
+__getattr__ = deprecated_aliases(globals())

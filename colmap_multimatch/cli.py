@@ -25,9 +25,9 @@ from .options import (  # noqa: F401
     SECTIONS,
     ExtractionOptions,
     MultiMatchOptions,
+    check_preset_conflicts,
     options_from_dict,
     parse_bool,
-    preset_conflicts,
 )
 from .options import coerce as _coerce
 
@@ -189,7 +189,8 @@ def options_from_args(args) -> tuple[MultiMatchOptions, object]:
     if args.no_progress:
         options.progress = False
     options.check()
-    preset_conflicts(options.game, {dest.split(".", 1)[1] for dest, value in vars(args).items()
+    check_preset_conflicts(options.game, {dest.split(".", 1)[1] for dest,
+                                          value in vars(args).items()
                                     if value is not None and dest.startswith("opt:game.")})
     return options, two_view
 
@@ -263,7 +264,7 @@ def _add_extraction_flags(parser) -> None:
 def _add_mapper_flag(parser) -> None:
     """COLMAP's --mapper, which of pycolmap's mappers builds the model, and the global
     mapper's options (--GlobalMapper.NAME, pycolmap.GlobalPipelineOptions' fields)."""
-    from .mapping import GLOBAL_MAPPER_SKIPPED, GLOBAL_PIPELINE_FIELDS, default_global_options
+    from .mapping import GLOBAL_MAPPER_SKIPPED, GLOBAL_PIPELINE_FIELDS, make_default_global_options
 
     parser.add_argument("--mapper", default="incremental", choices=["incremental", "global"],
                         help="incremental: pycolmap.incremental_mapping (COLMAP's default); "
@@ -275,7 +276,7 @@ def _add_mapper_flag(parser) -> None:
                             "database: 1 always, 0 never (bundle adjustment refines the focal "
                             "lengths), auto when a camera has no focal-length prior "
                             "(default 0)")
-    defaults = default_global_options()
+    defaults = make_default_global_options()
     for name in GLOBAL_PIPELINE_FIELDS:
         _add_field(group, f"--GlobalMapper.{name}", f"glob:{name}", getattr(defaults, name))
     for name, value in defaults.mapper.todict().items():
@@ -289,9 +290,9 @@ def mapping_from_args(args) -> dict:
     the incremental mapper, which runs with COLMAP's defaults)."""
     if args.mapper != "global":
         return {}
-    from .mapping import default_global_options
+    from .mapping import make_default_global_options
 
-    options = default_global_options()
+    options = make_default_global_options()
     for dest, value in vars(args).items():
         if value is not None and dest.startswith("glob:"):
             _set_path(options, dest[5:], value)

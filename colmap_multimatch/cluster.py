@@ -3,9 +3,9 @@
 :func:`connect` gives a ``distributed.Client`` (a local cluster of worker processes, or the
 cluster a scheduler address names) or None; :func:`map_tasks` runs a pure function over a
 sequence of argument tuples, on that client or here, and yields the results in order. The
-stages that use it (``neighbors.ivf_graph``: one task per block of rows the quantiser
+stages that use it (``neighbors.build_ivf_graph``: one task per block of rows the quantiser
 assigns to cells, then one per group of cells;
-``geometry.estimate_pair_geometry`` and ``guided.guided_matches``: one task per batch of
+``geometry.estimate_pair_geometry`` and ``guided.match_guided``: one task per batch of
 image pairs) compute exactly what they compute in-process, so the tracks do not depend on
 where they ran.
 
@@ -22,6 +22,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 
 from . import _pages, _signals
+from ._deprecation import deprecated_aliases
 from .options import DaskOptions
 
 logger = logging.getLogger(__name__)
@@ -71,7 +72,7 @@ def connect(options: DaskOptions | None):
         yield client
 
 
-def num_workers(client) -> int:
+def count_workers(client) -> int:
     """Workers of the client's cluster (1 without a client)."""
     if client is None:
         return 1
@@ -108,7 +109,7 @@ def map_tasks(function: Callable, arguments: Iterable[tuple], client=None, *,
                 > 2**16 else a for a in args]
         return client.submit(function, *args, pure=False)
 
-    yield from _windowed(submit, arguments, window or 2 * num_workers(client))
+    yield from _windowed(submit, arguments, window or 2 * count_workers(client))
 
 
 def _windowed(submit: Callable, arguments: Iterable[tuple], window: int) -> Iterator:
@@ -127,3 +128,6 @@ def _windowed(submit: Callable, arguments: Iterable[tuple], window: int) -> Iter
     finally:
         for future in pending:
             future.cancel()
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .tracks import length_histogram, match_components
+from ._deprecation import deprecated_aliases
+from .tracks import histogram_track_lengths, label_match_components
 
 
 def _poses_by_name(reconstruction, prefix: str = "") -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -35,7 +36,7 @@ def _angle_deg(cos: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def relative_pose_errors(reconstruction, ground_truth, prefix: str = "") -> np.ndarray:
+def measure_relative_pose_errors(reconstruction, ground_truth, prefix: str = "") -> np.ndarray:
     """Errors (degrees) of all image pairs of ``ground_truth``; inf where unregistered.
 
     Parameters
@@ -72,7 +73,7 @@ def relative_pose_errors(reconstruction, ground_truth, prefix: str = "") -> np.n
     return np.asarray(errors, dtype=np.float64)
 
 
-def pose_auc(errors: np.ndarray, thresholds=(1, 3, 5, 10)) -> dict[int, float]:
+def compute_pose_auc(errors: np.ndarray, thresholds=(1, 3, 5, 10)) -> dict[int, float]:
     """Area under the recall-vs-error curve up to each threshold, in percent."""
     errors = np.sort(np.asarray(errors, dtype=np.float64))
     out = {}
@@ -89,13 +90,14 @@ def pose_auc(errors: np.ndarray, thresholds=(1, 3, 5, 10)) -> dict[int, float]:
     return out
 
 
-def best_model_auc(reconstructions, ground_truth, thresholds=(1, 3, 5, 10)) -> dict[int, float]:
+def compute_best_model_auc(reconstructions, ground_truth, thresholds=(1, 3, 5, 10)) -> dict[int,
+                                                                                            float]:
     """AUC of the model with the most registered images (None if there is none)."""
     best = max(reconstructions, key=lambda r: r.num_reg_images(), default=None)
-    return pose_auc(relative_pose_errors(best, ground_truth), thresholds)
+    return compute_pose_auc(measure_relative_pose_errors(best, ground_truth), thresholds)
 
 
-def collection_scores(reconstructions, ground_truths: dict, thresholds=(1, 3, 5, 10)) -> dict:
+def score_collection(reconstructions, ground_truths: dict, thresholds=(1, 3, 5, 10)) -> dict:
     """A mixed collection scored scene by scene: ``ground_truths`` maps each scene's folder
     (``"scan37"``) to its own model (image names without the folder).
 
@@ -114,7 +116,8 @@ def collection_scores(reconstructions, ground_truths: dict, thresholds=(1, 3, 5,
         scenes[scene] = {"registered": max(counts, default=0),
                          "num_images": sum(1 for image in truth.images.values()
                                            if image.has_pose),
-                         "auc": pose_auc(relative_pose_errors(best, truth, prefix), thresholds)}
+                         "auc": compute_pose_auc(measure_relative_pose_errors(best, truth, prefix),
+                                                 thresholds)}
     mixed = 0
     for model in models:
         folders = {image.name.split("/", 1)[0] for image in model.images.values()
@@ -134,9 +137,9 @@ class TrackConsistency:
         return self.num_conflicted_tracks / self.num_tracks if self.num_tracks else 0.0
 
 
-def track_consistency(num_keypoints: dict[int, int],
-                      pair_matches: dict[tuple[int, int], np.ndarray], *,
-                      labels: np.ndarray | None = None) -> TrackConsistency:
+def measure_track_consistency(num_keypoints: dict[int, int],
+                              pair_matches: dict[tuple[int, int], np.ndarray], *,
+                              labels: np.ndarray | None = None) -> TrackConsistency:
     """Tracks as connected components of a match graph, and how many are conflicted.
 
     Parameters
@@ -144,10 +147,10 @@ def track_consistency(num_keypoints: dict[int, int],
     num_keypoints : {image_id: number of keypoints}
     pair_matches : {(image_id1, image_id2): (M, 2) keypoint indices}
     labels : (N,) int, optional
-        Their :func:`component_labels`, if already computed.
+        Their :func:`label_components`, if already computed.
     """
     if labels is None:
-        labels = component_labels(num_keypoints, pair_matches)
+        labels = label_components(num_keypoints, pair_matches)
     in_track = labels >= 0
     if not in_track.any():
         return TrackConsistency(0, 0, 0.0)
@@ -160,7 +163,7 @@ def track_consistency(num_keypoints: dict[int, int],
                             float(sizes.mean()))
 
 
-def fundamental_from_ground_truth(ground_truth, name1: str, name2: str) -> np.ndarray:
+def compute_ground_truth_fundamental(ground_truth, name1: str, name2: str) -> np.ndarray:
     """F with x2^T F x1 = 0 for pixel coordinates, from two posed ground-truth images."""
     image1 = ground_truth.find_image_with_name(name1)
     image2 = ground_truth.find_image_with_name(name2)
@@ -177,8 +180,8 @@ def fundamental_from_ground_truth(ground_truth, name1: str, name2: str) -> np.nd
     return np.linalg.inv(k2).T @ skew @ rotation @ np.linalg.inv(k1)
 
 
-def symmetric_epipolar_distance(fundamental: np.ndarray, points1: np.ndarray,
-                                points2: np.ndarray) -> np.ndarray:
+def measure_symmetric_epipolar_distance(fundamental: np.ndarray, points1: np.ndarray,
+                                        points2: np.ndarray) -> np.ndarray:
     """(M,) mean of the distances of x2 to F x1 and of x1 to F^T x2, in pixels."""
     h1 = np.c_[points1, np.ones(len(points1))]
     h2 = np.c_[points2, np.ones(len(points2))]
@@ -190,8 +193,9 @@ def symmetric_epipolar_distance(fundamental: np.ndarray, points1: np.ndarray,
     return 0.5 * (d1 + d2)
 
 
-def track_epipolar_errors(labels: np.ndarray, image_index: np.ndarray, points: np.ndarray,
-                          image_names: list[str], ground_truth) -> tuple[np.ndarray, np.ndarray]:
+def measure_track_epipolar_errors(labels: np.ndarray, image_index: np.ndarray,
+                                  points: np.ndarray, image_names: list[str],
+                                  ground_truth) -> tuple[np.ndarray, np.ndarray]:
     """Mean epipolar distance of every track (Eq. 9 of the game-theoretic paper).
 
     The error of a track is the mean, over all ordered pairs of its features in different
@@ -228,9 +232,10 @@ def track_epipolar_errors(labels: np.ndarray, image_index: np.ndarray, points: n
     for p, (i1, i2, matches) in enumerate(pairs):
         if image_names[i1] not in truth or image_names[i2] not in truth:
             continue
-        fundamental = fundamental_from_ground_truth(ground_truth, image_names[i1], image_names[i2])
+        fundamental = compute_ground_truth_fundamental(ground_truth, image_names[i1],
+                                                       image_names[i2])
         f1, f2 = matches[:, 0].astype(np.int64), matches[:, 1].astype(np.int64)
-        distance = symmetric_epipolar_distance(fundamental, points[f1], points[f2])
+        distance = measure_symmetric_epipolar_distance(fundamental, points[f1], points[f2])
         pair_errors[pairs.offsets[p]:pairs.offsets[p + 1]] = distance
         np.add.at(sums, labels[f1], distance)
         np.add.at(counts, labels[f1], 1)
@@ -256,11 +261,11 @@ class TrackAccuracy:
         return self.num_correct_matches / self.num_matches if self.num_matches else 0.0
 
 
-def track_accuracy(labels, image_index, points, image_names, ground_truth,
-                   threshold: float = 3.0) -> TrackAccuracy:
+def measure_track_accuracy(labels, image_index, points, image_names, ground_truth,
+                           threshold: float = 3.0) -> TrackAccuracy:
     """Correct-track ratio (Eq. 9 below ``threshold`` px) and match precision of tracks."""
-    errors, pair_errors = track_epipolar_errors(labels, image_index, points, image_names,
-                                                ground_truth)
+    errors, pair_errors = measure_track_epipolar_errors(labels, image_index, points, image_names,
+                                                        ground_truth)
     known = np.isfinite(errors)
     known_pairs = np.isfinite(pair_errors)
     return TrackAccuracy(int(known.sum()), int((errors[known] < threshold).sum()),
@@ -268,7 +273,7 @@ def track_accuracy(labels, image_index, points, image_names, ground_truth,
                          threshold)
 
 
-def component_labels(num_keypoints: dict[int, int],
+def label_components(num_keypoints: dict[int, int],
                      pair_matches: dict[tuple[int, int], np.ndarray],
                      image_ids=None) -> np.ndarray:
     """Tracks of a pairwise matcher: connected components of its match graph.
@@ -291,11 +296,11 @@ def component_labels(num_keypoints: dict[int, int],
         matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
         rows.append(matches[:, 0] + offset[id1])
         cols.append(matches[:, 1] + offset[id2])
-    return match_components(np.concatenate(rows), np.concatenate(cols), start)
+    return label_match_components(np.concatenate(rows), np.concatenate(cols), start)
 
 
-def pairwise_match_accuracy(features, pair_matches: dict[tuple[int, int], np.ndarray],
-                            ground_truth, threshold: float = 3.0) -> tuple[int, int]:
+def measure_pairwise_match_accuracy(features, pair_matches: dict[tuple[int, int], np.ndarray],
+                                    ground_truth, threshold: float = 3.0) -> tuple[int, int]:
     """(matches, correct matches) of pairwise matches under the ground-truth epipolar geometry.
 
     Parameters
@@ -317,8 +322,8 @@ def pairwise_match_accuracy(features, pair_matches: dict[tuple[int, int], np.nda
         matches = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
         points1 = features.keypoints[features.offsets[i1] + matches[:, 0], :2]
         points2 = features.keypoints[features.offsets[i2] + matches[:, 1], :2]
-        distance = symmetric_epipolar_distance(
-            fundamental_from_ground_truth(ground_truth, name1, name2), points1, points2)
+        distance = measure_symmetric_epipolar_distance(
+            compute_ground_truth_fundamental(ground_truth, name1, name2), points1, points2)
         total += len(matches)
         correct += int((distance < threshold).sum())
     return total, correct
@@ -348,7 +353,7 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
       epipolar lines) and ``correct_matches``, ``inlier_precision`` (the same of the inlier
       matches), ``correct_track_ratio`` (Eq. 9 of the game-theoretic paper on the written
       tracks: components of the written matches), ``auc`` {"1","3","5","10"} and
-      ``pose_errors_deg`` (relative-pose errors of the largest model, see pose_auc).
+      ``pose_errors_deg`` (relative-pose errors of the largest model, see compute_pose_auc).
 
     ``features`` is the database's FeatureSet if already read. ``mapper`` names the mapper
     (mapping.Mapper: incremental, or global with ``mapping_options`` as its pipeline's and
@@ -365,9 +370,9 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
 
     num_keypoints, inliers = db.read_verified_matches(database_path)
     raw = db.read_raw_matches(database_path)
-    verified_labels = component_labels(num_keypoints, inliers)
-    consistency = track_consistency(num_keypoints, inliers, labels=verified_labels)
-    histogram = length_histogram(verified_labels)
+    verified_labels = label_components(num_keypoints, inliers)
+    consistency = measure_track_consistency(num_keypoints, inliers, labels=verified_labels)
+    histogram = histogram_track_lengths(verified_labels)
     row = {"pairs_written": len(raw),
            "matches_written": int(sum(len(m) for m in raw.values())),
            "verified_pairs": len(inliers),
@@ -400,16 +405,20 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
     if ground_truth is not None:
         if features is None:
             features = db.read_feature_set(database_path)
-        written, correct = pairwise_match_accuracy(features, raw, ground_truth)
-        total_inliers, correct_inliers = pairwise_match_accuracy(features, inliers, ground_truth)
-        tracks = track_accuracy(component_labels(num_keypoints, raw, features.image_ids),
-                                features.image_index,
-                                features.keypoints[:, :2], features.image_names, ground_truth)
-        errors = relative_pose_errors(best, ground_truth)
+        written, correct = measure_pairwise_match_accuracy(features, raw, ground_truth)
+        total_inliers, correct_inliers = measure_pairwise_match_accuracy(features, inliers,
+                                                                         ground_truth)
+        tracks = measure_track_accuracy(label_components(num_keypoints, raw, features.image_ids),
+                                        features.image_index, features.keypoints[:, :2],
+                                        features.image_names, ground_truth)
+        errors = measure_relative_pose_errors(best, ground_truth)
         row.update(raw_precision=correct / written if written else 0.0,
                    correct_matches=correct,
                    inlier_precision=correct_inliers / total_inliers if total_inliers else 0.0,
                    correct_track_ratio=tracks.correct_track_ratio,
-                   auc={str(t): v for t, v in pose_auc(errors).items()},
+                   auc={str(t): v for t, v in compute_pose_auc(errors).items()},
                    pose_errors_deg=[float(e) for e in errors])
     return row, best
+
+
+__getattr__ = deprecated_aliases(globals())

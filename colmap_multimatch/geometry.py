@@ -8,8 +8,8 @@ other's epipolar line (and between images without an estimated geometry), so tha
 multi-feature is a set of features that agree in appearance *and* in every pairwise
 epipolar constraint.
 
-graph (k-NN) -> putative_matches (mutual nearest neighbors, Lowe ratio) ->
-estimate_pair_geometry (RANSAC per image pair) -> epipolar_gate (inside the games).
+graph (k-NN) -> find_putative_matches (mutual nearest neighbors, Lowe ratio) ->
+estimate_pair_geometry (RANSAC per image pair) -> build_epipolar_gate (inside the games).
 """
 
 from __future__ import annotations
@@ -24,12 +24,13 @@ import numba
 import numpy as np
 
 from . import _signals
+from ._deprecation import deprecated_aliases
 from .neighbors import scan_neighbors
 
 logger = logging.getLogger(__name__)
 
 
-def in_sorted(sorted_values: np.ndarray, values: np.ndarray) -> np.ndarray:
+def is_in_sorted(sorted_values: np.ndarray, values: np.ndarray) -> np.ndarray:
     """(M,) bool: which ``values`` occur in the sorted 1-D array ``sorted_values``, by binary
     search (several times faster than np.isin's hashing on millions of int64 keys)."""
     values = np.asarray(values)
@@ -77,11 +78,11 @@ class PairGeometry:
         """(M,) bool: which image pairs (images_a[m], images_b[m]) have a geometry."""
         images_a, images_b = np.asarray(images_a, np.int64), np.asarray(images_b, np.int64)
         keys = np.minimum(images_a, images_b) * self.num_images + np.maximum(images_a, images_b)
-        return in_sorted(self.keys, keys)
+        return is_in_sorted(self.keys, keys)
 
     def joined(self, other: PairGeometry) -> PairGeometry:
         """The geometries of both (of pairs in both: this one's)."""
-        new = ~in_sorted(self.keys, other.keys)
+        new = ~is_in_sorted(self.keys, other.keys)
         keys = np.concatenate([self.keys, other.keys[new]])
         order = np.argsort(keys, kind="stable")
         return PairGeometry(self.num_images, keys[order],
@@ -103,8 +104,8 @@ class PairGeometry:
 
 
 @numba.njit(cache=True)
-def nearest_per_image(graph_indices, graph_distances, image_index, num_images, max_ratio,
-                       begin, end):
+def find_nearest_per_image(graph_indices, graph_distances, image_index, num_images, max_ratio,
+                           begin, end):
     """For every feature a in [begin, end) and image j != image(a) in its k-NN list: a's
     nearest neighbor b in j, kept when d(a, b) / (distance to a's next neighbor in j) <
     max_ratio. Where the list holds no second neighbor in j, its last distance bounds the
@@ -134,8 +135,8 @@ def nearest_per_image(graph_indices, graph_distances, image_index, num_images, m
     return out_a[:count], out_b[:count], out_d[:count]
 
 
-def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
-                     chunk: int = 100_000, return_distances: bool = False):
+def find_putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
+                          chunk: int = 100_000, return_distances: bool = False):
     """Cross-image mutual nearest neighbors that pass Lowe's ratio test, from the k-NN graph.
 
     What COLMAP's exhaustive matcher keeps before verification (cross-check, ``max_ratio``),
@@ -153,11 +154,11 @@ def putative_matches(graph, image_index: np.ndarray, *, max_ratio: float,
     parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))]
     for begin in range(0, image_index.shape[0], chunk):  # bounded scratch memory
         end = min(begin + chunk, image_index.shape[0])
-        parts.append(nearest_per_image(graph.indices, graph.distances, image_index,
-                                        num_images, float(max_ratio), begin, end))
+        parts.append(find_nearest_per_image(graph.indices, graph.distances, image_index,
+                                            num_images, float(max_ratio), begin, end))
     a, b, d = (np.concatenate(column) for column in zip(*parts))
     n = np.int64(max(image_index.shape[0], 1))
-    mutual = in_sorted(np.sort(a * n + b), b * n + a)
+    mutual = is_in_sorted(np.sort(a * n + b), b * n + a)
     keep = mutual & (image_index[a] < image_index[b])
     if return_distances:
         return a[keep], b[keep], d[keep]
@@ -242,12 +243,12 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
 
     workers = num_threads if num_threads and num_threads > 0 else (os.cpu_count() or 1)
     if client is not None and runs:
-        from .cluster import map_tasks, num_workers
+        from .cluster import count_workers, map_tasks
 
         # Batches of at most 20 000 matches (a task's cost is RANSAC's, not the
         # scheduler's), at least four per worker where there are enough pairs.
         total = sum(end - start for start, end in runs)
-        target = min(20_000, -(-total // (4 * num_workers(client))))
+        target = min(20_000, -(-total // (4 * count_workers(client))))
         batches, batch, size = [], [], 0
         for run in runs:
             batch.append(run)
@@ -292,7 +293,7 @@ def estimate_pair_geometry(points: np.ndarray, image_index: np.ndarray, num_imag
 
 
 @numba.njit(cache=True)
-def pair_row(keys, num_images, image_a, image_b):
+def find_pair_row(keys, num_images, image_a, image_b):
     """Row of the image pair in ``PairGeometry.keys``, -1 without a geometry."""
     low, high = min(image_a, image_b), max(image_a, image_b)
     key = low * num_images + high
@@ -303,7 +304,7 @@ def pair_row(keys, num_images, image_a, image_b):
 
 
 @numba.njit(cache=True)
-def pair_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b):
+def measure_pair_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b):
     """Mean of both point-to-epipolar-line distances of features fa (image_a) and fb
     (image_b) under the pair's F (which maps the lower image's points)."""
     p, q = np.int64(fa), np.int64(fb)  # one integer type (a prange index is unsigned)
@@ -324,13 +325,13 @@ def pair_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b):
 
 
 @numba.njit(cache=True)
-def epipolar_error(points, keys, fundamentals, num_images, fa, fb, image_a, image_b):
+def measure_epipolar_error(points, keys, fundamentals, num_images, fa, fb, image_a, image_b):
     """The epipolar gate's measure of features fa (image_a) and fb (image_b != image_a):
     their symmetric epipolar distance under the pair's F, or -1 where the pair has none."""
-    row = pair_row(keys, num_images, image_a, image_b)
+    row = find_pair_row(keys, num_images, image_a, image_b)
     if row < 0:
         return -1.0
-    return pair_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b)
+    return measure_pair_epipolar_distance(points, fundamentals, row, fa, fb, image_a, image_b)
 
 
 @numba.njit(cache=True, parallel=True)
@@ -347,7 +348,7 @@ def _gate_neighbors(indices, distances, image_index, points, num_images, keys, f
                 continue
             ia, ib = image_index[a], image_index[b]
             if ia != ib:
-                error = epipolar_error(points, keys, fundamentals, num_images, a, b, ia, ib)
+                error = measure_epipolar_error(points, keys, fundamentals, num_images, a, b, ia, ib)
                 if (error < 0 and not keep_without_geometry) or error > max_error:
                     continue
             out_indices[a, kept] = b
@@ -387,7 +388,7 @@ def _admits(a, b, image_index, points, num_images, keys, fundamentals, max_error
         ia, ib = image_index[a[m]], image_index[b[m]]
         if ia == ib:
             continue
-        error = epipolar_error(points, keys, fundamentals, num_images, a[m], b[m], ia, ib)
+        error = measure_epipolar_error(points, keys, fundamentals, num_images, a[m], b[m], ia, ib)
         out[m] = error >= 0 and error <= max_error
     return out
 
@@ -399,12 +400,12 @@ class EpipolarGate:
     Attributes
     ----------
     points : (N, 2) float64
-        Keypoints in pixels (:func:`feature_points`).
+        Keypoints in pixels (:func:`gather_feature_points`).
     geometry : PairGeometry
     max_error : float
         Largest symmetric epipolar distance, in pixels, of two features that may match.
     putative : (a, b, distances), optional
-        The putative matches the geometries were estimated from (:func:`putative_matches`).
+        The putative matches the geometries were estimated from (:func:`find_putative_matches`).
     """
 
     points: np.ndarray
@@ -431,7 +432,7 @@ class EpipolarGate:
                        self.geometry.fundamentals, float(self.max_error))
 
 
-def feature_points(features) -> np.ndarray:
+def gather_feature_points(features) -> np.ndarray:
     """(N, 2) keypoints of a FeatureSet for epipolar geometry: undistorted, in pixels of each
     camera's focal length (the camera's normalised coordinates times its focal length; the
     principal point is left out, which a fundamental matrix absorbs). Without cameras: the
@@ -444,8 +445,9 @@ def estimate_view_graph(features, graph, options, *, num_threads: int = -1,
     """Two-view geometries of a FeatureSet's view graph: RANSAC on the k-NN ``graph``'s
     putative matches, with ``options`` a :class:`~colmap_multimatch.options.GeometryOptions`.
     """
-    points = feature_points(features)
-    a, b, distances = putative_matches(graph, features.image_index, max_ratio=options.max_ratio,
+    points = gather_feature_points(features)
+    a, b, distances = find_putative_matches(graph, features.image_index,
+                                            max_ratio=options.max_ratio,
                                        return_distances=True)
     result = estimate_pair_geometry(points, features.image_index, features.num_images, a, b,
                                     max_error=options.max_error,
@@ -496,14 +498,15 @@ def _epipolar_gate(payoff, hypotheses, image_index, points, num_images, keys, fu
                 if fa < 0 or fb < 0 or image_index[fa] == image_index[fb]:
                     continue
                 ia, ib = image_index[fa], image_index[fb]
-                error = epipolar_error(points, keys, fundamentals, num_images, fa, fb, ia, ib)
+                error = measure_epipolar_error(points, keys, fundamentals, num_images, fa, fb, ia,
+                                               ib)
                 if error < 0 or error > max_error:
                     payoff[q, s, t] = 0.0
                     payoff[q, t, s] = 0.0
 
 
-def epipolar_gate(payoff: np.ndarray, hypotheses: np.ndarray, image_index: np.ndarray,
-                  points: np.ndarray, geometry: PairGeometry, max_error: float) -> np.ndarray:
+def build_epipolar_gate(payoff: np.ndarray, hypotheses: np.ndarray, image_index: np.ndarray,
+                        points: np.ndarray, geometry: PairGeometry, max_error: float) -> np.ndarray:
     """Zero, in place, the payoff of hypothesis pairs that break their pair's epipolar geometry.
 
     A pair of features of images i != j keeps its payoff only if (i, j) has an estimated
@@ -525,4 +528,7 @@ def epipolar_gate(payoff: np.ndarray, hypotheses: np.ndarray, image_index: np.nd
 
 
 #: The numba kernels every run with the epipolar gate calls.
-KERNELS = (nearest_per_image,)
+KERNELS = (find_nearest_per_image,)
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -6,7 +6,7 @@ match among them and ends in no track, although its pair's geometry is known. Gu
 matching (Hartley and Zisserman, section 11.9; COLMAP's ``guided_matching``) looks for it
 where it must be: for every image pair (i, j) with a fundamental matrix and every feature of
 i in no track, the features of j within the gate's band around its epipolar line (found in
-the pencil of epipolar lines, not by testing all of j: :func:`band_index`), the nearest
+the pencil of epipolar lines, not by testing all of j: :func:`index_band`), the nearest
 descriptor among them kept if it passes Lowe's ratio test against the second nearest in the
 band and is mutual (the nearest in the band of i back). Both directions of each pair; the
 matches then extend the tracks under the tree breaking's EC2 and EC3
@@ -24,11 +24,11 @@ the geometry admits that the tracks did not take (often repeated structure, a lo
 elsewhere in the scene); off by default for the same reason.
 
 Only each image's strongest pairs are searched (``max_pairs``, by RANSAC inliers,
-:func:`strongest_geometry_pairs`): in a dense view graph searching every pair costs more than the
-rest of the matcher, and the weak, wide-baseline pairs, whose fundamental matrices are the
-least accurate, give most of the wrong guided matches (docs/experiments.md).
+:func:`select_strongest_geometry_pairs`): in a dense view graph searching every pair costs
+more than the rest of the matcher, and the weak, wide-baseline pairs, whose fundamental
+matrices are the least accurate, give most of the wrong guided matches (docs/experiments.md).
 
-    tracks + view graph (F per pair) -> guided_matches -> extend_tracks -> tracks
+    tracks + view graph (F per pair) -> match_guided -> extend_tracks -> tracks
 """
 
 from __future__ import annotations
@@ -40,22 +40,23 @@ import numba
 import numpy as np
 
 from . import _signals
-from .neighbors import index_dtype, unit_distance2
-from .tracks import drop_short_tracks, top_pairs_per_image
+from ._deprecation import deprecated_aliases
+from .neighbors import choose_index_dtype, compute_unit_distance2
+from .tracks import drop_short_tracks, select_top_pairs_per_image
 from .union_find import extend_tracks
 
 logger = logging.getLogger(__name__)
 
 #: Image pairs per kernel call (bounded per-call output: their queries).
 _PAIRS_PER_BATCH = 512
-#: Rings of distance from the epipole of :func:`band_index` (each sqrt(2) nearer than the
+#: Rings of distance from the epipole of :func:`index_band` (each sqrt(2) nearer than the
 #: last; the last ring takes the rest).
 _NUM_RINGS = 24
 
 
 @numba.njit(cache=True)
-def band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
-    """:func:`colmap_multimatch.geometry.pair_epipolar_distance` of a at (x, y) and b
+def measure_band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
+    """:func:`colmap_multimatch.geometry.measure_pair_epipolar_distance` of a at (x, y) and b
     at (xb, yb) under F = f, given a's line (l0, l1, l2) in b's image, its norm
     max(hypot(l0, l1), 1e-12) and one_sided = |l . b|: the same operations in the same
     order, so the very same float (the gate's measure), without recomputing a's line."""
@@ -73,10 +74,10 @@ def band_error(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided):
 
 @numba.njit(cache=True)
 def _on_band(f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, max_error):
-    """Whether b at (xb, yb) lies within max_error of a at (x, y) (:func:`band_error`;
+    """Whether b at (xb, yb) lies within max_error of a at (x, y) (:func:`measure_band_error`;
     the one-sided distance in b, at most twice the symmetric one, tested first: cheap)."""
     one_sided = abs(l0 * xb + l1 * yb + l2)
-    return one_sided <= 2.0 * max_error * line_norm and band_error(
+    return one_sided <= 2.0 * max_error * line_norm and measure_band_error(
         f, lower_is_a, x, y, l0, l1, l2, line_norm, xb, yb, one_sided) <= max_error
 
 
@@ -112,7 +113,7 @@ def _listed_in_band(a, image_b, f, lower_is_a, points, neighbors, image_index, m
 
 
 @numba.njit(cache=True)
-def band_index(points, raw, norms, first, last, f, lower_is_a):
+def index_band(points, raw, norms, first, last, f, lower_is_a):
     """The features of one image of a pair (rows first:last), indexed for band searches
     from the other image: for a in the lower image (``lower_is_a``) its epipolar lines F a,
     else F^T a.
@@ -191,9 +192,9 @@ def band_index(points, raw, norms, first, last, f, lower_is_a):
 
 
 @numba.njit(cache=True)
-def nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
+def find_nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
     """Nearest and second nearest descriptor (squared distances) of feature a among the
-    features of the other image of the pair (``index``, :func:`band_index`) within
+    features of the other image of the pair (``index``, :func:`index_band`) within
     max_error (symmetric epipolar distance) of a: (b, d1, d2), b a row of the input (ties:
     the lower row)."""
     (p, q, e, e_max, size, rows, angles, starts, rho_low, reach, sorted_points, sorted_raw,
@@ -248,7 +249,7 @@ def nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
                                 sorted_points[t, 0], sorted_points[t, 1], max_error):
                     continue
                 b = rows[t]
-                d = unit_distance2(raw, norms, a, sorted_raw, sorted_norms, t)
+                d = compute_unit_distance2(raw, norms, a, sorted_raw, sorted_norms, t)
                 if d < d1 or (d == d1 and b < best):
                     d2 = d1
                     best, d1 = b, d
@@ -258,10 +259,10 @@ def nearest_in_band(a, f, lower_is_a, points, raw, norms, max_error, index):
 
 
 @numba.njit(cache=True, parallel=True)
-def guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, offsets,
-                  query_offsets, query_features, max_error, max_ratio2, neighbors,
-                  image_index, max_listed, min_listed, on_band, out_offsets, out_a, out_b,
-                  out_d):
+def match_guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, offsets,
+                       query_offsets, query_features, max_error, max_ratio2, neighbors,
+                       image_index, max_listed, min_listed, on_band, out_offsets, out_a, out_b,
+                       out_d):
     """Guided matches of the pairs ``pair_rows`` (one pair per thread)."""
     for p in numba.prange(pair_rows.shape[0]):
         row = pair_rows[p]
@@ -269,10 +270,10 @@ def guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, 
         f = fundamentals[row]
         # Each image's features indexed for searches from the other (both directions and
         # the mutual test's way back).
-        in_higher = band_index(points, raw, norms, offsets[higher], offsets[higher + 1], f,
-                                True)
-        in_lower = band_index(points, raw, norms, offsets[lower], offsets[lower + 1], f,
-                               False)
+        in_higher = index_band(points, raw, norms, offsets[higher], offsets[higher + 1], f,
+                               True)
+        in_lower = index_band(points, raw, norms, offsets[lower], offsets[lower + 1], f,
+                              False)
         slot = out_offsets[p]
         for direction in range(2):
             ia, ib = (lower, higher) if direction == 0 else (higher, lower)
@@ -288,12 +289,12 @@ def guided_batch(pair_rows, keys, num_images, fundamentals, points, raw, norms, 
                              or (on_band and _listed_in_band(a, ib, f, direction == 0,
                                                              points, neighbors, image_index,
                                                              max_error)))):
-                    b, d1, d2 = nearest_in_band(a, f, direction == 0, points, raw, norms,
-                                                 max_error, there)
+                    b, d1, d2 = find_nearest_in_band(a, f, direction == 0, points, raw, norms,
+                                                     max_error, there)
                     # No second candidate in the band: nothing to test the ratio on.
                     if b >= 0 and d2 < np.inf and d1 <= max_ratio2 * d2:
-                        back, _, _ = nearest_in_band(b, f, direction == 1, points, raw,
-                                                      norms, max_error, back_here)
+                        back, _, _ = find_nearest_in_band(b, f, direction == 1, points, raw,
+                                                          norms, max_error, back_here)
                         if back == a:
                             out_a[slot], out_b[slot] = a, b
                             out_d[slot] = math.sqrt(d1)
@@ -311,22 +312,22 @@ def _listed(neighbors, image_index, a, image):
     return count
 
 
-def strongest_geometry_pairs(geometry, max_pairs: int) -> np.ndarray:
+def select_strongest_geometry_pairs(geometry, max_pairs: int) -> np.ndarray:
     """Rows of the image pairs among the ``max_pairs`` with the most RANSAC inliers of
-    either of their images (:func:`colmap_multimatch.tracks.top_pairs_per_image`), sorted;
+    either of their images (:func:`colmap_multimatch.tracks.select_top_pairs_per_image`), sorted;
     all rows with ``max_pairs`` < 0."""
     if max_pairs < 0 or geometry.num_pairs == 0:
         return np.arange(geometry.num_pairs, dtype=np.int64)
     n = np.int64(geometry.num_images)
-    return top_pairs_per_image(geometry.keys // n, geometry.keys % n, geometry.num_inliers,
-                               max_pairs)
+    return select_top_pairs_per_image(geometry.keys // n, geometry.keys % n, geometry.num_inliers,
+                                      max_pairs)
 
 
-def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,
-                   geometry, *, max_error: float, max_ratio: float, neighbors=None,
-                   max_listed: int = -1, min_listed: int = -1, listed_on_band: bool = False,
-                   max_pairs: int = -1, progress=None, client=None
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def match_guided(points: np.ndarray, descriptors, offsets: np.ndarray, queries: np.ndarray,
+                 geometry, *, max_error: float, max_ratio: float, neighbors=None,
+                 max_listed: int = -1, min_listed: int = -1, listed_on_band: bool = False,
+                 max_pairs: int = -1, progress=None, client=None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual, ratio-tested nearest descriptors within the epipolar band of every image pair
     with a geometry, for the ``queries`` features (against all features of the other image).
 
@@ -334,7 +335,7 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     ----------
     points : (N, 2) float64
         Keypoints as the geometry's fundamental matrices take them
-        (:func:`colmap_multimatch.geometry.feature_points`).
+        (:func:`colmap_multimatch.geometry.gather_feature_points`).
     descriptors : UnitRows or (N, D) array of unit rows
     offsets : (I + 1,) int64
         Features of image i are rows offsets[i]:offsets[i + 1].
@@ -353,12 +354,12 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
         only if it holds more than ``min_listed`` of them (a second pass over the queries
         a first one with ``max_listed`` = ``min_listed`` did not search).
     max_pairs : int
-        Only the image pairs :func:`strongest_geometry_pairs` keeps are searched (< 0: all).
+        Only the image pairs :func:`select_strongest_geometry_pairs` keeps are searched (< 0: all).
     progress : callable, optional
         Called with the number of image pairs done after each batch (all pairs, searched or
         not, are counted).
     client : distributed.Client, optional
-        Search the batches of image pairs as Dask tasks there (:func:`guided_pairs`, each
+        Search the batches of image pairs as Dask tasks there (:func:`match_guided_pairs`, each
         with the features of its images only); the same matches.
 
     Returns
@@ -376,11 +377,11 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     queries = np.asarray(queries, bool)
     image_index = np.repeat(np.arange(offsets.size - 1, dtype=np.int64), np.diff(offsets))
     if neighbors is None:
-        neighbors, max_listed, min_listed = np.zeros((0, 1), index_dtype(0)), -1, -1
+        neighbors, max_listed, min_listed = np.zeros((0, 1), choose_index_dtype(0)), -1, -1
     neighbors = np.asarray(neighbors)
     keys = geometry.keys
     n = np.int64(geometry.num_images)
-    searched = strongest_geometry_pairs(geometry, max_pairs)
+    searched = select_strongest_geometry_pairs(geometry, max_pairs)
     if progress is not None and searched.size < keys.size:
         progress(keys.size - searched.size)
     batches = [searched[start:start + _PAIRS_PER_BATCH]
@@ -394,9 +395,9 @@ def guided_matches(points: np.ndarray, descriptors, offsets: np.ndarray, queries
     else:
         from .cluster import map_tasks
 
-        results = map_tasks(guided_pairs, (_partition(rows, keys, n, geometry.fundamentals,
-                                                      points, raw, norms, offsets, queries,
-                                                      neighbors, image_index, settings)
+        results = map_tasks(match_guided_pairs, (_partition(rows, keys, n, geometry.fundamentals,
+                                                            points, raw, norms, offsets, queries,
+                                                            neighbors, image_index, settings)
                                            for rows in batches), client)
     found_a, found_b, found_d = [], [], []
     for rows, (a, b, d) in zip(batches, results):
@@ -431,16 +432,16 @@ class _Context:
         out_a = np.empty(total, np.int64)
         out_b = np.empty(total, np.int64)
         out_d = np.empty(total, np.float32)
-        guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
-                      self.offsets, self.query_offsets, self.query_features, max_error,
-                      max_ratio2, self.neighbors, self.image_index, max_listed, min_listed,
-                      on_band, out_offsets, out_a, out_b, out_d)
+        match_guided_batch(rows, keys, num_images, fundamentals, self.points, self.raw, self.norms,
+                           self.offsets, self.query_offsets, self.query_features, max_error,
+                           max_ratio2, self.neighbors, self.image_index, max_listed, min_listed,
+                           on_band, out_offsets, out_a, out_b, out_d)
         kept = out_a >= 0
         return out_a[kept], out_b[kept], out_d[kept]
 
 
-def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbors,
-                 members, max_error, max_ratio2, max_listed, min_listed, on_band):
+def match_guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neighbors,
+                       members, max_error, max_ratio2, max_listed, min_listed, on_band):
     """One Dask task of guided matching: a batch of image pairs over the features of their
     images only (rows ``members`` of the collection, images renumbered in order). Pure.
 
@@ -459,7 +460,7 @@ def guided_pairs(keys, fundamentals, points, raw, norms, offsets, queries, neigh
 
 def _partition(rows, keys, n, fundamentals, points, raw, norms, offsets, queries, neighbors,
                image_index, settings) -> tuple:
-    """The arguments of :func:`guided_pairs` for the pairs ``rows``: their images' features
+    """The arguments of :func:`match_guided_pairs` for the pairs ``rows``: their images' features
     (in the collection's order, so ties break as in-process), pairs as local images."""
     images = np.unique(np.concatenate([keys[rows] // n, keys[rows] % n]))
     local = np.full(int(n), -1, np.int64)
@@ -484,7 +485,7 @@ def _partition(rows, keys, n, fundamentals, points, raw, norms, offsets, queries
 def extend_tracks_by_guided_matching(features, labels: np.ndarray, gate, options,
                                      neighbors, client=None) -> np.ndarray:
     """The tracks ``labels`` of a FeatureSet extended by guided matching of the features in
-    none (:func:`guided_matches` under the gate's geometries), nearest matches first; then, with
+    none (:func:`match_guided` under the gate's geometries), nearest matches first; then, with
     ``GuidedMatching.extend_max_listed`` above ``max_listed``, a second pass over the
     features still in none, into the images their k-NN lists hold a few look-alikes of,
     whose matches only extend tracks."""
@@ -499,7 +500,7 @@ def extend_tracks_by_guided_matching(features, labels: np.ndarray, gate, options
     with tqdm(total=gate.geometry.num_pairs * len(passes), desc="guided matching",
               unit="pair", disable=not options.progress, leave=False) as bar:
         for max_listed, min_listed, on_band, new_tracks in passes:
-            a, b, distances = guided_matches(
+            a, b, distances = match_guided(
                 gate.points, features.descriptors, features.offsets, labels < 0,
                 gate.geometry, max_error=gate.max_error,
                 max_ratio=options.guided.max_ratio, neighbors=neighbors,
@@ -517,4 +518,7 @@ def extend_tracks_by_guided_matching(features, labels: np.ndarray, gate, options
 
 
 #: Guided matching's numba kernel (compiled ahead in a second process on a first run).
-KERNELS = (guided_batch,)
+KERNELS = (match_guided_batch,)
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -16,13 +16,14 @@ import numpy as np
 import pycolmap
 
 from . import _signals
+from ._deprecation import deprecated_aliases
 from .background import run_in_thread
 from .database import (
     count_verified_pairs,
-    image_ids_and_names,
+    make_staged_copy,
     open_database,
-    staged_copy,
-    verified_image_pairs,
+    read_image_ids_and_names,
+    read_verified_image_pairs,
 )
 
 logger = logging.getLogger(__name__)
@@ -71,13 +72,13 @@ def summarize_model(index: int, reconstruction: pycolmap.Reconstruction,
     )
 
 
-def folder_of(name: str) -> str:
+def find_folder(name: str) -> str:
     """The folder of an image name (``scene/image.jpg`` -> ``scene``; no folder: "")."""
     return name.rsplit("/", 1)[0] if "/" in name else ""
 
 
-def view_graph_components(database_path: str | os.PathLike, min_num_matches: int
-                          ) -> list[list[str]]:
+def find_view_graph_components(database_path: str | os.PathLike, min_num_matches: int
+                               ) -> list[list[str]]:
     """Image names of each connected component of the verified view graph, largest first.
 
     An edge is an image pair with at least ``min_num_matches`` inlier matches, as the
@@ -87,8 +88,8 @@ def view_graph_components(database_path: str | os.PathLike, min_num_matches: int
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    images = image_ids_and_names(database_path)
-    pairs = verified_image_pairs(database_path, min_num_matches)
+    images = read_image_ids_and_names(database_path)
+    pairs = read_verified_image_pairs(database_path, min_num_matches)
     if not images or not len(pairs):
         return []
     ids = np.array([image_id for image_id, _ in images], dtype=np.int64)
@@ -106,7 +107,7 @@ def view_graph_components(database_path: str | os.PathLike, min_num_matches: int
     return sorted((sorted(c) for c in components.values()), key=lambda c: (-len(c), c[0]))
 
 
-def kept_models(models: list[list[str]], num_images: int, min_model_size: int) -> list[int]:
+def select_kept_models(models: list[list[str]], num_images: int, min_model_size: int) -> list[int]:
     """Which models of a collection to keep: COLMAP's rule over the whole collection (a model
     of at least ``min(min_model_size, 0.8 * num_images)`` registered images), and besides it
     each folder's largest model (most registered images of that folder), as COLMAP keeps a
@@ -119,7 +120,7 @@ def kept_models(models: list[list[str]], num_images: int, min_model_size: int) -
     keep = {i for i, names in enumerate(models) if len(names) >= threshold}
     best: dict[str, tuple[int, int]] = {}
     for i, names in enumerate(models):
-        for folder, count in Counter(folder_of(n) for n in names).items():
+        for folder, count in Counter(find_folder(n) for n in names).items():
             if count > best.get(folder, (0, -1))[0]:
                 best[folder] = (count, i)
     keep.update(i for _, i in best.values())
@@ -137,7 +138,7 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
     of unrelated scenes), each component is mapped on its own, as if it were the whole
     database (``IncrementalPipelineOptions.image_names``): no component waits on another's
     bundle adjustments, and COLMAP's model-size rule does not discard a small scene's only
-    model because a larger scene shares the folder. The models kept are ``kept_models``'s.
+    model because a larger scene shares the folder. The models kept are ``select_kept_models``'s.
     One component, ``image_names`` given, or ``multiple_models`` off: COLMAP's own run.
 
     Returns
@@ -159,7 +160,7 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
     output.mkdir(parents=True, exist_ok=True)
     options = options or pycolmap.IncrementalPipelineOptions()
     components = ([] if options.image_names or not options.multiple_models else
-                  [c for c in view_graph_components(database_path, options.min_num_matches)
+                  [c for c in find_view_graph_components(database_path, options.min_num_matches)
                    if len(c) >= 2])
     start = time.perf_counter()
     with tqdm(total=num_images, desc="incremental mapping", unit="image",
@@ -208,7 +209,7 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
     models = [m for m in models if m.num_reg_images()]
     models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
     registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
-    kept = kept_models(registered, num_images, options.min_model_size)
+    kept = select_kept_models(registered, num_images, options.min_model_size)
     logger.info("mapped %d view-graph components into %d models; kept %d", len(components),
                 len(models), len(kept))
     reconstructions = {}
@@ -220,7 +221,7 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
     return reconstructions
 
 
-def cameras_without_focal_prior(database_path: str | os.PathLike) -> list[int]:
+def find_cameras_without_focal_prior(database_path: str | os.PathLike) -> list[int]:
     """Ids of the database's cameras whose focal length is no prior (no EXIF focal length,
     no calibration given): the global mapper then needs the view graph's calibration."""
     with open_database(database_path) as database:
@@ -244,7 +245,7 @@ GLOBAL_MAPPER_SKIPPED = ("num_threads", "random_seed", "image_path", "ba_gpu_ind
 GLOBAL_REQUIRED_TRACKS_PER_VIEW = 50
 
 
-def default_global_options() -> pycolmap.GlobalPipelineOptions:
+def make_default_global_options() -> pycolmap.GlobalPipelineOptions:
     """pycolmap's GlobalPipelineOptions with this package's defaults: seeded (random_seed 0,
     as the matcher is), so that one database maps to one model, and
     :data:`GLOBAL_REQUIRED_TRACKS_PER_VIEW` tracks per image selected for positioning and
@@ -261,7 +262,7 @@ def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLi
                    calibrate: bool | None = False, progress: bool = True
                    ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
     """pycolmap's global mapper (GLOMAP) on a matched database; returns as
-    :func:`incremental_mapping` does, its models kept by the same rule (:func:`kept_models`).
+    :func:`incremental_mapping` does, its models kept by the same rule (:func:`select_kept_models`).
 
     The global mapper starts from each camera's focal length (the prior, or COLMAP's guess
     from the image size) and refines it in bundle adjustment. COLMAP advises its view-graph
@@ -271,7 +272,7 @@ def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLi
     a snapshot (SQLite's backup API, under the run lock, removed on every exit) and the
     user's database is only read. ``calibrate``: False (default: measured to lose images on
     wide-baseline scenes, docs/mapping.md) never, True always, None when some camera has no
-    prior (:func:`cameras_without_focal_prior`). ``progress`` is accepted for symmetry; the
+    prior (:func:`find_cameras_without_focal_prior`). ``progress`` is accepted for symmetry; the
     global mapper reports no progress.
     """
     del progress  # pycolmap.global_mapping has no per-image callback
@@ -283,16 +284,16 @@ def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLi
                          "first (colmap-multimatch matcher --database_path ...)")
     output = Path(output_path)
     output.mkdir(parents=True, exist_ok=True)
-    options = options or default_global_options()
+    options = options or make_default_global_options()
     options.mapper.random_seed = options.random_seed
     options.mapper.num_threads = options.num_threads
     if calibrate is None:
-        calibrate = bool(cameras_without_focal_prior(database_path))
+        calibrate = bool(find_cameras_without_focal_prior(database_path))
     start = time.perf_counter()
     with contextlib.ExitStack() as stack:
         source = Path(database_path)
         if calibrate:
-            source = stack.enter_context(staged_copy(source)).path
+            source = stack.enter_context(make_staged_copy(source)).path
             calibration = pycolmap.ViewGraphCalibrationOptions()
             if options.random_seed >= 0:
                 calibration.random_seed = options.random_seed
@@ -310,7 +311,7 @@ def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLi
         models = [m for m in result[0].values() if m.num_reg_images()]
         models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
         registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
-        kept = kept_models(registered, num_images, options.min_model_size)
+        kept = select_kept_models(registered, num_images, options.min_model_size)
         reconstructions = {}
         for index, position in enumerate(kept):
             folder = output / str(index)
@@ -329,10 +330,13 @@ def map_database(database_path: str | os.PathLike, image_path: str | os.PathLike
                  ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
     """:func:`incremental_mapping` (``options``: IncrementalPipelineOptions) or
     :func:`global_mapping` (``options``: GlobalPipelineOptions, default
-    :func:`default_global_options`; ``calibrate`` as there)."""
+    :func:`make_default_global_options`; ``calibrate`` as there)."""
     mapper = Mapper(mapper)
     if mapper is Mapper.INCREMENTAL:
         return incremental_mapping(database_path, image_path, output_path, options,
                                    progress=progress)
     return global_mapping(database_path, image_path, output_path, options,
                           calibrate=calibrate, progress=progress)
+
+
+__getattr__ = deprecated_aliases(globals())

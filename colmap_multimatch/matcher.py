@@ -19,9 +19,9 @@ import numpy as np
 from . import _compile_ahead, _pages, cluster, pipeline
 from . import database as db
 from .features import FeatureSet
-from .neighbors import thread_limit
+from .neighbors import limit_threads
 from .options import MultiMatchOptions
-from .tracks import length_histogram, written_tracks
+from .tracks import histogram_track_lengths, recover_written_tracks
 
 logger = logging.getLogger(__name__)
 
@@ -199,18 +199,18 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     # Everything from here on works on a private snapshot; its matches reach the user's
     # database in one SQLite transaction at the end (stage.commit): an error, a signal or a
     # kill anywhere before leaves the user's file as it was.
-    with _pages.base_pages(), thread_limit(options.num_threads), \
-            db.staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
+    with _pages.base_pages(), limit_threads(options.num_threads), \
+            db.make_staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
             cluster.connect(options.dask) as client, contextlib.ExitStack() as cleanup:
         features = _read(stage, path, options, timings)
-        rows = _compile_ahead.descriptor_rows_dtype(features)
-        if _compile_ahead.kernels_cold(options, rows):
+        rows = _compile_ahead.find_descriptor_rows_dtype(features)
+        if _compile_ahead.are_kernels_cold(options, rows):
             logger.warning("first run on %s descriptors since install: numba compiles the "
                            "matcher's kernels once (about half a minute); later runs load them "
                            "in under a second", _compile_ahead.ROW_KINDS.get(rows, "these"))
         # On a first run, guided matching's kernel compiles in a second process meanwhile.
         ahead = (_compile_ahead.start(rows)
-                 if _compile_ahead.compiles_ahead(options, rows, client) else None)
+                 if _compile_ahead.should_compile_ahead(options, rows, client) else None)
         if ahead is not None:
             cleanup.callback(ahead.stop)
         run = pipeline.Run(features, options.effective(),
@@ -226,8 +226,8 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     timings["total"] = time.perf_counter() - total_start
 
     # The tracks the database holds: components of the written matches.
-    labels = written_tracks(pair_matches, features.offsets)
-    histogram = length_histogram(labels)
+    labels = recover_written_tracks(pair_matches, features.offsets)
+    histogram = histogram_track_lengths(labels)
     return MatchSummary(
         num_images=features.num_images + len(features.skipped_images),
         num_images_without_features=len(features.skipped_images),

@@ -12,9 +12,10 @@ import logging
 
 import numpy as np
 
+from ._deprecation import deprecated_aliases
 from .features import FeatureSet
 from .geometry import EpipolarGate
-from .neighbors import pair_distances
+from .neighbors import compute_pair_distances
 from .options import MultiMatchOptions
 from .union_find import extend_tracks
 
@@ -29,7 +30,7 @@ def merge_tracks(features: FeatureSet, labels: np.ndarray, gate: EpipolarGate,
     still holds one feature per image (EC2) and ``TrackMerging.min_agreement`` of its
     cross pairs with a geometry agree with it (EC3 relaxed); nearest edges first. An edge
     is a candidate only where it passes Lowe's ratio test both ways on the k-NN lists
-    (``TrackMerging.max_ratio``, :func:`ratio_test_edges`): repeated structure lists two
+    (``TrackMerging.max_ratio``, :func:`filter_ratio_test_edges`): repeated structure lists two
     look-alikes of one image, a split track one feature of each.
 
     With ``TrackMerging.singletons`` a feature in no track joins a track by the same
@@ -38,14 +39,14 @@ def merge_tracks(features: FeatureSet, labels: np.ndarray, gate: EpipolarGate,
 
     It runs after guided matching, which makes new tracks of two features in none where
     the point's track lacks both images."""
-    a, b = edges_between_tracks(neighbors, labels, options.merging.num_neighbors,
-                                 admits=lambda a, b: gate.admits(a, b, features.image_index),
-                                 singletons=options.merging.singletons)
-    distances = pair_distances(features.descriptors, a, b)
+    a, b = find_edges_between_tracks(neighbors, labels, options.merging.num_neighbors,
+                                     admits=lambda a, b: gate.admits(a, b, features.image_index),
+                                     singletons=options.merging.singletons)
+    distances = compute_pair_distances(features.descriptors, a, b)
     ratio = options.merging.max_ratio
     if ratio < 1:
-        keep = (ratio_test_edges(features, neighbors, a, b, distances, ratio)
-                & ratio_test_edges(features, neighbors, b, a, distances, ratio))
+        keep = (filter_ratio_test_edges(features, neighbors, a, b, distances, ratio)
+                & filter_ratio_test_edges(features, neighbors, b, a, distances, ratio))
         a, b, distances = a[keep], b[keep], distances[keep]
     order = np.lexsort((b, a, distances))
     merged = join_tracks(features, labels, a[order], b[order], gate, options)
@@ -55,14 +56,14 @@ def merge_tracks(features: FeatureSet, labels: np.ndarray, gate: EpipolarGate,
     return merged
 
 
-#: Rows of the k-NN lists per block of :func:`edges_between_tracks`.
+#: Rows of the k-NN lists per block of :func:`find_edges_between_tracks`.
 EDGE_ROWS = 1 << 20
-#: Edges per block of :func:`ratio_test_edges` (each reads a whole k-NN list).
+#: Edges per block of :func:`filter_ratio_test_edges` (each reads a whole k-NN list).
 RATIO_EDGES = 1 << 16
 
 
-def ratio_test_edges(features: FeatureSet, neighbors: np.ndarray, a: np.ndarray,
-                    b: np.ndarray, distances: np.ndarray, ratio: float) -> np.ndarray:
+def filter_ratio_test_edges(features: FeatureSet, neighbors: np.ndarray, a: np.ndarray,
+                            b: np.ndarray, distances: np.ndarray, ratio: float) -> np.ndarray:
     """(E,) bool: Lowe's ratio test of the edges a -> b (squared ``distances``) on a's k-NN
     list: no other feature of b's image in it lies within |a - b| / ratio of a (a list
     without another feature of that image passes)."""
@@ -75,16 +76,16 @@ def ratio_test_edges(features: FeatureSet, neighbors: np.ndarray, a: np.ndarray,
         rival = ((lists >= 0) & (lists != head)
                  & (image[np.maximum(lists, 0)] == image[head]))
         rows, columns = np.nonzero(rival)
-        rival_distances = pair_distances(features.descriptors, a[start:stop][rows],
-                                         lists[rows, columns])
+        rival_distances = compute_pair_distances(features.descriptors, a[start:stop][rows],
+                                                 lists[rows, columns])
         nearest = np.full(lists.shape[0], np.inf, np.float32)
         np.minimum.at(nearest, rows, rival_distances)
         keep[start:stop] = distances[start:stop] < ratio * ratio * nearest
     return keep
 
 
-def edges_between_tracks(neighbors: np.ndarray, labels: np.ndarray, k: int,
-                          admits=None, singletons: bool = False) -> tuple:
+def find_edges_between_tracks(neighbors: np.ndarray, labels: np.ndarray, k: int,
+                              admits=None, singletons: bool = False) -> tuple:
     """(a, b) int64: the edges from each feature a to the first k of its k-NN list whose
     b lies in another track, both in tracks (with ``singletons``, one of them may be in
     none), and which ``admits(a, b)`` (a bool mask; e.g. the epipolar gate) keeps; the
@@ -116,3 +117,6 @@ def join_tracks(features: FeatureSet, labels: np.ndarray, a: np.ndarray, b: np.n
     return extend_tracks(labels, a, b, features.image_index, num_images=features.num_images,
                          gate=gate, max_hops=options.track_max_hops, new_tracks=False,
                          min_agreement=options.merging.min_agreement)
+
+
+__getattr__ = deprecated_aliases(globals())

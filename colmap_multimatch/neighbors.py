@@ -17,6 +17,7 @@ import faiss
 import numba
 import numpy as np
 
+from ._deprecation import deprecated_aliases
 from .features import UnitRows
 from .options import NeighborBackend, NeighborOptions
 
@@ -33,7 +34,7 @@ _WHOLE_MAX_BYTES = 1 << 29
 MAX_DISTINCTIVENESS = math.sqrt(2.0)
 
 
-def index_dtype(num_points: int) -> np.dtype:
+def choose_index_dtype(num_points: int) -> np.dtype:
     """dtype of a k-NN graph's indices over ``num_points`` descriptors: int32 for fewer than
     2^31 - 1 descriptors (every row and the -1 of a missing neighbor fit; about 260 000
     images of 8 000 features), else int64. Half the bytes of the lists, which QuickMatch
@@ -47,7 +48,7 @@ class NeighborGraph:
 
     Attributes
     ----------
-    indices : (N, k) int32 (int64 from 2^31 - 1 descriptors on, :func:`index_dtype`)
+    indices : (N, k) int32 (int64 from 2^31 - 1 descriptors on, :func:`choose_index_dtype`)
         Neighbors of each descriptor, nearest first, itself excluded; -1 where fewer exist.
     distances : (N, k) float32
         Euclidean distances to them (inf where the index is -1).
@@ -61,12 +62,12 @@ class NeighborGraph:
     distinctiveness: np.ndarray
 
 
-#: Pairs per block of :func:`pair_distances` on float rows (two float32 blocks of SIFT rows:
+#: Pairs per block of :func:`compute_pair_distances` on float rows (two float32 blocks of SIFT rows:
 #: 256 MiB).
 _PAIR_ROWS = 1 << 18
 
 
-def pair_distances(descriptors, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def compute_pair_distances(descriptors, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(M,) float32 squared distances between the unit descriptor rows a[i] and b[i].
 
     ``descriptors`` is a :class:`~colmap_multimatch.features.UnitRows` (rows as stored,
@@ -89,7 +90,7 @@ def pair_distances(descriptors, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def unit_distance2(raw, norms, x, other, other_norms, y):
+def compute_unit_distance2(raw, norms, x, other, other_norms, y):
     """|u - v|^2 of the unit rows u = raw[x] / norms[x] and v = other[y] / other_norms[y]
     (a norm of 1 for an all-zero row, as :class:`UnitRows` divides): the dot product and
     squared norms summed from the rows as stored, exactly in int64 for integer rows (float64
@@ -108,13 +109,13 @@ def unit_distance2(raw, norms, x, other, other_norms, y):
 
 @numba.njit(cache=True, parallel=True)
 def _stored_pair_distances(raw, norms, a, b, out):
-    """:func:`unit_distance2` of the rows a[i] and b[i], for each i."""
+    """:func:`compute_unit_distance2` of the rows a[i] and b[i], for each i."""
     for i in numba.prange(a.shape[0]):
-        out[i] = unit_distance2(raw, norms, a[i], raw, norms, b[i])
+        out[i] = compute_unit_distance2(raw, norms, a[i], raw, norms, b[i])
 
 
 @contextlib.contextmanager
-def thread_limit(num_threads: int):
+def limit_threads(num_threads: int):
     """Every thread pool the matcher computes on at ``num_threads`` inside (-1: as they are):
     numba's (its kernels, and the IVF join's pool, which takes as many threads), faiss's
     OpenMP and numpy's BLAS (threadpoolctl); each restored on leaving, for the caller's
@@ -143,7 +144,8 @@ def _search(index, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndar
     return distances, indices.astype(np.int64)
 
 
-def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions | None = None,
+def build_knn_graph(descriptors: np.ndarray, offsets: np.ndarray,
+                    options: NeighborOptions | None = None,
               *, seed: int = 0, progress=None, client=None) -> NeighborGraph:
     """Build the k-NN graph and the distinctiveness of every descriptor.
 
@@ -173,7 +175,7 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     num_points, dim = descriptors.shape
     k = options.num_neighbors
     if num_points == 0:
-        return NeighborGraph(np.zeros((0, k), index_dtype(0)), np.zeros((0, k), np.float32),
+        return NeighborGraph(np.zeros((0, k), choose_index_dtype(0)), np.zeros((0, k), np.float32),
                              np.zeros(0, np.float32))
 
     backend = options.backend
@@ -181,8 +183,8 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
         backend = (NeighborBackend.EXACT if num_points <= options.exact_max_features
                    else NeighborBackend.IVF)
     if backend == NeighborBackend.IVF:
-        return ivf_graph(descriptors, offsets, options, seed=seed, progress=progress,
-                          client=client)
+        return build_ivf_graph(descriptors, offsets, options, seed=seed, progress=progress,
+                               client=client)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)  # faiss takes it whole
 
     # Exact: distinctiveness image by image (each search is 1/I of the global one).
@@ -217,7 +219,8 @@ def knn_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     keep_last = ~is_self.any(axis=1)
     drop = is_self.copy()
     drop[keep_last, -1] = True
-    kept_idx = indices[~drop].reshape(num_points, k_search - 1).astype(index_dtype(num_points))
+    kept_idx = indices[~drop].reshape(num_points,
+                                      k_search - 1).astype(choose_index_dtype(num_points))
     kept_dist = distances[~drop].reshape(num_points, k_search - 1)
     if kept_idx.shape[1] < k:
         pad = k - kept_idx.shape[1]
@@ -407,7 +410,7 @@ def group_neighbors(block: np.ndarray, member_ids: np.ndarray, image_of: np.ndar
 
     Returns
     -------
-    indices (Q, k) int32 (:func:`index_dtype` of the largest member row + 1),
+    indices (Q, k) int32 (:func:`choose_index_dtype` of the largest member row + 1),
     distances (Q, k) float32, distinctiveness (Q,) float32
         For the queries in the order of ``cell_queries``; neighbors as collection rows;
         inf where no neighbor (or no same-image descriptor) is listed.
@@ -428,7 +431,7 @@ def group_neighbors(block: np.ndarray, member_ids: np.ndarray, image_of: np.ndar
         scale = np.ones(block.shape[0], np.float32)
     num_queries = int(query_start[-1])
     indices = np.full((num_queries, k), -1,
-                      index_dtype(int(member_ids.max()) + 1 if member_ids.size else 0))
+                      choose_index_dtype(int(member_ids.max()) + 1 if member_ids.size else 0))
     distances = np.full((num_queries, k), np.inf, np.float32)
     distinctiveness = np.full(num_queries, np.inf, np.float32)
     kernel = _cells_neighbors_serial if serial else _cells_neighbors
@@ -630,7 +633,7 @@ class InvertedLists:
         return self.list_start.size - 1
 
 
-def inverted_lists(cells: np.ndarray, num_lists: int) -> InvertedLists:
+def build_inverted_lists(cells: np.ndarray, num_lists: int) -> InvertedLists:
     """The :class:`InvertedLists` of the (N, m) nearest ``cells`` of every row."""
     num_points, assignments = cells.shape
     listed_cells = cells.ravel()
@@ -650,7 +653,7 @@ def inverted_lists(cells: np.ndarray, num_lists: int) -> InvertedLists:
 GROUP_GRAM_ENTRIES = 16_000_000
 
 
-def cell_groups(lists: InvertedLists) -> list[tuple[int, int]]:
+def group_cells(lists: InvertedLists) -> list[tuple[int, int]]:
     """Consecutive cells [first, last) in groups of at most GROUP_GRAM_ENTRIES distances
     (a cell larger than that alone): one partition of the join each."""
     sizes_q = np.diff(lists.query_start)
@@ -712,16 +715,16 @@ class GroupArguments:
 def join_cells(rows: JoinRows, lists: InvertedLists, image_of: np.ndarray, k: int,
                num_images: int, *, progress=None, client=None) -> tuple:
     """(indices, distances, distinctiveness) of every row: each group of cells
-    (:func:`cell_groups`) joined by :func:`group_neighbors`, a group per thread of a pool
+    (:func:`group_cells`) joined by :func:`group_neighbors`, a group per thread of a pool
     (:func:`join_threads`) or as Dask tasks on ``client``, with the same result; -1 where
     fewer than k neighbors were found, inf distinctiveness where no row of its own image."""
     from .cluster import map_tasks
 
     num_points = image_of.size
-    indices = np.full((num_points, k), -1, index_dtype(num_points))
+    indices = np.full((num_points, k), -1, choose_index_dtype(num_points))
     distances = np.full((num_points, k), np.inf, np.float32)
     distinctiveness = np.full(num_points, np.inf, np.float32)
-    groups = cell_groups(lists)
+    groups = group_cells(lists)
     arguments = GroupArguments(rows, lists, image_of, k)
     reported = 0
     threads = join_threads(client, len(groups))
@@ -763,8 +766,8 @@ def fill_distinctiveness(descriptors, offsets: np.ndarray, image_of: np.ndarray,
     np.minimum(distinctiveness, MAX_DISTINCTIVENESS, out=distinctiveness)
 
 
-def ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
-              seed: int, progress=None, client=None) -> NeighborGraph:
+def build_ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOptions, *,
+                    seed: int, progress=None, client=None) -> NeighborGraph:
     """Approximate k-NN graph by an inverted-file self-join.
 
     A k-means quantiser (faiss) splits the space into cells; every descriptor is listed in
@@ -775,7 +778,7 @@ def ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     same distance matrices (nearest listed descriptor of the same image); where none is
     listed, it is searched exactly in the image.
 
-        rows -> train_quantiser -> assign_rows -> inverted_lists -> join_cells
+        rows -> train_quantiser -> assign_rows -> build_inverted_lists -> join_cells
              -> add_reverse_edges (ivf_reverse_edges) -> fill_distinctiveness
     """
     num_points = descriptors.shape[0]
@@ -786,7 +789,7 @@ def ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: NeighborOpt
     centroids = train_quantiser(descriptors, num_lists, seed)
     cells = assign_rows(descriptors, centroids, min(options.ivf_assignments, num_lists),
                         progress=progress, client=client)
-    lists = inverted_lists(cells, num_lists)
+    lists = build_inverted_lists(cells, num_lists)
     del cells
     image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)).astype(np.int64)
     indices, distances, distinctiveness = join_cells(
@@ -914,3 +917,6 @@ def scan_neighbors(graph_indices, graph_distances, image_index, feature, first, 
         elif second_d[image] == np.inf:
             second_d[image] = graph_distances[feature, t]
     return count, last
+
+
+__getattr__ = deprecated_aliases(globals())

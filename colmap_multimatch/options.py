@@ -14,6 +14,8 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
+from ._deprecation import deprecated_aliases
+
 
 class Method(str, enum.Enum):
     """Multi-image matching method."""
@@ -619,7 +621,7 @@ def coerce(current, value):
     return type(current)(value)
 
 
-def preset_conflicts(game: GameOptions, explicit: set[str]) -> None:
+def check_preset_conflicts(game: GameOptions, explicit: set[str]) -> None:
     """ValueError if explicitly set Game fields are ones ``preset=paper`` fixes: the preset
     would silently replace them."""
     if game.preset != GamePreset.PAPER:
@@ -655,5 +657,8 @@ def options_from_dict(method: str, values: dict) -> MultiMatchOptions:
         if section == "Game":
             explicit_game.add(name)
     options.check()
-    preset_conflicts(options.game, explicit_game)
+    check_preset_conflicts(options.game, explicit_game)
     return options
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -36,7 +36,7 @@ from . import _signals, game, geometry
 from .features import FeatureSet
 from .guided import extend_tracks_by_guided_matching
 from .merging import join_tracks, merge_tracks
-from .neighbors import NeighborGraph, knn_graph
+from .neighbors import NeighborGraph, build_knn_graph
 from .options import Method, MultiMatchOptions
 from .quickmatch import quickmatch
 from .tracks import (
@@ -45,8 +45,8 @@ from .tracks import (
     drop_short_tracks,
     drop_twin_duplicates,
     feature_pairs_to_pair_matches,
-    strongest_pairs,
-    track_feature_pairs,
+    list_track_feature_pairs,
+    select_strongest_pairs,
 )
 
 logger = logging.getLogger(__name__)
@@ -110,7 +110,7 @@ class Run:
 
 
 def build_neighbor_graph(run: Run) -> None:
-    """``run.graph``: the k-NN graph of all descriptors (:func:`~.neighbors.knn_graph`).
+    """``run.graph``: the k-NN graph of all descriptors (:func:`~.neighbors.build_knn_graph`).
     Where no later stage needs the descriptors (QuickMatch without the k-NN lists after the
     tracks), they are freed: the bulk of the features' memory."""
     from tqdm.auto import tqdm
@@ -124,8 +124,8 @@ def build_neighbor_graph(run: Run) -> None:
                 run.progress(n)
             _signals.checkpoint()
 
-        run.graph = knn_graph(features.descriptors, features.offsets, options.neighbors,
-                              seed=options.random_seed, progress=progress, client=run.client)
+        run.graph = build_knn_graph(features.descriptors, features.offsets, options.neighbors,
+                                    seed=options.random_seed, progress=progress, client=run.client)
     if options.method == Method.QUICKMATCH and not run.keeps_neighbor_lists:
         run.features = dataclasses.replace(features, descriptors=np.zeros(
             (0, features.descriptors.shape[1]), np.float32))
@@ -164,11 +164,11 @@ def make_tracks(run: Run) -> None:
             members, features.image_index, features.num_images, features.normalized_coords,
             features.scales_normalized, game_options, seed=options.random_seed)
         if game_options.merge_overlapping:
-            labels = game.merged_labels(members[survives], strength[survives],
-                                        features.image_index, features.num_images, gate=gate)
+            labels = game.merge_labels(members[survives], strength[survives],
+                                       features.image_index, features.num_images, gate=gate)
         else:
-            labels = game.disjoint_labels(members[survives], strength[survives],
-                                          features.num_features, min_length=2)
+            labels = game.make_disjoint_labels(members[survives], strength[survives],
+                                               features.num_features, min_length=2)
     else:  # pragma: no cover - check() rejects other values
         raise ValueError(f"unknown method {options.method!r}")
     run.labels = drop_short_tracks(labels, options.min_track_length)
@@ -186,7 +186,7 @@ def complete_tracks(run: Run) -> None:
     if run.gate is None:
         return
     features, options, labels = run.features, run.options, run.labels
-    first, second = track_feature_pairs(labels, features.image_index)
+    first, second = list_track_feature_pairs(labels, features.image_index)
     gate = geometry.complete_view_graph(run.gate, first, second, features.image_index,
                                         options.geometry, min_num_inliers=run.min_num_inliers,
                                         num_threads=options.num_threads, client=run.client)
@@ -292,17 +292,17 @@ def select_pair_matches(run: Run) -> None:
     (within their pair's geometry, with the gate), image pairs with at least
     ``min_num_inliers`` of them (1 without the gate), then each image's
     ``max_pairs_per_image`` strongest pairs and a maximum spanning forest
-    (:func:`~.tracks.strongest_pairs`)."""
+    (:func:`~.tracks.select_strongest_pairs`)."""
     features = run.features
-    first, second = track_feature_pairs(run.labels, features.image_index)
+    first, second = list_track_feature_pairs(run.labels, features.image_index)
     if run.gate is not None:
         admitted = run.gate.admits(first, second, features.image_index)
         first, second = first[admitted], second[admitted]
     pair_matches = feature_pairs_to_pair_matches(
         first, second, features.image_index, features.keypoint_index,
         min_matches=1 if run.gate is None else run.min_num_inliers)
-    run.pair_matches = strongest_pairs(pair_matches, features.num_images,
-                                       run.options.max_pairs_per_image)
+    run.pair_matches = select_strongest_pairs(pair_matches, features.num_images,
+                                              run.options.max_pairs_per_image)
 
 
 Stage = Callable[[Run], None]

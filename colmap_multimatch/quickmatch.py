@@ -27,10 +27,11 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .geometry import EpipolarGate, epipolar_error
+from ._deprecation import deprecated_aliases
+from .geometry import EpipolarGate, measure_epipolar_error
 from .neighbors import NeighborGraph
 from .options import QuickMatchOptions
-from .union_find import gate_arrays, track_labels, union_edges, view_graph_reach
+from .union_find import compute_view_graph_reach, label_tracks, union_edges, unpack_gate_arrays
 
 #: Floor of the kernel bandwidth, so that zero distinctiveness does not divide by zero.
 _MIN_BANDWIDTH = 1e-6
@@ -75,7 +76,7 @@ def _add_kernel_sums(indices, kernels, amplification, begin, out):
         out[i] += total
 
 
-def density(graph: NeighborGraph, *, rho_den: float = 0.25) -> np.ndarray:
+def estimate_density(graph: NeighborGraph, *, rho_den: float = 0.25) -> np.ndarray:
     """Kernel density at every descriptor (Eq. 3-4), on the k-NN graph.
 
     Parameters
@@ -105,7 +106,7 @@ def density(graph: NeighborGraph, *, rho_den: float = 0.25) -> np.ndarray:
     return out
 
 
-def density_rank(values: np.ndarray) -> np.ndarray:
+def rank_by_density(values: np.ndarray) -> np.ndarray:
     """Strict total order of densities, ties broken by index: (N,) int64 ranks."""
     order = np.lexsort((np.arange(values.shape[0]), values))
     rank = np.empty(values.shape[0], dtype=np.int64)
@@ -156,16 +157,16 @@ def _gated_parents(indices, distances, image_index, rank, points, num_images, ke
             ia, ib = image_index[a], image_index[b]
             if ia == ib or rank[b] <= rank[a]:
                 continue
-            if epipolar_error(points, keys, fundamentals, num_images, a, b, ia,
-                              ib) > max_error:  # no geometry (-1): kept, as gate_neighbors
+            if measure_epipolar_error(points, keys, fundamentals, num_images, a, b, ia,
+                                      ib) > max_error:  # no geometry (-1): kept, as gate_neighbors
                 continue
             parent[a] = b
             parent_distance[a] = distances[a, t]
             break
 
 
-def gated_tree(graph: NeighborGraph, image_index: np.ndarray, rank: np.ndarray,
-               gate: EpipolarGate) -> tuple[np.ndarray, np.ndarray]:
+def build_gated_tree(graph: NeighborGraph, image_index: np.ndarray, rank: np.ndarray,
+                     gate: EpipolarGate) -> tuple[np.ndarray, np.ndarray]:
     """:func:`build_tree` on the k-NN lists within the epipolar gate
     (:func:`~colmap_multimatch.geometry.gate_neighbors`, neighbors between images without
     a geometry kept): the parent is the nearest neighbor of higher density in another image
@@ -189,7 +190,7 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
     """Break the tree into clusters under EC1 and EC2 (section 4.3), and with a ``gate``
     under EC3: no two features of the merged cluster break their images' epipolar geometry,
     and with ``max_hops`` >= 1 no two of its images without a geometry are more than
-    ``max_hops`` image pairs with a geometry apart (:func:`view_graph_reach`).
+    ``max_hops`` image pairs with a geometry apart (:func:`compute_view_graph_reach`).
 
     ``extra_edges`` (a, b), optional, are merged after the tree's edges, in their order,
     under EC2 and EC3 but not EC1 (they carry no descriptor distance to test): the
@@ -220,10 +221,10 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
                               image_index.astype(np.int64),
                               distinctiveness.astype(np.float64),
                               float(rho_edge), int(max(num_images, 1)),
-                              *gate_arrays(gate, int(max(num_images, 1))),
-                              view_graph_reach(gate, max_hops),
+                              *unpack_gate_arrays(gate, int(max(num_images, 1))),
+                              compute_view_graph_reach(gate, max_hops),
                               np.full(num_points, -1, np.int64), 1, 1.0)
-    return track_labels(roots, size)
+    return label_tracks(roots, size)
 
 
 def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int,
@@ -239,7 +240,7 @@ def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int
     Parameters
     ----------
     graph : NeighborGraph
-        From :func:`colmap_multimatch.neighbors.knn_graph`.
+        From :func:`colmap_multimatch.neighbors.build_knn_graph`.
     image_index : (N,) int
         Image of every feature.
     num_images : int
@@ -266,14 +267,17 @@ def quickmatch(graph: NeighborGraph, image_index: np.ndarray, *, num_images: int
     options.check()
     rho_den, rho_edge = options.rho_den, options.rho_edge
     image_index = np.asarray(image_index)
-    rank = density_rank(density(graph, rho_den=rho_den))
+    rank = rank_by_density(estimate_density(graph, rho_den=rho_den))
     if gate is None:
         parent, parent_distance = build_tree(graph, image_index, rank)
     else:  # build_tree on gate_neighbors' lists, without making them (N x k less memory)
-        parent, parent_distance = gated_tree(graph, image_index, rank, gate)
+        parent, parent_distance = build_gated_tree(graph, image_index, rank, gate)
     extra = None
     if gate is not None and options.complete_tracks:
         extra = gate.verified_matches(image_index)
     return break_tree(parent, parent_distance, image_index, graph.distinctiveness,
                       rho_edge=rho_edge, num_images=num_images, gate=gate, extra_edges=extra,
                       max_hops=options.max_hops)
+
+
+__getattr__ = deprecated_aliases(globals())

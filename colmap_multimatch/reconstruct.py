@@ -17,6 +17,7 @@ from pathlib import Path
 import pycolmap
 
 from . import database as db
+from ._deprecation import deprecated_aliases
 from .background import run_with_progress
 from .matcher import MatchSummary, match_database
 from .options import ExtractionOptions, MultiMatchOptions
@@ -92,7 +93,7 @@ def extract_features(image_path: Path, database_path: Path,
                                               extraction_options=options,
                                               device=pycolmap.Device.cpu),
             total=len(names), desc="feature extraction", unit="images", progress=progress)
-        unreadable = sorted(set(names) - set(db.image_names(staged)))
+        unreadable = sorted(set(names) - set(db.read_image_names(staged)))
         if unreadable:
             raise ValueError(_unreadable_message(image_path, names, unreadable,
                                                  extraction.camera_mode
@@ -179,9 +180,9 @@ def ensure_features(lock: db.RunLock, image_path: Path, names: list[str], databa
     matches' gone) and why the features were made again (None: reused)."""
     from . import workspace as ws
 
-    records = ws.image_records(image_path, names, state.get("features", {}).get("images"))
+    records = ws.record_images(image_path, names, state.get("features", {}).get("images"))
     existed = database_path.exists()
-    why = ("--redo" if redo else ws.features_stale(state, records, extraction.todict())
+    why = ("--redo" if redo else ws.explain_stale_features(state, records, extraction.todict())
            if existed else f"no {database_path.name} in the workspace")
     if why is None:
         return state, None
@@ -196,7 +197,7 @@ def ensure_features(lock: db.RunLock, image_path: Path, names: list[str], databa
     return state, why
 
 
-def matcher_record(options: MultiMatchOptions, verification_options) -> dict:
+def record_matcher(options: MultiMatchOptions, verification_options) -> dict:
     """The options that make the matches, as the workspace records them (effective ones:
     presets applied; what does not change the matches left out)."""
     matcher = options.effective().todict()
@@ -231,7 +232,7 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
     """
     from . import __version__
     from . import workspace as ws
-    from .evaluate import best_model_auc
+    from .evaluate import compute_best_model_auc
     from .mapping import Mapper, map_database
 
     mapper = Mapper(mapper)
@@ -243,7 +244,7 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
     image_path, workspace = Path(image_path), Path(workspace_path)
     names = list_images(image_path)
     truth = load_ground_truth(ground_truth, names) if ground_truth is not None else None
-    record = matcher_record(options, verification_options)
+    record = record_matcher(options, verification_options)
     with ws.open_workspace(workspace) as lock:
         database_path = workspace / "database.db"
         sparse = workspace / "sparse"
@@ -269,8 +270,8 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
         report.timings["extraction"] = time.perf_counter() - start
 
         start = time.perf_counter()
-        why = "--redo" if redo else ws.matches_stale(state, record)
-        if why is None and db.existing_matches(database_path)[1] > 0:
+        why = "--redo" if redo else ws.explain_stale_matches(state, record)
+        if why is None and db.count_existing_matches(database_path)[1] > 0:
             report.reused.append("matches")
             report.match = state["matches"].get("summary", {})
         else:
@@ -306,7 +307,7 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
                 f"{report.match.get('num_verified_pairs', '?')} verified image pairs; the "
                 f"previous model, if any, is kept in {str(sparse)!r}")
         if truth is not None:
-            report.auc = best_model_auc(list(reconstructions.values()), truth)
+            report.auc = compute_best_model_auc(list(reconstructions.values()), truth)
         logger.info("stage: swap")
         ws.swap_in(staging, sparse)
         ws.write_json_atomically(workspace / "report.json", vars(report),
@@ -317,3 +318,6 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
 
 class NoModelError(RuntimeError):
     """No model was reconstructed; the workspace keeps its previous one."""
+
+
+__getattr__ = deprecated_aliases(globals())

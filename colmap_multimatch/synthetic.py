@@ -18,8 +18,9 @@ with relief), so that each 3D point is seen by a handful of neighboring images (
 
 The ground truth goes beside the database: ``gt_colmap/`` (a COLMAP text model with every
 image's pose, readable by ``pycolmap.Reconstruction``) and ``ground_truth.npz`` (for every
-image id, the 3D point id of each keypoint row, -1 for clutter). :func:`match_precision_recall`
-scores written matches against it. ``scripts/synthetic_collection.py`` is the command.
+image id, the 3D point id of each keypoint row, -1 for clutter).
+:func:`measure_match_precision_recall` scores written matches against it.
+``scripts/synthetic_collection.py`` is the command.
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ._deprecation import deprecated_aliases
 
 WIDTH, HEIGHT, FOCAL = 1024, 768, 800.0
 
@@ -185,9 +188,9 @@ def load_point_ids(folder: str | Path) -> dict[int, np.ndarray]:
     return {int(i): data[f"image_{int(i)}"] for i in data["image_ids"]}
 
 
-def match_precision_recall(point_ids: dict[int, np.ndarray],
-                           pair_matches: dict[tuple[int, int], np.ndarray]
-                           ) -> tuple[float, float, int]:
+def measure_match_precision_recall(point_ids: dict[int, np.ndarray],
+                                   pair_matches: dict[tuple[int, int], np.ndarray]
+                                   ) -> tuple[float, float, int]:
     """Precision and recall of pairwise matches ``{(image_id1, image_id2): (M, 2) keypoint
     indices}`` against the ground truth, and the number of matches. Recall counts the true
     correspondences of every image pair that shares a 3D point."""
@@ -208,8 +211,8 @@ def match_precision_recall(point_ids: dict[int, np.ndarray],
     return precision, recall, total
 
 
-def pair_recall(point_ids: dict[int, np.ndarray], pairs, min_shared: int = 15
-                ) -> tuple[float, int]:
+def measure_pair_recall(point_ids: dict[int, np.ndarray], pairs, min_shared: int = 15
+                        ) -> tuple[float, int]:
     """Share of the image pairs that see at least ``min_shared`` common 3D points (COLMAP's
     default minimum of inliers) found among ``pairs`` (``(image_id1, image_id2)``, either
     order: e.g. the verified pairs); and how many such true pairs there are."""
@@ -229,3 +232,6 @@ def pair_recall(point_ids: dict[int, np.ndarray], pairs, min_shared: int = 15
     true = {(ids[a], ids[b]) for a, b in zip(shared.row[keep], shared.col[keep])}
     found = {(min(a, b), max(a, b)) for a, b in pairs}
     return (len(true & found) / len(true) if true else 0.0), len(true)
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._deprecation import deprecated_aliases
+
 
 @dataclass(frozen=True)
 class PairMatches:
@@ -79,7 +81,7 @@ def check_tracks(labels: np.ndarray, image_index: np.ndarray) -> None:
         raise ValueError("a track holds two features of one image")
 
 
-def track_lengths(labels: np.ndarray) -> np.ndarray:
+def count_track_lengths(labels: np.ndarray) -> np.ndarray:
     """(T,) int64: number of features in each track 0..T-1."""
     labels = np.asarray(labels)
     if labels.size == 0 or labels.max() < 0:
@@ -87,9 +89,9 @@ def track_lengths(labels: np.ndarray) -> np.ndarray:
     return np.bincount(labels[labels >= 0], minlength=int(labels.max()) + 1).astype(np.int64)
 
 
-def length_histogram(labels: np.ndarray) -> dict[int, int]:
+def histogram_track_lengths(labels: np.ndarray) -> dict[int, int]:
     """{track length: number of tracks}, for lengths >= 2."""
-    lengths = track_lengths(labels)
+    lengths = count_track_lengths(labels)
     values, counts = np.unique(lengths[lengths >= 2], return_counts=True)
     return {int(v): int(c) for v, c in zip(values, counts)}
 
@@ -97,7 +99,7 @@ def length_histogram(labels: np.ndarray) -> dict[int, int]:
 def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
     """Labels with tracks shorter than ``min_length`` removed and the rest renumbered."""
     labels = np.asarray(labels)
-    lengths = track_lengths(labels)
+    lengths = count_track_lengths(labels)
     keep = lengths >= max(min_length, 2)
     new_label = np.full(lengths.shape[0], -1, np.int64)
     new_label[keep] = np.arange(int(keep.sum()))
@@ -107,7 +109,7 @@ def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
     return out
 
 
-def twin_groups(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def group_twins(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Features at one keypoint: the same image and the same x and y (SIFT gives a keypoint
     one descriptor per dominant orientation; a third of the shared scenes' features are such
     twins). A keypoint of scale 0 is a placeholder (features given without keypoints:
@@ -132,7 +134,7 @@ def twin_groups(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndar
 
 def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index: np.ndarray,
                          min_length: int = 2) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
-    """One observation per keypoint: where the twins of one keypoint (:func:`twin_groups`)
+    """One observation per keypoint: where the twins of one keypoint (:func:`group_twins`)
     lie in different tracks, they observe one 3D point there, which the mapper would
     otherwise triangulate once per track from the same pixels. The twin of the longest
     of those tracks (ties: the lowest label) stays; the others leave their tracks, and
@@ -143,11 +145,11 @@ def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index:
     point; for the caller to join under EC2 and EC3, so that only the duplicated
     observation goes)."""
     labels = np.asarray(labels, np.int64)
-    members, starts = twin_groups(keypoints, image_index)
+    members, starts = group_twins(keypoints, image_index)
     if members.size == 0:
         return drop_short_tracks(labels, min_length), (np.zeros(0, np.int64),
                                                        np.zeros(0, np.int64))
-    lengths = track_lengths(labels)
+    lengths = count_track_lengths(labels)
     member_labels = labels[members]
     tracked = member_labels >= 0
     group = np.repeat(np.arange(starts.size - 1), np.diff(starts))
@@ -173,8 +175,8 @@ def drop_twin_duplicates(labels: np.ndarray, keypoints: np.ndarray, image_index:
     return drop_short_tracks(out, min_length), (a, b)
 
 
-def track_feature_pairs(labels: np.ndarray, image_index: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def list_track_feature_pairs(labels: np.ndarray, image_index: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
     """Every pair of features inside a track, as feature indices.
 
     Returns
@@ -223,7 +225,7 @@ def tracks_to_pair_matches(labels: np.ndarray, image_index: np.ndarray,
     """
     if check:
         check_tracks(labels, image_index)
-    return feature_pairs_to_pair_matches(*track_feature_pairs(labels, image_index),
+    return feature_pairs_to_pair_matches(*list_track_feature_pairs(labels, image_index),
                                          image_index, keypoint_index)
 
 
@@ -263,8 +265,8 @@ def feature_pairs_to_pair_matches(first: np.ndarray, second: np.ndarray,
     return pair_matches
 
 
-def top_pairs_per_image(image1: np.ndarray, image2: np.ndarray, weight: np.ndarray,
-                        max_pairs: int) -> np.ndarray:
+def select_top_pairs_per_image(image1: np.ndarray, image2: np.ndarray, weight: np.ndarray,
+                               max_pairs: int) -> np.ndarray:
     """Sorted rows of the image pairs (image1[r], image2[r]) among the ``max_pairs``
     heaviest of either of their images (ties: the lower row).
 
@@ -280,8 +282,8 @@ def top_pairs_per_image(image1: np.ndarray, image2: np.ndarray, weight: np.ndarr
     return np.unique(both[order][rank < max_pairs])
 
 
-def strongest_pairs(pair_matches: PairMatches, num_images: int, max_pairs: int
-                    ) -> PairMatches:
+def select_strongest_pairs(pair_matches: PairMatches, num_images: int, max_pairs: int
+                           ) -> PairMatches:
     """The image pairs each image keeps: its ``max_pairs`` with the most matches (ties: the
     lower pair), and the pairs of a maximum spanning forest of the image graph weighted by
     matches, so that every connected set of images stays connected; all pairs with
@@ -302,8 +304,8 @@ def strongest_pairs(pair_matches: PairMatches, num_images: int, max_pairs: int
     from scipy.sparse.csgraph import minimum_spanning_tree
 
     keep = np.zeros(num_pairs, bool)
-    keep[top_pairs_per_image(pair_matches.image_pairs[:, 0], pair_matches.image_pairs[:, 1],
-                             count, max_pairs)] = True
+    keep[select_top_pairs_per_image(pair_matches.image_pairs[:, 0], pair_matches.image_pairs[:, 1],
+                                    count, max_pairs)] = True
     # Heaviest pairs first: weight count.max() + 1 - count > 0 (a zero weight is no edge).
     weight = (count.max() + 1 - count).astype(np.float64)
     forest = minimum_spanning_tree(coo_matrix(
@@ -316,7 +318,7 @@ def strongest_pairs(pair_matches: PairMatches, num_images: int, max_pairs: int
     return pair_matches if keep.all() else pair_matches.subset(keep)
 
 
-def match_components(first: np.ndarray, second: np.ndarray, num_features: int) -> np.ndarray:
+def label_match_components(first: np.ndarray, second: np.ndarray, num_features: int) -> np.ndarray:
     """Connected components of a match graph over features: (N,) labels 0..T-1 in order of
     each component's smallest feature, -1 for features in no match."""
     from scipy.sparse import coo_matrix
@@ -334,7 +336,7 @@ def match_components(first: np.ndarray, second: np.ndarray, num_features: int) -
     return labels
 
 
-def written_tracks(pair_matches: PairMatches, offsets: np.ndarray) -> np.ndarray:
+def recover_written_tracks(pair_matches: PairMatches, offsets: np.ndarray) -> np.ndarray:
     """Track labels as the database will hold them: connected components of the written
     matches (features row ``offsets[i] + keypoint`` of image i), -1 for unmatched features.
 
@@ -348,7 +350,7 @@ def written_tracks(pair_matches: PairMatches, offsets: np.ndarray) -> np.ndarray
              + pair_matches.matches[:, 0].astype(np.int64))
     second = (np.repeat(offsets[pair_matches.image_pairs[:, 1]], counts)
               + pair_matches.matches[:, 1].astype(np.int64))
-    return match_components(first, second, int(offsets[-1]))
+    return label_match_components(first, second, int(offsets[-1]))
 
 
 # ------------------------------------------------------- tracks from the game's multi-features
@@ -371,8 +373,8 @@ def labels_to_members(labels: np.ndarray) -> np.ndarray:
     return members
 
 
-def disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int,
-                    min_length: int = 2) -> np.ndarray:
+def make_disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int,
+                         min_length: int = 2) -> np.ndarray:
     """Labels from possibly overlapping multi-features: a feature stays in the strongest one.
 
     Multi-features are taken strongest first (ties: lower row); each keeps the features no
@@ -391,8 +393,8 @@ def disjoint_labels(members: np.ndarray, strength: np.ndarray, num_features: int
     return labels
 
 
-def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.ndarray,
-                  num_images: int, gate=None) -> np.ndarray:
+def merge_labels(members: np.ndarray, strength: np.ndarray, image_index: np.ndarray,
+                 num_images: int, gate=None) -> np.ndarray:
     """Labels from possibly overlapping multi-features: overlapping ones are joined.
 
     Multi-features are taken strongest first (ties: lower row); each joins the tracks of its
@@ -421,3 +423,6 @@ def merged_labels(members: np.ndarray, strength: np.ndarray, image_index: np.nda
     labels = np.full(num_features, -1, np.int64)
     _, labels[in_track] = np.unique(roots[in_track], return_inverse=True)
     return labels
+
+
+__getattr__ = deprecated_aliases(globals())

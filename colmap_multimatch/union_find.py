@@ -4,7 +4,7 @@ given order, two clusters joining only where their images are disjoint (EC2), an
 epipolar gate where every cross pair agrees with its two-view geometry (EC3) and their
 images are near in the view graph; with a descriptor bound, EC1 as well.
 
-    edges (in order) + clusters -> union_edges -> roots -> track_labels -> tracks
+    edges (in order) + clusters -> union_edges -> roots -> label_tracks -> tracks
 """
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .geometry import EpipolarGate, epipolar_error
+from ._deprecation import deprecated_aliases
+from .geometry import EpipolarGate, measure_epipolar_error
 
 
 @numba.njit(cache=True)
@@ -24,8 +25,8 @@ def find_root(root, x):
 
 
 @numba.njit(cache=True)
-def consistent_clusters(head_a, head_b, next_member, image_index, points, num_images, keys,
-                fundamentals, max_error, reach, min_agreement):
+def find_consistent_clusters(head_a, head_b, next_member, image_index, points, num_images, keys,
+                             fundamentals, max_error, reach, min_agreement):
     """EC3: every cross pair of the two clusters whose images have a geometry is within
     ``max_error`` px of its epipolar lines, and (with a (I, I) ``reach``) every other cross
     pair of images is near in the view graph. With ``min_agreement`` below 1, that share of
@@ -38,8 +39,8 @@ def consistent_clusters(head_a, head_b, next_member, image_index, points, num_im
     while m != -1:
         n = head_b
         while n != -1:
-            error = epipolar_error(points, keys, fundamentals, num_images, m, n,
-                                   image_index[m], image_index[n])
+            error = measure_epipolar_error(points, keys, fundamentals, num_images, m, n,
+                                           image_index[m], image_index[n])
             if error > max_error:
                 if strict:
                     return False
@@ -54,7 +55,7 @@ def consistent_clusters(head_a, head_b, next_member, image_index, points, num_im
 
 
 @numba.njit(cache=True)
-def clusters_of_labels(labels):
+def group_by_labels(labels):
     """Union-find state of the clusters ``labels`` (-1: a feature alone): root, size, and
     the members of each cluster as a linked list head[c] -> next_member[...] -> -1, tail[c]
     its last member."""
@@ -85,7 +86,7 @@ def union_edges(edge_order, child, parent, edge_length, image_index, distinctive
                 rho_edge, num_images, points, keys, fundamentals, max_error, reach,
                 initial_labels, min_larger_size, min_agreement):
     num_points = image_index.shape[0]
-    root, size, head, tail, next_member = clusters_of_labels(initial_labels)
+    root, size, head, tail, next_member = group_by_labels(initial_labels)
     min_distinctiveness = distinctiveness.astype(np.float64).copy()
     for x in range(num_points):
         r = root[x]
@@ -119,7 +120,8 @@ def union_edges(edge_order, child, parent, edge_length, image_index, distinctive
             m = next_member[m]
         if conflict:
             continue
-        if max_error >= 0.0 and not consistent_clusters(head[a], head[b], next_member, image_index,
+        if max_error >= 0.0 and not find_consistent_clusters(head[a], head[b], next_member,
+                                                             image_index,
                                                 points, num_images, keys, fundamentals,
                                                 max_error, reach, min_agreement):
             continue
@@ -134,7 +136,7 @@ def union_edges(edge_order, child, parent, edge_length, image_index, distinctive
     return labels, size
 
 
-def track_labels(roots: np.ndarray, size: np.ndarray) -> np.ndarray:
+def label_tracks(roots: np.ndarray, size: np.ndarray) -> np.ndarray:
     """Labels 0..T-1 of the clusters of two or more features, numbered in order of each
     track's first feature; -1 for features alone."""
     in_track = size[roots] >= 2
@@ -167,9 +169,9 @@ def extend_tracks(labels: np.ndarray, a: np.ndarray, b: np.ndarray, image_index:
     if image_index.shape[0] == 0:
         return labels.copy()
     roots, size = merge_edges(a, b, image_index, num_images=num_images, gate=gate,
-                              reach=view_graph_reach(gate, max_hops), initial_labels=labels,
+                              reach=compute_view_graph_reach(gate, max_hops), initial_labels=labels,
                               new_tracks=new_tracks, min_agreement=min_agreement)
-    return track_labels(roots, size)
+    return label_tracks(roots, size)
 
 
 #: No limit on how far apart in the view graph a track's images may be.
@@ -180,7 +182,7 @@ NO_REACH = np.zeros((0, 0), np.bool_)
 MAX_REACH_IMAGES = 20_000
 
 
-def view_graph_reach(gate: EpipolarGate | None, max_hops: int) -> np.ndarray:
+def compute_view_graph_reach(gate: EpipolarGate | None, max_hops: int) -> np.ndarray:
     """(I, I) bool: image pairs at most ``max_hops`` pairs with a geometry apart in the
     gate's view graph (an image reaches itself; an image without any geometry reaches
     every image); empty (no limit) without a gate, with ``max_hops`` 0, or past
@@ -212,7 +214,7 @@ def view_graph_reach(gate: EpipolarGate | None, max_hops: int) -> np.ndarray:
     return reach
 
 
-def gate_arrays(gate: EpipolarGate | None, num_images: int) -> tuple:
+def unpack_gate_arrays(gate: EpipolarGate | None, num_images: int) -> tuple:
     """The gate as the tree-breaking kernel's arguments (max_error -1: no gate)."""
     if gate is None:
         return np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 3, 3)), -1.0
@@ -228,7 +230,7 @@ def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, 
                 initial_labels=None, new_tracks: bool = True, min_agreement: float = 1.0
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Union-find over edges in the given order under EC2 (and EC3 with a ``gate``, the
-    ``reach`` of :func:`view_graph_reach`), without EC1: the tree breaking's merge rule for
+    ``reach`` of :func:`compute_view_graph_reach`), without EC1: the tree breaking's merge rule for
     edges that carry no descriptor distance (the game's overlapping multi-features, the
     guided matches of :func:`extend_tracks`), from the clusters ``initial_labels`` (none:
     every feature alone); with ``new_tracks`` False an edge of two features alone is skipped.
@@ -249,10 +251,13 @@ def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, 
         initial_labels = np.full(image_index.shape[0], -1, np.int64)
     return union_edges(edges, child, np.asarray(parent, np.int64), np.zeros(child.size),
                        np.asarray(image_index, np.int64), np.ones(image_index.shape[0]), 1.0,
-                       num_images, *gate_arrays(gate, num_images), reach,
+                       num_images, *unpack_gate_arrays(gate, num_images), reach,
                        np.asarray(initial_labels, np.int64), 1 if new_tracks else 2,
                        float(min_agreement))
 
 
 #: The numba kernels every run calls (compiled ahead, warmed by the tests).
 KERNELS = (union_edges,)
+
+
+__getattr__ = deprecated_aliases(globals())

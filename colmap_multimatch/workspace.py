@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 
 from . import _signals
+from ._deprecation import deprecated_aliases
 from .database import RunLock
 
 logger = logging.getLogger(__name__)
@@ -94,7 +95,7 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def image_records(image_path: Path, names: list[str], previous: dict | None = None) -> dict:
+def record_images(image_path: Path, names: list[str], previous: dict | None = None) -> dict:
     """{name: [size, mtime_ns, sha256]} of the images; a hash is taken again only where the
     size or modification time differ from ``previous`` (a replaced file changes them)."""
     previous = previous or {}
@@ -109,7 +110,7 @@ def image_records(image_path: Path, names: list[str], previous: dict | None = No
     return records
 
 
-def features_stale(state: dict, records: dict, extraction: dict) -> str | None:
+def explain_stale_features(state: dict, records: dict, extraction: dict) -> str | None:
     """Why the workspace's features cannot be reused (None if they can)."""
     recorded = state.get("features")
     if not recorded:
@@ -127,7 +128,7 @@ def features_stale(state: dict, records: dict, extraction: dict) -> str | None:
     return None
 
 
-def matches_stale(state: dict, matcher: dict) -> str | None:
+def explain_stale_matches(state: dict, matcher: dict) -> str | None:
     """Why the workspace's matches cannot be reused (None if they can)."""
     recorded = state.get("matches")
     if not recorded:
@@ -148,3 +149,6 @@ def _flat(options: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{key}"] = value
     return out
+
+
+__getattr__ = deprecated_aliases(globals())

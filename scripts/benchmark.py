@@ -28,20 +28,24 @@ import pycolmap
 
 from colmap_multimatch.benchmarking import (
     SCENES,
+    build_scene_vocab_tree,
+    compute_paired_ratio,
     extract,
-    first_runs_line,
+    format_first_runs,
     is_baseline,
     map_copy,
     match_copy,
-    output_file,
-    paired_ratio,
-    scene_vocab_tree,
-    stage_seconds,
-    timed_process,
-    vocabtree_num_images,
+    parse_output_file,
+    parse_stage_seconds,
+    parse_vocabtree_num_images,
+    time_process,
     warm_up,
 )
-from colmap_multimatch.evaluate import evaluate_matches, pose_auc, relative_pose_errors
+from colmap_multimatch.evaluate import (
+    compute_pose_auc,
+    evaluate_matches,
+    measure_relative_pose_errors,
+)
 
 
 def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, ground_truth,
@@ -60,7 +64,7 @@ def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, 
         for method in methods:
             database, seconds, peak_mib, stdout = match_copy(method, features, work / method,
                                                              options, vocab_tree)
-            stages = stage_seconds(stdout)
+            stages = parse_stage_seconds(stdout)
             runs[method].append({"database": database, "seconds": seconds, "peak": peak_mib,
                                  "stages": stages,
                                  "verification_share": (stages["verification"] / seconds
@@ -82,11 +86,11 @@ def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, 
                                              models=(models, seconds_mapping))
             else:
                 best = max(models.values(), key=lambda m: m.num_reg_images(), default=None)
-            errors = relative_pose_errors(best, ground_truth)
+            errors = measure_relative_pose_errors(best, ground_truth)
             mapping[mapper] = {"seconds": seconds_mapping,
                                "seconds_end_to_end": seconds_matching + seconds_mapping,
                                "registered": best.num_reg_images() if best else 0,
-                               "auc5": pose_auc(errors, (5,))[5]}
+                               "auc5": compute_pose_auc(errors, (5,))[5]}
         row["mapping"] = mapping
         shares = [run["verification_share"] for run in own]
         stages = {name: statistics.median(run["stages"][name] for run in own)
@@ -96,8 +100,8 @@ def run_scene(methods: list[str], features: Path, work: Path, image_path: Path, 
                    seconds_verification=stages.get("verification"), stage_seconds=stages,
                    verification_share=(statistics.median(shares) if None not in shares
                                        else None),
-                   time_ratio_to_first=paired_ratio([run["seconds"] for run in own],
-                                                    reference),
+                   time_ratio_to_first=compute_paired_ratio([run["seconds"] for run in own],
+                                                            reference),
                    peak_memory_mib=max(run["peak"] for run in own))
         rows.append(row)
     return rows
@@ -129,9 +133,9 @@ def main(argv=None) -> int:
                         help="shared scenes the default tree is trained on (never benchmarked)")
     parser.add_argument("--repeats", type=int, default=1,
                         help="runs of every matcher per scene, in turn; the table gives medians")
-    parser.add_argument("--output", type=output_file, default=None,
+    parser.add_argument("--output", type=parse_output_file, default=None,
                         help="write results as JSON here")
-    parser.add_argument("--markdown", type=output_file, default=None,
+    parser.add_argument("--markdown", type=parse_output_file, default=None,
                         help="write the results table as Markdown here (for the README)")
     args = parser.parse_args(argv)
     if not args.datasets.is_dir():
@@ -141,10 +145,10 @@ def main(argv=None) -> int:
     options = dict(item.split("=", 1) for item in args.option)
     results = []
     tree = args.vocab_tree
-    if tree is None and any(vocabtree_num_images(m) is not None for m in args.methods):
-        tree, info = scene_vocab_tree(args.datasets, args.cache_dir or args.work_dir,
-                                      args.vocab_tree_training, args.scenes,
-                                      peak_threshold=args.sift_peak_threshold)
+    if tree is None and any(parse_vocabtree_num_images(m) is not None for m in args.methods):
+        tree, info = build_scene_vocab_tree(args.datasets, args.cache_dir or args.work_dir,
+                                            args.vocab_tree_training, args.scenes,
+                                            peak_threshold=args.sift_peak_threshold)
         print(f"vocabulary tree: {info['num_visual_words']} words trained on "
               f"{', '.join(info['scenes'])} ({info['num_images']} images, "
               f"{info['num_descriptors']} descriptors) in {info['seconds']:.0f} s "
@@ -175,7 +179,7 @@ def main(argv=None) -> int:
                                            "first_runs": first_runs, "criteria": verdicts},
                                           indent=2))
     if args.markdown:
-        args.markdown.write_text(markdown_table(results, imports) + first_runs_line(first_runs))
+        args.markdown.write_text(markdown_table(results, imports) + format_first_runs(first_runs))
     return 0
 
 
@@ -205,7 +209,7 @@ def import_seconds(runs: int = 5) -> dict[str, float]:
     for name, statement in [("pycolmap", "import pycolmap"),
                             ("colmap_multimatch", "import colmap_multimatch"),
                             ("matcher", "from colmap_multimatch import match_database")]:
-        times = sorted(timed_process([sys.executable, "-c", statement])[0] for _ in range(runs))
+        times = sorted(time_process([sys.executable, "-c", statement])[0] for _ in range(runs))
         out[name] = times[runs // 2]
     return out
 
@@ -231,7 +235,7 @@ def criteria(results: list[dict], imports: dict[str, float]) -> list[str]:
                 continue
             auc, ref_auc = r["auc"]["5"], reference["auc"]["5"]
             margin = AUC_MARGIN.get(scene, -0.5)
-            ratio = paired_ratio(r["seconds_runs"], reference["seconds_runs"])
+            ratio = compute_paired_ratio(r["seconds_runs"], reference["seconds_runs"])
             share = r["verification_share"] or 0.0
             verified = r["verified_pairs"] / max(r["pairs_written"], 1)
             checks = {

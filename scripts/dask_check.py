@@ -24,12 +24,12 @@ from pathlib import Path
 
 from colmap_multimatch.benchmarking import (
     SCENES,
+    build_matcher_command,
     extract,
-    matcher_command,
-    output_file,
-    timed_process,
+    parse_output_file,
+    time_process,
 )
-from colmap_multimatch.benchmarking import matches_digest as digest
+from colmap_multimatch.benchmarking import digest_matches as digest
 
 RUNS = {"in-process": {}, "dask 1 worker": {"Dask.num_workers": 1},
         "dask 2 workers": {"Dask.num_workers": 2}}
@@ -43,7 +43,7 @@ def check(name: str, features: Path, work: Path, repeats: int, runs=tuple(RUNS))
         for _ in range(repeats):
             database = work / f"{name}.db"
             shutil.copy(features, database)
-            wall, _, _ = timed_process(matcher_command("quickmatch", database, options))
+            wall, _, _ = time_process(build_matcher_command("quickmatch", database, options))
             seconds.append(wall)
         row[run] = {"seconds": statistics.median(seconds), "digest": digest(database)}
         print(f"  {name}: {run} {row[run]['seconds']:.2f} s", flush=True)
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--runs", nargs="+", choices=list(RUNS), default=list(RUNS),
                         help="which of the runs (at least two to compare; default all)")
-    parser.add_argument("--output", type=output_file)
+    parser.add_argument("--output", type=parse_output_file)
     args = parser.parse_args(argv)
     inputs = []
     if args.datasets and args.datasets.is_dir():

@@ -36,17 +36,17 @@ import pycolmap  # noqa: E402
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.benchmarking import (  # noqa: E402
     SCENES,
-    cross_scene_pairs,
-    image_names,
+    build_mixed_collection,
+    build_scene_vocab_tree,
+    count_cross_scene_pairs,
     map_copy,
+    map_image_ids_to_names,
     match_copy,
-    mixed_collection,
-    output_file,
-    scene_vocab_tree,
-    vocabtree_num_images,
+    parse_output_file,
+    parse_vocabtree_num_images,
     warm_up,
 )
-from colmap_multimatch.evaluate import collection_scores  # noqa: E402
+from colmap_multimatch.evaluate import score_collection  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -69,8 +69,8 @@ def main(argv=None) -> int:
                         help="a scripts/benchmark.py JSON: the scenes' figures when alone")
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value, e.g. QuickMatch.max_hops=3")
-    parser.add_argument("--output", type=output_file, default=None)
-    parser.add_argument("--markdown", type=output_file, default=None,
+    parser.add_argument("--output", type=parse_output_file, default=None)
+    parser.add_argument("--markdown", type=parse_output_file, default=None,
                         help="the end-to-end table as Markdown (for the README)")
     args = parser.parse_args(argv)
     options = dict(item.split("=", 1) for item in args.option)
@@ -80,12 +80,13 @@ def main(argv=None) -> int:
     pycolmap.logging.minloglevel = 2
     args.work_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    features = mixed_collection(args.datasets, args.work_dir, args.scenes)
+    features = build_mixed_collection(args.datasets, args.work_dir, args.scenes)
     print(f"collection: {sum(1 for _ in (args.work_dir / 'images').rglob('*.*'))} images, "
           f"features ready in {time.perf_counter() - start:.0f} s", flush=True)
     tree, tree_info = args.vocab_tree, None
-    if tree is None and any(vocabtree_num_images(m) is not None for m in args.methods):
-        tree, tree_info = scene_vocab_tree(args.datasets, args.work_dir, args.vocab_tree_training,
+    if tree is None and any(parse_vocabtree_num_images(m) is not None for m in args.methods):
+        tree, tree_info = build_scene_vocab_tree(args.datasets, args.work_dir,
+                                                 args.vocab_tree_training,
                                         args.scenes, args.num_visual_words)
         print(f"vocabulary tree: {tree_info['num_visual_words']} words trained on "
               f"{', '.join(tree_info['scenes'])} ({tree_info['num_images']} images, "
@@ -103,13 +104,13 @@ def main(argv=None) -> int:
         folder = args.work_dir / method
         database, seconds, peak, _ = match_copy(method, features, folder, options, tree)
         _, inliers = cmdb.read_verified_matches(database)
-        cross = cross_scene_pairs(image_names(database), inliers)
+        cross = count_cross_scene_pairs(map_image_ids_to_names(database), inliers)
         print(f"{method}: matching {seconds:.1f} s (peak {peak:.0f} MiB), {len(inliers)} "
               f"verified pairs of which {cross} join two scenes", flush=True)
         for mapper in args.mappers:
             models, seconds_mapping, peak_mapping = map_copy(
                 database, args.work_dir / "images", folder / f"sparse_{mapper}", mapper)
-            scores = collection_scores(list(models.values()), truths)
+            scores = score_collection(list(models.values()), truths)
             row = {"method": method, "mapper": mapper, "seconds_matching": seconds,
                    "peak_mib": peak, "seconds_mapping": seconds_mapping,
                    "peak_mib_mapping": peak_mapping,

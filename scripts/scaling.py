@@ -38,20 +38,20 @@ import pycolmap  # noqa: E402
 
 from colmap_multimatch import database as cmdb  # noqa: E402
 from colmap_multimatch.benchmarking import (  # noqa: E402
-    cross_scene_pairs,
-    image_names,
+    count_cross_scene_pairs,
     is_baseline,
     map_copy,
+    map_image_ids_to_names,
     match_copy,
-    output_file,
-    vocabtree_num_images,
+    parse_output_file,
+    parse_vocabtree_num_images,
     warm_up,
 )
-from colmap_multimatch.evaluate import pose_auc, relative_pose_errors  # noqa: E402
+from colmap_multimatch.evaluate import compute_pose_auc, measure_relative_pose_errors  # noqa: E402
 from colmap_multimatch.synthetic import (  # noqa: E402
     load_point_ids,
-    match_precision_recall,
-    pair_recall,
+    measure_match_precision_recall,
+    measure_pair_recall,
     synthesize_collection,
 )
 from colmap_multimatch.vocab_tree import build_vocab_tree  # noqa: E402
@@ -91,15 +91,16 @@ def run(method: str, source: Path, work: Path, point_ids: dict, options: dict,
     database, seconds, peak, _ = match_copy(method, source, folder, options, vocab_tree)
     raw = cmdb.read_raw_matches(database)
     _, inliers = cmdb.read_verified_matches(database)
-    precision, recall, written = match_precision_recall(point_ids, raw)
-    v_precision, v_recall, verified = match_precision_recall(point_ids, inliers)
+    precision, recall, written = measure_match_precision_recall(point_ids, raw)
+    v_precision, v_recall, verified = measure_match_precision_recall(point_ids, inliers)
     row = {"method": method, "seconds": seconds, "peak_mib": peak, "matches_written": written,
            "precision_written": precision, "recall_written": recall,
            "inlier_matches": verified, "precision_verified": v_precision,
            "recall_verified": v_recall, "verified_pairs": len(inliers),
-           "cross_scene_verified_pairs": cross_scene_pairs(image_names(database), inliers),
+           "cross_scene_verified_pairs": count_cross_scene_pairs(map_image_ids_to_names(database),
+                                                                 inliers),
            "mapping": {}}
-    row["pair_recall_verified"], row["true_pairs"] = pair_recall(point_ids, inliers)
+    row["pair_recall_verified"], row["true_pairs"] = measure_pair_recall(point_ids, inliers)
     if mappers:
         truth = pycolmap.Reconstruction(str(source.parent / "gt_colmap"))
     for mapper in mappers:
@@ -111,7 +112,8 @@ def run(method: str, source: Path, work: Path, point_ids: dict, options: dict,
             "seconds_end_to_end": seconds + seconds_mapping, "models": len(models),
             "registered": sum(m.num_reg_images() for m in models.values()),
             "largest_model": best.num_reg_images() if best else 0,
-            "auc5_largest_model": pose_auc(relative_pose_errors(best, truth), (5,))[5]}
+            "auc5_largest_model": compute_pose_auc(measure_relative_pose_errors(best, truth),
+                                                   (5,))[5]}
     shutil.rmtree(folder)
     return row
 
@@ -136,8 +138,8 @@ def main(argv=None) -> int:
     parser.add_argument("--work_dir", type=Path, default=Path("scaling_work"))
     parser.add_argument("--option", action="append", default=[],
                         help="matcher option as Section.name=value")
-    parser.add_argument("--output", type=output_file, default=None)
-    parser.add_argument("--markdown", type=output_file, default=None,
+    parser.add_argument("--output", type=parse_output_file, default=None)
+    parser.add_argument("--markdown", type=parse_output_file, default=None,
                         help="matching and mapping per size as a Markdown table")
     args = parser.parse_args(argv)
     options = dict(item.split("=", 1) for item in args.option)
@@ -146,7 +148,7 @@ def main(argv=None) -> int:
               "verified precision", "verified recall", "verified pair recall",
               "cross-scene pairs")
     tree, tree_info = None, None
-    if any(vocabtree_num_images(m) is not None for m in args.methods):
+    if any(parse_vocabtree_num_images(m) is not None for m in args.methods):
         tree, tree_info = training_tree(args.work_dir, args)
         print(f"vocabulary tree: {tree_info['num_visual_words']} words from "
               f"{tree_info['num_images']} images of seed {args.seed + 1} "
@@ -162,7 +164,8 @@ def main(argv=None) -> int:
         point_ids = load_point_ids(source.parent)
         features = int(sum(len(v) for v in point_ids.values()))
         methods = [m for m in args.methods if not is_baseline(m)
-                   or (vocabtree_num_images(m) is not None and n <= args.vocabtree_max_images)]
+                   or (parse_vocabtree_num_images(m) is not None
+                       and n <= args.vocabtree_max_images)]
         if n <= args.exhaustive_max_images:
             methods.append("exhaustive")
         for method in methods:

@@ -23,7 +23,7 @@ import pycolmap
 
 from colmap_multimatch.cli import options_from_dict
 from colmap_multimatch.database import read_feature_set
-from colmap_multimatch.evaluate import track_accuracy
+from colmap_multimatch.evaluate import measure_track_accuracy
 from colmap_multimatch.matcher import match_features
 
 
@@ -42,8 +42,8 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     labels = match_features(features, options)
     seconds = time.perf_counter() - start
-    result = track_accuracy(labels, features.image_index, features.keypoints[:, :2],
-                            features.image_names, ground_truth)
+    result = measure_track_accuracy(labels, features.image_index, features.keypoints[:, :2],
+                                    features.image_names, ground_truth)
     lengths = np.bincount(labels[labels >= 0])
     lengths = lengths[lengths > 0]
     print(json.dumps({

@@ -15,7 +15,7 @@ import numpy as np
 import pycolmap
 
 from colmap_multimatch import FeatureSet, MultiMatchOptions, NeighborBackend, NeighborOptions
-from colmap_multimatch.evaluate import symmetric_epipolar_distance
+from colmap_multimatch.evaluate import measure_symmetric_epipolar_distance
 from colmap_multimatch.geometry import PairGeometry
 
 TESTS = Path(__file__).resolve().parent
@@ -414,5 +414,5 @@ def gate_of_two_views(rng, n=60):
     image_index = np.repeat(np.arange(3), n)
     geometry = PairGeometry.from_pairs(3, [(0, 1)], [F], [n])
     # The view-1 point farthest from feature 0's epipolar line: its wrong match.
-    wrong = n + int(np.argmax(symmetric_epipolar_distance(F, np.repeat(p0[:1], n, 0), p1)))
+    wrong = n + int(np.argmax(measure_symmetric_epipolar_distance(F, np.repeat(p0[:1], n, 0), p1)))
     return points, image_index, EpipolarGate(points, geometry, 3.0), wrong

@@ -412,7 +412,7 @@ def test_track_accuracy_script_scores_the_written_tracks(tmp_path):
     from _helpers import make_synthetic_database
     from colmap_multimatch import match_features
     from colmap_multimatch.database import read_feature_set
-    from colmap_multimatch.evaluate import track_accuracy
+    from colmap_multimatch.evaluate import measure_track_accuracy
 
     scene = make_synthetic_database(tmp_path / "scene.db", num_frames=5, num_points3D=80, seed=2)
     truth = tmp_path / "gt"
@@ -429,8 +429,8 @@ def test_track_accuracy_script_scores_the_written_tracks(tmp_path):
     options = options_from_dict("game", {"Game.sigma_a": "0.6"})
     options.progress = False
     labels = match_features(features, options)
-    expected = track_accuracy(labels, features.image_index, features.keypoints[:, :2],
-                              features.image_names, scene.reconstruction)
+    expected = measure_track_accuracy(labels, features.image_index, features.keypoints[:, :2],
+                                      features.image_names, scene.reconstruction)
     assert report["tracks"] == expected.num_tracks > 0
     assert report["correct_matches"] == expected.num_correct_matches
     assert report["correct_track_ratio"] == round(expected.correct_track_ratio, 4) >= 0.9

@@ -13,7 +13,7 @@ import pytest
 from _helpers import verified_pairs
 from colmap_multimatch.cli import main
 from colmap_multimatch.compare import compare
-from colmap_multimatch.evaluate import pose_auc, relative_pose_errors
+from colmap_multimatch.evaluate import compute_pose_auc, measure_relative_pose_errors
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,7 @@ def test_report_files_hold_the_figures(compared, box_scene):
         model = pycolmap.Reconstruction(str(workspace / method / "sparse" / "0"))
         assert row["registered"] == model.num_reg_images() == 10
         assert row["points3D"] == model.num_points3D()
-        auc = pose_auc(relative_pose_errors(model, truth))
+        auc = compute_pose_auc(measure_relative_pose_errors(model, truth))
         assert row["auc5"] == pytest.approx(auc[5])
         database = pycolmap.Database.open(str(workspace / method / "database.db"))
         try:

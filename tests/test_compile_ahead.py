@@ -16,16 +16,16 @@ from colmap_multimatch import _compile_ahead, guided, match_database
 
 
 def _recording_guided_batch(monkeypatch) -> list[tuple]:
-    """Replace guided.guided_batch by a wrapper that records numba's types of each call's
+    """Replace guided.match_guided_batch by a wrapper that records numba's types of each call's
     arguments and calls the kernel."""
-    kernel = guided.guided_batch
+    kernel = guided.match_guided_batch
     calls: list[tuple] = []
 
     def recorded(*args):
         calls.append(tuple(numba.typeof(a) for a in args))
         return kernel(*args)
 
-    monkeypatch.setattr(guided, "guided_batch", recorded)
+    monkeypatch.setattr(guided, "match_guided_batch", recorded)
     return calls
 
 
@@ -49,12 +49,12 @@ def test_the_tiny_problem_calls_the_kernel_with_the_matchers_argument_types(tmp_
     pipeline = set(calls)
     assert len(pipeline) == 1
     calls.clear()
-    a, b, _ = guided.guided_matches(**_compile_ahead.tiny_guided_problem(rows_dtype))
+    a, b, _ = guided.match_guided(**_compile_ahead.make_tiny_guided_problem(rows_dtype))
     assert calls and set(calls) == pipeline
     assert a.size == b.size
     other = "uint8" if rows_dtype == "float32" else "float32"
     calls.clear()
-    guided.guided_matches(**_compile_ahead.tiny_guided_problem(other))
+    guided.match_guided(**_compile_ahead.make_tiny_guided_problem(other))
     assert set(calls).isdisjoint(pipeline)
 
 
@@ -64,7 +64,7 @@ from colmap_multimatch import _compile_ahead, guided
 os.chdir(sys.argv[1])  # a folder with another colmap_multimatch: not the one to compile
 rows, other = sys.argv[2], sys.argv[3]
 def cold(dtype=rows):
-    return _compile_ahead.numba_cache_cold([guided.guided_batch], dtype)
+    return _compile_ahead.is_numba_cache_cold([guided.match_guided_batch], dtype)
 stopped = _compile_ahead.start(rows)
 stopped.stop()  # at once: still importing, nothing compiled
 print(stopped.process.returncode, cold())

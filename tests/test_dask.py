@@ -27,7 +27,7 @@ from colmap_multimatch import (
     match_database,
 )
 from colmap_multimatch.geometry import PairGeometry, estimate_pair_geometry
-from colmap_multimatch.neighbors import knn_graph
+from colmap_multimatch.neighbors import build_knn_graph
 
 pytest.importorskip("distributed")
 
@@ -39,8 +39,8 @@ def client():
 
 
 def test_local_cluster_has_the_workers_asked_for(client):
-    assert cluster.num_workers(client) == 2
-    assert cluster.num_workers(None) == 1
+    assert cluster.count_workers(client) == 2
+    assert cluster.count_workers(None) == 1
 
 
 def test_local_workers_use_base_pages_as_the_matcher_does(client):
@@ -66,8 +66,8 @@ def test_ivf_graph_on_dask_is_the_in_process_graph(client):
     # uint8 rows (as read from a database): exact Gram matrices, so the worker's BLAS (one
     # thread there, two here: other summation orders) finds the very same distances.
     descriptors = stored_rows(quantised(fs.descriptors))
-    here = knn_graph(descriptors, fs.offsets, ivf, seed=3)
-    there = knn_graph(descriptors, fs.offsets, ivf, seed=3, client=client)
+    here = build_knn_graph(descriptors, fs.offsets, ivf, seed=3)
+    there = build_knn_graph(descriptors, fs.offsets, ivf, seed=3, client=client)
     # 24 000 points in ~155 cells: several partitions (groups of cells), so the tasks'
     # blocks of member rows are really mapped back.
     assert (here.indices >= 0).mean() > 0.99
@@ -116,10 +116,10 @@ def test_guided_matching_on_dask_is_the_in_process_search(client, monkeypatch):
                      {"neighbors": neighbors, "max_listed": 1},
                      {"neighbors": neighbors, "max_listed": 0, "listed_on_band": True},
                      {"max_pairs": 1}):
-        here = guided.guided_matches(points, descriptors, offsets, queries, geometry,
-                                     max_error=3.0, max_ratio=0.8, **settings)
-        there = guided.guided_matches(points, descriptors, offsets, queries, geometry,
-                                      max_error=3.0, max_ratio=0.8, client=client, **settings)
+        here = guided.match_guided(points, descriptors, offsets, queries, geometry,
+                                   max_error=3.0, max_ratio=0.8, **settings)
+        there = guided.match_guided(points, descriptors, offsets, queries, geometry,
+                                    max_error=3.0, max_ratio=0.8, client=client, **settings)
         assert here[0].size > 50
         for mine, theirs in zip(here, there):
             np.testing.assert_array_equal(theirs, mine)

@@ -520,7 +520,7 @@ def test_reads_see_what_an_open_writer_has_committed_to_the_wal(synthetic):
         writer.commit()
         assert Path(f"{path}-wal").stat().st_size > 0
         before = sha256(path)
-        assert "renamed.png" in cdb.image_names(path)
+        assert "renamed.png" in cdb.read_image_names(path)
         assert sha256(path) == before
     finally:
         writer.close()
@@ -547,8 +547,8 @@ def test_checkpoint_folds_the_wal_into_the_file(synthetic, tmp_path):
         shutil.copyfile(path, copy_after)
     finally:
         writer.close()
-    assert "renamed.png" not in cdb.image_names(copy_before)  # the file alone lacked it
-    assert "renamed.png" in cdb.image_names(copy_after)
+    assert "renamed.png" not in cdb.read_image_names(copy_before)  # the file alone lacked it
+    assert "renamed.png" in cdb.read_image_names(copy_after)
 
 
 def test_progress_bar_never_opens_the_database_while_pycolmap_writes(monkeypatch):

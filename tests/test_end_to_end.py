@@ -25,7 +25,11 @@ from _helpers import (
 )
 from colmap_multimatch import QuickMatchOptions, match_database
 from colmap_multimatch.database import read_verified_matches
-from colmap_multimatch.evaluate import pose_auc, relative_pose_errors, track_consistency
+from colmap_multimatch.evaluate import (
+    compute_pose_auc,
+    measure_relative_pose_errors,
+    measure_track_consistency,
+)
 from colmap_multimatch.reconstruct import list_images, load_ground_truth, reconstruct
 
 
@@ -95,9 +99,9 @@ def test_report_auc_agrees_with_a_recomputation(reconstructed, box_scene):
     truth = pycolmap.Reconstruction(str(box_scene / "gt_colmap"))
     models = load_models(workspace)
     best = max(models.values(), key=lambda r: r.num_reg_images())
-    errors = relative_pose_errors(best, truth)
+    errors = measure_relative_pose_errors(best, truth)
     assert errors.shape == (45,) and np.isfinite(errors).all()
-    recomputed = pose_auc(errors)
+    recomputed = compute_pose_auc(errors)
     assert saved["auc"] is not None and report.auc is not None
     assert {int(k): v for k, v in saved["auc"].items()} == pytest.approx(recomputed, abs=1e-6)
     assert report.auc == pytest.approx(recomputed, abs=1e-6)
@@ -168,11 +172,11 @@ def test_match_database_on_extracted_features(box_db):
     assert summary.num_verified_pairs >= 30
     assert summary.num_inlier_matches > 1000
     counts = keypoint_counts(box_db)
-    consistency = track_consistency(counts, raw)
+    consistency = measure_track_consistency(counts, raw)
     assert consistency.num_tracks == summary.num_tracks
     assert consistency.num_conflicted_tracks == 0
     _, verified = read_verified_matches(box_db)
-    assert track_consistency(counts, verified).num_conflicted_tracks == 0
+    assert measure_track_consistency(counts, verified).num_conflicted_tracks == 0
     assert sum(len(m) for m in verified.values()) == summary.num_inlier_matches
     configs = read_two_view_configs(box_db)
     assert set(configs) <= set(raw)
@@ -182,18 +186,18 @@ def test_match_database_on_extracted_features(box_db):
 def _twins_in_two_written_tracks(database_path: Path) -> int:
     """Keypoints (one image, one x and y) whose features lie in two written tracks."""
     from colmap_multimatch.database import read_feature_set
-    from colmap_multimatch.evaluate import component_labels
-    from colmap_multimatch.tracks import twin_groups
+    from colmap_multimatch.evaluate import label_components
+    from colmap_multimatch.tracks import group_twins
 
     features = read_feature_set(database_path)
     # component_labels' feature order: the images in the FeatureSet's order (by name since
     # 65f9c0b; COLMAP's extraction may number them otherwise), keypoints as stored.
     assert np.array_equal(features.keypoint_index, np.concatenate(
         [np.arange(n) for n in np.diff(features.offsets)]))
-    labels = component_labels(keypoint_counts(database_path), read_raw_pairs(database_path),
+    labels = label_components(keypoint_counts(database_path), read_raw_pairs(database_path),
                               features.image_ids)
     assert labels.shape == (features.num_features,)
-    members, starts = twin_groups(features.keypoints, features.image_index)
+    members, starts = group_twins(features.keypoints, features.image_index)
     count = 0
     for a, b in zip(starts[:-1], starts[1:]):
         tracks = labels[members[a:b]]
@@ -241,31 +245,32 @@ def test_game_method_reconstructs_the_sample_scene(box_db, box_scene, tmp_path):
 
     match_database(box_db, options(method=Method.GAME))
     _, inliers = read_verified_matches(box_db)
-    assert track_consistency(keypoint_counts(box_db), inliers).num_conflicted_tracks == 0
+    assert measure_track_consistency(keypoint_counts(box_db), inliers).num_conflicted_tracks == 0
     reconstructions, models, _ = incremental_mapping(box_db, box_scene / "images",
                                                      tmp_path / "sparse", progress=False)
     assert models and models[0].num_registered_images == 10
     best = max(reconstructions.values(), key=lambda r: r.num_reg_images())
-    errors = relative_pose_errors(best, pycolmap.Reconstruction(str(box_scene / "gt_colmap")))
-    assert pose_auc(errors)[5] > 80.0
+    errors = measure_relative_pose_errors(best,
+                                          pycolmap.Reconstruction(str(box_scene / "gt_colmap")))
+    assert compute_pose_auc(errors)[5] > 80.0
 
 
 def test_kept_models_are_colmaps_rule_plus_each_folders_largest():
-    from colmap_multimatch.mapping import kept_models
+    from colmap_multimatch.mapping import select_kept_models
 
     big = [f"a/{i}" for i in range(12)]
     # One folder: COLMAP's rule (>= min(10, 0.8 N)); the largest model is kept whatever its size.
-    assert kept_models([big, big[:3]], 40, 10) == [0]
-    assert kept_models([big[:4], big[4:7]], 40, 10) == [0]
-    assert kept_models([big, big[:10], big[:9]], 40, 10) == [0, 1]
+    assert select_kept_models([big, big[:3]], 40, 10) == [0]
+    assert select_kept_models([big[:4], big[4:7]], 40, 10) == [0]
+    assert select_kept_models([big, big[:10], big[:9]], 40, 10) == [0, 1]
     # Small collections: 0.8 N below min_model_size.
-    assert kept_models([big[:6], big[6:11]], 6, 10) == [0, 1]
+    assert select_kept_models([big[:6], big[6:11]], 6, 10) == [0, 1]
     # Several folders: each keeps its largest model; the second-largest of b is dropped.
     b = [f"b/{i}" for i in range(5)]
-    assert kept_models([big, b[:3], b[3:], ["c/0", "c/1"]], 40, 10) == [0, 1, 3]
+    assert select_kept_models([big, b[:3], b[3:], ["c/0", "c/1"]], 40, 10) == [0, 1, 3]
     # A model counts for the folder it holds most images of.
     mixed = big[:2] + b
-    assert kept_models([big, mixed], 40, 10) == [0, 1]
+    assert select_kept_models([big, mixed], 40, 10) == [0, 1]
 
 
 def _split_box(database: Path, images: Path, tmp_path: Path, *, folders: bool) -> Path:
@@ -273,10 +278,10 @@ def _split_box(database: Path, images: Path, tmp_path: Path, *, folders: bool) -
     1-5 and 6-10), the halves in folders a/ and b/ if ``folders``."""
     import sqlite3
 
-    from colmap_multimatch.database import image_ids_and_names
+    from colmap_multimatch.database import read_image_ids_and_names
 
     halves = {i: "a" if k < 5 else "b"
-              for k, (i, _) in enumerate(sorted(image_ids_and_names(database),
+              for k, (i, _) in enumerate(sorted(read_image_ids_and_names(database),
                                                 key=lambda item: item[1]))}
     linked = tmp_path / "linked"
     with sqlite3.connect(database) as connection:
@@ -299,11 +304,11 @@ def test_unrelated_components_are_mapped_alone_and_each_folder_keeps_its_model(
     """Two view-graph components of 5 images: each is mapped on its own; in folders a/ and b/
     each folder keeps its model (COLMAP alone keeps a scene's only model), in one folder the
     second 5-image model falls under COLMAP's min(10, 0.8 * 10) and is dropped."""
-    from colmap_multimatch.mapping import incremental_mapping, view_graph_components
+    from colmap_multimatch.mapping import find_view_graph_components, incremental_mapping
 
     match_database(box_db, options())
     images = _split_box(box_db, box_scene / "images", tmp_path, folders=folders)
-    components = view_graph_components(box_db, 15)
+    components = find_view_graph_components(box_db, 15)
     assert [len(c) for c in components] == [5, 5]
     assert len({n.split("/")[0] for n in components[0]}) == 1 or not folders
     output = tmp_path / "sparse"

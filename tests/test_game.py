@@ -13,17 +13,17 @@ from colmap_multimatch import GameOptions, Method, MultiMatchOptions, match_feat
 from colmap_multimatch.database import read_feature_set
 from colmap_multimatch.features import UnitRows
 from colmap_multimatch.game import (
-    disjoint_labels,
+    compute_multi_feature_variance,
+    keep_one_per_image,
     labels_to_members,
+    make_disjoint_labels,
+    make_selection_hypotheses,
     members_to_table,
-    multi_feature_variance,
-    one_per_image,
     play_selection_games,
-    replicator_dynamics,
-    selection_hypotheses,
+    run_replicator_dynamics,
 )
-from colmap_multimatch.game.selection import hypothesis_distances
-from colmap_multimatch.neighbors import knn_graph
+from colmap_multimatch.game.selection import compute_hypothesis_distances
+from colmap_multimatch.neighbors import build_knn_graph
 
 # ----------------------------------------------------------------- replicator dynamics
 
@@ -35,7 +35,7 @@ def test_pairwise_game_of_figure1_keeps_the_coherent_pair():
                        [0.0, 0.0, 0.9, 0.2],
                        [0.2, 0.9, 0.0, 0.3],
                        [0.3, 0.2, 0.3, 0.0]])
-    result = replicator_dynamics(payoff)
+    result = run_replicator_dynamics(payoff)
     assert result.support.tolist() == [False, True, True, False]
     np.testing.assert_allclose(result.population, [0, 0.5, 0.5, 0], atol=1e-6)
     # An ESS: no strategy outside the support earns more than the population's mean payoff.
@@ -56,7 +56,7 @@ def test_multi_way_game_of_figure1_selects_one_feature_per_image():
         for b in planted:
             similarity[a, b] = 0.95
     payoff = np.where(images[:, None] == images[None, :], 0.0, similarity)
-    result = replicator_dynamics(payoff)
+    result = run_replicator_dynamics(payoff)
     assert np.flatnonzero(result.support).tolist() == planted
 
 
@@ -67,9 +67,9 @@ def test_batched_games_equal_games_played_one_by_one():
     valid = np.ones((5, 6), bool)
     valid[2, 4:] = False  # a smaller game, padded
     games[2, 4:, :] = games[2, :, 4:] = 0
-    batch = replicator_dynamics(games, valid)
+    batch = run_replicator_dynamics(games, valid)
     for b in range(5):
-        alone = replicator_dynamics(games[b][valid[b]][:, valid[b]])
+        alone = run_replicator_dynamics(games[b][valid[b]][:, valid[b]])
         np.testing.assert_allclose(batch.population[b][valid[b]], alone.population, atol=1e-12)
     assert np.all(batch.population[2, 4:] == 0)
     np.testing.assert_allclose(batch.population.sum(axis=1), 1.0)
@@ -77,21 +77,21 @@ def test_batched_games_equal_games_played_one_by_one():
 
 def test_degenerate_games():
     # All-zero payoff: nothing to select, the population stays at the barycentre.
-    result = replicator_dynamics(np.zeros((3, 3)))
+    result = run_replicator_dynamics(np.zeros((3, 3)))
     np.testing.assert_allclose(result.population, 1 / 3)
     # One strategy.
-    assert replicator_dynamics(np.zeros((1, 1))).population.tolist() == [1.0]
+    assert run_replicator_dynamics(np.zeros((1, 1))).population.tolist() == [1.0]
     with pytest.raises(ValueError, match="non-negative"):
-        replicator_dynamics(-np.ones((2, 2)))
+        run_replicator_dynamics(-np.ones((2, 2)))
     with pytest.raises(ValueError, match="payoff must be"):
-        replicator_dynamics(np.ones((2, 3)))
+        run_replicator_dynamics(np.ones((2, 3)))
 
 
 def test_seeded_perturbation_is_deterministic():
     payoff = np.random.default_rng(1).uniform(0, 1, (7, 7))
     payoff = (payoff + payoff.T) / 2
-    a = replicator_dynamics(payoff, perturbation=0.1, seed=5)
-    b = replicator_dynamics(payoff, perturbation=0.1, seed=5)
+    a = run_replicator_dynamics(payoff, perturbation=0.1, seed=5)
+    b = run_replicator_dynamics(payoff, perturbation=0.1, seed=5)
     np.testing.assert_array_equal(a.population, b.population)
 
 
@@ -129,18 +129,18 @@ def test_ratio_payoff_is_lowes_ratio_from_the_graph():
     """With a k-NN list long enough to hold every feature, the ratio of every pair is the
     brute-force Lowe ratio, the larger of both directions."""
     from colmap_multimatch import NeighborOptions
-    from colmap_multimatch.game import ratio_matrix
+    from colmap_multimatch.game import compute_ratio_matrix
 
     rng = np.random.default_rng(3)
     descriptors = _unit(rng.normal(size=(12, 16)))
     images = np.repeat(np.arange(3), 4)
-    graph = knn_graph(descriptors, np.array([0, 4, 8, 12]),
-                      NeighborOptions(num_neighbors=11))
+    graph = build_knn_graph(descriptors, np.array([0, 4, 8, 12]),
+                            NeighborOptions(num_neighbors=11))
     hypotheses = np.array([[0, 1, 5, 6, 9]])
     distance = np.linalg.norm(descriptors[hypotheses[0]][:, None]
                               - descriptors[hypotheses[0]][None], axis=2)[None]
-    ratio = ratio_matrix(hypotheses, distance.astype(np.float64), graph.indices,
-                          graph.distances.astype(np.float64), images, 3, 2, 0.0)[0]
+    ratio = compute_ratio_matrix(hypotheses, distance.astype(np.float64), graph.indices,
+                                 graph.distances.astype(np.float64), images, 3, 2, 0.0)[0]
     for i, a in enumerate(hypotheses[0]):
         for j, b in enumerate(hypotheses[0]):
             if images[a] == images[b]:
@@ -167,7 +167,7 @@ def test_ratio_payoff_drops_an_ambiguous_image_the_distance_payoff_keeps():
     descriptors = _unit(rows)
     images = np.array([0, 0, 0, 0, 1, 1, 1, 1, 2, 2])
     offsets = np.array([0, 4, 8, 10])
-    graph = knn_graph(descriptors, offsets, NeighborOptions(num_neighbors=9))
+    graph = build_knn_graph(descriptors, offsets, NeighborOptions(num_neighbors=9))
     hypotheses = np.array([[0, 4, 8, 9]])
     by_distance, _ = play_selection_games(hypotheses, descriptors, images, sigma_a=0.2)
     by_ratio, _ = play_selection_games(hypotheses, descriptors, images, sigma_a=0.5,
@@ -180,7 +180,7 @@ def test_one_per_image_keeps_the_strongest():
     population = np.array([[0.4, 0.35, 0.25]])
     support = np.array([[True, True, True]])
     images = np.array([[0, 0, 1]])
-    assert one_per_image(population, support, images).tolist() == [[True, False, True]]
+    assert keep_one_per_image(population, support, images).tolist() == [[True, False, True]]
 
 
 def test_hypothesis_distances_are_the_unit_descriptors_distances():
@@ -198,7 +198,7 @@ def test_hypothesis_distances_are_the_unit_descriptors_distances():
                 if fa >= 0 and fb >= 0 and a != b:
                     expected[q, a, b] = np.linalg.norm(unit[fa] - unit[fb])
     for descriptors in (UnitRows(raw, norms), unit.astype(np.float32)):
-        got = hypothesis_distances(descriptors, hypotheses)
+        got = compute_hypothesis_distances(descriptors, hypotheses)
         np.testing.assert_allclose(got, expected, atol=1e-6)
     assert got[0, 0, 2] == pytest.approx(1.0)
     assert got[1, 0, 1] == pytest.approx(0.0, abs=1e-6)  # one feature twice: distance 0
@@ -210,19 +210,20 @@ def test_selection_hypotheses_respect_the_cap_and_availability():
     from colmap_multimatch import FeatureSet, NeighborBackend, NeighborOptions
 
     fs = FeatureSet.from_arrays(per_image)
-    graph = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(num_neighbors=30,
-                                                                  backend=NeighborBackend.EXACT))
+    graph = build_knn_graph(fs.descriptors, fs.offsets, NeighborOptions(num_neighbors=30,
+                                                                        backend=NeighborBackend.EXACT))
     queries = np.array([0, 25, 70])
     counts = np.diff(fs.offsets)
-    hyp = selection_hypotheses(queries, graph.indices, fs.image_index, counts, ratio=1.0, cap=2)
+    hyp = make_selection_hypotheses(queries, graph.indices, fs.image_index, counts, ratio=1.0,
+                                    cap=2)
     assert hyp[:, 0].tolist() == queries.tolist()  # every query plays its own game
     for row in hyp:
         images = fs.image_index[row[row >= 0]]
         assert np.bincount(images).max() <= 2 + 1  # the query's own image: itself + cap
     available = np.ones(fs.num_features, bool)
     available[graph.indices[0, :5]] = False
-    hyp = selection_hypotheses(queries[:1], graph.indices, fs.image_index, counts, ratio=1.0,
-                               cap=2, available=available)
+    hyp = make_selection_hypotheses(queries[:1], graph.indices, fs.image_index, counts, ratio=1.0,
+                                    cap=2, available=available)
     assert not np.isin(hyp[0][1:], graph.indices[0, :5]).any()
 
 
@@ -257,8 +258,8 @@ def test_selection_hypotheses_match_the_rule_by_hand():
         queries = rng.choice(num_points, int(rng.integers(1, num_points)), replace=False)
         available = rng.random(num_points) < 0.7 if trial % 2 else None
         ratio, cap = float(rng.choice([0.05, 0.3, 1.0])), int(rng.integers(1, 4))
-        got = selection_hypotheses(queries, indices, image_index, counts, ratio=ratio, cap=cap,
-                                   available=available)
+        got = make_selection_hypotheses(queries, indices, image_index, counts, ratio=ratio, cap=cap,
+                                        available=available)
         expected = _hypotheses_by_hand(queries, indices, image_index, counts, ratio, cap,
                                        available)
         np.testing.assert_array_equal(got, expected)
@@ -290,14 +291,15 @@ def test_validation_variance_is_zero_for_exact_tracks_and_large_for_a_wrong_feat
     rng = np.random.default_rng(0)
     table, coords, scales = _rigid_scene(rng)
     pairs = np.array([(a, b) for a in range(6) for b in range(a + 1, 6)])
-    exact = multi_feature_variance(table, coords, scales, pairs)
+    exact = compute_multi_feature_variance(table, coords, scales, pairs)
     assert np.all(exact < 1e-10)
     # The paper's raw variance (not relative) is zero too on exact data.
-    assert np.all(multi_feature_variance(table, coords, scales, pairs, relative=False) < 1e-8)
+    assert np.all(compute_multi_feature_variance(table, coords, scales, pairs,
+                                                 relative=False) < 1e-8)
     # Track 0 takes a wrong feature in image 2: another point's observation.
     wrong = table.copy()
     wrong[0, 2] = table[5, 2]
-    with_wrong = multi_feature_variance(wrong, coords, scales, pairs)
+    with_wrong = compute_multi_feature_variance(wrong, coords, scales, pairs)
     involves_0 = pairs[:, 0] == 0
     assert np.all(with_wrong[involves_0 & (pairs[:, 1] != 5)] > 1e-4)
     np.testing.assert_allclose(with_wrong[~involves_0], exact[~involves_0], atol=1e-10)
@@ -307,13 +309,13 @@ def test_validation_variance_needs_three_shared_images():
     rng = np.random.default_rng(1)
     table, coords, scales = _rigid_scene(rng, num_images=4)
     table[1, 2:] = -1  # track 1 seen in two images only
-    out = multi_feature_variance(table, coords, scales, np.array([[0, 1], [0, 2]]))
+    out = compute_multi_feature_variance(table, coords, scales, np.array([[0, 1], [0, 2]]))
     assert math.isinf(out[0]) and out[1] < 1e-10
 
 
 def test_disjoint_labels_give_a_shared_feature_to_the_stronger_track():
     members = np.array([[0, 1, 2], [2, 3, 4], [5, 6, -1]])
-    labels = disjoint_labels(members, np.array([0.2, 0.9, 0.5]), 7)
+    labels = make_disjoint_labels(members, np.array([0.2, 0.9, 0.5]), 7)
     assert labels[2] == labels[3] == labels[4]  # strongest keeps feature 2
     assert labels[0] == labels[1] != labels[2]
     assert labels[5] == labels[6]
@@ -395,14 +397,14 @@ def test_paper_preset_is_the_papers_setting(synthetic_features):
 
 
 def test_merged_labels_chain_overlapping_multi_features_one_feature_per_image():
-    from colmap_multimatch.game import merged_labels
+    from colmap_multimatch.game import merge_labels
 
     image_index = np.array([0, 1, 2, 3, 1, 0, 2])
     # {0,1,2} and {2,3} share feature 2: one track {0,1,2,3}. {4,5,6} shares feature 6's image
     # 2 with the track but no feature: its own track. {3, 4}: joining would put features 1
     # and 4 (both image 1) in one track, so 4 stays where it is.
     members = np.array([[0, 1, 2], [2, 3, -1], [4, 5, 6], [3, 4, -1]])
-    labels = merged_labels(members, np.array([0.9, 0.8, 0.7, 0.6]), image_index, 4)
+    labels = merge_labels(members, np.array([0.9, 0.8, 0.7, 0.6]), image_index, 4)
     assert labels[0] == labels[1] == labels[2] == labels[3]
     assert labels[4] == labels[5] == labels[6] != labels[0]
     assert_track_invariants(labels, image_index)

@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 
 from _helpers import gate_of_two_views, two_views
-from colmap_multimatch.evaluate import symmetric_epipolar_distance
+from colmap_multimatch.evaluate import measure_symmetric_epipolar_distance
 from colmap_multimatch.game import play_selection_games
 from colmap_multimatch.geometry import (
     PairGeometry,
-    epipolar_gate,
+    build_epipolar_gate,
     estimate_pair_geometry,
-    putative_matches,
+    find_putative_matches,
 )
-from colmap_multimatch.neighbors import knn_graph
+from colmap_multimatch.neighbors import build_knn_graph
 from colmap_multimatch.options import NeighborBackend, NeighborOptions
 
 
@@ -32,9 +32,10 @@ def test_putative_matches_are_mutual_ratio_test_matches():
     counts = [30, 25, 35]
     offsets = np.r_[0, np.cumsum(counts)]
     image_index = np.repeat(np.arange(3), counts)
-    graph = knn_graph(descriptors, offsets, NeighborOptions(num_neighbors=int(offsets[-1]) - 1,
+    graph = build_knn_graph(descriptors, offsets,
+                            NeighborOptions(num_neighbors=int(offsets[-1]) - 1,
                                                             backend=NeighborBackend.EXACT))
-    a, b = putative_matches(graph, image_index, max_ratio=0.8)
+    a, b = find_putative_matches(graph, image_index, max_ratio=0.8)
     distance = np.linalg.norm(descriptors[:, None] - descriptors[None], axis=2)
     expected = set()
     for i in range(3):
@@ -51,7 +52,7 @@ def test_putative_matches_are_mutual_ratio_test_matches():
                 if back[0] == r and ratio_ab < 0.8 and ratio_ba < 0.8:
                     expected.add((row, cols[c]))
     assert set(zip(a.tolist(), b.tolist())) == expected
-    chunked = putative_matches(graph, image_index, max_ratio=0.8, chunk=7)
+    chunked = find_putative_matches(graph, image_index, max_ratio=0.8, chunk=7)
     np.testing.assert_array_equal(np.stack(chunked), np.stack([a, b]))
     assert len(expected) > 20  # the test checks something: the near copies pass
     assert np.all(image_index[a] < image_index[b])
@@ -74,7 +75,7 @@ def test_pair_geometry_recovers_the_fundamental_matrix_and_rejects_unrelated_pai
     assert geometry.num_pairs == 1
     assert geometry.fundamental(2, 3) is None and geometry.fundamental(4, 5) is None
     F = geometry.fundamental(0, 1)
-    true = symmetric_epipolar_distance(F, p0[30:], p1[30:])
+    true = measure_symmetric_epipolar_distance(F, p0[30:], p1[30:])
     assert np.all(true < 0.5), true.max()
     np.testing.assert_allclose(geometry.fundamental(1, 0), F.T)
     assert 90 <= geometry.num_inliers[0] <= 95
@@ -101,7 +102,7 @@ def test_epipolar_gate_zeroes_pairs_off_the_line_and_without_geometry():
     np.testing.assert_allclose(geometry.fundamental(0, 1), F)
     hypotheses = np.array([[0, 1, 2, 3, 4, -1]])
     payoff = np.ones((1, 6, 6))
-    epipolar_gate(payoff, hypotheses, image_index, points, geometry, 3.0)
+    build_epipolar_gate(payoff, hypotheses, image_index, points, geometry, 3.0)
     p = payoff[0]
     assert p[0, 1] == p[1, 0] == 1.0  # on the line
     assert p[0, 2] == p[2, 0] == 0.0  # 10 px off (the mean of both distances is > 3 px)
@@ -109,8 +110,8 @@ def test_epipolar_gate_zeroes_pairs_off_the_line_and_without_geometry():
     assert p[0, 4] == 1.0 and p[1, 2] == 1.0  # same image: left to the game's own rule
     assert p[0, 5] == 1.0  # padding untouched
     # The same pairs with the image-1 feature first in the game.
-    swapped = epipolar_gate(np.ones((1, 3, 3)), np.array([[1, 0, 2]]), image_index, points,
-                            geometry, 3.0)[0]
+    swapped = build_epipolar_gate(np.ones((1, 3, 3)), np.array([[1, 0, 2]]), image_index, points,
+                                  geometry, 3.0)[0]
     assert swapped[0, 1] == swapped[1, 0] == 1.0 and swapped[1, 2] == 0.0
 
 
@@ -137,7 +138,7 @@ def test_gate_picks_the_true_feature_among_repeated_structure():
 
 def test_geometry_points_are_undistorted_pixels_or_the_keypoints():
     from colmap_multimatch import FeatureSet
-    from colmap_multimatch.geometry import feature_points as geometry_points
+    from colmap_multimatch.geometry import gather_feature_points as geometry_points
 
     rng = np.random.default_rng(4)
     descriptors = [rng.normal(size=(3, 8)), rng.normal(size=(2, 8))]
@@ -211,7 +212,7 @@ def test_tracks_complete_the_view_graph_and_only_admitted_pairs_are_written():
     agree with one F give it one; the unrelated pair (0, 3) gets none from random tracks."""
     from colmap_multimatch.geometry import EpipolarGate, complete_view_graph
     from colmap_multimatch.options import GeometryOptions
-    from colmap_multimatch.tracks import feature_pairs_to_pair_matches, track_feature_pairs
+    from colmap_multimatch.tracks import feature_pairs_to_pair_matches, list_track_feature_pairs
 
     rng = np.random.default_rng(9)
     p0, p1, F = two_views(rng, 40)
@@ -220,7 +221,7 @@ def test_tracks_complete_the_view_graph_and_only_admitted_pairs_are_written():
     image_index = np.repeat(np.arange(4), 40)
     labels = np.r_[np.arange(40), np.arange(40), np.arange(40), np.arange(40)]
     gate = EpipolarGate(points, PairGeometry.from_pairs(4, [], [], []), 3.0)
-    first, second = track_feature_pairs(labels, image_index)
+    first, second = list_track_feature_pairs(labels, image_index)
     completed = complete_view_graph(gate, first, second, image_index, GeometryOptions(),
                                     min_num_inliers=15, num_threads=1)
     assert completed.geometry.fundamental(1, 2) is not None
@@ -235,12 +236,12 @@ def test_tracks_complete_the_view_graph_and_only_admitted_pairs_are_written():
 
 
 def test_written_tracks_are_the_components_of_the_written_matches():
-    from colmap_multimatch.tracks import PairMatches, written_tracks
+    from colmap_multimatch.tracks import PairMatches, recover_written_tracks
 
     # Image 0 keypoint 0 - image 1 keypoint 1 - image 2 keypoint 0; image 1 keypoint 0 alone.
     pairs = PairMatches(np.array([[0, 1], [1, 2]]), np.array([0, 1, 2]),
                         np.array([[0, 1], [1, 0]], np.uint32))
-    labels = written_tracks(pairs, np.array([0, 2, 4, 6]))
+    labels = recover_written_tracks(pairs, np.array([0, 2, 4, 6]))
     assert labels[0] == labels[3] == labels[4] >= 0
     assert (labels[[1, 2, 5]] == -1).all()
 

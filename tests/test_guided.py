@@ -11,11 +11,11 @@ import numpy as np
 from _helpers import options, two_views
 from colmap_multimatch import guided, match_database
 from colmap_multimatch.database import read_raw_matches
-from colmap_multimatch.evaluate import component_labels
-from colmap_multimatch.geometry import EpipolarGate, PairGeometry, pair_epipolar_distance
-from colmap_multimatch.guided import guided_matches, strongest_geometry_pairs
+from colmap_multimatch.evaluate import label_components
+from colmap_multimatch.geometry import EpipolarGate, PairGeometry, measure_pair_epipolar_distance
+from colmap_multimatch.guided import match_guided, select_strongest_geometry_pairs
 from colmap_multimatch.options import GuidedMatchingOptions, NeighborOptions, TrackMergingOptions
-from colmap_multimatch.synthetic import match_precision_recall, synthesize_collection
+from colmap_multimatch.synthetic import measure_match_precision_recall, synthesize_collection
 from colmap_multimatch.union_find import extend_tracks
 
 
@@ -82,8 +82,8 @@ def test_guided_matches_are_the_mutual_ratio_tested_nearest_within_the_band():
     rng = np.random.default_rng(0)
     points, descriptors, offsets, geometry = _pair(rng)
     queries = rng.random(points.shape[0]) < 0.5
-    a, b, distances = guided_matches(points, descriptors, offsets, queries, geometry,
-                                     max_error=3.0, max_ratio=0.8)
+    a, b, distances = match_guided(points, descriptors, offsets, queries, geometry,
+                                   max_error=3.0, max_ratio=0.8)
     assert set(zip(a.tolist(), b.tolist())) == _brute_force(
         points, descriptors, offsets, queries, geometry, 3.0, 0.8)
     assert queries[a].all()
@@ -115,11 +115,11 @@ def test_the_band_test_is_the_gates_measure_to_the_last_bit():
                 line = [f[0, r] * x + f[1, r] * y + f[2, r] for r in range(3)]
             l0, l1, l2 = line
             one_sided = abs(l0 * points[b, 0] + l1 * points[b, 1] + l2)
-            mine = guided.band_error(f, lower_is_a, x, y, l0, l1, l2,
-                                      max(np.hypot(l0, l1), 1e-12), points[b, 0],
-                                      points[b, 1], one_sided)
-            gate = pair_epipolar_distance(points, fundamentals, 0, a, b, a_image,
-                                               1 - a_image)
+            mine = guided.measure_band_error(f, lower_is_a, x, y, l0, l1, l2,
+                                             max(np.hypot(l0, l1), 1e-12), points[b, 0],
+                                             points[b, 1], one_sided)
+            gate = measure_pair_epipolar_distance(points, fundamentals, 0, a, b, a_image,
+                                                  1 - a_image)
             assert mine == gate
 
 
@@ -145,24 +145,24 @@ def test_the_band_search_finds_what_testing_every_feature_finds_wherever_the_epi
         norms = np.sqrt((raw.astype(np.float64) ** 2).sum(1))
         offsets = np.array([0, n, 2 * n])
         f = fundamentals[0]
-        indices = [guided.band_index(points, raw, norms, offsets[i], offsets[i + 1], f,
-                                      i == 1) for i in range(2)]
+        indices = [guided.index_band(points, raw, norms, offsets[i], offsets[i + 1], f,
+                                     i == 1) for i in range(2)]
         found = in_band = 0
         for a in range(2 * n):
             image_a = int(a >= n)
             other = np.arange(offsets[1 - image_a], offsets[2 - image_a])
-            errors = np.array([pair_epipolar_distance(points, fundamentals, 0, a, b,
-                                                           image_a, 1 - image_a)
-                               for b in other])
+            errors = np.array([measure_pair_epipolar_distance(points, fundamentals, 0, a, b,
+                                                              image_a, 1 - image_a)
+                                  for b in other])
             band = other[errors <= max_error]
-            # neighbors.unit_distance2's operations, in its order: the very same floats
+            # neighbors.compute_unit_distance2's operations, in its order: the very same floats
             rows = raw.astype(np.int64)
             xx, yy = (rows[a] ** 2).sum(), (rows[band] ** 2).sum(1)
             xy = (rows[band] * rows[a]).sum(1)
             d = np.maximum(xx / (norms[a] * norms[a]) + yy / (norms[band] * norms[band])
                            - 2.0 * xy / (norms[a] * norms[band]), 0.0)
-            best, d1, d2 = guided.nearest_in_band(a, f, image_a == 0, points, raw, norms,
-                                                   max_error, indices[1 - image_a])
+            best, d1, d2 = guided.find_nearest_in_band(a, f, image_a == 0, points, raw, norms,
+                                                       max_error, indices[1 - image_a])
             if band.size == 0:
                 assert (best, d1, d2) == (-1, np.inf, np.inf)
                 continue
@@ -179,22 +179,22 @@ def test_repeated_structure_in_the_band_fails_the_ratio_test_and_no_band_no_matc
     points, descriptors, offsets, geometry = _pair(rng, n=200)
     n = offsets[1]
     queries = _queries_of_first_image(points, offsets)
-    a, b, _ = guided_matches(points, descriptors, offsets, queries, geometry, max_error=3.0,
-                             max_ratio=0.8)
+    a, b, _ = match_guided(points, descriptors, offsets, queries, geometry, max_error=3.0,
+                           max_ratio=0.8)
     matched = set(a.tolist())
     target = next(x for x in range(n) if x in matched)
     # A twin of the true match, on the same epipolar line: the ratio test can't tell them.
     twin_points = np.vstack([points, points[n + target] + [0.5, 0.0]])
     line_twin = np.vstack([descriptors, descriptors[n + target]])
     offsets_twin = np.array([0, n, 2 * n + 1])
-    a2, _, _ = guided_matches(twin_points, line_twin, offsets_twin,
-                              np.r_[queries, False], geometry, max_error=3.0, max_ratio=0.8)
+    a2, _, _ = match_guided(twin_points, line_twin, offsets_twin,
+                            np.r_[queries, False], geometry, max_error=3.0, max_ratio=0.8)
     assert target not in set(a2.tolist())
     # A geometry that puts every epipolar line far from the other image's points: nothing.
     far = PairGeometry.from_pairs(2, [(0, 1)], [np.array([[0, 0, 0], [0, 0, -1.0],
                                                           [0, 1.0, 1e5]])], [n])
-    a3, _, _ = guided_matches(points, descriptors, offsets, queries, far, max_error=3.0,
-                              max_ratio=0.8)
+    a3, _, _ = match_guided(points, descriptors, offsets, queries, far, max_error=3.0,
+                            max_ratio=0.8)
     assert a3.size == 0
 
 
@@ -203,8 +203,8 @@ def _searched_everywhere():
     matches with no k-NN lists (every image searched)."""
     points, descriptors, offsets, geometry = _pair(np.random.default_rng(2), n=150)
     queries = _queries_of_first_image(points, offsets)
-    everywhere, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
-                                      max_error=3.0, max_ratio=0.8)
+    everywhere, _, _ = match_guided(points, descriptors, offsets, queries, geometry,
+                                    max_error=3.0, max_ratio=0.8)
     assert everywhere.size > 0
     return points, descriptors, offsets, geometry, queries, everywhere
 
@@ -216,17 +216,17 @@ def test_a_query_whose_neighbors_saw_the_other_image_is_not_searched_there():
     neighbors = np.full((points.shape[0], 3), -1, np.int64)
     neighbors[: n // 2, 0] = n
     neighbors[n // 2: n, 0] = 0
-    a, _, _ = guided_matches(points, descriptors, offsets, queries, geometry, max_error=3.0,
-                             max_ratio=0.8, neighbors=neighbors, max_listed=0)
+    a, _, _ = match_guided(points, descriptors, offsets, queries, geometry, max_error=3.0,
+                           max_ratio=0.8, neighbors=neighbors, max_listed=0)
     assert set(a.tolist()) == {x for x in everywhere.tolist() if x >= n // 2}
-    a_one, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
-                                 max_error=3.0, max_ratio=0.8, neighbors=neighbors,
-                                 max_listed=1)
+    a_one, _, _ = match_guided(points, descriptors, offsets, queries, geometry,
+                               max_error=3.0, max_ratio=0.8, neighbors=neighbors,
+                               max_listed=1)
     assert set(a_one.tolist()) == set(everywhere.tolist())
     # The second pass (min_listed 0): exactly the queries the first left out.
-    a_second, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
-                                    max_error=3.0, max_ratio=0.8, neighbors=neighbors,
-                                    max_listed=1, min_listed=0)
+    a_second, _, _ = match_guided(points, descriptors, offsets, queries, geometry,
+                                  max_error=3.0, max_ratio=0.8, neighbors=neighbors,
+                                  max_listed=1, min_listed=0)
     assert set(a_second.tolist()) == {x for x in everywhere.tolist() if x < n // 2}
 
 
@@ -244,10 +244,10 @@ def test_listed_on_band_searches_where_a_listed_feature_lies_on_the_epipolar_ban
         neighbors[a, 0] = n + (int(np.argmax(errors)) if a < n // 2 else a)
         assert (errors.max() > 30.0) if a < n // 2 else (errors[a] <= 3.0)
     settings = dict(max_error=3.0, max_ratio=0.8, neighbors=neighbors, max_listed=0)
-    off, _, _ = guided_matches(points, descriptors, offsets, queries, geometry, **settings)
+    off, _, _ = match_guided(points, descriptors, offsets, queries, geometry, **settings)
     assert off.size == 0  # every query's list saw image 1
-    on, _, _ = guided_matches(points, descriptors, offsets, queries, geometry,
-                              listed_on_band=True, **settings)
+    on, _, _ = match_guided(points, descriptors, offsets, queries, geometry,
+                            listed_on_band=True, **settings)
     assert on.size > 0
     assert set(on.tolist()) == {x for x in everywhere.tolist() if x >= n // 2}
 
@@ -260,7 +260,7 @@ def test_strongest_geometry_pairs_keeps_each_images_best_pairs_by_inliers():
     inliers = rng.integers(15, 40, len(pairs))  # ties included
     geometry = PairGeometry.from_pairs(num_images, pairs, np.tile(np.eye(3), (len(pairs), 1, 1)),
                                        inliers)
-    assert strongest_geometry_pairs(geometry, -1).tolist() == list(range(len(pairs)))
+    assert select_strongest_geometry_pairs(geometry, -1).tolist() == list(range(len(pairs)))
     n = geometry.num_images
     lower, higher = geometry.keys // n, geometry.keys % n
     for budget in (0, 1, 2, 4, 100):
@@ -269,7 +269,7 @@ def test_strongest_geometry_pairs_keeps_each_images_best_pairs_by_inliers():
             rows = [r for r in range(geometry.num_pairs) if image in (lower[r], higher[r])]
             rows.sort(key=lambda r: (-geometry.num_inliers[r], r))
             expected.update(rows[:budget])
-        assert strongest_geometry_pairs(geometry, budget).tolist() == sorted(expected)
+        assert select_strongest_geometry_pairs(geometry, budget).tolist() == sorted(expected)
 
 
 def test_guided_matching_searches_only_the_strongest_pairs():
@@ -283,18 +283,18 @@ def test_guided_matching_searches_only_the_strongest_pairs():
     f = geometry.fundamentals[0]
     three = PairGeometry.from_pairs(3, [(0, 1), (0, 2)], [f, f], [100, 50])
     queries = _queries_of_first_image(points, offsets)
-    a, b, _ = guided_matches(points, descriptors, offsets, queries, three, max_error=3.0,
-                             max_ratio=0.8)
+    a, b, _ = match_guided(points, descriptors, offsets, queries, three, max_error=3.0,
+                           max_ratio=0.8)
     image_of_b = np.searchsorted(offsets, b, side="right") - 1
     assert set(image_of_b.tolist()) == {1, 2}
-    a, b, _ = guided_matches(points, descriptors, offsets, queries, three, max_error=3.0,
-                             max_ratio=0.8, max_pairs=1)
+    a, b, _ = match_guided(points, descriptors, offsets, queries, three, max_error=3.0,
+                           max_ratio=0.8, max_pairs=1)
     image_of_b = np.searchsorted(offsets, b, side="right") - 1
     # Image 0 ranks (0, 2) second, but image 2 has no other pair: kept for its sake.
     assert set(image_of_b.tolist()) == {1, 2}
     four = PairGeometry.from_pairs(3, [(0, 1), (0, 2), (1, 2)], [f, f, np.eye(3)], [100, 50, 80])
-    a, b, _ = guided_matches(points, descriptors, offsets, queries, four, max_error=3.0,
-                             max_ratio=0.8, max_pairs=1)
+    a, b, _ = match_guided(points, descriptors, offsets, queries, four, max_error=3.0,
+                           max_ratio=0.8, max_pairs=1)
     image_of_b = np.searchsorted(offsets, b, side="right") - 1
     assert a.size > 0 and set(image_of_b.tolist()) == {1}
 
@@ -365,8 +365,8 @@ def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
         shutil.copyfile(collection.database_path, database)
         match_database(database, options(neighbors=NeighborOptions(num_neighbors=5),
                                           guided=GuidedMatchingOptions(enabled=guided)))
-        precision, recall, _ = match_precision_recall(collection.point_ids,
-                                                      read_raw_matches(database))
+        precision, recall, _ = measure_match_precision_recall(collection.point_ids,
+                                                              read_raw_matches(database))
         return precision, recall
 
     (_, r_off), (p_on, r_on) = run(False), run(True)
@@ -388,12 +388,12 @@ def test_the_second_guided_pass_only_extends_tracks(tmp_path):
             merging=TrackMergingOptions(enabled=False),
             guided=GuidedMatchingOptions(extend_max_listed=extend)))
         matches = read_raw_matches(database)
-        return matches, match_precision_recall(collection.point_ids, matches)
+        return matches, measure_match_precision_recall(collection.point_ids, matches)
 
     (first, (_, r_first, _)), (second, (p_second, r_second, _)) = run(0), run(1)
     num_keypoints = {image: len(ids) for image, ids in collection.point_ids.items()}
-    before = component_labels(num_keypoints, first)
-    after = component_labels(num_keypoints, second)
+    before = label_components(num_keypoints, first)
+    after = label_components(num_keypoints, second)
     tracked = before >= 0
     assert (after >= 0).sum() > tracked.sum()  # the second pass took more features in
     assert r_second > r_first and p_second >= 0.995, (r_first, r_second, p_second)

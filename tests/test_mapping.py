@@ -23,7 +23,7 @@ from _helpers import (
 )
 from colmap_multimatch import match_database
 from colmap_multimatch.cli import main
-from colmap_multimatch.mapping import cameras_without_focal_prior, global_mapping
+from colmap_multimatch.mapping import find_cameras_without_focal_prior, global_mapping
 from colmap_multimatch.reconstruct import reconstruct
 from colmap_multimatch.vocab_tree import build_vocab_tree
 
@@ -64,7 +64,7 @@ def test_global_mapper_registers_the_scene_and_only_reads_the_database(matched_b
 def test_global_mapping_calibrates_on_request_or_for_cameras_without_a_focal_prior(
         matched_box, tmp_path, caplog):
     database = copy_database(matched_box, tmp_path / "database.db")
-    assert cameras_without_focal_prior(database) == [1]  # PNG renders: no EXIF focal length
+    assert find_cameras_without_focal_prior(database) == [1]  # PNG renders: no EXIF focal length
     with caplog.at_level(logging.INFO, logger="colmap_multimatch.mapping"):
         _, summaries, _ = global_mapping(database, SAMPLE_SCENE / "images", tmp_path / "d",
                                          progress=False)
@@ -83,7 +83,7 @@ def test_global_mapping_calibrates_on_request_or_for_cameras_without_a_focal_pri
         camera = db.read_camera(1)
         camera.has_prior_focal_length = True
         db.update_camera(camera)
-    assert cameras_without_focal_prior(database) == []
+    assert find_cameras_without_focal_prior(database) == []
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="colmap_multimatch.mapping"):
         global_mapping(database, SAMPLE_SCENE / "images", tmp_path / "b", calibrate=None,

@@ -38,10 +38,10 @@ from colmap_multimatch import (
     pipeline,
 )
 from colmap_multimatch.database import read_feature_set, read_verified_matches
-from colmap_multimatch.evaluate import track_consistency
+from colmap_multimatch.evaluate import measure_track_consistency
 from colmap_multimatch.geometry import estimate_view_graph
-from colmap_multimatch.merging import edges_between_tracks, ratio_test_edges
-from colmap_multimatch.neighbors import knn_graph
+from colmap_multimatch.merging import filter_ratio_test_edges, find_edges_between_tracks
+from colmap_multimatch.neighbors import build_knn_graph
 from colmap_multimatch.pipeline import find_crowded_components
 
 
@@ -136,13 +136,13 @@ def test_match_database_writes_what_match_features_finds(tmp_path):
     # The written match graph's connected components are exactly the tracks: none
     # conflicted. The same holds for the verified graph (a subgraph).
     counts = keypoint_counts(path)
-    consistency = track_consistency(counts, raw)
+    consistency = measure_track_consistency(counts, raw)
     assert consistency.num_tracks == summary.num_tracks
     assert consistency.num_conflicted_tracks == 0
     assert consistency.mean_track_length == pytest.approx(summary.mean_track_length)
     num_keypoints, verified = read_verified_matches(path)
     assert num_keypoints == counts
-    assert track_consistency(num_keypoints, verified).num_conflicted_tracks == 0
+    assert measure_track_consistency(num_keypoints, verified).num_conflicted_tracks == 0
 
     # Against ground truth: written matches connect views of one 3D point.
     correct = sum(int(((scene.point_ids[a][m[:, 0]] == scene.point_ids[b][m[:, 1]])
@@ -155,8 +155,8 @@ def test_match_database_min_track_length(synthetic):
                              exact_options(min_track_length=4, skip_geometric_verification=True))
     assert summary.num_tracks > 0
     assert min(summary.track_length_histogram) >= 4
-    consistency = track_consistency(keypoint_counts(synthetic.database_path),
-                                    read_raw_pairs(synthetic.database_path))
+    consistency = measure_track_consistency(keypoint_counts(synthetic.database_path),
+                                            read_raw_pairs(synthetic.database_path))
     assert consistency.num_tracks == summary.num_tracks
 
 
@@ -249,8 +249,8 @@ def test_a_crowded_scene_is_matched_again_as_if_it_were_alone(tmp_path):
     assert not np.isin(labels[n:], in_a).any()
 
     # What made it crowded: most of A's k-NN lists point into B.
-    graph = knn_graph(both.descriptors, both.offsets,
-                      NeighborOptions(backend=NeighborBackend.EXACT, num_neighbors=10))
+    graph = build_knn_graph(both.descriptors, both.offsets,
+                            NeighborOptions(backend=NeighborBackend.EXACT, num_neighbors=10))
     gate = estimate_view_graph(both, graph, GeometryOptions())
     component, found = find_crowded_components(gate.geometry, graph.indices, both.image_index, 0.5)
     assert np.unique(component[:alone.num_images]).size == 1
@@ -280,7 +280,7 @@ def test_track_merging_takes_only_edges_that_pass_the_ratio_test_both_ways():
     def passes(a, b, ratio=0.8):
         a, b = np.array([a]), np.array([b])
         distance = ((rows[a] - rows[b]) ** 2).sum(axis=1)
-        return bool(ratio_test_edges(features, lists, a, b, distance, ratio)[0])
+        return bool(filter_ratio_test_edges(features, lists, a, b, distance, ratio)[0])
 
     assert not passes(0, 1)              # c is within |a - b| / 0.8 of a
     assert passes(0, 1, ratio=0.95)      # ... but not within |a - b| / 0.95: 0.10 / 0.11 < 0.95
@@ -297,7 +297,7 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
     rng = np.random.default_rng(3)
     labels = rng.integers(-1, 40, 500)
     lists = rng.integers(-1, 500, (500, 6))
-    a, b = edges_between_tracks(lists, labels, 3)
+    a, b = find_edges_between_tracks(lists, labels, 3)
     rows, columns = np.nonzero(np.ones((500, 3), bool))
     heads = lists[rows, columns]
     expected = ((labels[rows] >= 0) & (heads >= 0) & (labels[np.maximum(heads, 0)] >= 0)
@@ -305,7 +305,7 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
     assert sorted(zip(a, b)) == sorted(zip(rows[expected], heads[expected]))
     assert a.dtype == b.dtype == np.int64 and a.size > 0
     # With singletons, also the edges of a feature in no track to one in a track, and back.
-    a1, b1 = edges_between_tracks(lists, labels, 3, singletons=True)
+    a1, b1 = find_edges_between_tracks(lists, labels, 3, singletons=True)
     own, other = labels[rows], np.where(heads >= 0, labels[np.maximum(heads, 0)], -1)
     expected1 = (heads >= 0) & ((own >= 0) | (other >= 0)) & (own != other)
     assert sorted(zip(a1, b1)) == sorted(zip(rows[expected1], heads[expected1]))
@@ -319,7 +319,7 @@ def test_edges_between_tracks_are_the_heads_across_tracks_filtered_block_by_bloc
     kept = even(a, b)
     assert 0 < kept.sum() < a.size  # the filter can fail either way
     monkeypatch.setattr(merging, "EDGE_ROWS", 64)
-    a2, b2 = edges_between_tracks(lists, labels, 3, admits=even)
+    a2, b2 = find_edges_between_tracks(lists, labels, 3, admits=even)
     np.testing.assert_array_equal(a2, a[kept])
     np.testing.assert_array_equal(b2, b[kept])
 
@@ -328,13 +328,13 @@ def _seen_at_knn_graph(monkeypatch, probe) -> list:
     """A list that gets ``probe()`` each time match_database enters its k-NN stage: the
     process's state while it matches."""
     seen = []
-    knn = pipeline.knn_graph
+    knn = pipeline.build_knn_graph
 
     def spying_knn(*args, **kwargs):
         seen.append(probe())
         return knn(*args, **kwargs)
 
-    monkeypatch.setattr(pipeline, "knn_graph", spying_knn)
+    monkeypatch.setattr(pipeline, "build_knn_graph", spying_knn)
     return seen
 
 
@@ -425,14 +425,14 @@ _CACHE_CHECK = """
 import sys
 sys.path.insert(0, sys.argv[1])
 import tiny_kernel
-from colmap_multimatch._compile_ahead import numba_cache_cold
-before = numba_cache_cold([tiny_kernel.twice])
+from colmap_multimatch._compile_ahead import is_numba_cache_cold
+before = is_numba_cache_cold([tiny_kernel.twice])
 tiny_kernel.twice(3)
-print(before, numba_cache_cold([tiny_kernel.twice]))
+print(before, is_numba_cache_cold([tiny_kernel.twice]))
 import numpy as np
 rows = np.ones((2, 3), np.uint8)
 def cold(dtype):
-    return numba_cache_cold([tiny_kernel.twice], dtype)
+    return is_numba_cache_cold([tiny_kernel.twice], dtype)
 print(cold("uint8"), end=" ")
 tiny_kernel.twice(rows)
 print(cold("uint8"), cold("float32"))
@@ -472,13 +472,13 @@ def test_a_first_run_says_that_numba_compiles_once(tmp_path, monkeypatch, caplog
         match_database(make_synthetic_database(tmp_path / "warm.db").database_path, options())
     assert "numba compiles" not in caplog.text
     monkeypatch.setattr(_compile_ahead, "start", lambda rows: None)  # the warning alone
-    monkeypatch.setattr(_compile_ahead, "numba_cache_cold", lambda kernels, rows=None: True)
+    monkeypatch.setattr(_compile_ahead, "is_numba_cache_cold", lambda kernels, rows=None: True)
     with caplog.at_level("WARNING", logger="colmap_multimatch"):
         match_database(make_synthetic_database(tmp_path / "cold.db").database_path, options())
     assert "first run on SIFT (uint8) descriptors since install: numba compiles" in caplog.text
     # Kernels cached for SIFT's rows only: a first run on a learned descriptor's float rows
     # is told that it compiles, a SIFT run is not.
-    monkeypatch.setattr(_compile_ahead, "numba_cache_cold",
+    monkeypatch.setattr(_compile_ahead, "is_numba_cache_cold",
                         lambda kernels, rows=None: rows == "float32")
     for name, learned in (("sift.db", False), ("learned.db", True)):
         path = make_synthetic_database(tmp_path / name).database_path

@@ -14,8 +14,8 @@ from colmap_multimatch.neighbors import (
     MAX_DISTINCTIVENESS,
     add_reverse_edges,
     assign_cells,
+    build_knn_graph,
     group_neighbors,
-    knn_graph,
 )
 
 
@@ -49,8 +49,8 @@ def test_exact_graph_equals_brute_force():
     per_image = [random_unit(rng, n) for n in counts]
     fs = FeatureSet.from_arrays(per_image)
     k = 12
-    graph = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(num_neighbors=k,
-                                                                  backend=NeighborBackend.EXACT))
+    graph = build_knn_graph(fs.descriptors, fs.offsets, NeighborOptions(num_neighbors=k,
+                                                                        backend=NeighborBackend.EXACT))
     d, own = brute_force(fs.descriptors, fs.offsets)
     n = fs.num_features
     assert graph.indices.shape == (n, k) and graph.distances.shape == (n, k)
@@ -70,8 +70,8 @@ def test_exact_graph_equals_brute_force():
 def test_exact_graph_pads_when_fewer_points_than_neighbors():
     rng = np.random.default_rng(1)
     fs = FeatureSet.from_arrays([random_unit(rng, 2), random_unit(rng, 3)])
-    graph = knn_graph(fs.descriptors, fs.offsets,
-                      NeighborOptions(num_neighbors=10, backend=NeighborBackend.EXACT))
+    graph = build_knn_graph(fs.descriptors, fs.offsets,
+                            NeighborOptions(num_neighbors=10, backend=NeighborBackend.EXACT))
     assert graph.indices.shape == (5, 10)
     assert (graph.indices[:, :4] >= 0).all() and (graph.indices[:, 4:] == -1).all()
     assert np.isfinite(graph.distances[:, :4]).all() and np.isinf(graph.distances[:, 4:]).all()
@@ -84,8 +84,8 @@ def test_exact_graph_with_duplicates():
     rng = np.random.default_rng(2)
     # Image 0: u three times and one other descriptor; image 1: u once.
     fs = FeatureSet.from_arrays([np.vstack([u, u, u, random_unit(rng, 1, 8)]), u])
-    graph = knn_graph(fs.descriptors, fs.offsets,
-                      NeighborOptions(num_neighbors=3, backend=NeighborBackend.EXACT))
+    graph = build_knn_graph(fs.descriptors, fs.offsets,
+                            NeighborOptions(num_neighbors=3, backend=NeighborBackend.EXACT))
     assert not (graph.indices == np.arange(5)[:, None]).any()
     np.testing.assert_allclose(graph.distinctiveness[:3], 0.0, atol=1e-6)  # identical twins
     assert graph.distinctiveness[4] == pytest.approx(MAX_DISTINCTIVENESS)  # alone in image 1
@@ -98,8 +98,8 @@ def test_exact_graph_with_more_duplicates_than_neighbors():
     """12 identical descriptors (one per image), k = 5: the query itself is never among its
     neighbors, even where the search returned 6 other copies and not the query."""
     fs = FeatureSet.from_arrays([np.ones((1, 8))] * 12)
-    graph = knn_graph(fs.descriptors, fs.offsets,
-                      NeighborOptions(num_neighbors=5, backend=NeighborBackend.EXACT))
+    graph = build_knn_graph(fs.descriptors, fs.offsets,
+                            NeighborOptions(num_neighbors=5, backend=NeighborBackend.EXACT))
     assert graph.indices.shape == (12, 5)
     assert not (graph.indices == np.arange(12)[:, None]).any()
     assert (graph.indices >= 0).all()
@@ -108,16 +108,16 @@ def test_exact_graph_with_more_duplicates_than_neighbors():
 
 
 def test_empty_graph():
-    graph = knn_graph(np.zeros((0, 128), np.float32), np.zeros(1, np.int64),
-                      NeighborOptions(num_neighbors=5))
+    graph = build_knn_graph(np.zeros((0, 128), np.float32), np.zeros(1, np.int64),
+                            NeighborOptions(num_neighbors=5))
     assert graph.indices.shape == (0, 5) and graph.distinctiveness.shape == (0,)
 
 
 def test_graph_indices_are_int32_while_every_row_fits():
-    assert neighbors.index_dtype(0) == np.int32
-    assert neighbors.index_dtype(2**31 - 2) == np.int32  # rows 0 .. 2^31 - 3, and -1
-    assert neighbors.index_dtype(2**31) == np.int64
-    assert knn_graph(np.zeros((0, 8), np.float32), np.zeros(1, np.int64)).indices.dtype \
+    assert neighbors.choose_index_dtype(0) == np.int32
+    assert neighbors.choose_index_dtype(2**31 - 2) == np.int32  # rows 0 .. 2^31 - 3, and -1
+    assert neighbors.choose_index_dtype(2**31) == np.int64
+    assert build_knn_graph(np.zeros((0, 8), np.float32), np.zeros(1, np.int64)).indices.dtype \
         == np.int32
 
 
@@ -126,8 +126,8 @@ def test_ivf_graph_is_a_valid_approximation_and_deterministic():
     fs = clustered(rng, num_images=6, num_clusters=400)
     n, k = fs.num_features, 8
     ivf = NeighborOptions(num_neighbors=k, backend=NeighborBackend.IVF)
-    graph = knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
-    again = knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
+    graph = build_knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
+    again = build_knn_graph(fs.descriptors, fs.offsets, ivf, seed=5)
     assert np.array_equal(graph.indices, again.indices)
     assert np.array_equal(graph.distances, again.distances)
     assert np.array_equal(graph.distinctiveness, again.distinctiveness)
@@ -150,8 +150,8 @@ def test_ivf_graph_is_a_valid_approximation_and_deterministic():
     assert (graph.distinctiveness <= MAX_DISTINCTIVENESS + 1e-6).all()
     # On well separated clusters, the nearest neighbor (a copy of the same centre in
     # another image) is found for most points.
-    exact = knn_graph(fs.descriptors, fs.offsets,
-                      NeighborOptions(num_neighbors=k, backend=NeighborBackend.EXACT))
+    exact = build_knn_graph(fs.descriptors, fs.offsets,
+                            NeighborOptions(num_neighbors=k, backend=NeighborBackend.EXACT))
     recall = np.mean(graph.indices[:, 0] == exact.indices[:, 0])
     assert recall >= 0.8, recall
 
@@ -239,7 +239,7 @@ def test_reverse_edges_make_the_graph_symmetric_top_k():
     rng = np.random.default_rng(8)
     fs = clustered(rng, num_images=5, num_clusters=300)
     k = 6
-    given = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
+    given = build_knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
         num_neighbors=k, backend=NeighborBackend.IVF, ivf_reverse_edges=False), seed=1)
     indices, distances = given.indices.copy(), given.distances.copy()
     distinctiveness = given.distinctiveness.copy()
@@ -260,7 +260,7 @@ def test_reverse_edges_make_the_graph_symmetric_top_k():
         assert np.unique(found).size == found.size
     # The lists only gain nearer neighbors, and the option gives this very graph.
     assert (distances <= given.distances).all()
-    with_them = knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
+    with_them = build_knn_graph(fs.descriptors, fs.offsets, NeighborOptions(
         num_neighbors=k, backend=NeighborBackend.IVF, ivf_reverse_edges=True), seed=1)
     np.testing.assert_array_equal(with_them.indices, indices)
     np.testing.assert_array_equal(with_them.distances, distances)
@@ -347,7 +347,7 @@ def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
     values (the same on any BLAS, any threads), scaled by the norms."""
     from colmap_multimatch import NeighborBackend, NeighborOptions
     from colmap_multimatch.features import FeatureSet
-    from colmap_multimatch.neighbors import knn_graph
+    from colmap_multimatch.neighbors import build_knn_graph
 
     rng = np.random.default_rng(11)
     centres = rng.integers(0, 120, (2000, 128))
@@ -361,8 +361,8 @@ def test_uint8_rows_give_the_float32_unit_rows_and_the_same_graph():
     as_raw = builder.build()
     np.testing.assert_array_equal(np.asarray(as_raw.descriptors), as_float.descriptors)
     ivf = NeighborOptions(num_neighbors=8, backend=NeighborBackend.IVF)
-    here = knn_graph(as_float.descriptors, as_float.offsets, ivf, seed=2)
-    raw = knn_graph(as_raw.descriptors, as_raw.offsets, ivf, seed=2)
+    here = build_knn_graph(as_float.descriptors, as_float.offsets, ivf, seed=2)
+    raw = build_knn_graph(as_raw.descriptors, as_raw.offsets, ivf, seed=2)
     same = raw.indices == here.indices
     assert same.mean() > 0.99  # near-ties may swap
     np.testing.assert_allclose(raw.distances[same], here.distances[same], atol=1e-4)
@@ -407,11 +407,11 @@ def test_the_in_process_join_on_threads_finds_the_one_thread_graph():
     try:
         numba.set_num_threads(1)
         assert neighbors.join_threads(None, 5) == 1
-        alone = knn_graph(descriptors, fs.offsets, ivf, seed=3)
+        alone = build_knn_graph(descriptors, fs.offsets, ivf, seed=3)
     finally:
         numba.set_num_threads(threads)
     assert neighbors.join_threads(None, 5) == min(threads, 5) > 1
-    pooled = knn_graph(descriptors, fs.offsets, ivf, seed=3)
+    pooled = build_knn_graph(descriptors, fs.offsets, ivf, seed=3)
     assert (alone.indices >= 0).mean() > 0.99
     np.testing.assert_array_equal(pooled.indices, alone.indices)
     np.testing.assert_array_equal(pooled.distances, alone.distances)
@@ -422,7 +422,7 @@ def test_pair_distances_of_stored_rows_are_those_of_the_unit_rows():
     """pair_distances on uint8 rows as stored (integer sums, no float copy) gives the squared
     distances of their float32 unit rows, an all-zero row (norm 1) included; float rows go
     through the blocked path."""
-    from colmap_multimatch.neighbors import pair_distances
+    from colmap_multimatch.neighbors import compute_pair_distances
 
     rng = np.random.default_rng(5)
     raw = rng.integers(0, 256, (300, 128)).astype(np.uint8)
@@ -435,12 +435,12 @@ def test_pair_distances_of_stored_rows_are_those_of_the_unit_rows():
     a[:50], b[:50] = np.arange(50), np.arange(50, 100)
     a[50], b[50], a[51], b[51] = 7, 8, 9, 9  # the zero row; a row and itself
     expected = ((unit[a].astype(np.float64) - unit[b]) ** 2).sum(axis=1)
-    got = pair_distances(rows, a, b)
+    got = compute_pair_distances(rows, a, b)
     assert got.dtype == np.float32 and got.shape == (5000,)
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
     assert got[51] == 0.0 and abs(got[50] - 1.0) < 1e-6  # |0 - y/|y||^2 = 1
-    np.testing.assert_allclose(pair_distances(unit, a, b), expected, rtol=1e-5, atol=1e-6)
-    assert pair_distances(rows, a[:0], b[:0]).shape == (0,)
+    np.testing.assert_allclose(compute_pair_distances(unit, a, b), expected, rtol=1e-5, atol=1e-6)
+    assert compute_pair_distances(rows, a[:0], b[:0]).shape == (0,)
 
 
 _BOUNDS_CHECKED_JOIN = """

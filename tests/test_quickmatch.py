@@ -22,8 +22,14 @@ from colmap_multimatch import (
     QuickMatchOptions,
     match_features,
 )
-from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, NeighborGraph, knn_graph
-from colmap_multimatch.quickmatch import break_tree, build_tree, density, density_rank, quickmatch
+from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, NeighborGraph, build_knn_graph
+from colmap_multimatch.quickmatch import (
+    break_tree,
+    build_tree,
+    estimate_density,
+    quickmatch,
+    rank_by_density,
+)
 
 EXACT = NeighborOptions(backend=NeighborBackend.EXACT)
 
@@ -48,7 +54,7 @@ def partition(labels, features):
 
 
 def run_graph_quickmatch(fs, **kwargs):
-    graph = knn_graph(fs.descriptors, fs.offsets, EXACT)
+    graph = build_knn_graph(fs.descriptors, fs.offsets, EXACT)
     labels = quickmatch(graph, fs.image_index, num_images=fs.num_images,
                         options=QuickMatchOptions(**kwargs))
     assert_track_invariants(labels, fs.image_index)
@@ -190,11 +196,12 @@ def test_density_matches_hand_computation():
     # plus log 1.5 = 0.405465 times exp(-0.04 / (2 * 0.125^2)) = exp(-1.28) = 0.278037;
     # point 1 gets 0.405465 plus 0.693147 times exp(-0.04 / (2 * 0.25^2)) = exp(-0.32) =
     # 0.726149.
-    np.testing.assert_allclose(density(graph, rho_den=0.25), [0.805882, 0.908794], rtol=2e-6)
+    np.testing.assert_allclose(estimate_density(graph, rho_den=0.25), [0.805882, 0.908794],
+                               rtol=2e-6)
 
 
 def test_density_rank_breaks_ties_by_index():
-    assert density_rank(np.array([1.0, 1.0, 0.0, 2.0])).tolist() == [1, 2, 0, 3]
+    assert rank_by_density(np.array([1.0, 1.0, 0.0, 2.0])).tolist() == [1, 2, 0, 3]
 
 
 def test_build_tree_parent_is_nearest_higher_density_point_of_another_image():
@@ -353,7 +360,7 @@ def test_min_track_length_drops_short_tracks():
 def test_quickmatch_on_graph_with_all_distinctiveness_maximal():
     """All features alone in their images: no EC1 limit below rho_edge * sqrt(2)."""
     fs = FeatureSet.from_arrays([on_circle(0.01 * i)[None] for i in range(5)])
-    graph = knn_graph(fs.descriptors, fs.offsets, EXACT)
+    graph = build_knn_graph(fs.descriptors, fs.offsets, EXACT)
     assert np.allclose(graph.distinctiveness, MAX_DISTINCTIVENESS)
     labels = quickmatch(graph, fs.image_index, num_images=5)
     assert labels.tolist() == [0] * 5
@@ -364,7 +371,7 @@ def test_quickmatch_takes_its_typed_options_and_warns_on_the_old_keywords():
     descriptors = rng.normal(size=(40, 8)).astype(np.float32)
     descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
     offsets = np.arange(0, 41, 10)
-    graph = knn_graph(descriptors, offsets, NeighborOptions(num_neighbors=8))
+    graph = build_knn_graph(descriptors, offsets, NeighborOptions(num_neighbors=8))
     images = np.repeat(np.arange(4), 10)
     typed = quickmatch(graph, images, num_images=4, options=QuickMatchOptions(rho_edge=0.5))
     with pytest.warns(DeprecationWarning, match="options=QuickMatchOptions"):
@@ -408,7 +415,7 @@ def test_gated_tree_is_build_tree_on_the_gated_lists():
     """quickmatch's one-pass gated tree is the tree of gate_neighbors' lists."""
     from colmap_multimatch.geometry import gate_neighbors
     from colmap_multimatch.neighbors import NeighborGraph
-    from colmap_multimatch.quickmatch import build_tree, gated_tree
+    from colmap_multimatch.quickmatch import build_gated_tree, build_tree
 
     rng = np.random.default_rng(9)
     points, image_index, gate, _ = gate_of_two_views(rng, 10)
@@ -420,8 +427,8 @@ def test_gated_tree_is_build_tree_on_the_gated_lists():
     gated_lists = gate_neighbors(indices, distances, image_index, points, gate.geometry,
                                   gate.max_error)
     expected = build_tree(NeighborGraph(*gated_lists, np.ones(n, np.float32)), image_index, rank)
-    found = gated_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
-                       rank, gate)
+    found = build_gated_tree(NeighborGraph(indices, distances, np.ones(n, np.float32)), image_index,
+                             rank, gate)
     assert (expected[0] >= 0).sum() >= 5 and (expected[0] == -1).sum() >= 1
     np.testing.assert_array_equal(found[0], expected[0])
     np.testing.assert_array_equal(found[1], expected[1])
@@ -499,17 +506,18 @@ def test_view_graph_reach_counts_pairs_with_a_geometry():
     """A chain 0-1-2-3 of geometries and image 4 without any: reach within max_hops, and
     an image the view graph does not place reaches every image."""
     from colmap_multimatch.geometry import EpipolarGate, PairGeometry
-    from colmap_multimatch.union_find import view_graph_reach
+    from colmap_multimatch.union_find import compute_view_graph_reach
 
     eye = np.eye(3)
     geometry = PairGeometry.from_pairs(5, [(0, 1), (1, 2), (2, 3)], [eye] * 3, [30] * 3)
     gate = EpipolarGate(np.zeros((5, 2)), geometry, 3.0)
-    assert view_graph_reach(gate, 0).size == 0 and view_graph_reach(None, 2).size == 0
-    one = view_graph_reach(gate, 1)
+    assert compute_view_graph_reach(gate, 0).size == 0 and compute_view_graph_reach(None,
+                                                                                    2).size == 0
+    one = compute_view_graph_reach(gate, 1)
     assert one[0, 1] and one[1, 0] and one[2, 2] and not one[0, 2]
-    two = view_graph_reach(gate, 2)
+    two = compute_view_graph_reach(gate, 2)
     assert two[0, 2] and two[1, 3] and not two[0, 3]
-    assert view_graph_reach(gate, 3)[0, 3]
+    assert compute_view_graph_reach(gate, 3)[0, 3]
     assert two[4].all() and two[:, 4].all()
 
 

@@ -14,10 +14,10 @@ from _helpers import SHARED_DATASETS, assert_written_matches_valid, keypoint_cou
 from colmap_multimatch import GeometryOptions, Method, match_database, match_features
 from colmap_multimatch.database import read_feature_set
 from colmap_multimatch.evaluate import (
-    fundamental_from_ground_truth,
-    symmetric_epipolar_distance,
-    track_accuracy,
-    track_consistency,
+    compute_ground_truth_fundamental,
+    measure_symmetric_epipolar_distance,
+    measure_track_accuracy,
+    measure_track_consistency,
 )
 from colmap_multimatch.reconstruct import extract_features
 
@@ -51,7 +51,7 @@ def test_temple_sparse_ring_matches_agree_with_ground_truth(temple_features, tmp
         assert summary.num_matches_written == database.num_matches()
     finally:
         database.close()
-    consistency = track_consistency(keypoint_counts(database_path), raw)
+    consistency = measure_track_consistency(keypoint_counts(database_path), raw)
     assert consistency.num_tracks == summary.num_tracks > 0
     assert consistency.num_conflicted_tracks == 0
 
@@ -59,16 +59,16 @@ def test_temple_sparse_ring_matches_agree_with_ground_truth(temple_features, tmp
     correct = total = chance = 0
     rng = np.random.default_rng(0)
     for (id1, id2), matches in raw.items():
-        fundamental = fundamental_from_ground_truth(truth, names[id1], names[id2])
-        distance = symmetric_epipolar_distance(fundamental, keypoints[id1][matches[:, 0]],
-                                               keypoints[id2][matches[:, 1]])
+        fundamental = compute_ground_truth_fundamental(truth, names[id1], names[id2])
+        distance = measure_symmetric_epipolar_distance(fundamental, keypoints[id1][matches[:, 0]],
+                                                       keypoints[id2][matches[:, 1]])
         correct += int((distance < 3.0).sum())
         total += len(matches)
         # The same number of random keypoint pairs, for what chance gives.
         i = rng.integers(0, len(keypoints[id1]), len(matches))
         j = rng.integers(0, len(keypoints[id2]), len(matches))
-        chance += int((symmetric_epipolar_distance(fundamental, keypoints[id1][i],
-                                                   keypoints[id2][j]) < 3.0).sum())
+        chance += int((measure_symmetric_epipolar_distance(fundamental, keypoints[id1][i],
+                                                           keypoints[id2][j]) < 3.0).sum())
     assert total > 2000
     assert correct / total >= 0.5, correct / total
     assert chance / total < 0.25
@@ -85,8 +85,8 @@ def test_game_tracks_on_temple_are_precise_and_many(temple_features):
     def accuracy(epipolar_gate=True):
         labels = match_features(features, options(
             method=Method.GAME, geometry=GeometryOptions(epipolar_gate=epipolar_gate)))
-        return track_accuracy(labels, features.image_index, features.keypoints[:, :2],
-                              features.image_names, truth)
+        return measure_track_accuracy(labels, features.image_index, features.keypoints[:, :2],
+                                      features.image_names, truth)
 
     gated = accuracy()
     assert gated.correct_track_ratio >= 0.95, gated.correct_track_ratio

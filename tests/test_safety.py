@@ -245,7 +245,7 @@ def test_images_changed_meanwhile_are_refused(synthetic, monkeypatch):
     with pytest.raises(cdb.DatabaseChangedError, match="changed the images"):
         match_database(path, exact_options())
     assert read_raw_pairs(path) == {}
-    assert "renamed.png" in cdb.image_names(path)
+    assert "renamed.png" in cdb.read_image_names(path)
 
 
 def test_a_failure_inside_the_commit_rolls_everything_back(synthetic, monkeypatch):

@@ -89,4 +89,4 @@ def test_the_scripts_make_the_folder_of_their_results_file_before_they_run(tmp_p
     assert "nothing to benchmark" in result.stderr
     assert output.parent.is_dir() and markdown.parent.is_dir()
     for script in ("scaling.py", "mixed_collection.py", "dask_check.py"):
-        assert "type=output_file" in (REPO / "scripts" / script).read_text()
+        assert "type=parse_output_file" in (REPO / "scripts" / script).read_text()

@@ -12,8 +12,8 @@ from colmap_multimatch import match_database
 from colmap_multimatch.database import read_raw_matches, read_verified_matches
 from colmap_multimatch.synthetic import (
     load_point_ids,
-    match_precision_recall,
-    pair_recall,
+    measure_match_precision_recall,
+    measure_pair_recall,
     synthesize_collection,
 )
 
@@ -77,8 +77,8 @@ def test_the_matcher_scored_against_the_ground_truth(collection, tmp_path):
     shutil.copyfile(collection.database_path, database)
     summary = match_database(database, options())
     assert summary.num_verified_pairs > 0
-    precision, recall, written = match_precision_recall(collection.point_ids,
-                                                        read_raw_matches(database))
+    precision, recall, written = measure_match_precision_recall(collection.point_ids,
+                                                                read_raw_matches(database))
     assert written == summary.num_matches_written
     assert precision >= 0.95 and recall >= 0.5, (precision, recall)
     _, inliers = read_verified_matches(database)
@@ -104,8 +104,8 @@ def _matched_with(collection, folder, **merging):
     opts = options()
     summary = match_database(database, replace(opts, merging=replace(opts.merging,
                                                                      **merging)))
-    precision, recall, _ = match_precision_recall(collection.point_ids,
-                                                  read_raw_matches(database))
+    precision, recall, _ = measure_match_precision_recall(collection.point_ids,
+                                                          read_raw_matches(database))
     return precision, recall, summary
 
 
@@ -134,16 +134,16 @@ def test_precision_recall_definition_on_a_hand_made_case():
     ids = {1: np.array([0, 1, 2, -1]), 2: np.array([1, 0, 5, 2]), 3: np.array([7, 8, 9, 0])}
     # Correspondences: point 0 in images 1, 2, 3 (3 pairs), 1 in 1-2, 2 in 1-2: 5 in all.
     matches = {(1, 2): np.array([[0, 1], [1, 0], [3, 2]]), (1, 3): np.array([[0, 3]])}
-    precision, recall, total = match_precision_recall(ids, matches)
+    precision, recall, total = measure_match_precision_recall(ids, matches)
     assert total == 4 and precision == 3 / 4 and recall == 3 / 5
 
 
 def test_pair_recall_counts_the_pairs_that_share_enough_points():
     ids = {1: np.array([0, 1, 2, -1]), 2: np.array([1, 0, 5, 2]), 3: np.array([7, 8, 9, 0])}
     # Shared points: 1-2 three (0, 1, 2), 1-3 one, 2-3 one.
-    assert pair_recall(ids, [(2, 1)], min_shared=3) == (1.0, 1)
-    assert pair_recall(ids, [(1, 3)], min_shared=3) == (0.0, 1)
-    assert pair_recall(ids, [(1, 3), (3, 2)], min_shared=1) == (2 / 3, 3)
+    assert measure_pair_recall(ids, [(2, 1)], min_shared=3) == (1.0, 1)
+    assert measure_pair_recall(ids, [(1, 3)], min_shared=3) == (0.0, 1)
+    assert measure_pair_recall(ids, [(1, 3), (3, 2)], min_shared=1) == (2 / 3, 3)
 
 
 def test_an_existing_database_is_not_overwritten(collection):

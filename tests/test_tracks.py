@@ -9,12 +9,12 @@ import pytest
 
 from colmap_multimatch.tracks import (
     check_tracks,
+    count_track_lengths,
     drop_short_tracks,
     drop_twin_duplicates,
-    length_histogram,
-    track_lengths,
+    group_twins,
+    histogram_track_lengths,
     tracks_to_pair_matches,
-    twin_groups,
 )
 
 
@@ -55,10 +55,10 @@ def test_check_tracks_rejects_shape_mismatch():
 def test_lengths_histogram_and_drop_short_tracks():
     #                 t0 t0 t1 -  t1 t1 t2 t2 t3 t3 t3 t3
     labels = np.array([0, 0, 1, -1, 1, 1, 2, 2, 3, 3, 3, 3])
-    assert track_lengths(labels).tolist() == [2, 3, 2, 4]
-    assert length_histogram(labels) == {2: 2, 3: 1, 4: 1}
-    assert length_histogram(np.full(4, -1)) == {}
-    assert track_lengths(np.zeros(0, np.int64)).size == 0
+    assert count_track_lengths(labels).tolist() == [2, 3, 2, 4]
+    assert histogram_track_lengths(labels) == {2: 2, 3: 1, 4: 1}
+    assert histogram_track_lengths(np.full(4, -1)) == {}
+    assert count_track_lengths(np.zeros(0, np.int64)).size == 0
 
     assert np.array_equal(drop_short_tracks(labels, 2), labels)
     kept = drop_short_tracks(labels, 3)
@@ -104,7 +104,7 @@ def test_tracks_to_pair_matches_equals_brute_force(seed):
     assert pairs == sorted(set(pairs)) and all(i1 < i2 for i1, i2 in pairs)
     assert pm.offsets[0] == 0 and pm.offsets[-1] == pm.num_matches
     assert (np.diff(pm.offsets) > 0).all()
-    lengths = track_lengths(labels)
+    lengths = count_track_lengths(labels)
     assert pm.num_matches == int((lengths * (lengths - 1) // 2).sum())
     for _, _, m in pm:
         assert (np.diff(m[:, 0].astype(np.int64)) > 0).all()  # ordered by keypoint in i1
@@ -130,18 +130,18 @@ def _pair_matches(pairs, counts):
 
 
 def test_strongest_pairs_known_answer():
-    from colmap_multimatch.tracks import strongest_pairs
+    from colmap_multimatch.tracks import select_strongest_pairs
 
     # A chain 0-1-2-3-4 with a triangle 0-1-2: image 3's strongest is (3, 4), so (2, 3)
     # is nobody's first choice, but the spanning forest keeps the chain connected.
     pm = _pair_matches([[0, 1], [0, 2], [1, 2], [2, 3], [3, 4]], [5, 3, 4, 1, 2])
-    kept = strongest_pairs(pm, 5, 1)
+    kept = select_strongest_pairs(pm, 5, 1)
     assert kept.image_pairs.tolist() == [[0, 1], [1, 2], [2, 3], [3, 4]]
     assert np.diff(kept.offsets).tolist() == [5, 4, 1, 2]
     # The kept pairs' matches are theirs, unchanged.
     assert kept.matches[:, 0].tolist() == [0, 1, 2, 3, 4, 8, 9, 10, 11, 12, 13, 14]
-    assert strongest_pairs(pm, 5, 0) is pm
-    assert strongest_pairs(pm, 5, 2).num_pairs == 5
+    assert select_strongest_pairs(pm, 5, 0) is pm
+    assert select_strongest_pairs(pm, 5, 2).num_pairs == 5
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -149,7 +149,7 @@ def test_strongest_pairs_keeps_each_images_best_and_connectivity(seed):
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    from colmap_multimatch.tracks import strongest_pairs
+    from colmap_multimatch.tracks import select_strongest_pairs
 
     rng = np.random.default_rng(seed)
     num_images, max_pairs = 30, 3
@@ -160,7 +160,7 @@ def test_strongest_pairs_keeps_each_images_best_and_connectivity(seed):
     counts = rng.integers(20, 200, len(pairs))
     counts[pairs.index((3, 20))] = 1
     pm = _pair_matches(pairs, counts)
-    kept = strongest_pairs(pm, num_images, max_pairs)
+    kept = select_strongest_pairs(pm, num_images, max_pairs)
     kept_set = {tuple(p) for p in kept.image_pairs.tolist()}
     for image in range(num_images):
         mine = [(c, -k, p) for k, (p, c) in enumerate(zip(pairs, counts)) if image in p]
@@ -185,19 +185,19 @@ def test_twin_groups_are_one_image_one_position():
     keypoints = np.array([[1, 1], [1, 1], [2, 2], [1, 1], [3, 3], [3, 3], [3, 3], [3, 3.001]],
                          np.float32)
     image_index = np.array([0, 0, 0, 1, 1, 1, 1, 1])
-    members, starts = twin_groups(keypoints, image_index)
+    members, starts = group_twins(keypoints, image_index)
     groups = [sorted(members[a:b].tolist()) for a, b in zip(starts[:-1], starts[1:])]
     # (1, 1) in image 0 and in image 1 are two keypoints; 3.001 is not 3.
     assert sorted(groups) == [[0, 1], [4, 5, 6]]
-    members, starts = twin_groups(keypoints[:1], image_index[:1])
+    members, starts = group_twins(keypoints[:1], image_index[:1])
     assert members.size == 0 and starts.tolist() == [0]
     # Keypoints of scale 0 are placeholders (descriptors given without keypoints): no twins.
     with_scale = np.c_[keypoints, np.ones(8), np.zeros(8)].astype(np.float32)
     with_scale[[4, 5], 2] = 0
-    members, starts = twin_groups(with_scale, image_index)
+    members, starts = group_twins(with_scale, image_index)
     groups = [sorted(members[a:b].tolist()) for a, b in zip(starts[:-1], starts[1:])]
     assert sorted(groups) == [[0, 1]]
-    assert twin_groups(np.zeros((8, 4), np.float32), image_index)[0].size == 0
+    assert group_twins(np.zeros((8, 4), np.float32), image_index)[0].size == 0
 
 
 def test_drop_twin_duplicates_keeps_the_longest_tracks_twin():

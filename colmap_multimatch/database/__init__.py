@@ -13,6 +13,7 @@ is never swapped under other programs' connections.
 
 from __future__ import annotations
 
+from .._deprecation import deprecated_aliases
 from . import checks, connection, lock, reading, staging  # noqa: F401, E402
 from .checks import (  # noqa: F401
     REQUIRED_TABLES,
@@ -41,14 +42,14 @@ from .lock import (  # noqa: F401
     sweep_owned,
 )
 from .reading import (  # noqa: F401
-    descriptor_rows,
-    existing_matches,
-    image_ids_and_names,
-    image_names,
+    count_existing_matches,
     read_feature_set,
+    read_image_ids_and_names,
+    read_image_names,
     read_raw_matches,
+    read_verified_image_pairs,
     read_verified_matches,
-    verified_image_pairs,
+    to_descriptor_rows,
 )
 from .staging import (  # noqa: F401
     WRITTEN_TABLES,
@@ -56,10 +57,12 @@ from .staging import (  # noqa: F401
     WriteResult,
     checkpoint,
     count_verified_pairs,
-    images_fingerprint,
+    fingerprint_images,
+    make_staged_copy,
     remove_database_files,
-    staged_copy,
     verify,
     write_matches,
     write_pair,
 )
+
+__getattr__ = deprecated_aliases(globals())

@@ -9,6 +9,7 @@ import os
 import numpy as np
 import pycolmap
 
+from .._deprecation import deprecated_aliases
 from ..features import FeatureSet
 from .connection import open_database, query_without_writing
 
@@ -94,7 +95,7 @@ def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
                                  f"{' and '.join(sorted(k.name for k in kinds))} (image "
                                  f"{image.name!r}); extract all images' features with one "
                                  "extractor")
-            image_descriptors = descriptor_rows(stored)
+            image_descriptors = to_descriptor_rows(stored)
             if builder is None:
                 # SIFT's uint8 rows stay uint8 (a quarter of float32), normalised on use.
                 builder = FeatureSet.builder(
@@ -123,7 +124,7 @@ def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
                          focal_lengths=focal_lengths)
 
 
-def descriptor_rows(descriptors: pycolmap.FeatureDescriptors) -> np.ndarray:
+def to_descriptor_rows(descriptors: pycolmap.FeatureDescriptors) -> np.ndarray:
     """One image's descriptors as the matcher compares them. SIFT's uint8 rows as stored (and
     the rows of a database that records no extractor); learned descriptors (ALIKED, LoMa),
     which COLMAP stores as the bytes of their float32 rows, as those float32 rows: read as
@@ -137,14 +138,14 @@ def descriptor_rows(descriptors: pycolmap.FeatureDescriptors) -> np.ndarray:
 def _raise_mixed_dimensions(database, kept, name: str):
     dims: dict[int, list[str]] = {}
     for image in kept:
-        dim = int(descriptor_rows(database.read_descriptors(image.image_id)).shape[1])
+        dim = int(to_descriptor_rows(database.read_descriptors(image.image_id)).shape[1])
         dims.setdefault(dim, []).append(image.name)
     found = "; ".join(f"{dim}-D in {len(names)} images (e.g. {names[0]!r})"
                       for dim, names in sorted(dims.items()))
     raise ValueError(f"descriptors of mixed dimensions in {name!r}: {found}")
 
 
-def existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
+def count_existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
     """(rows in the matches table, rows in two_view_geometries), read without writing.
 
     Every row counts, empty ones too: COLMAP keys both tables by image pair, so a pair that
@@ -156,19 +157,19 @@ def existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
     return pairs, geometries
 
 
-def image_names(database_path: str | os.PathLike) -> list[str]:
+def read_image_names(database_path: str | os.PathLike) -> list[str]:
     """Names of the images of a database, read without writing to it."""
     return [name for (name,) in query_without_writing(database_path, "SELECT name FROM images")]
 
 
-def image_ids_and_names(database_path: str | os.PathLike) -> list[tuple[int, str]]:
+def read_image_ids_and_names(database_path: str | os.PathLike) -> list[tuple[int, str]]:
     """(image_id, name) of every image of a database, read without writing to it."""
     return [(int(i), name) for i, name in
             query_without_writing(database_path, "SELECT image_id, name FROM images")]
 
 
-def verified_image_pairs(database_path: str | os.PathLike, min_num_inliers: int = 1
-                         ) -> np.ndarray:
+def read_verified_image_pairs(database_path: str | os.PathLike, min_num_inliers: int = 1
+                              ) -> np.ndarray:
     """(P, 2) image ids of the pairs whose two-view geometry holds at least
     ``min_num_inliers`` inlier matches, read without writing to the database."""
     rows = query_without_writing(
@@ -201,3 +202,6 @@ def read_verified_matches(database_path: str | os.PathLike
             if matches.size:
                 inliers[tuple(int(i) for i in pycolmap.pair_id_to_image_pair(pair_id))] = matches
     return num_keypoints, inliers
+
+
+__getattr__ = deprecated_aliases(globals())

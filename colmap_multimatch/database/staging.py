@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from .._deprecation import deprecated_aliases
 from ..background import run_with_progress
 from ..features import FeatureSet
 from ..tracks import PairMatches
@@ -34,7 +35,7 @@ logger = logging.getLogger(__name__)
 WRITTEN_TABLES = ("matches", "two_view_geometries")
 
 
-def images_fingerprint(connection: sqlite3.Connection) -> list[tuple]:
+def fingerprint_images(connection: sqlite3.Connection) -> list[tuple]:
     """What the written matches refer to: every image (id, name, camera) and the shape of
     its keypoints. If it changes while we match, the matches no longer fit."""
     return connection.execute(
@@ -69,7 +70,7 @@ class StagedDatabase:
                                (f"file:{self.path.resolve()}?mode=ro",))
             connection.execute("BEGIN IMMEDIATE")
             try:
-                if images_fingerprint(connection) != self.fingerprint:
+                if fingerprint_images(connection) != self.fingerprint:
                     raise DatabaseChangedError(
                         f"another program changed the images or keypoints of "
                         f"{str(original)!r} while it was being matched: nothing was written; "
@@ -104,7 +105,7 @@ class StagedDatabase:
 
 
 @contextlib.contextmanager
-def staged_copy(database_path: Path, *, busy_timeout: float = DEFAULT_BUSY_TIMEOUT):
+def make_staged_copy(database_path: Path, *, busy_timeout: float = DEFAULT_BUSY_TIMEOUT):
     """A :class:`StagedDatabase`: the user's database copied by SQLite's backup API inside
     one read transaction (a consistent snapshot that honours locks and reads through the
     write-ahead log), under the database's :class:`RunLock`. The copy and its companions
@@ -119,7 +120,7 @@ def staged_copy(database_path: Path, *, busy_timeout: float = DEFAULT_BUSY_TIMEO
             try:
                 source.execute("PRAGMA query_only = 1")
                 source.execute("BEGIN")
-                snapshot = images_fingerprint(source)  # takes the read lock (busy timeout)
+                snapshot = fingerprint_images(source)  # takes the read lock (busy timeout)
                 target = sqlite3.connect(str(staged))
                 try:
                     source.backup(target)
@@ -180,7 +181,7 @@ def write_matches(database_path: str | os.PathLike, features: FeatureSet, pair_m
                   progress: bool = True) -> WriteResult:
     """Write pairwise matches and make two-view geometries, as the exhaustive matcher would.
 
-    Writes into ``database_path`` itself: call it on a :func:`staged_copy` (as
+    Writes into ``database_path`` itself: call it on a :func:`make_staged_copy` (as
     :func:`colmap_multimatch.match_database` does) for the all-or-nothing guarantee.
 
     Matches go into the ``matches`` table, one row per image pair in COLMAP's orientation
@@ -263,3 +264,6 @@ def verify(database_path: Path, verification_options=None, *, num_threads: int =
             pairing_options=pycolmap.ExistingMatchedPairingOptions(),
             two_view_geometry_options=two_view_options),
         total=num_pairs, desc="geometric verification", unit="image pairs", progress=progress)
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -50,25 +50,29 @@ selection games), :mod:`.validation` (the validation game); the track labels the
 multi-features become are made in :mod:`colmap_multimatch.tracks`.
 """
 
-from ..tracks import disjoint_labels, labels_to_members, merged_labels
-from .dynamics import GameResult, gaussian_payoff, replicator_dynamics
+from .._deprecation import deprecated_aliases
+from ..tracks import labels_to_members, make_disjoint_labels, merge_labels
+from .dynamics import GameResult, compute_gaussian_payoff, run_replicator_dynamics
 from .selection import (
-    knn_radius_order,
-    one_per_image,
+    compute_ratio_matrix,
+    keep_one_per_image,
+    make_selection_hypotheses,
+    order_by_knn_radius,
     play_selection_games,
-    ratio_matrix,
     select_multi_features,
-    selection_hypotheses,
 )
 from .validation import (
+    compute_multi_feature_variance,
+    find_validation_partners,
     members_to_table,
-    multi_feature_variance,
     validate_multi_features,
-    validation_partners,
 )
 
-__all__ = ["GameResult", "disjoint_labels", "gaussian_payoff", "knn_radius_order",
-           "labels_to_members", "members_to_table", "merged_labels", "multi_feature_variance",
-           "one_per_image", "play_selection_games", "replicator_dynamics",
-           "select_multi_features", "selection_hypotheses", "validate_multi_features",
-           "validation_partners", "ratio_matrix"]
+__all__ = ["GameResult", "compute_gaussian_payoff", "compute_multi_feature_variance",
+           "compute_ratio_matrix", "find_validation_partners", "keep_one_per_image",
+           "labels_to_members", "make_disjoint_labels", "make_selection_hypotheses",
+           "members_to_table", "merge_labels", "order_by_knn_radius", "play_selection_games",
+           "run_replicator_dynamics", "select_multi_features", "validate_multi_features"]
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .._deprecation import deprecated_aliases
+
 # numba's default choice of threading layer finds the older TBB that open3d ships, warns and
 # falls back; its own work queue is always there and enough for one caller thread.
 if "NUMBA_THREADING_LAYER" not in os.environ:
@@ -37,10 +39,10 @@ class GameResult:
     iterations: np.ndarray
 
 
-def replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
-                        max_iterations: int = 1000, tolerance: float = 1e-9,
-                        support_threshold: float = 1e-4, perturbation: float = 0.0,
-                        seed: int = 0, start: np.ndarray | None = None) -> GameResult:
+def run_replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
+                            max_iterations: int = 1000, tolerance: float = 1e-9,
+                            support_threshold: float = 1e-4, perturbation: float = 0.0,
+                            seed: int = 0, start: np.ndarray | None = None) -> GameResult:
     """Discrete replicator dynamics (Eq. 1) on a batch of symmetric games.
 
     x_i(t+1) = x_i(t) (Pi x(t))_i / (x(t)^T Pi x(t)), from the barycentre of the simplex (or a
@@ -82,8 +84,8 @@ def replicator_dynamics(payoff: np.ndarray, valid: np.ndarray | None = None, *,
         x *= 1.0 + perturbation * rng.uniform(-1.0, 1.0, x.shape)
     total = x.sum(axis=1, keepdims=True)
     x = np.divide(x, total, out=np.zeros_like(x), where=total > 0)
-    iterations = replicator_batch(np.ascontiguousarray(payoff), x, int(max_iterations),
-                                   float(tolerance))
+    iterations = run_replicator_batch(np.ascontiguousarray(payoff), x, int(max_iterations),
+                                      float(tolerance))
     support = (x > support_threshold) & valid
     if single:
         return GameResult(x[0], support[0], iterations[:1])
@@ -95,7 +97,7 @@ _EXTINCT = 1e-15
 
 
 @numba.njit(cache=True, parallel=True)
-def replicator_batch(payoff, x, max_iterations, tolerance):
+def run_replicator_batch(payoff, x, max_iterations, tolerance):
     """Eq. 1 on every game of the batch, in place on x; each game stops on its own.
 
     A share below _EXTINCT is set to 0 and its strategy leaves the sums: from there it could
@@ -146,10 +148,13 @@ def replicator_batch(payoff, x, max_iterations, tolerance):
 # ------------------------------------------------------------------ multi-feature selection
 
 
-def gaussian_payoff(distance: np.ndarray, sigma: float) -> np.ndarray:
+def compute_gaussian_payoff(distance: np.ndarray, sigma: float) -> np.ndarray:
     """1 / (sigma sqrt(2 pi)) exp(-d^2 / (2 sigma^2)) (Eq. 2 and 5)."""
     return np.exp(-np.square(distance) / (2.0 * sigma * sigma)) / (sigma * math.sqrt(2 * math.pi))
 
 
 #: The numba kernels every game run calls (compiled ahead, warmed by the tests).
-KERNELS = (replicator_batch,)
+KERNELS = (run_replicator_batch,)
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -10,15 +10,16 @@ import math
 import numba
 import numpy as np
 
-from ..geometry import EpipolarGate, epipolar_gate, gate_neighbors
+from .._deprecation import deprecated_aliases
+from ..geometry import EpipolarGate, build_epipolar_gate, gate_neighbors
 from ..neighbors import NeighborGraph, scan_neighbors
 from ..options import GameOptions, SelectionPayoff
-from .dynamics import gaussian_payoff, replicator_batch, replicator_dynamics  # noqa: F401
+from .dynamics import compute_gaussian_payoff, run_replicator_batch, run_replicator_dynamics  # noqa: F401
 
 logger = logging.getLogger(__name__)
 
 
-def knn_radius_order(graph_distances: np.ndarray, k: int) -> np.ndarray:
+def order_by_knn_radius(graph_distances: np.ndarray, k: int) -> np.ndarray:
     """Features from least to most dense by k-NN density d_k(x) = k / |B_k(x)|.
 
     |B_k(x)| grows with the distance to the k-th neighbor, so the order is by that distance,
@@ -30,7 +31,8 @@ def knn_radius_order(graph_distances: np.ndarray, k: int) -> np.ndarray:
     return np.lexsort((np.arange(radius.shape[0]), -radius))
 
 
-def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_index: np.ndarray,
+def make_selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray,
+                              image_index: np.ndarray,
                          counts: np.ndarray, *, ratio: float, cap: int,
                          available: np.ndarray | None = None) -> np.ndarray:
     """Hypotheses of each selection game, as a padded (Q, n) array of features (-1 = none).
@@ -50,7 +52,7 @@ def selection_hypotheses(queries: np.ndarray, graph_indices: np.ndarray, image_i
 
 @numba.njit(cache=True)
 def _hypotheses(queries, graph_indices, image_index, per_image_cap, available):
-    """Kernel of :func:`selection_hypotheses`: each row's query, then its listed neighbors
+    """Kernel of :func:`make_selection_hypotheses`: each row's query, then its listed neighbors
     in list order while their image has had fewer than its cap (the query counting for
     its own image); (Q, k + 1) padded with -1 and the widest row's length."""
     num_queries = queries.shape[0]
@@ -86,8 +88,8 @@ def _hypotheses(queries, graph_indices, image_index, per_image_cap, available):
 
 
 @numba.njit(cache=True, parallel=True)
-def ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_index,
-                  num_images, chunks, sigma):
+def compute_ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_index,
+                         num_images, chunks, sigma):
     """Lowe's ratio of every hypothesis pair of every game, from the k-NN graph.
 
     r(a -> b) = d(a, b) / e, with e the distance from a to its nearest neighbor in b's image
@@ -141,7 +143,7 @@ def ratio_matrix(hypotheses, distance, graph_indices, graph_distances, image_ind
     return out
 
 
-def hypothesis_distances(descriptors, hypotheses: np.ndarray) -> np.ndarray:
+def compute_hypothesis_distances(descriptors, hypotheses: np.ndarray) -> np.ndarray:
     """(Q, n, n) float64: the distance between the unit descriptors of every two hypotheses
     of each game (0 on the diagonal and wherever one is padding, -1; an all-zero row is
     the zero vector, as :class:`~colmap_multimatch.features.UnitRows` gives it).
@@ -170,7 +172,7 @@ def _row_dot(rows, i, j):
 
 @numba.njit(cache=True, parallel=True, fastmath=True)
 def _hypothesis_distances(rows, scale, hypotheses):
-    """Kernel of :func:`hypothesis_distances`, one game per iteration: the games' own
+    """Kernel of :func:`compute_hypothesis_distances`, one game per iteration: the games' own
     distances (n^2 / 2 dot products each) in place of a gathered (Q, n, D) copy and a
     batched matrix product."""
     num_games, n = hypotheses.shape
@@ -206,7 +208,7 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
 
     Without ``graph`` the Gaussian is of the descriptor distance (Eq. 2 as printed). With a
     k-NN ``graph`` (``indices``, ``distances``) it is of Lowe's distance ratio of each pair
-    (see :func:`ratio_matrix`), without the normalising constant, which only rescales the
+    (see :func:`compute_ratio_matrix`), without the normalising constant, which only rescales the
     game. With ``query_share`` > 0 the dynamics start from a population holding that share on
     the query (column 0) and the rest evenly on the other hypotheses: the ESS found is then
     the one in whose basin the query lies, the multi-feature of the query's point, rather
@@ -214,7 +216,7 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
     With a :class:`~colmap_multimatch.geometry.PairGeometry` and the keypoint ``points``
     (pixels), the payoff is zero between features off each other's epipolar line by more
     than ``epipolar_max_error`` px and between images without a geometry (the epipolar
-    gate, :func:`~colmap_multimatch.geometry.epipolar_gate`).
+    gate, :func:`~colmap_multimatch.geometry.build_epipolar_gate`).
 
     Returns
     -------
@@ -225,36 +227,38 @@ def play_selection_games(hypotheses: np.ndarray, descriptors: np.ndarray, image_
     """
     valid = hypotheses >= 0
     safe = np.where(valid, hypotheses, 0)
-    distance = hypothesis_distances(descriptors, hypotheses)
+    distance = compute_hypothesis_distances(descriptors, hypotheses)
     images = np.where(valid, image_index[safe], -1)
     if graph is None:
-        payoff = gaussian_payoff(distance, sigma_a)
+        payoff = compute_gaussian_payoff(distance, sigma_a)
         payoff[images[:, :, None] == images[:, None, :]] = 0.0  # same image, diagonal too
         payoff *= valid[:, :, None] & valid[:, None, :]
     else:  # zero within an image and on padding already
-        payoff = ratio_matrix(hypotheses.astype(np.int64), distance,
-                               graph.indices, graph.distances, np.asarray(image_index, np.int64),
-                               int(num_images if num_images is not None
-                                   else image_index.max() + 1),
-                               numba.get_num_threads(), float(sigma_a))
+        payoff = compute_ratio_matrix(hypotheses.astype(np.int64), distance,
+                                      graph.indices, graph.distances,
+                                      np.asarray(image_index, np.int64),
+                                      int(num_images if num_images is not None
+                                          else image_index.max() + 1),
+                                      numba.get_num_threads(), float(sigma_a))
     if geometry is not None:
-        epipolar_gate(payoff, hypotheses, image_index, points, geometry, epipolar_max_error)
+        build_epipolar_gate(payoff, hypotheses, image_index, points, geometry, epipolar_max_error)
     start = None
     if query_share > 0:
         others = np.maximum(valid[:, 1:].sum(axis=1, keepdims=True), 1)
         start = np.concatenate([np.full((valid.shape[0], 1), query_share),
                                 np.where(valid[:, 1:], (1.0 - query_share) / others, 0.0)],
                                axis=1)
-    result = replicator_dynamics(payoff, valid, max_iterations=max_iterations,
-                                 support_threshold=support_threshold, start=start)
-    support = one_per_image(result.population, result.support, images)
+    result = run_replicator_dynamics(payoff, valid, max_iterations=max_iterations,
+                                     support_threshold=support_threshold, start=start)
+    support = keep_one_per_image(result.population, result.support, images)
     fitness = np.matmul(payoff, result.population[:, :, None])[:, :, 0]
     cohesion = (result.population * fitness).sum(axis=1)
     members = np.where(support, hypotheses, -1)
     return members, cohesion
 
 
-def one_per_image(population: np.ndarray, support: np.ndarray, images: np.ndarray) -> np.ndarray:
+def keep_one_per_image(population: np.ndarray, support: np.ndarray,
+                       images: np.ndarray) -> np.ndarray:
     """Support reduced to the strongest strategy of each image (ties: lower index)."""
     return _one_per_image(np.ascontiguousarray(population, np.float64),
                           np.ascontiguousarray(support, np.bool_),
@@ -296,7 +300,7 @@ def _cohesive(cohesion: np.ndarray, sizes: np.ndarray, options: GameOptions) -> 
     if options.payoff == SelectionPayoff.RATIO:
         pair = np.exp(-bound ** 2 / (2.0 * options.sigma_a ** 2))  # unnormalised, as played
     else:
-        pair = gaussian_payoff(bound, options.sigma_a)
+        pair = compute_gaussian_payoff(bound, options.sigma_a)
     return (cohesion >= (1.0 - 1.0 / m) * pair) | (bound <= 0)
 
 
@@ -321,7 +325,7 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     num_points = descriptors.shape[0]
     num_images = int(image_index.max()) + 1 if num_points else 1
     ratio_graph = graph if options.payoff == SelectionPayoff.RATIO else None
-    order = knn_radius_order(graph.distances, options.density_neighbors)
+    order = order_by_knn_radius(graph.distances, options.density_neighbors)
     all_members, all_cohesion = [], []
 
     neighbor_lists = graph.indices
@@ -333,10 +337,10 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
                                              keep_without_geometry=False)
 
     def play(queries, available=None):
-        hypotheses = selection_hypotheses(queries, neighbor_lists, image_index, counts,
-                                          ratio=options.hypothesis_ratio,
-                                          cap=options.max_hypotheses_per_image,
-                                          available=available)
+        hypotheses = make_selection_hypotheses(queries, neighbor_lists, image_index, counts,
+                                               ratio=options.hypothesis_ratio,
+                                               cap=options.max_hypotheses_per_image,
+                                               available=available)
         return play_selection_games(
             hypotheses, descriptors, image_index, sigma_a=options.sigma_a,
             max_iterations=options.max_iterations, graph=ratio_graph, num_images=num_images,
@@ -380,3 +384,6 @@ def select_multi_features(descriptors: np.ndarray, image_index: np.ndarray, coun
     cohesion = np.concatenate(all_cohesion)
     keep = (members >= 0).sum(axis=1) >= 2
     return members[keep], cohesion[keep]
+
+
+__getattr__ = deprecated_aliases(globals())

@@ -9,8 +9,9 @@ import math
 import numba
 import numpy as np
 
+from .._deprecation import deprecated_aliases
 from ..options import GameOptions
-from .dynamics import gaussian_payoff, replicator_dynamics
+from .dynamics import compute_gaussian_payoff, run_replicator_dynamics
 
 logger = logging.getLogger(__name__)
 
@@ -153,9 +154,9 @@ def _pair_variance(table, coords, scales, pairs, min_shared, relative, iteration
     out[p] = variance
 
 
-def multi_feature_variance(table: np.ndarray, coords: np.ndarray, scales: np.ndarray,
-                           pairs: np.ndarray, *, min_shared: int = 3, relative: bool = True,
-                           iterations: int = 20, refine: bool = True) -> np.ndarray:
+def compute_multi_feature_variance(table: np.ndarray, coords: np.ndarray, scales: np.ndarray,
+                                   pairs: np.ndarray, *, min_shared: int = 3, relative: bool = True,
+                                   iterations: int = 20, refine: bool = True) -> np.ndarray:
     """Multi-feature variance sigma^2_ab (Eq. 4, 6-8) of pairs of multi-features.
 
     Parameters
@@ -200,8 +201,8 @@ def members_to_table(members: np.ndarray, image_index: np.ndarray, num_images: i
     return table
 
 
-def validation_partners(table: np.ndarray, count: int, *, min_shared: int, seed: int = 0
-                        ) -> np.ndarray:
+def find_validation_partners(table: np.ndarray, count: int, *, min_shared: int, seed: int = 0
+                             ) -> np.ndarray:
     """(M, count) partners of each multi-feature in its validation game (-1 padded).
 
     Partners are drawn at random (seeded) among the multi-features sharing at least
@@ -253,8 +254,8 @@ def validate_multi_features(members: np.ndarray, image_index: np.ndarray, num_im
     if options.validation_neighbors <= 0:
         games = np.arange(num_tracks)[None, :]
     else:
-        neighbors = validation_partners(table, options.validation_neighbors,
-                                        min_shared=options.min_shared_images, seed=seed)
+        neighbors = find_validation_partners(table, options.validation_neighbors,
+                                             min_shared=options.min_shared_images, seed=seed)
         games = np.concatenate([np.arange(num_tracks)[:, None], neighbors], axis=1)
     valid = games >= 0
     # Every pair of hypotheses inside every game, computed once.
@@ -267,14 +268,14 @@ def validate_multi_features(members: np.ndarray, image_index: np.ndarray, num_im
     keys = lo * num_tracks + hi
     unique_keys, inverse = np.unique(keys, return_inverse=True)
     pairs = np.stack([unique_keys // num_tracks, unique_keys % num_tracks], axis=1)
-    variance = multi_feature_variance(table, coords, scales, pairs,
-                                      min_shared=options.min_shared_images,
-                                      relative=options.relative_variance)
+    variance = compute_multi_feature_variance(table, coords, scales, pairs,
+                                              min_shared=options.min_shared_images,
+                                              relative=options.relative_variance)
     finite = np.isfinite(variance)
     # Eq. 5: a Gaussian of the variance itself, exp(-sigma_ab^2 / (2 sigma_b^2)).
     pair_payoff = np.zeros(variance.shape)
-    pair_payoff[finite] = gaussian_payoff(np.sqrt(np.maximum(variance[finite], 0.0)),
-                                          options.sigma_b)
+    pair_payoff[finite] = compute_gaussian_payoff(np.sqrt(np.maximum(variance[finite], 0.0)),
+                                                  options.sigma_b)
     if progress:
         progress(1)
     survives = np.zeros(num_tracks, bool)
@@ -287,9 +288,9 @@ def validate_multi_features(members: np.ndarray, image_index: np.ndarray, num_im
         payoff = np.zeros((stop - start, size, size))
         payoff[:, ii, jj] = flat_values[start:stop]
         payoff[:, jj, ii] = flat_values[start:stop]
-        result = replicator_dynamics(payoff, valid[start:stop],
-                                     max_iterations=options.max_iterations,
-                                     support_threshold=1e-4)
+        result = run_replicator_dynamics(payoff, valid[start:stop],
+                                         max_iterations=options.max_iterations,
+                                         support_threshold=1e-4)
         if options.validation_neighbors <= 0:
             survives = result.support[0] & can_validate
             strength = np.where(survives, result.population[0], 0.0)
@@ -305,3 +306,6 @@ def validate_multi_features(members: np.ndarray, image_index: np.ndarray, num_im
         survives |= short
         strength = np.where(short, np.maximum(strength, 1e-12), strength)
     return survives, strength
+
+
+__getattr__ = deprecated_aliases(globals())

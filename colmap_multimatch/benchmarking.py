@@ -22,7 +22,7 @@ from pathlib import Path
 import pycolmap
 
 from ._deprecation import deprecated_aliases
-from .database import read_image_ids_and_names
+from .database import read_image_ids_and_names, sqlite_uri
 from .options import ExtractionOptions
 from .reconstruct import IMAGE_EXTENSIONS, extract_features
 from .vocab_tree import build_vocab_tree
@@ -225,7 +225,7 @@ def digest_matches(database: Path,
     columns = {"matches": "pair_id, rows, cols, data",
                "two_view_geometries": "pair_id, rows, cols, data, config"}
     sha = hashlib.sha256()
-    connection = sqlite3.connect(f"file:{database}?mode=ro", uri=True)
+    connection = sqlite3.connect(sqlite_uri(database, mode="ro"), uri=True)
     try:
         for table in tables:
             for row in connection.execute(f"SELECT {columns[table]} FROM {table} "

@@ -14,6 +14,9 @@ delay more, sends SIGKILL, SIGTERM or SIGINT, and checks:
 - for reconstruct, ``sparse/`` holds either the previous model or a complete new one;
 - a rerun succeeds, and after it no staged or temporary file is left.
 
+Each round's database and workspace lie in a folder whose name holds ``#``, ``%`` and
+non-ASCII characters (``ROUND``), which a hand-built SQLite URI would misread.
+
     python scripts/fault_injection.py --kills 36            # the full suite (README)
     python scripts/fault_injection.py --kills 6 --seed 1    # the short form CI runs
 
@@ -40,6 +43,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from colmap_multimatch.database import sqlite_uri
+
 REPO = Path(__file__).resolve().parents[1]
 SCENE = REPO / "sample_scenes" / "box"
 SIGNALS = [signal.SIGKILL, signal.SIGTERM, signal.SIGINT]
@@ -47,6 +52,8 @@ STAGES = {"matcher": ["start-up", "read", "build_neighbor_graph", "make_tracks",
                       "complete_tracks", "write", "verification", "commit"],
           "reconstruct": ["start-up", "extraction", "make_tracks", "verification", "mapping",
                           "swap"]}
+#: The folder of each round: characters that SQLite URIs give a meaning to.
+ROUND = "round #1 %41 ü"
 
 
 def sha256(path: Path) -> str:
@@ -54,7 +61,7 @@ def sha256(path: Path) -> str:
 
 
 def db_state(path: Path) -> tuple[str, int, int]:
-    connection = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    connection = sqlite3.connect(sqlite_uri(path, mode="ro"), uri=True)
     try:
         check = connection.execute("PRAGMA integrity_check").fetchone()[0]
         matches = connection.execute("SELECT COUNT(*) FROM matches").fetchone()[0]
@@ -127,12 +134,12 @@ def one_round(kind: str, target_stage: str, signum: int, delay: float, work: Pat
               previous_model: bool) -> dict:
     failures = []
     if kind == "matcher":
-        target = work / "round" / "database.db"
+        target = work / ROUND / "scene #1 %41.db"
         target.parent.mkdir(parents=True)
         shutil.copyfile(ref["features"], target)
         before = sha256(target)
     else:
-        target = work / "round" / "workspace"
+        target = work / ROUND / "workspace"
         if previous_model:
             shutil.copytree(ref["workspace"], target)
             old_points = (target / "sparse" / "0" / "points3D.bin").read_bytes()
@@ -216,7 +223,7 @@ def one_round(kind: str, target_stage: str, signum: int, delay: float, work: Pat
     left = leftovers(target.parent)
     if left:
         failures.append(f"left after the rerun: {left}")
-    shutil.rmtree(work / "round")
+    shutil.rmtree(work / ROUND)
     return {"command": kind, "signal": signal.Signals(signum).name, "delay": round(delay, 2),
             "target": target_stage, "stage": stage, "finished_before_signal": finished,
             "outcome": outcome,

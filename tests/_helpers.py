@@ -15,6 +15,7 @@ import numpy as np
 import pycolmap
 
 from colmap_multimatch import FeatureSet, MultiMatchOptions, NeighborBackend, NeighborOptions
+from colmap_multimatch.database import sqlite_uri
 from colmap_multimatch.evaluate import measure_symmetric_epipolar_distance
 from colmap_multimatch.geometry import PairGeometry
 
@@ -73,7 +74,7 @@ def copy_database(source: Path, target: Path) -> Path:
 
 
 def _connect_ro(database_path: Path) -> sqlite3.Connection:
-    return sqlite3.connect(f"file:{database_path}?mode=ro", uri=True)
+    return sqlite3.connect(sqlite_uri(database_path, mode="ro"), uri=True)
 
 
 def read_table_dump(database_path: Path) -> dict[str, list[tuple]]:

@@ -35,9 +35,12 @@ from colmap_multimatch.reconstruct import list_images, load_ground_truth, recons
 
 @pytest.fixture(scope="module")
 def reconstructed(box_scene, tmp_path_factory):
-    """One full run: extraction, matcher, verification, mapping, report (once per module)."""
-    workspace = tmp_path_factory.mktemp("box_e2e") / "workspace"
-    report = reconstruct(box_scene / "images", workspace, options=options(),
+    """One full run: extraction, matcher, verification, mapping, report (once per module),
+    in an image folder and a workspace whose names SQLite URIs would misread."""
+    root = tmp_path_factory.mktemp("box_e2e")
+    workspace = root / "work space #1 %41 ü"
+    images = shutil.copytree(box_scene / "images", root / "images ?mode=ro #2")
+    report = reconstruct(images, workspace, options=options(),
                          ground_truth=box_scene / "gt_colmap")
     return workspace, report, json.loads((workspace / "report.json").read_text())
 

@@ -36,7 +36,7 @@ from colmap_multimatch.reconstruct import NoModelError, reconstruct
 
 
 def _integrity(path: Path) -> str:
-    connection = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    connection = sqlite3.connect(cdb.sqlite_uri(path, mode="ro"), uri=True)
     try:
         return connection.execute("PRAGMA integrity_check").fetchone()[0]
     finally:

@@ -33,6 +33,7 @@ from .connection import (  # noqa: F401
     query_without_writing,
     raise_busy,
     reading_connection,
+    sqlite_uri,
 )
 from .lock import (  # noqa: F401
     OWNED,

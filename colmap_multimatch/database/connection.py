@@ -58,6 +58,15 @@ def open_database(database_path: str | os.PathLike):
         database.close()
 
 
+def sqlite_uri(path: str | os.PathLike, **query: str) -> str:
+    """SQLite's URI of the file ``path`` with the query parameters ``query`` (``mode="ro"``):
+    the absolute path percent-encoded (``Path.as_uri``), so that ``#``, ``%``, ``?``, spaces
+    and non-ASCII characters name the file itself, never a fragment, query or other file."""
+    uri = Path(os.path.abspath(path)).as_uri()
+    return uri + ("?" + "&".join(f"{key}={value}" for key, value in query.items())
+                  if query else "")
+
+
 def connect(path: Path, *, timeout: float) -> sqlite3.Connection:
     """A connection to a user's database that honours other programs' locks and, for the
     reads, writes nothing.
@@ -70,12 +79,12 @@ def connect(path: Path, *, timeout: float) -> sqlite3.Connection:
     """
     path = Path(path).resolve()
     if os.access(path, os.W_OK) and os.access(path.parent, os.W_OK):
-        uri = f"file:{path}"
+        uri = sqlite_uri(path)
     else:
         wal = Path(f"{path}-wal")
         pending = wal.exists() and wal.stat().st_size > 0
-        uri = f"file:{path}?mode=ro" + ("" if pending or os.access(path.parent, os.W_OK)
-                                        else "&immutable=1")
+        uri = (sqlite_uri(path, mode="ro") if pending or os.access(path.parent, os.W_OK)
+               else sqlite_uri(path, mode="ro", immutable="1"))
     connection = sqlite3.connect(uri, uri=True, timeout=timeout, isolation_level=None)
     return connection
 

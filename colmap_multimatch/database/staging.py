@@ -26,6 +26,7 @@ from .connection import (
     check_database_path,
     connect,
     raise_busy,
+    sqlite_uri,
 )
 from .lock import RunLock
 
@@ -67,7 +68,7 @@ class StagedDatabase:
             raise ValueError(f"cannot open {str(original)!r}: {error}") from error
         try:
             connection.execute("ATTACH DATABASE ? AS staged",
-                               (f"file:{self.path.resolve()}?mode=ro",))
+                               (sqlite_uri(self.path.resolve(), mode="ro"),))
             connection.execute("BEGIN IMMEDIATE")
             try:
                 if fingerprint_images(connection) != self.fingerprint:

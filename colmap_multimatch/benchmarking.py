@@ -28,6 +28,8 @@ from .reconstruct import IMAGE_EXTENSIONS, extract_features
 from .vocab_tree import build_vocab_tree
 
 SCENES = ["fountain-P11", "Herz-Jesus-P8", "templeSparseRing", "dinoSparseRing", "scan37"]
+#: The scenes benchmark.py runs by default: SCENES and castle-P19's repeated windows.
+BENCHMARK_SCENES = [*SCENES, "castle-P19"]
 
 
 #: The exhaustive matcher as a user runs it, RANSAC seeded as ours is (random_seed 0).

@@ -352,8 +352,10 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
     - with a ground truth: ``raw_precision`` (written matches within 3 px of the true
       epipolar lines) and ``correct_matches``, ``inlier_precision`` (the same of the inlier
       matches), ``correct_track_ratio`` (Eq. 9 of the game-theoretic paper on the written
-      tracks: components of the written matches), ``auc`` {"1","3","5","10"} and
-      ``pose_errors_deg`` (relative-pose errors of the largest model, see compute_pose_auc).
+      tracks: components of the written matches), ``verified_correct_track_ratio`` (the
+      same of the tracks of the inlier matches, what the mapper uses), ``auc``
+      {"1","3","5","10"} and ``pose_errors_deg`` (relative-pose errors of the largest model,
+      see compute_pose_auc).
 
     ``features`` is the database's FeatureSet if already read. ``mapper`` names the mapper
     (mapping.Mapper: incremental, or global with ``mapping_options`` as its pipeline's and
@@ -408,14 +410,17 @@ def evaluate_matches(database_path, image_path, output_path, ground_truth=None, 
         written, correct = measure_pairwise_match_accuracy(features, raw, ground_truth)
         total_inliers, correct_inliers = measure_pairwise_match_accuracy(features, inliers,
                                                                          ground_truth)
-        tracks = measure_track_accuracy(label_components(num_keypoints, raw, features.image_ids),
-                                        features.image_index, features.keypoints[:, :2],
-                                        features.image_names, ground_truth)
+        tracks, verified_tracks = (
+            measure_track_accuracy(label_components(num_keypoints, matches, features.image_ids),
+                                   features.image_index, features.keypoints[:, :2],
+                                   features.image_names, ground_truth)
+            for matches in (raw, inliers))
         errors = measure_relative_pose_errors(best, ground_truth)
         row.update(raw_precision=correct / written if written else 0.0,
                    correct_matches=correct,
                    inlier_precision=correct_inliers / total_inliers if total_inliers else 0.0,
                    correct_track_ratio=tracks.correct_track_ratio,
+                   verified_correct_track_ratio=verified_tracks.correct_track_ratio,
                    auc={str(t): v for t, v in compute_pose_auc(errors).items()},
                    pose_errors_deg=[float(e) for e in errors])
     return row, best

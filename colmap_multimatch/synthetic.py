@@ -12,7 +12,10 @@ with relief), so that each 3D point is seen by a handful of neighboring images (
   component);
 - repeated structure: a share ``repeated_share`` of the points copy another point's base
   descriptor (a window, a tile) at another place of the same scene, which descriptors alone
-  cannot tell apart;
+  cannot tell apart; with ``repeated_spacing`` the copy stands that far (1 to 3 times, in
+  scene units; the wall is 10 away) along the wall from the point it copies, at the same
+  height and depth: windows repeated along a facade, on the epipolar lines of cameras that
+  move along it;
 - clutter: a share ``clutter_share`` of the features are unmatched (random descriptors at
   random places).
 
@@ -77,8 +80,8 @@ def _base_descriptors(rng: np.random.Generator, count: int, dim: int = 128) -> n
 def synthesize_collection(database_path: str | Path, *, num_images: int,
                           features_per_image: int = 8000, images_per_scene: int = 50,
                           views_per_point: float = 6.0, descriptor_noise: float = 0.25,
-                          repeated_share: float = 0.1, clutter_share: float = 0.15,
-                          keypoint_noise: float = 0.5, seed: int = 0,
+                          repeated_share: float = 0.1, repeated_spacing: float | None = None,
+                          clutter_share: float = 0.15, keypoint_noise: float = 0.5, seed: int = 0,
                           progress: bool = False) -> SyntheticCollection:
     """Write a synthetic collection (see the module docstring); the database must not exist."""
     import pycolmap
@@ -120,8 +123,12 @@ def synthesize_collection(database_path: str | Path, *, num_images: int,
                                       rng.uniform(-half_h * 1.2, half_h * 1.2, count),
                                       depth + rng.uniform(-2.0, 2.0, count)])
             base = _base_descriptors(rng, count)
-            repeated = rng.random(count) < repeated_share
-            base[repeated] = base[rng.integers(0, count, int(repeated.sum()))]
+            repeated = np.flatnonzero(rng.random(count) < repeated_share)
+            source = rng.integers(0, count, repeated.size)
+            base[repeated] = base[source]
+            if repeated_spacing is not None:
+                shift = repeated_spacing * rng.choice([-3, -2, -1, 1, 2, 3], repeated.size)
+                points[repeated] = points[source] + np.c_[shift, np.zeros((repeated.size, 2))]
             ids = np.arange(next_point, next_point + count)
             next_point += count
             centre_view = points[:, 0] / step  # the view the point is most frontal in
@@ -209,6 +216,39 @@ def measure_match_precision_recall(point_ids: dict[int, np.ndarray],
     precision = correct / total if total else 0.0
     recall = correct / possible if possible else 0.0
     return precision, recall, total
+
+
+def measure_track_correctness(point_ids: dict[int, np.ndarray],
+                              pair_matches: dict[tuple[int, int], np.ndarray]
+                              ) -> tuple[float, float, int]:
+    """The tracks of pairwise matches (connected components of the match graph) against the
+    ground truth: the share of tracks whose features all see one 3D point (the correct-track
+    ratio), the share of matches that join two different 3D points or clutter (wrong links),
+    and the number of tracks."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    ids = sorted(point_ids)
+    offset = dict(zip(ids, np.cumsum([0] + [len(point_ids[i]) for i in ids[:-1]])))
+    truth = np.concatenate([point_ids[i] for i in ids]) if ids else np.zeros(0, np.int64)
+    rows, cols = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    for (i1, i2), matches in pair_matches.items():
+        m = np.asarray(matches, np.int64).reshape(-1, 2)
+        rows.append(m[:, 0] + offset[i1])
+        cols.append(m[:, 1] + offset[i2])
+    a, b = np.concatenate(rows), np.concatenate(cols)
+    if not a.size:
+        return 0.0, 0.0, 0
+    wrong_links = float(np.mean((truth[a] != truth[b]) | (truth[a] < 0)))
+    _, label = connected_components(coo_matrix((np.ones(a.size), (a, b)),
+                                               shape=(truth.size, truth.size)), directed=False)
+    members = np.unique(np.r_[a, b])
+    order = np.argsort(label[members], kind="stable")
+    label, point = label[members][order], truth[members][order]
+    starts = np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
+    lowest, highest = np.minimum.reduceat(point, starts), np.maximum.reduceat(point, starts)
+    correct = (lowest == highest) & (lowest >= 0)
+    return float(correct.mean()), wrong_links, int(starts.size)
 
 
 def measure_pair_recall(point_ids: dict[int, np.ndarray], pairs, min_shared: int = 15

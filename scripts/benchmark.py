@@ -27,7 +27,7 @@ from pathlib import Path
 import pycolmap
 
 from colmap_multimatch.benchmarking import (
-    SCENES,
+    BENCHMARK_SCENES,
     build_scene_vocab_tree,
     compute_paired_ratio,
     extract,
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument("--datasets", type=Path, default=Path(__file__).resolve().parents[2]
                         / "shared" / "datasets")
-    parser.add_argument("--scenes", nargs="+", default=SCENES)
+    parser.add_argument("--scenes", nargs="+", default=BENCHMARK_SCENES)
     parser.add_argument("--methods", nargs="+",
                         default=["exhaustive", "quickmatch", "game"])
     parser.add_argument("--work_dir", type=Path, default=Path("benchmark_work"))
@@ -130,7 +130,8 @@ def main(argv=None) -> int:
                         help="the tree of the vocabtreeN methods (scripts/build_vocab_tree.py); "
                              "default: trained on --vocab_tree_training into the cache")
     parser.add_argument("--vocab_tree_training", nargs="+", default=["castle-P19"],
-                        help="shared scenes the default tree is trained on (never benchmarked)")
+                        help="shared scenes the default tree is trained on (never benchmarked: "
+                             "with vocabtreeN methods, leave them out of --scenes)")
     parser.add_argument("--repeats", type=int, default=1,
                         help="runs of every matcher per scene, in turn; the table gives medians")
     parser.add_argument("--output", type=parse_output_file, default=None,
@@ -185,9 +186,9 @@ def main(argv=None) -> int:
 
 COLUMNS = ["scene", "method", "process s", "ratio", "verif %", "peak MiB", "pairs written",
            "verified", "matches written", "raw precision", "inlier matches", "conflicted",
-           "registered", "AUC@5", "correct-track ratio"]
+           "registered", "AUC@5", "correct tracks written", "correct tracks verified"]
 ROW = ("{:18s} {:10s} {:>9s} {:>5s} {:>7s} {:>8s} {:>13s} {:>8s} {:>15s} {:>13s} {:>14s} "
-       "{:>10s} {:>10s} {:>6s} {:>19s}")
+       "{:>10s} {:>10s} {:>6s} {:>22s} {:>23s}")
 
 
 def cells(r: dict) -> list[str]:
@@ -200,7 +201,8 @@ def cells(r: dict) -> list[str]:
             f"({100 * r['verified_pairs'] / max(r['pairs_written'], 1):.0f}%)",
             str(r["matches_written"]), f"{r['raw_precision']:.3f}", str(r["inlier_matches"]),
             str(r["conflicted_tracks"]), f"{r['registered']}/{r['images']}",
-            f"{r['auc']['5']:.1f}", f"{r['correct_track_ratio']:.3f}"]
+            f"{r['auc']['5']:.1f}", f"{r['correct_track_ratio']:.3f}",
+            f"{r['verified_correct_track_ratio']:.3f}"]
 
 
 def import_seconds(runs: int = 5) -> dict[str, float]:
@@ -266,7 +268,7 @@ def markdown_table(results: list[dict], imports: dict[str, float]) -> str:
     header = ["scene", "method", "whole process s", "ratio to exhaustive", "verification %",
               "peak MiB", "pairs written", "verified pairs", "matches written",
               "raw precision", "inlier matches", "conflicted tracks", "registered", "AUC@5",
-              "correct-track ratio (written)"]
+              "correct-track ratio (written)", "correct-track ratio (verified)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in results:
         lines.append("| " + " | ".join(cells(r)) + " |")

@@ -52,6 +52,7 @@ from colmap_multimatch.synthetic import (  # noqa: E402
     load_point_ids,
     measure_match_precision_recall,
     measure_pair_recall,
+    measure_track_correctness,
     synthesize_collection,
 )
 from colmap_multimatch.vocab_tree import build_vocab_tree  # noqa: E402
@@ -60,13 +61,17 @@ from colmap_multimatch.vocab_tree import build_vocab_tree  # noqa: E402
 def collection(work: Path, num_images: int, args, seed: int | None = None) -> Path:
     seed = args.seed if seed is None else seed
     folder = work / f"synthetic_{num_images}_{args.features_per_image}_{seed}"
+    if args.repeated_share != 0.1 or args.repeated_spacing is not None:
+        folder = folder.with_name(f"{folder.name}_repeated{args.repeated_share}"
+                                  f"_{args.repeated_spacing}")
     database = folder / "database.db"
     if not database.exists():
         shutil.rmtree(folder, ignore_errors=True)
         synthesize_collection(folder / ".database.db.partial", num_images=num_images,
                               features_per_image=args.features_per_image,
                               images_per_scene=args.images_per_scene, seed=seed,
-                              progress=True)
+                              repeated_share=args.repeated_share,
+                              repeated_spacing=args.repeated_spacing, progress=True)
         (folder / ".database.db.partial").rename(database)
     return database
 
@@ -101,6 +106,10 @@ def run(method: str, source: Path, work: Path, point_ids: dict, options: dict,
                                                                  inliers),
            "mapping": {}}
     row["pair_recall_verified"], row["true_pairs"] = measure_pair_recall(point_ids, inliers)
+    for kind, matches in (("written", raw), ("verified", inliers)):
+        ratio, wrong_links, _ = measure_track_correctness(point_ids, matches)
+        row[f"correct_track_ratio_{kind}"] = ratio
+        row[f"wrong_links_{kind}"] = wrong_links
     if mappers:
         truth = pycolmap.Reconstruction(str(source.parent / "gt_colmap"))
     for mapper in mappers:
@@ -124,6 +133,12 @@ def main(argv=None) -> int:
     parser.add_argument("--features_per_image", type=int, default=8000)
     parser.add_argument("--images_per_scene", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeated_share", type=float, default=0.1,
+                        help="share of the 3D points that repeat another's descriptor")
+    parser.add_argument("--repeated_spacing", type=float, default=None,
+                        help="repeated points stand 1 to 3 times this far along the wall from "
+                             "the point they copy (windows along a facade; the wall is 10 "
+                             "away); default anywhere in the scene")
     parser.add_argument("--methods", nargs="+", default=["quickmatch"])
     parser.add_argument("--exhaustive_max_images", type=int, default=300)
     parser.add_argument("--vocabtree_max_images", type=int, default=300,
@@ -146,7 +161,7 @@ def main(argv=None) -> int:
     rows = []
     header = ("images", "features", "method", "process s", "peak MiB", "precision", "recall",
               "verified precision", "verified recall", "verified pair recall",
-              "cross-scene pairs")
+              "cross-scene pairs", "correct tracks (verified)", "wrong links (verified)")
     tree, tree_info = None, None
     if any(parse_vocabtree_num_images(m) is not None for m in args.methods):
         tree, tree_info = training_tree(args.work_dir, args)
@@ -181,7 +196,9 @@ def main(argv=None) -> int:
                   f"{row['precision_written']:.3f} | {row['recall_written']:.3f} | "
                   f"{row['precision_verified']:.3f} | {row['recall_verified']:.3f} | "
                   f"{row['pair_recall_verified']:.3f} of {row['true_pairs']} | "
-                  f"{row['cross_scene_verified_pairs']}{mapped}", flush=True)
+                  f"{row['cross_scene_verified_pairs']} | "
+                  f"{row['correct_track_ratio_verified']:.3f} | "
+                  f"{row['wrong_links_verified']:.4f}{mapped}", flush=True)
     fits, fitted = {}, {}
     for method in {r["method"] for r in rows}:
         points = [(math.log(r["features"]), math.log(r["seconds"])) for r in rows

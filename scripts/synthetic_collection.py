@@ -29,6 +29,9 @@ def main(argv=None) -> int:
     parser.add_argument("--views_per_point", type=float, default=6.0)
     parser.add_argument("--descriptor_noise", type=float, default=0.25)
     parser.add_argument("--repeated_share", type=float, default=0.1)
+    parser.add_argument("--repeated_spacing", type=float, default=None,
+                        help="repeated points stand 1 to 3 times this far along the wall from "
+                             "the point they copy (windows along a facade); default anywhere")
     parser.add_argument("--clutter_share", type=float, default=0.15)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -38,7 +41,8 @@ def main(argv=None) -> int:
             args.database_path, num_images=args.num_images,
             features_per_image=args.features_per_image, images_per_scene=args.images_per_scene,
             views_per_point=args.views_per_point, descriptor_noise=args.descriptor_noise,
-            repeated_share=args.repeated_share, clutter_share=args.clutter_share,
+            repeated_share=args.repeated_share, repeated_spacing=args.repeated_spacing,
+            clutter_share=args.clutter_share,
             seed=args.seed, progress=True)
     except (ValueError, FileExistsError) as error:
         print(f"synthetic_collection: error: {error}", file=sys.stderr)

@@ -103,7 +103,11 @@ def test_the_matches_do_not_depend_on_how_the_images_are_numbered(box_db, tmp_pa
     """Images are taken in name order, so a database whose images are numbered otherwise
     (COLMAP's threaded extraction numbers them as they finish) gets the same matches: the
     same image and keypoint pairs, whatever their ids (the sample scene's real features)."""
-    from colmap_multimatch.evaluate import evaluate_matches
+    from colmap_multimatch.evaluate import (
+        evaluate_matches,
+        label_components,
+        measure_track_accuracy,
+    )
 
     other = _renumbered(box_db, tmp_path / "renumbered.db")
     for path in (box_db, other):
@@ -119,6 +123,13 @@ def test_the_matches_do_not_depend_on_how_the_images_are_numbered(box_db, tmp_pa
     for key in ("raw_precision", "correct_track_ratio", "matches_written", "pairs_written"):
         assert rows[0][key] == rows[1][key], key
     assert rows[1]["correct_track_ratio"] >= 0.9
+    # The verified tracks' ratio is that of the components of the inlier matches.
+    features = cdb.read_feature_set(box_db)
+    num_keypoints, inliers = cdb.read_verified_matches(box_db)
+    verified = measure_track_accuracy(
+        label_components(num_keypoints, inliers, features.image_ids), features.image_index,
+        features.keypoints[:, :2], features.image_names, truth)
+    assert rows[0]["verified_correct_track_ratio"] == verified.correct_track_ratio >= 0.9
 
 
 # --------------------------------------------------------------------------- bad input

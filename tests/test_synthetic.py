@@ -14,6 +14,7 @@ from colmap_multimatch.synthetic import (
     load_point_ids,
     measure_match_precision_recall,
     measure_pair_recall,
+    measure_track_correctness,
     synthesize_collection,
 )
 
@@ -136,6 +137,41 @@ def test_precision_recall_definition_on_a_hand_made_case():
     matches = {(1, 2): np.array([[0, 1], [1, 0], [3, 2]]), (1, 3): np.array([[0, 3]])}
     precision, recall, total = measure_match_precision_recall(ids, matches)
     assert total == 4 and precision == 3 / 4 and recall == 3 / 5
+
+
+def test_track_correctness_on_a_hand_made_case():
+    ids = {1: np.array([0, 1, 2, -1]), 2: np.array([1, 0, 5, 2]), 3: np.array([7, 8, 9, 0])}
+    # Tracks: {1:0, 2:1, 3:3} all point 0 (right); {1:1, 2:0} point 1 (right); {1:2, 2:2}
+    # points 2 and 5 (wrong link); {1:3, 3:0} clutter and point 7 (wrong link).
+    matches = {(1, 2): np.array([[0, 1], [1, 0], [2, 2]]), (2, 3): np.array([[1, 3]]),
+               (1, 3): np.array([[3, 0]])}
+    ratio, wrong, tracks = measure_track_correctness(ids, matches)
+    assert (ratio, wrong, tracks) == (2 / 4, 2 / 5, 4)
+    assert measure_track_correctness(ids, {}) == (0.0, 0.0, 0)
+
+
+def test_repeated_structure_along_the_wall(tmp_path):
+    """With repeated_spacing, each copy stands a whole number of spacings along the wall
+    (x) from a point with the same descriptor, at its height and depth."""
+    folder = tmp_path / "wall"
+    collection = synthesize_collection(folder / "database.db", num_images=6,
+                                       features_per_image=400, images_per_scene=6, seed=1,
+                                       repeated_share=0.5, repeated_spacing=1.5)
+    assert collection.num_images == 6
+    from colmap_multimatch.database import read_feature_set
+
+    features = read_feature_set(collection.database_path)
+    truth = np.concatenate([collection.point_ids[int(i)] for i in features.image_ids])
+    first = (features.image_index == 0) & (truth >= 0)
+    d, xy = features.descriptors[first], features.keypoints[first, :2]
+    gram = d @ d.T
+    np.fill_diagonal(gram, -1)
+    copies = np.argwhere(gram > 0.85)  # random SIFT-like pairs sit near 0.6
+    assert len(copies) > 10
+    dx, dy = (xy[copies[:, 0]] - xy[copies[:, 1]]).T
+    # Same height and depth: the copy lies on the same image row, a multiple of the
+    # spacing's 1.5 / 10 * focal pixels away (within the relief's depth change and noise).
+    assert np.median(np.abs(dy)) < 0.1 * np.median(np.abs(dx))
 
 
 def test_pair_recall_counts_the_pairs_that_share_enough_points():

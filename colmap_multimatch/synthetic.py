@@ -145,7 +145,8 @@ def synthesize_collection(database_path: str | Path, *, num_images: int,
                 far = np.abs(centre_view[seen_idx] - k)
                 sigma = descriptor_noise * (512 / math.sqrt(128)) * (1 + 0.15 * far)
                 d = base[seen_idx] + rng.standard_normal((seen_idx.size, 128)) * sigma[:, None]
-                xy = uv[seen_idx] + rng.normal(0, keypoint_noise, (seen_idx.size, 2))
+                xy = np.clip(uv[seen_idx] + rng.normal(0, keypoint_noise, (seen_idx.size, 2)),
+                             0, [WIDTH, HEIGHT])
                 num_clutter = int(round(seen_idx.size * clutter_share / (1 - clutter_share)))
                 d = np.vstack([d, _base_descriptors(rng, num_clutter)])
                 xy = np.vstack([xy, np.column_stack([rng.uniform(0, WIDTH, num_clutter),

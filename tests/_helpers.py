@@ -19,6 +19,8 @@ from colmap_multimatch.database import sqlite_uri
 from colmap_multimatch.evaluate import measure_symmetric_epipolar_distance
 from colmap_multimatch.geometry import PairGeometry
 
+#: The seed of the property-based tests (tests/test_properties.py).
+HYPOTHESIS_SEED = 20261225
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent
 SAMPLE_SCENE = REPO / "sample_scenes" / "box"

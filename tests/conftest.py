@@ -6,15 +6,28 @@ run once per test session; tests copy what they modify into their own ``tmp_path
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import colmap_multimatch.compare  # noqa: F401, I001  (loads open3d before pycolmap)
 import pycolmap
 import pytest
+from hypothesis import settings
 
-from _helpers import SAMPLE_SCENE, copy_database, make_synthetic_database
+from _helpers import HYPOTHESIS_SEED, SAMPLE_SCENE, copy_database, make_synthetic_database
 
 pycolmap.logging.minloglevel = 2  # COLMAP's INFO chatter off
+
+# Property-based tests: a small fixed budget in CI, many cases with HYPOTHESIS_PROFILE=long;
+# no example database is kept (nothing left in the checkout).
+settings.register_profile("ci", max_examples=12, deadline=None, database=None)
+settings.register_profile("long", max_examples=300, deadline=None, database=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_report_header(config):
+    return (f"hypothesis: profile {settings._current_profile}, "
+            f"{settings().max_examples} cases per property, seed {HYPOTHESIS_SEED}")
 
 
 @pytest.fixture(scope="session")

@@ -4,6 +4,7 @@ written, the free space, COLMAP's verification options."""
 from __future__ import annotations
 
 import errno
+import logging
 import os
 import shutil
 import sqlite3
@@ -19,6 +20,8 @@ from .connection import (
     check_database_path,
     reading_connection,
 )
+
+logger = logging.getLogger(__name__)
 
 #: The tables a matcher run reads (and COLMAP's verification needs), and the ones it writes.
 REQUIRED_TABLES = ("cameras", "images", "keypoints", "descriptors", "matches",
@@ -43,6 +46,99 @@ def check_schema(connection: sqlite3.Connection, path: Path) -> None:
                          f"table: {shown}; add the cameras (or extract the features again)")
 
 
+#: The columns a matcher run reads, per table (COLMAP's layout since 3.x; the other
+#: columns, and those older and newer versions add, are left alone).
+REQUIRED_COLUMNS = {"cameras": ("camera_id", "model", "width", "height", "params"),
+                    "images": ("image_id", "name", "camera_id"),
+                    "keypoints": ("image_id", "rows", "cols", "data"),
+                    "descriptors": ("image_id", "rows", "cols", "data"),
+                    "matches": ("pair_id", "rows", "cols", "data"),
+                    "two_view_geometries": ("pair_id", "rows", "cols", "data", "config")}
+
+
+def _num_params(model: int) -> int | None:
+    """Parameters of COLMAP's camera model ``model``; None if COLMAP has no such model."""
+    try:
+        model_id = pycolmap.CameraModelId(int(model))
+        return len(pycolmap.Camera.create_from_model_id(1, model_id, 1.0, 1, 1).params)
+    except (ValueError, TypeError, RuntimeError):
+        return None
+
+
+def check_contents(connection: sqlite3.Connection, path: Path) -> list[str]:
+    """Refuse rows COLMAP would not have written, with one line naming the image (or
+    camera) and the problem, before pycolmap reads them (a malformed blob can end in a C++
+    abort there): the tables' columns, every camera's model, size and parameters, and the
+    size of every keypoints and descriptors blob against its rows and cols. Keypoint values
+    are checked as they are read (:func:`~.reading.read_feature_set`).
+
+    What COLMAP tolerates is accepted and returned as notes: features of image ids that no
+    image has (ignored), images without features (skipped by the reader).
+    """
+    name = str(path)
+    for table, needed in REQUIRED_COLUMNS.items():
+        columns = {row[1] for row in connection.execute(f"PRAGMA table_info({table})")}
+        missing = [c for c in needed if c not in columns]
+        if missing:
+            raise ValueError(f"{name!r}: the {table} table lacks the column(s) "
+                             f"{', '.join(missing)}: not a COLMAP database layout (extract the "
+                             "features again with colmap feature_extractor)")
+    first_image = dict(connection.execute(
+        "SELECT camera_id, MIN(name) FROM images GROUP BY camera_id"))
+    for camera_id, model, width, height, params in connection.execute(
+            "SELECT camera_id, model, width, height, params FROM cameras"):
+        used_by = (f"camera {camera_id} (of image {first_image[camera_id]!r})"
+                   if camera_id in first_image else f"camera {camera_id}")
+        count = _num_params(model) if isinstance(model, int) else None
+        if count is None:
+            raise ValueError(f"{name!r}: {used_by} has an unknown camera model {model!r}")
+        if not (isinstance(width, int) and isinstance(height, int) and width > 0
+                and height > 0):
+            raise ValueError(f"{name!r}: {used_by} has a size of {width!r} x {height!r} "
+                             "pixels; width and height must be positive")
+        if not isinstance(params, bytes) or len(params) != 8 * count:
+            size = len(params) if isinstance(params, bytes) else type(params).__name__
+            raise ValueError(f"{name!r}: {used_by} has a parameters blob of {size} bytes; "
+                             f"its model has {count} parameters ({8 * count} bytes)")
+        values = np.frombuffer(params, np.float64)
+        if not np.isfinite(values).all() or values[0] <= 0:
+            raise ValueError(f"{name!r}: {used_by} has parameters {values.tolist()}: they "
+                             "must be finite, with a positive focal length")
+    for table, unit, allowed_cols in (("keypoints", 4, (2, 4, 6)), ("descriptors", 1, None)):
+        bad = connection.execute(
+            f"SELECT images.name, t.rows, t.cols, length(t.data), typeof(t.data) FROM {table} "
+            "AS t JOIN images ON images.image_id = t.image_id WHERE typeof(t.rows) != "
+            "'integer' OR typeof(t.cols) != 'integer' OR t.rows < 0 OR t.cols <= 0 OR "
+            f"(t.rows > 0 AND (typeof(t.data) != 'blob' OR length(t.data) != t.rows * t.cols "
+            f"* {unit})) ORDER BY images.name LIMIT 1").fetchone()
+        if bad is None and allowed_cols:
+            bad = connection.execute(
+                f"SELECT images.name, t.rows, t.cols, length(t.data), typeof(t.data) FROM "
+                f"{table} AS t JOIN images ON images.image_id = t.image_id WHERE t.cols NOT "
+                f"IN ({', '.join(map(str, allowed_cols))}) ORDER BY images.name LIMIT 1"
+            ).fetchone()
+        if bad is not None:
+            image, rows, cols, size, kind = bad
+            what = "float32" if unit == 4 else "byte"
+            if allowed_cols and cols not in allowed_cols:
+                problem = f"{cols!r} columns (COLMAP writes {allowed_cols})"
+            elif isinstance(rows, int) and isinstance(cols, int) and rows >= 0 and cols > 0:
+                problem = (f"{rows} x {cols} {what} values ({rows * cols * unit} bytes) but a "
+                           f"{kind} of {size} bytes")
+            else:
+                problem = f"rows {rows!r} and cols {cols!r}"
+            raise ValueError(f"{name!r}: image {image!r} has a {table} row of {problem}: "
+                             "extract its features again")
+    notes = []
+    for table in ("keypoints", "descriptors"):
+        (dangling,) = connection.execute(
+            f"SELECT COUNT(*) FROM {table} WHERE image_id NOT IN "
+            "(SELECT image_id FROM images)").fetchone()
+        if dangling:
+            notes.append(f"{dangling} {table} row(s) of image ids no image has: ignored")
+    return notes
+
+
 def check_writable(database_path: str | os.PathLike, *, overwrite: bool,
                    busy_timeout: float = DEFAULT_BUSY_TIMEOUT) -> Path:
     """Refuse a database that already holds matches unless ``overwrite``, one we may not
@@ -56,6 +152,8 @@ def check_writable(database_path: str | os.PathLike, *, overwrite: bool,
                               "permissions")
     with reading_connection(path, busy_timeout) as connection:
         check_schema(connection, path)
+        for note in check_contents(connection, path):
+            logger.warning("%s: %s", path, note)
         ((pairs, geometries),) = connection.execute(
             "SELECT (SELECT COUNT(*) FROM matches), "
             "(SELECT COUNT(*) FROM two_view_geometries)").fetchall()

@@ -110,6 +110,7 @@ def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
                                  "all images' features with one extractor")
             image_keypoints = np.asarray(database.read_keypoints(image.image_id))
             camera = cameras.get(image.camera_id)
+            _check_keypoints(image_keypoints, camera, image.name, name)
             if camera is None:
                 normalized = image_keypoints[:, :2].astype(np.float64)
                 focal_lengths.append(1.0)
@@ -122,6 +123,25 @@ def _read_feature_set(database_path: str | os.PathLike, name: str, memmap_path,
                          camera_ids=[image.camera_id for image in kept],
                          image_names=[image.name for image in kept], skipped_images=skipped,
                          focal_lengths=focal_lengths)
+
+
+def _check_keypoints(keypoints: np.ndarray, camera, image: str, name: str) -> None:
+    """ValueError naming the image if a keypoint is not finite or lies outside its camera's
+    image (COLMAP's pixel coordinates: 0 to width, 0 to height; one pixel of slack)."""
+    finite = np.isfinite(keypoints).all(axis=1)
+    if not finite.all():
+        row = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"{name!r}: image {image!r} has a keypoint that is not finite (row "
+                         f"{row}: {keypoints[row].tolist()}): extract its features again")
+    if camera is None or not len(keypoints):
+        return
+    x, y = keypoints[:, 0], keypoints[:, 1]
+    outside = (x < -1) | (y < -1) | (x > camera.width + 1) | (y > camera.height + 1)
+    if outside.any():
+        row = int(np.flatnonzero(outside)[0])
+        raise ValueError(f"{name!r}: image {image!r} has a keypoint at ({x[row]:g}, "
+                         f"{y[row]:g}), outside its {camera.width} x {camera.height} image "
+                         f"(row {row}): extract its features again, or fix its camera's size")
 
 
 def to_descriptor_rows(descriptors: pycolmap.FeatureDescriptors) -> np.ndarray:

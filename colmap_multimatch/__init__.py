@@ -35,6 +35,7 @@ _EXPORTS = {
     "GuidedMatchingOptions": ".options",
     "RematchingOptions": ".options",
     "TrackMergingOptions": ".options",
+    "TrackVerificationOptions": ".options",
     "Method": ".options",
     "MultiMatchOptions": ".options",
     "NeighborBackend": ".options",

@@ -196,12 +196,12 @@ def main(source: str | None = None, rows_dtype: str = "uint8") -> None:
 def list_method_kernels(method) -> list:
     """The numba kernels every run of ``method`` calls (geometry's with the epipolar gate):
     each module lists its own in ``KERNELS``."""
-    from . import geometry, union_find
+    from . import geometry, union_find, verification
     from .game import dynamics
     from .options import Method
 
     own = dynamics.KERNELS if method == Method.GAME else union_find.KERNELS
-    return [*own, *geometry.KERNELS]
+    return [*own, *geometry.KERNELS, *verification.KERNELS]
 
 
 def find_descriptor_rows_dtype(features) -> str | None:

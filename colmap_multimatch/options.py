@@ -281,6 +281,28 @@ class RematchingOptions(_Options):
 
 
 @dataclass(kw_only=True)
+class TrackVerificationOptions(_Options):
+    """Every feature of a track, after the completion stages, confirmed by more than two
+    views or by its descriptor. Needs the epipolar gate."""
+
+    enabled: bool = _opt(True, "Keep a feature in its track only if two of the track's other "
+                         "features, in images with a geometry to its own, give epipolar "
+                         "lines through it that cross at min_angle or more (it is where a "
+                         "third view puts the point), or if its descriptor is distinctive "
+                         "towards one of them (EC1 with rho_edge). A feature joined along "
+                         "a single epipolar line, as repeated structure is, leaves the "
+                         "track.")
+    min_angle: float = _opt(10.0, "Smallest angle, in degrees, between two epipolar lines "
+                            "that confirm a feature (parallel lines do not fix a point).")
+    rho_edge: float = _opt(-1.0, "EC1 bound of the descriptor test: distance to another "
+                           "feature of the track at most rho_edge times the smaller of "
+                           "their distinctiveness; < 0 = QuickMatch's rho_edge.")
+
+    def check(self) -> None:
+        _require(0 <= self.min_angle <= 90, "min_angle", self.min_angle, "in [0, 90]")
+
+
+@dataclass(kw_only=True)
 class GameOptions(_Options):
     """The game-theoretic matcher (Cosmo et al.), sections III-A and III-B.
 
@@ -493,6 +515,7 @@ class MultiMatchOptions(_Options):
     guided: GuidedMatchingOptions = field(default_factory=GuidedMatchingOptions)
     merging: TrackMergingOptions = field(default_factory=TrackMergingOptions)
     rematching: RematchingOptions = field(default_factory=RematchingOptions)
+    verification: TrackVerificationOptions = field(default_factory=TrackVerificationOptions)
     quickmatch: QuickMatchOptions = field(default_factory=QuickMatchOptions)
     game: GameOptions = field(default_factory=GameOptions)
     dask: DaskOptions = field(default_factory=DaskOptions)
@@ -549,6 +572,7 @@ class MultiMatchOptions(_Options):
         self.guided.check()
         self.merging.check()
         self.rematching.check()
+        self.verification.check()
         self.quickmatch.check()
         self.game.check()
         self.dask.check()
@@ -573,7 +597,8 @@ class MultiMatchOptions(_Options):
 #: MultiMatchOptions (``--QuickMatch.rho_edge`` sets ``options.quickmatch.rho_edge``).
 SECTIONS = {"Neighbors": "neighbors", "Geometry": "geometry",
             "GuidedMatching": "guided", "TrackMerging": "merging", "Rematching": "rematching",
-            "QuickMatch": "quickmatch", "Game": "game", "Dask": "dask"}
+            "TrackVerification": "verification", "QuickMatch": "quickmatch", "Game": "game",
+            "Dask": "dask"}
 #: Flags that moved, still accepted with a deprecation warning: new key -> old flags
 #: (0.1's Game -> Geometry; 0.3's Geometry -> GuidedMatching, TrackMerging, Rematching).
 MOVED_FLAGS = {"geometry.epipolar_gate": ["--Game.epipolar_gate"],

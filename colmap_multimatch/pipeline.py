@@ -6,6 +6,8 @@
       -> make_tracks                 QuickMatch, or the selection and validation games
       -> complete_tracks             view graph completed from the tracks, guided matching,
                                      track merging, twin keypoints
+      -> verify_tracks               each feature confirmed by two crossing epipolar lines
+                                     (a third view) or by its descriptor (EC1)
       -> rematch_crowded_components  parts of the view graph crowded by other scenes' rows,
                                      matched again on their own
       -> select_pair_matches         the pairwise matches written: within the gate, at least
@@ -32,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import _signals, game, geometry
+from . import _signals, game, geometry, verification
 from .features import FeatureSet
 from .guided import extend_tracks_by_guided_matching
 from .merging import join_tracks, merge_tracks
@@ -84,6 +86,8 @@ class Run:
     gate: geometry.EpipolarGate | None = None
     labels: np.ndarray | None = None
     neighbors: np.ndarray | None = None
+    #: The k-NN graph's distinctiveness of every feature, kept for verify_tracks.
+    distinctiveness: np.ndarray | None = None
     pair_matches: PairMatches | None = None
     #: Seconds per stage, in the order they ran.
     timings: dict[str, float] = field(default_factory=dict)
@@ -108,6 +112,11 @@ class Run:
         return o.geometry.epipolar_gate and (o.guided.enabled or o.merging.enabled
                                              or o.rematching.outside_share < 1)
 
+    @property
+    def verifies_tracks(self) -> bool:
+        """Whether :func:`verify_tracks` runs (it reads the descriptors)."""
+        return self.options.geometry.epipolar_gate and self.options.verification.enabled
+
 
 def build_neighbor_graph(run: Run) -> None:
     """``run.graph``: the k-NN graph of all descriptors (:func:`~.neighbors.build_knn_graph`).
@@ -126,7 +135,8 @@ def build_neighbor_graph(run: Run) -> None:
 
         run.graph = build_knn_graph(features.descriptors, features.offsets, options.neighbors,
                                     seed=options.random_seed, progress=progress, client=run.client)
-    if options.method == Method.QUICKMATCH and not run.keeps_neighbor_lists:
+    if (options.method == Method.QUICKMATCH and not run.keeps_neighbor_lists
+            and not run.verifies_tracks):
         run.features = dataclasses.replace(features, descriptors=np.zeros(
             (0, features.descriptors.shape[1]), np.float32))
 
@@ -174,6 +184,7 @@ def make_tracks(run: Run) -> None:
     run.labels = drop_short_tracks(labels, options.min_track_length)
     check_tracks(run.labels, features.image_index)
     run.neighbors = graph.indices if run.keeps_neighbor_lists else None
+    run.distinctiveness = graph.distinctiveness if run.verifies_tracks else None
     run.graph = None
 
 
@@ -204,6 +215,22 @@ def complete_tracks(run: Run) -> None:
             labels = drop_short_tracks(join_tracks(features, labels, a, b, gate, options),
                                        options.min_track_length)
     run.labels, run.gate = labels, gate
+
+
+def verify_tracks(run: Run) -> None:
+    """With the epipolar gate and ``TrackVerification.enabled``: every feature of a track
+    stays only where two of the track's other features put it on epipolar lines that cross
+    at ``min_angle`` or more (a third view), or its descriptor passes EC1 towards one of
+    them (:func:`~.verification.verify_tracks`)."""
+    if not run.verifies_tracks or run.gate is None:
+        return
+    options = run.options.verification
+    rho_edge = options.rho_edge if options.rho_edge >= 0 else run.options.quickmatch.rho_edge
+    run.labels = verification.verify_tracks(
+        run.labels, run.features.image_index, run.gate, run.features.descriptors,
+        run.distinctiveness, min_angle=options.min_angle, rho_edge=rho_edge,
+        min_track_length=run.options.min_track_length)
+    run.distinctiveness = None
 
 
 #: The head of a k-NN list whose share outside its component says it is crowded.
@@ -308,7 +335,8 @@ def select_pair_matches(run: Run) -> None:
 Stage = Callable[[Run], None]
 #: The stages from features to tracks.
 TRACK_STAGES: tuple[Stage, ...] = (build_neighbor_graph, estimate_view_graph, make_tracks,
-                                   complete_tracks, rematch_crowded_components)
+                                   complete_tracks, verify_tracks,
+                                   rematch_crowded_components)
 #: Every stage, features to the pairwise matches written.
 STAGES: tuple[Stage, ...] = (*TRACK_STAGES, select_pair_matches)
 

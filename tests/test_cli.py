@@ -37,6 +37,7 @@ from colmap_multimatch import (
     QuickMatchOptions,
     RematchingOptions,
     TrackMergingOptions,
+    TrackVerificationOptions,
 )
 from colmap_multimatch.cli import build_parser, main, options_from_dict
 from colmap_multimatch.options import SECTIONS, SelectionPayoff
@@ -114,7 +115,8 @@ def test_command_help_exits_zero(command, capsys):
         sections = {"Neighbors": NeighborOptions, "QuickMatch": QuickMatchOptions,
                     "Game": GameOptions, "Geometry": GeometryOptions, "Dask": DaskOptions,
                     "GuidedMatching": GuidedMatchingOptions, "TrackMerging": TrackMergingOptions,
-                    "Rematching": RematchingOptions}
+                    "Rematching": RematchingOptions,
+                    "TrackVerification": TrackVerificationOptions}
         assert {name: type(getattr(defaults, attribute)) for name, attribute
                 in SECTIONS.items()} == sections
         for section, cls in sections.items():

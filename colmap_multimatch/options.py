@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -294,12 +295,14 @@ class TrackVerificationOptions(_Options):
                          "track.")
     min_angle: float = _opt(10.0, "Smallest angle, in degrees, between two epipolar lines "
                             "that confirm a feature (parallel lines do not fix a point).")
-    rho_edge: float = _opt(-1.0, "EC1 bound of the descriptor test: distance to another "
+    rho_edge: float = _opt(0.8, "EC1 bound of the descriptor test: distance to another "
                            "feature of the track at most rho_edge times the smaller of "
-                           "their distinctiveness; < 0 = QuickMatch's rho_edge.")
+                           "their distinctiveness; < 0 = QuickMatch's rho_edge, 0 = no "
+                           "descriptor test (the epipolar lines alone confirm).")
 
     def check(self) -> None:
         _require(0 <= self.min_angle <= 90, "min_angle", self.min_angle, "in [0, 90]")
+        _require(math.isfinite(self.rho_edge), "rho_edge", self.rho_edge, "finite")
 
 
 @dataclass(kw_only=True)

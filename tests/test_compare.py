@@ -18,7 +18,8 @@ from colmap_multimatch.evaluate import compute_pose_auc, measure_relative_pose_e
 
 @pytest.fixture(scope="module")
 def compared(box_scene, tmp_path_factory):
-    workspace = tmp_path_factory.mktemp("compare")
+    # A workspace whose name an SQLite URI built by hand would misread.
+    workspace = tmp_path_factory.mktemp("compare") / "compare #1 %41 ü"
     report = compare(box_scene / "images", workspace, methods=["exhaustive", "quickmatch"],
                      ground_truth=box_scene / "gt_colmap")
     return workspace, report

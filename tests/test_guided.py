@@ -14,7 +14,12 @@ from colmap_multimatch.database import read_raw_matches
 from colmap_multimatch.evaluate import label_components
 from colmap_multimatch.geometry import EpipolarGate, PairGeometry, measure_pair_epipolar_distance
 from colmap_multimatch.guided import match_guided, select_strongest_geometry_pairs
-from colmap_multimatch.options import GuidedMatchingOptions, NeighborOptions, TrackMergingOptions
+from colmap_multimatch.options import (
+    GuidedMatchingOptions,
+    NeighborOptions,
+    TrackMergingOptions,
+    TrackVerificationOptions,
+)
 from colmap_multimatch.synthetic import measure_match_precision_recall, synthesize_collection
 from colmap_multimatch.union_find import extend_tracks
 
@@ -363,8 +368,11 @@ def test_guided_matching_recovers_views_a_short_knn_graph_missed(tmp_path):
     def run(guided):
         database = tmp_path / f"guided_{guided}.db"
         shutil.copyfile(collection.database_path, database)
+        # The stage under test alone: on this collection's cameras, all on one line, no
+        # third view confirms what guided matching adds (verify_tracks, tested apart).
         match_database(database, options(neighbors=NeighborOptions(num_neighbors=5),
-                                          guided=GuidedMatchingOptions(enabled=guided)))
+                                          guided=GuidedMatchingOptions(enabled=guided),
+                                          verification=TrackVerificationOptions(enabled=False)))
         precision, recall, _ = measure_match_precision_recall(collection.point_ids,
                                                               read_raw_matches(database))
         return precision, recall
@@ -386,6 +394,7 @@ def test_the_second_guided_pass_only_extends_tracks(tmp_path):
         match_database(database, options(
             neighbors=NeighborOptions(num_neighbors=5),
             merging=TrackMergingOptions(enabled=False),
+            verification=TrackVerificationOptions(enabled=False),  # as above
             guided=GuidedMatchingOptions(extend_max_listed=extend)))
         matches = read_raw_matches(database)
         return matches, measure_match_precision_recall(collection.point_ids, matches)

@@ -20,6 +20,7 @@ from colmap_multimatch import (
     NeighborBackend,
     NeighborOptions,
     QuickMatchOptions,
+    TrackVerificationOptions,
     match_features,
 )
 from colmap_multimatch.neighbors import MAX_DISTINCTIVENESS, NeighborGraph, build_knn_graph
@@ -100,8 +101,11 @@ def test_ec1_rejects_edges_long_relative_to_distinctiveness(angle_y, rho_edge):
     assert abs(chord(angle_y) - rho_edge * chord(0.3)) > 1e-3  # not a borderline case
 
     for labels in (run_graph_quickmatch(fs, rho_edge=rho_edge),
-                   match_features(fs, exact_options(quickmatch=QuickMatchOptions(
-                       rho_edge=rho_edge)))):
+                   match_features(fs, exact_options(
+                       quickmatch=QuickMatchOptions(rho_edge=rho_edge),
+                       # QuickMatch's EC1 alone: a pair no third view confirms must also
+                       # pass TrackVerification's own bound.
+                       verification=TrackVerificationOptions(enabled=False)))):
         assert_track_invariants(labels, fs.image_index)
         assert labels[1] == -1  # x' (0.3 + angle_y from y) fails EC1 for every rho_edge < 1
         if accept:

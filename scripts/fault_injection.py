@@ -175,8 +175,11 @@ def one_round(kind: str, target_stage: str, signum: int, delay: float, work: Pat
     stage = last_stage(stderr)
     finished = child.returncode == 0
     expected = {signal.SIGKILL: -9, signal.SIGTERM: 143, signal.SIGINT: 130}[signum]
-    # After "stage: done" the interpreter may be exiting, with the default handlers back.
-    allowed = {expected, -int(signum)} if stage == "done" else {expected}
+    # After "stage: done" the interpreter may be exiting, with the default handlers back;
+    # before it has printed anything it may not have installed ours yet (Python's own
+    # start-up): the default action, which a shell reports as 128 + the signal too.
+    default_action = stage == "done" or (stage == "start-up" and not stderr.strip())
+    allowed = {expected, -int(signum)} if default_action else {expected}
     if not finished and child.returncode not in allowed:
         last = stderr.strip().splitlines()[-1:] or ["(nothing on stderr)"]
         failures.append(f"exit status {child.returncode}, expected {expected} or 0; "

@@ -41,7 +41,7 @@ import numpy as np
 
 from . import _signals
 from ._deprecation import deprecated_aliases
-from .neighbors import choose_index_dtype, compute_unit_distance2
+from .neighbors import choose_index_dtype, compute_unit_distance2, split_stored_rows
 from .tracks import drop_short_tracks, select_top_pairs_per_image
 from .union_find import extend_tracks
 
@@ -366,12 +366,7 @@ def match_guided(points: np.ndarray, descriptors, offsets: np.ndarray, queries: 
     -------
     a, b : (M,) int64 features (a a query), distances : (M,) float32 descriptor distances
     """
-    raw = getattr(descriptors, "raw", None)
-    if raw is None:
-        raw = np.ascontiguousarray(descriptors, dtype=np.float32)
-        norms = np.ones(raw.shape[0])
-    else:
-        norms = np.asarray(descriptors.norms, np.float64).ravel()
+    raw, norms = split_stored_rows(descriptors)
     points = np.ascontiguousarray(points, np.float64)
     offsets = np.asarray(offsets, np.int64)
     queries = np.asarray(queries, bool)

@@ -107,6 +107,16 @@ def compute_unit_distance2(raw, norms, x, other, other_norms, y):
     return max(xx / (nx * nx) + yy / (ny * ny) - 2.0 * xy / (nx * ny), 0.0)
 
 
+def split_stored_rows(descriptors):
+    """``(raw, norms)`` for :func:`compute_unit_distance2`: a :class:`UnitRows`' rows as
+    stored and their norms (float64, flat), or float rows in memory (already unit) with
+    norms of 1."""
+    raw = getattr(descriptors, "raw", None)
+    if raw is None:
+        return np.ascontiguousarray(descriptors, dtype=np.float32), np.ones(len(descriptors))
+    return raw, np.asarray(descriptors.norms, np.float64).ravel()
+
+
 @numba.njit(cache=True, parallel=True)
 def _stored_pair_distances(raw, norms, a, b, out):
     """:func:`compute_unit_distance2` of the rows a[i] and b[i], for each i."""

@@ -29,7 +29,7 @@ import numba
 import numpy as np
 
 from .geometry import EpipolarGate, find_pair_row, measure_pair_epipolar_distance
-from .neighbors import compute_unit_distance2
+from .neighbors import compute_unit_distance2, split_stored_rows
 from .tracks import check_tracks, drop_short_tracks
 
 
@@ -118,12 +118,7 @@ def verify_tracks(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGat
     use_descriptors = (descriptors is not None and distinctiveness is not None
                        and len(descriptors) == labels.size and rho_edge > 0)
     if use_descriptors:
-        raw = getattr(descriptors, "raw", None)
-        if raw is None:  # float rows in memory (FeatureSet.from_arrays): unit already
-            raw = np.ascontiguousarray(descriptors, dtype=np.float32)
-            norms = np.ones(raw.shape[0])
-        else:
-            norms = np.asarray(descriptors.norms, np.float64).ravel()
+        raw, norms = split_stored_rows(descriptors)
         distinct = np.asarray(distinctiveness, np.float64)
     else:
         raw, norms = np.zeros((1, 1), np.uint8), np.ones(1)

@@ -280,4 +280,68 @@ def build_scene_vocab_tree(datasets: Path, work: Path, scenes: list[str], matche
     return tree, info
 
 
+#: The tables that hold an image's own rows (COLMAP 3.12+: its frame's as well).
+_IMAGE_TABLES = ("keypoints", "descriptors", "images")
+
+
+def hold_out_images(source: Path, target: Path, names: list[str]) -> None:
+    """A copy of the features database ``source`` at ``target`` without the images
+    ``names`` (their rows, frames and features), for add mode's benchmark and tests: match
+    the copy, then :func:`restore_images` brings the held-out images back as if extracted
+    since."""
+    source_connection = sqlite3.connect(sqlite_uri(Path(source), mode="ro"), uri=True)
+    target_connection = sqlite3.connect(str(target))
+    try:
+        source_connection.backup(target_connection)
+    finally:
+        source_connection.close()
+    try:
+        with target_connection:
+            ids = _image_ids(target_connection, names)
+            marks = ",".join("?" * len(ids))
+            frames = [row[0] for row in target_connection.execute(
+                f"SELECT frame_id FROM frame_data WHERE sensor_type = 0 AND data_id IN ({marks})",
+                ids)]
+            target_connection.execute(
+                f"DELETE FROM frame_data WHERE sensor_type = 0 AND data_id IN ({marks})", ids)
+            target_connection.execute(
+                f"DELETE FROM frames WHERE frame_id IN ({','.join('?' * len(frames))})", frames)
+            for table in _IMAGE_TABLES:
+                target_connection.execute(f"DELETE FROM {table} WHERE image_id IN ({marks})", ids)
+    finally:
+        target_connection.close()
+
+
+def restore_images(target: Path, source: Path, names: list[str]) -> None:
+    """The images ``names`` of ``source`` back into ``target`` (made by
+    :func:`hold_out_images`), with their ids, frames and features, in one transaction."""
+    connection = sqlite3.connect(str(target))
+    try:
+        connection.execute("ATTACH DATABASE ? AS source", (sqlite_uri(Path(source), mode="ro"),))
+        with connection:
+            ids = _image_ids(connection, names, schema="source")
+            marks = ",".join("?" * len(ids))
+            frames = [row[0] for row in connection.execute(
+                "SELECT frame_id FROM source.frame_data WHERE sensor_type = 0 AND data_id "
+                f"IN ({marks})", ids)]
+            frame_marks = ",".join("?" * len(frames))
+            connection.execute(f"INSERT INTO main.frames SELECT * FROM source.frames WHERE "
+                               f"frame_id IN ({frame_marks})", frames)
+            connection.execute(f"INSERT INTO main.frame_data SELECT * FROM source.frame_data "
+                               f"WHERE frame_id IN ({frame_marks})", frames)
+            for table in reversed(_IMAGE_TABLES):
+                connection.execute(f"INSERT INTO main.{table} SELECT * FROM source.{table} "
+                                   f"WHERE image_id IN ({marks})", ids)
+    finally:
+        connection.close()
+
+
+def _image_ids(connection, names: list[str], schema: str = "main") -> list[int]:
+    found = dict(connection.execute(f"SELECT name, image_id FROM {schema}.images"))
+    missing = [name for name in names if name not in found]
+    if missing:
+        raise ValueError(f"no image named {missing[0]!r} in the database")
+    return [int(found[name]) for name in names]
+
+
 __getattr__ = deprecated_aliases(globals())

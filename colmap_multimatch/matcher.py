@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import _compile_ahead, _pages, cluster, pipeline
+from . import _compile_ahead, _pages, _signals, cluster, pipeline
 from . import database as db
 from .features import FeatureSet
 from .neighbors import limit_threads
@@ -42,6 +42,9 @@ class MatchSummary:
     num_verified_pairs: int = 0
     num_inlier_matches: int = 0
     geometric_verification: bool = True
+    #: Add mode: the images matched in this run (the rest kept their rows).
+    num_images_added: int = 0
+    images_added: list[str] = field(default_factory=list)
     #: Seconds per stage: read, each of the pipeline's (by function name), write,
     #: verification, total.
     timings: dict[str, float] = field(default_factory=dict)
@@ -58,7 +61,9 @@ class MatchSummary:
     def summary(self) -> str:
         hist = ", ".join(f"{k}: {v}" for k, v in sorted(self.track_length_histogram.items()))
         lines = [
-            f"images: {self.num_images} ({self.num_images_without_features} without features)",
+            f"images: {self.num_images} ({self.num_images_without_features} without features)"
+            + (f", {self.num_images_added} added to the matched ones"
+               if self.num_images_added else ""),
             f"features: {self.num_features}",
             f"tracks: {self.num_tracks} (mean length {self.mean_track_length:.2f}; "
             f"length histogram {{{hist}}})",
@@ -194,7 +199,9 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     timings: dict[str, float] = {}
     db.check_verification_options(verification_options)
     path = db.check_writable(database_path, overwrite=options.overwrite,
-                             busy_timeout=options.busy_timeout)
+                             busy_timeout=options.busy_timeout, add_images=options.add_images)
+    if options.add_images and db.count_existing_matches(path) != (0, 0):
+        return _match_added(path, options, verification_options, total_start, timings)
 
     # Everything from here on works on a private snapshot; its matches reach the user's
     # database in one SQLite transaction at the end (stage.commit): an error, a signal or a
@@ -245,6 +252,74 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     )
 
 
+def _match_added(path, options: MultiMatchOptions, verification_options, total_start: float,
+                 timings: dict) -> MatchSummary:
+    """Add mode (:mod:`colmap_multimatch.adding`): the new images' matches inserted beside
+    the old rows, which stay as they are; the same snapshot, verification and one
+    transaction as a full run."""
+    from . import adding
+
+    with _pages.base_pages(), limit_threads(options.num_threads), \
+            db.make_staged_copy(path, busy_timeout=options.busy_timeout) as stage, \
+            cluster.connect(options.dask) as client:
+        features = _read(stage, path, options, timings)
+        with _signals.deferred():
+            start = time.perf_counter()
+            old_rows = _digest(stage.path)
+            old_labels, new_images, old_pairs = db.read_written_tracks(stage.path, features,
+                                                                       label=path)
+            timings["read_tracks"] = time.perf_counter() - start
+        added = [features.image_names[i] for i in np.flatnonzero(new_images)]
+        logger.info("add mode: %d new images, %d matched ones", len(added),
+                    features.num_images - len(added))
+        if added:
+            run = pipeline.Run(features, options.effective(),
+                               min_num_inliers=pipeline.min_num_inliers(verification_options),
+                               client=client)
+            result = adding.add_images(features, old_labels, new_images, old_pairs,
+                                       run.options,
+                                       min_num_inliers=run.min_num_inliers, client=client,
+                                       stage=run.stage)
+            timings.update(result.timings)
+            pair_matches, labels = result.pair_matches, result.labels
+            db.clear_written_rows(stage.path)
+            written = _write(stage, path, features, pair_matches, options,
+                             verification_options, added_to=old_rows)
+        else:
+            logger.info("add mode: no new images (every image is in a match row): nothing "
+                        "to do")
+            pair_matches, labels, written = None, old_labels, None
+    timings["write"] = written.seconds_write if written else 0.0
+    timings["verification"] = written.seconds_verification if written else 0.0
+    timings["total"] = time.perf_counter() - total_start
+    histogram = histogram_track_lengths(labels)
+    return MatchSummary(
+        num_images=features.num_images + len(features.skipped_images),
+        num_images_without_features=len(features.skipped_images),
+        images_without_features=list(features.skipped_images),
+        num_features=features.num_features,
+        num_tracks=sum(histogram.values()),
+        num_features_in_tracks=int((labels >= 0).sum()),
+        track_length_histogram=histogram,
+        num_pairs_written=written.num_pairs_written if written else 0,
+        num_matches_written=written.num_matches_written if written else 0,
+        num_verified_pairs=written.num_verified_pairs if written else 0,
+        num_inlier_matches=written.num_inlier_matches if written else 0,
+        geometric_verification=not options.skip_geometric_verification,
+        num_images_added=len(added), images_added=added, timings=timings)
+
+
+def _digest(database_path) -> tuple:
+    """:func:`~colmap_multimatch.database.digest_written_rows` of a staged copy."""
+    import sqlite3
+
+    connection = sqlite3.connect(str(database_path))
+    try:
+        return db.digest_written_rows(connection)
+    finally:
+        connection.close()
+
+
 def _read(stage, path, options: MultiMatchOptions, timings: dict) -> FeatureSet:
     """The staged snapshot's FeatureSet (descriptors memory-mapped past half of
     ``max_memory_gb``), timed into ``timings["read"]``."""
@@ -259,7 +334,7 @@ def _read(stage, path, options: MultiMatchOptions, timings: dict) -> FeatureSet:
 
 
 def _write(stage, path, features: FeatureSet, pair_matches, options: MultiMatchOptions,
-           verification_options):
+           verification_options, *, added_to: tuple | None = None):
     """The matches into the snapshot, COLMAP's verification there, then the commit into
     the user's database (one transaction); the free space checked first."""
     # Room for the matches in the copy and, at the commit, in the original and its log.
@@ -273,7 +348,7 @@ def _write(stage, path, features: FeatureSet, pair_matches, options: MultiMatchO
         random_seed=options.random_seed, progress=options.progress)
     logger.info("stage: commit")
     start = time.perf_counter()
-    stage.commit(overwrite=options.overwrite)
+    stage.commit(overwrite=options.overwrite, added_to=added_to)
     result.seconds_write += time.perf_counter() - start
     logger.info("stage: done")
     return result

@@ -814,6 +814,150 @@ def build_ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: Neigh
     return NeighborGraph(indices, distances, distinctiveness)
 
 
+#: Fewest rows per leaf of :func:`build_query_graph`'s two-level quantiser: at 830 000
+#: SIFT rows its recall of the exact nearest neighbor (0.65) is then the flat join's of
+#: the whole collection (0.64).
+LEAF_ROWS = 500
+
+
+def build_two_level_lists(descriptors, queries: np.ndarray, side: int, *, seed: int,
+                          coarse_assignments: int = 3, fine_assignments: int = 2
+                          ) -> InvertedLists:
+    """:class:`InvertedLists` of side x side cells, the leaves of a two-level k-means tree
+    (faiss): ``side`` coarse cells, each split into up to ``side`` fine ones trained on its
+    rows. Every row is listed in its ``fine_assignments`` nearest leaves of each of its
+    ``coarse_assignments`` nearest coarse cells; each of the rows ``queries`` looks in its
+    nearest leaf of its nearest coarse cell. A row costs about (1 + coarse_assignments) x
+    side distances instead of a flat quantiser's side^2: the cells of a search whose
+    queries are few against many rows (add mode)."""
+    num_points, dim = descriptors.shape
+    rng = np.random.default_rng(seed)
+
+    def unit(index):
+        return np.ascontiguousarray(descriptors[index], dtype=np.float32)
+
+    def kmeans(sample, count, offset):
+        model = faiss.Kmeans(dim, count, niter=10, seed=int(seed) + offset,
+                             max_points_per_centroid=64, min_points_per_centroid=1)
+        model.train(sample)
+        return np.ascontiguousarray(model.centroids, dtype=np.float32)
+
+    side = int(max(1, min(side, num_points)))
+    coarse = kmeans(unit(np.sort(rng.choice(num_points, min(num_points, 64 * side),
+                                            replace=False))), side, 1)
+    coarse_index = faiss.IndexFlatL2(dim)
+    coarse_index.add(coarse)
+    m = min(coarse_assignments, side)
+    near = np.empty((num_points, m), np.int64)
+    for start in range(0, num_points, _SEARCH_ROWS):
+        stop = min(start + _SEARCH_ROWS, num_points)
+        near[start:stop] = coarse_index.search(unit(slice(start, stop)), m)[1]
+    listed_rows, listed_cells = [], []
+    home = np.full(num_points, -1, np.int64)
+    is_query = np.zeros(num_points, bool)
+    is_query[queries] = True
+    # The rows of each coarse cell, in row order: one sort of (cell, row).
+    pair_cell = near.ravel()
+    pair_row = np.repeat(np.arange(num_points), m)
+    order = np.lexsort((pair_row, pair_cell))
+    pair_cell, pair_row = pair_cell[order], pair_row[order]
+    bounds = np.searchsorted(pair_cell, np.arange(side + 1))
+    for c in range(side):
+        members = pair_row[bounds[c]:bounds[c + 1]]
+        if not members.size:
+            continue
+        own = members[near[members, 0] == c]
+        sample = own if own.size else members
+        count = int(max(1, min(side, sample.size // 8)))
+        if sample.size > 64 * count:
+            sample = np.sort(rng.choice(sample, 64 * count, replace=False))
+        fine_index = faiss.IndexFlatL2(dim)
+        fine_index.add(kmeans(unit(sample), count, 2 + c) if count > 1
+                       else unit(sample).mean(axis=0, keepdims=True))
+        f = min(fine_assignments, count)
+        for start in range(0, members.size, _SEARCH_ROWS):
+            block = members[start:start + _SEARCH_ROWS]
+            fine = fine_index.search(unit(block), f)[1]
+            listed_rows.append(np.repeat(block, f))
+            listed_cells.append((c * side + fine).ravel())
+            homed = is_query[block] & (near[block, 0] == c)
+            home[block[homed]] = c * side + fine[homed, 0]
+    listed_rows = np.concatenate(listed_rows)
+    listed_cells = np.concatenate(listed_cells)
+    order = np.argsort(listed_cells, kind="stable")
+    num_lists = side * side
+    list_start = np.searchsorted(listed_cells[order], np.arange(num_lists + 1))
+    query_home = home[queries]
+    query_order = np.argsort(query_home, kind="stable")
+    return InvertedLists(listed_rows[order], list_start,
+                         np.asarray(queries)[query_order],
+                         np.searchsorted(query_home[query_order], np.arange(num_lists + 1)))
+
+
+def build_query_graph(descriptors, offsets: np.ndarray, queries: np.ndarray,
+                      options: NeighborOptions | None = None, *, seed: int = 0,
+                      client=None) -> NeighborGraph:
+    """The k-NN lists of the rows ``queries`` ((N,) bool) among all rows, and their
+    distinctiveness; the other rows' lists empty (-1, inf) and their distinctiveness
+    MAX_DISTINCTIVENESS. The cost is the queries', not the collection's: add mode's search
+    of new images against matched ones.
+
+    Up to ``exact_max_features`` rows (or with the exact backend): faiss's exact search.
+    Above: the inverted-file join of :func:`build_ivf_graph` with only the queries looking
+    (each in its nearest cell, every row listed in its ``ivf_assignments`` nearest); its
+    cells are the leaves of a two-level quantiser (:func:`build_two_level_lists`), whose
+    size balances assigning every row against the queries' joins.
+    """
+    options = options or NeighborOptions()
+    options.check()
+    queries = np.asarray(queries, bool)
+    num_points, dim = descriptors.shape
+    k = options.num_neighbors
+    image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)).astype(np.int64)
+    query_rows = np.flatnonzero(queries)
+    indices = np.full((num_points, k), -1, choose_index_dtype(num_points))
+    distances = np.full((num_points, k), np.inf, np.float32)
+    distinctiveness = np.full(num_points, MAX_DISTINCTIVENESS, np.float32)
+    if not query_rows.size:
+        return NeighborGraph(indices, distances, distinctiveness)
+    exact = (options.backend == NeighborBackend.EXACT
+             or (options.backend == NeighborBackend.AUTO
+                 and num_points <= options.exact_max_features))
+    if exact:
+        rows = np.ascontiguousarray(descriptors, dtype=np.float32)
+        index = faiss.IndexFlatL2(dim)
+        index.add(rows)
+        k_search = min(k + 1, num_points)
+        found_d, found_i = _search(index, rows[query_rows], k_search)
+        is_self = found_i == query_rows[:, None]
+        drop = is_self.copy()
+        drop[~is_self.any(axis=1), -1] = True
+        found_i = found_i[~drop].reshape(query_rows.size, k_search - 1)
+        found_d = found_d[~drop].reshape(query_rows.size, k_search - 1)
+        indices[query_rows, :k_search - 1] = found_i
+        distances[query_rows, :k_search - 1] = found_d
+        own = indices[query_rows] >= 0
+        same = own & (image_of[np.where(own, indices[query_rows], 0)] == image_of[query_rows, None])
+        distinctiveness[query_rows] = np.where(same, distances[query_rows], np.inf).min(axis=1)
+    else:
+        rows = join_rows(descriptors, client)
+        # Assigning every row costs about 4 N s distances (one coarse, three fine searches),
+        # the queries' join 6 Q N / s^2 (each row listed in six leaves): least at
+        # s^3 = 3 Q; and leaves of at least LEAF_ROWS rows, for the recall of the whole
+        # collection's join (its flat cells of 3 sqrt(N)).
+        side = int(np.clip(round(min((3.0 * query_rows.size) ** (1.0 / 3.0),
+                                     math.sqrt(num_points / LEAF_ROWS))), 2, 256))
+        lists = build_two_level_lists(rows.descriptors, query_rows, side, seed=seed)
+        found_i, found_d, found_s = join_cells(rows, lists, image_of, k, len(offsets) - 1,
+                                               client=client)
+        del lists, rows
+        indices[query_rows], distances[query_rows] = found_i[query_rows], found_d[query_rows]
+        distinctiveness[query_rows] = found_s[query_rows]
+    indices[~np.isfinite(distances)] = -1
+    fill_distinctiveness(descriptors, offsets, image_of, distinctiveness)
+    return NeighborGraph(indices, distances, distinctiveness)
+
+
 @numba.njit(cache=True, parallel=True)
 def _reverse_offers(indices, distances, kth, distinctiveness, image_of, num_parts, slots,
                     sources, source_distances):

@@ -538,6 +538,10 @@ class MultiMatchOptions(_Options):
         "Write the track matches as two-view geometries directly, without COLMAP's RANSAC.")
     overwrite: bool = _opt(False,
         "Replace matches and two-view geometries already in the database.")
+    add_images: bool = _opt(False,
+        "Add mode, for a matched database that has gained images (images in no match row): "
+        "match the new images against all and among themselves, extending the tracks it "
+        "holds; the old pairs' rows are kept as they are.")
     num_threads: int = _opt(-1,
         "Threads of every stage (numba's kernels, faiss, BLAS, the pair geometries, "
         "COLMAP's verification); -1 = all cores.")
@@ -570,6 +574,9 @@ class MultiMatchOptions(_Options):
                  "random_seed", self.random_seed, "an integer in [0, 2^31) (COLMAP's int)")
         _require(self.max_memory_gb >= 0, "max_memory_gb", self.max_memory_gb, ">= 0 GiB")
         _require(self.busy_timeout >= 0, "busy_timeout", self.busy_timeout, ">= 0 seconds")
+        _require(not (self.add_images and self.overwrite), "add_images", self.add_images,
+                 "off with overwrite (overwrite matches everything again; add_images keeps "
+                 "the old matches)")
         self.neighbors.check()
         self.geometry.check()
         self.guided.check()

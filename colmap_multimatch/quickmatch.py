@@ -31,7 +31,13 @@ from ._deprecation import deprecated_aliases
 from .geometry import EpipolarGate, measure_epipolar_error
 from .neighbors import NeighborGraph
 from .options import QuickMatchOptions
-from .union_find import compute_view_graph_reach, label_tracks, union_edges, unpack_gate_arrays
+from .union_find import (
+    NO_ANCHORS,
+    compute_view_graph_reach,
+    label_tracks,
+    union_edges,
+    unpack_gate_arrays,
+)
 
 #: Floor of the kernel bandwidth, so that zero distinctiveness does not divide by zero.
 _MIN_BANDWIDTH = 1e-6
@@ -223,7 +229,7 @@ def break_tree(parent: np.ndarray, parent_distance: np.ndarray, image_index: np.
                               float(rho_edge), int(max(num_images, 1)),
                               *unpack_gate_arrays(gate, int(max(num_images, 1))),
                               compute_view_graph_reach(gate, max_hops),
-                              np.full(num_points, -1, np.int64), 1, 1.0)
+                              np.full(num_points, -1, np.int64), 1, 1.0, NO_ANCHORS)
     return label_tracks(roots, size)
 
 

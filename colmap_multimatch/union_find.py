@@ -84,19 +84,27 @@ def group_by_labels(labels):
 @numba.njit(cache=True)
 def union_edges(edge_order, child, parent, edge_length, image_index, distinctiveness,
                 rho_edge, num_images, points, keys, fundamentals, max_error, reach,
-                initial_labels, min_larger_size, min_agreement):
+                initial_labels, min_larger_size, min_agreement, anchored):
+    """The merge loop; ``anchored`` (N,) bool, or empty for none: two clusters that both
+    hold an anchored feature never join (add mode: old tracks stay apart)."""
     num_points = image_index.shape[0]
     root, size, head, tail, next_member = group_by_labels(initial_labels)
     min_distinctiveness = distinctiveness.astype(np.float64).copy()
+    use_anchors = anchored.shape[0] == num_points
+    holds_anchor = np.zeros(num_points if use_anchors else 0, np.bool_)
     for x in range(num_points):
         r = root[x]
         min_distinctiveness[r] = min(min_distinctiveness[r], min_distinctiveness[x])
+        if use_anchors and anchored[x]:
+            holds_anchor[r] = True
     stamp = np.zeros(num_images, np.int64)
     for step in range(edge_order.shape[0]):
         e = edge_order[step]
         a = find_root(root, child[e])
         b = find_root(root, parent[e])
         if a == b:
+            continue
+        if use_anchors and holds_anchor[a] and holds_anchor[b]:
             continue
         bound = rho_edge * min(min_distinctiveness[a], min_distinctiveness[b])
         if not (bound > 0.0 and edge_length[e] <= bound):  # EC1
@@ -130,6 +138,8 @@ def union_edges(edge_order, child, parent, edge_length, image_index, distinctive
         next_member[tail[a]] = head[b]
         tail[a] = tail[b]
         min_distinctiveness[a] = min(min_distinctiveness[a], min_distinctiveness[b])
+        if use_anchors:
+            holds_anchor[a] = holds_anchor[a] or holds_anchor[b]
     labels = np.empty(num_points, np.int64)
     for x in range(num_points):
         labels[x] = find_root(root, x)
@@ -172,6 +182,10 @@ def extend_tracks(labels: np.ndarray, a: np.ndarray, b: np.ndarray, image_index:
                               reach=compute_view_graph_reach(gate, max_hops), initial_labels=labels,
                               new_tracks=new_tracks, min_agreement=min_agreement)
     return label_tracks(roots, size)
+
+
+#: union_edges' ``anchored`` for none.
+NO_ANCHORS = np.zeros(0, np.bool_)
 
 
 #: No limit on how far apart in the view graph a track's images may be.
@@ -253,7 +267,7 @@ def merge_edges(child: np.ndarray, parent: np.ndarray, image_index: np.ndarray, 
                        np.asarray(image_index, np.int64), np.ones(image_index.shape[0]), 1.0,
                        num_images, *unpack_gate_arrays(gate, num_images), reach,
                        np.asarray(initial_labels, np.int64), 1 if new_tracks else 2,
-                       float(min_agreement))
+                       float(min_agreement), NO_ANCHORS)
 
 
 #: The numba kernels every run calls (compiled ahead, warmed by the tests).

@@ -50,6 +50,7 @@ from .reading import (  # noqa: F401
     read_raw_matches,
     read_verified_image_pairs,
     read_verified_matches,
+    read_written_tracks,
     to_descriptor_rows,
 )
 from .staging import (  # noqa: F401
@@ -57,7 +58,9 @@ from .staging import (  # noqa: F401
     StagedDatabase,
     WriteResult,
     checkpoint,
+    clear_written_rows,
     count_verified_pairs,
+    digest_written_rows,
     fingerprint_images,
     make_staged_copy,
     remove_database_files,

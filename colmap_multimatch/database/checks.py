@@ -140,9 +140,10 @@ def check_contents(connection: sqlite3.Connection, path: Path) -> list[str]:
 
 
 def check_writable(database_path: str | os.PathLike, *, overwrite: bool,
-                   busy_timeout: float = DEFAULT_BUSY_TIMEOUT) -> Path:
-    """Refuse a database that already holds matches unless ``overwrite``, one we may not
-    write, or one that lacks what COLMAP needs; checked before any work, writing nothing.
+                   busy_timeout: float = DEFAULT_BUSY_TIMEOUT, add_images: bool = False) -> Path:
+    """Refuse a database that already holds matches unless ``overwrite`` or ``add_images``,
+    one we may not write, or one that lacks what COLMAP needs; checked before any work,
+    writing nothing. The refusal names --add_images where images are in no match row.
 
     Returns the database path.
     """
@@ -157,11 +158,28 @@ def check_writable(database_path: str | os.PathLike, *, overwrite: bool,
         ((pairs, geometries),) = connection.execute(
             "SELECT (SELECT COUNT(*) FROM matches), "
             "(SELECT COUNT(*) FROM two_view_geometries)").fetchall()
-    if (pairs or geometries) and not overwrite:
+        unmatched = (count_unmatched_images(connection)
+                     if (pairs or geometries) and not overwrite else 0)
+    if (pairs or geometries) and not overwrite and not add_images:
+        hint = (f"; {unmatched} of its images are in no match row: pass --add_images "
+                "(options.add_images=True) to match them against the others and keep the "
+                "old matches" if unmatched else "")
         raise DatabaseNotEmptyError(
             f"{str(path)!r} already holds matches for {pairs} image pairs and {geometries} "
-            "two-view geometries; pass --overwrite (options.overwrite=True) to replace them")
+            "two-view geometries; pass --overwrite (options.overwrite=True) to replace them"
+            + hint)
     return path
+
+
+def count_unmatched_images(connection: sqlite3.Connection) -> int:
+    """Images in no row of ``matches`` or ``two_view_geometries`` (add mode's new images).
+    COLMAP's pair id is image_id1 * 2147483647 + image_id2."""
+    (count,) = connection.execute(
+        "WITH pairs AS (SELECT pair_id FROM matches UNION SELECT pair_id FROM "
+        "two_view_geometries), ids AS (SELECT pair_id % 2147483647 AS id FROM pairs UNION "
+        "SELECT pair_id / 2147483647 FROM pairs) SELECT COUNT(*) FROM images WHERE "
+        "image_id NOT IN (SELECT id FROM ids)").fetchone()
+    return int(count)
 
 
 def check_free_space(folder: Path, needed_bytes: int, what: str) -> None:

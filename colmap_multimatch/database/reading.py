@@ -165,6 +165,64 @@ def _raise_mixed_dimensions(database, kept, name: str):
     raise ValueError(f"descriptors of mixed dimensions in {name!r}: {found}")
 
 
+def read_written_tracks(database_path: str | os.PathLike, features: FeatureSet, *,
+                        label: str | os.PathLike | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tracks a matched database holds, for add mode: (N,) labels of ``features`` (the
+    database's own FeatureSet), components of the ``matches`` table's rows (-1 for
+    features in none); (I,) bool, the new images: those in no row of ``matches`` or
+    ``two_view_geometries``; and (P, 2) the image indices of the pairs with matches.
+
+    Raises
+    ------
+    ValueError
+        A row refers to an image the database no longer holds (or holds without
+        features), or to a keypoint past its image's count: the database changed since
+        it was matched, and its matches no longer fit.
+    """
+    from ..tracks import label_match_components
+
+    name = str(label if label is not None else database_path)
+    index_of = {int(image_id): i for i, image_id in enumerate(features.image_ids)}
+    counts = np.diff(features.offsets)
+    matched = np.zeros(features.num_images, bool)
+    firsts, seconds = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    pairs = []
+    with open_database(database_path) as database:
+        pair_ids, matches = database.read_all_matches()
+    geometry_ids = [pair_id for (pair_id,) in query_without_writing(
+        database_path, "SELECT pair_id FROM two_view_geometries")]
+    for pair_id in geometry_ids:
+        for image_id in pycolmap.pair_id_to_image_pair(pair_id):
+            if int(image_id) in index_of:
+                matched[index_of[int(image_id)]] = True
+    for pair_id, pair in zip(pair_ids, matches):
+        image_ids = [int(i) for i in pycolmap.pair_id_to_image_pair(pair_id)]
+        missing = [i for i in image_ids if i not in index_of]
+        if missing:
+            raise ValueError(
+                f"{name!r} holds matches of image id {missing[0]}, which it no longer holds "
+                "(or holds without features): images were removed or re-extracted since it "
+                "was matched, so its matches no longer fit; match it again with --overwrite")
+        one, two = index_of[image_ids[0]], index_of[image_ids[1]]
+        matched[[one, two]] = True
+        pair = np.asarray(pair, np.int64).reshape(-1, 2)
+        if not pair.size:
+            continue
+        if pair[:, 0].max() >= counts[one] or pair[:, 1].max() >= counts[two]:
+            raise ValueError(
+                f"{name!r}: the matches of images {features.image_names[one]!r} and "
+                f"{features.image_names[two]!r} refer to keypoints those images no longer "
+                "have: their features were extracted again since matching; match the "
+                "database again with --overwrite")
+        pairs.append((one, two))
+        firsts.append(features.offsets[one] + pair[:, 0])
+        seconds.append(features.offsets[two] + pair[:, 1])
+    labels = label_match_components(np.concatenate(firsts), np.concatenate(seconds),
+                                    features.num_features)
+    return labels, ~matched, np.asarray(pairs, np.int64).reshape(-1, 2)
+
+
 def count_existing_matches(database_path: str | os.PathLike) -> tuple[int, int]:
     """(rows in the matches table, rows in two_view_geometries), read without writing.
 

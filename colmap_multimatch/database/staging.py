@@ -45,6 +45,27 @@ def fingerprint_images(connection: sqlite3.Connection) -> list[tuple]:
         "images.image_id ORDER BY images.image_id").fetchall()
 
 
+def digest_written_rows(connection: sqlite3.Connection, schema: str = "main") -> tuple:
+    """What add mode keeps as it was: the count, pair ids and sizes of the rows of
+    ``matches`` and ``two_view_geometries`` (and their blobs' lengths). If it changes while
+    the new images are matched, another program wrote matches meanwhile."""
+    return tuple(connection.execute(
+        f"SELECT COUNT(*), TOTAL(pair_id), TOTAL(rows), TOTAL(LENGTH(data)) "
+        f"FROM {schema}.{table}").fetchone() for table in WRITTEN_TABLES)
+
+
+def clear_written_rows(database_path: Path) -> None:
+    """Delete every match and two-view geometry of a staged copy (add mode: then only the
+    new pairs are written and verified there)."""
+    connection = sqlite3.connect(str(database_path))
+    try:
+        with connection:
+            for table in WRITTEN_TABLES:
+                connection.execute(f"DELETE FROM {table}")
+    finally:
+        connection.close()
+
+
 @dataclass
 class StagedDatabase:
     """A private snapshot of the user's database that pycolmap reads and writes, and the
@@ -55,11 +76,15 @@ class StagedDatabase:
     fingerprint: list
     busy_timeout: float
 
-    def commit(self, *, overwrite: bool) -> None:
+    def commit(self, *, overwrite: bool, added_to: tuple | None = None) -> None:
         """Replace the original's matches and two-view geometries by the staged copy's, in
         one ``BEGIN IMMEDIATE`` transaction on the original (waiting at most busy_timeout
         for other programs' locks). The original file is never swapped, so other programs'
         connections, links and permissions stay valid; a failure rolls back to the old rows.
+
+        With ``added_to`` (add mode: the :func:`digest_written_rows` of the snapshot) the
+        staged rows, the new pairs', are inserted beside the original's, which must still
+        be those of the snapshot; no row of the original is changed or deleted.
         """
         original = self.original
         try:
@@ -79,7 +104,13 @@ class StagedDatabase:
                 pairs, geometries = connection.execute(
                     "SELECT (SELECT COUNT(*) FROM main.matches), "
                     "(SELECT COUNT(*) FROM main.two_view_geometries)").fetchone()
-                if (pairs or geometries) and not overwrite:
+                if added_to is not None:
+                    if digest_written_rows(connection) != added_to:
+                        raise DatabaseChangedError(
+                            f"another program changed the matches of {str(original)!r} "
+                            "while new images were being added: nothing was written; run "
+                            "the matcher again")
+                elif (pairs or geometries) and not overwrite:
                     raise DatabaseNotEmptyError(
                         f"another program wrote matches for {pairs} image pairs to "
                         f"{str(original)!r} while this run was matching: nothing was "
@@ -90,7 +121,8 @@ class StagedDatabase:
                     staged = {row[1] for row in connection.execute(
                         f"PRAGMA staged.table_info({table})")}
                     common = ", ".join(c for c in columns if c in staged)
-                    connection.execute(f"DELETE FROM main.{table}")
+                    if added_to is None:
+                        connection.execute(f"DELETE FROM main.{table}")
                     connection.execute(f"INSERT INTO main.{table} ({common}) "
                                        f"SELECT {common} FROM staged.{table}")
                 connection.execute("COMMIT")

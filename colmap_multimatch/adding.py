@@ -137,11 +137,18 @@ def extend_by_guided_matching(features: FeatureSet, labels: np.ndarray, new_rows
     from .guided import match_guided
 
     guided = options.guided
+    geometry = gate.geometry
+    new_images = np.zeros(features.num_images, bool)
+    new_images[features.image_index[new_rows]] = True
+    rows = rank_new_pairs(np.stack(np.divmod(geometry.keys, geometry.num_images), axis=1),
+                          geometry.num_inliers, new_images, guided.max_num_pairs)
+    geometry = PairGeometry(geometry.num_images, geometry.keys[rows],
+                            geometry.fundamentals[rows], geometry.num_inliers[rows])
     a, b, distances = match_guided(
         gate.points, features.descriptors, features.offsets, new_rows & (labels < 0),
-        gate.geometry, max_error=gate.max_error, max_ratio=guided.max_ratio,
+        geometry, max_error=gate.max_error, max_ratio=guided.max_ratio,
         neighbors=graph.indices, max_listed=guided.max_listed,
-        listed_on_band=guided.listed_on_band, max_pairs=guided.max_num_pairs, client=client)
+        listed_on_band=guided.listed_on_band, max_pairs=-1, client=client)
     order = np.lexsort((b, a, distances))
     a, b = a[order], b[order]
     logger.info("add mode: %d guided matches of %d new features in no track", a.size,
@@ -186,20 +193,30 @@ def select_new_pair_matches(features: FeatureSet, labels: np.ndarray, new_rows: 
                                                  min_matches=min_num_inliers)
     if max_pairs_per_image <= 0 or not pair_matches.num_pairs:
         return pair_matches
-    # Each new image's strongest pairs, by its own ranking: an old image's new pairs are
-    # a few of its pairs, and its ranking of them alone would keep its weakest.
-    count = np.diff(pair_matches.offsets)
     new_images = np.zeros(features.num_images, bool)
     new_images[image_index[new_rows]] = True
     keep = np.zeros(pair_matches.num_pairs, bool)
-    for side in (0, 1):
-        image = pair_matches.image_pairs[:, side]
-        rows = np.flatnonzero(new_images[image])
-        order = rows[np.lexsort((rows, -count[rows], image[rows]))]
-        group_start = np.searchsorted(image[order], image[order], side="left")
-        rank = np.arange(order.size) - group_start
-        keep[order[rank < max_pairs_per_image]] = True
+    keep[rank_new_pairs(pair_matches.image_pairs, np.diff(pair_matches.offsets), new_images,
+                        max_pairs_per_image)] = True
     return pair_matches.subset(keep)
+
+
+def rank_new_pairs(image_pairs: np.ndarray, weight: np.ndarray, new_images: np.ndarray,
+                   max_pairs: int) -> np.ndarray:
+    """Sorted rows of the (P, 2) ``image_pairs`` among each new image's ``max_pairs``
+    heaviest (ties: the lower row), by the new images' own ranking: an old image's new pairs
+    are a few of its pairs, and its ranking of them alone would keep its weakest. All rows
+    with ``max_pairs`` < 1."""
+    if max_pairs < 1:
+        return np.arange(len(image_pairs))
+    keep = np.zeros(len(image_pairs), bool)
+    for side in (0, 1):
+        image = image_pairs[:, side]
+        rows = np.flatnonzero(new_images[image])
+        order = rows[np.lexsort((rows, -weight[rows], image[rows]))]
+        group_start = np.searchsorted(image[order], image[order], side="left")
+        keep[order[np.arange(order.size) - group_start < max_pairs]] = True
+    return np.flatnonzero(keep)
 
 
 def keep_one_old_component(pairs: PairGeometry, new_images: np.ndarray,

@@ -347,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "incremental mapping; the workspace holds database.db, sparse/N/ and "
                     "report.json. Work already done in the workspace is reused.")
     _add_extraction_flags(rec)
-    _add_matcher_options(rec, exclude=("progress", "overwrite"))
+    _add_matcher_options(rec, exclude=("progress", "overwrite", "add_images"))
     rec.set_defaults(run=_cmd_reconstruct)
 
     cmp_parser = commands.add_parser(
@@ -358,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_extraction_flags(cmp_parser)
     cmp_parser.add_argument("--methods", default="exhaustive,quickmatch,game",
                             help="comma-separated: exhaustive, quickmatch, game")
-    _add_matcher_options(cmp_parser, exclude=("progress", "overwrite"))
+    _add_matcher_options(cmp_parser, exclude=("progress", "overwrite", "add_images"))
     cmp_parser.set_defaults(run=_cmd_compare)
     return parser
 

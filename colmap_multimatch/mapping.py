@@ -178,13 +178,14 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
     return reconstructions, summaries, seconds
 
 
-def _map(database_path, image_path, output: Path, options, callbacks
+def _map(database_path, image_path, output: Path, options, callbacks, input_path=""
          ) -> dict[int, pycolmap.Reconstruction]:
     result: list = []
     # In a worker thread, so that Ctrl-C and SIGTERM reach the main thread at once (the
     # callbacks run in the worker, never raising into COLMAP).
     run_in_thread(lambda: result.append(pycolmap.incremental_mapping(
-        str(database_path), str(image_path), str(output), options=options, **callbacks)))
+        str(database_path), str(image_path), str(output), options=options,
+        input_path=str(input_path), **callbacks)))
     return result[0]
 
 
@@ -219,6 +220,73 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
         models[position].write(str(folder))
         reconstructions[index] = models[position]
     return reconstructions
+
+
+def continue_incremental_mapping(database_path: str | os.PathLike,
+                                 image_path: str | os.PathLike, output_path: str | os.PathLike,
+                                 previous_path: str | os.PathLike, new_images: list[str],
+                                 options: pycolmap.IncrementalPipelineOptions | None = None,
+                                 *, progress: bool = True
+                                 ) -> tuple[dict[int, pycolmap.Reconstruction],
+                                            list[ModelSummary], float]:
+    """The models of ``previous_path`` (``sparse/N``) continued with ``new_images``: each
+    connected component of the verified view graph that holds a new image is mapped from
+    the previous model of its images (``pycolmap.incremental_mapping``'s ``input_path``:
+    its registered images stay, the new ones are registered into it), or from scratch if it
+    has none; a previous model whose component gained no image is kept as it is. Written to
+    ``output_path/<index>``, largest first, as :func:`incremental_mapping`'s."""
+    options = options or pycolmap.IncrementalPipelineOptions()
+    output = Path(output_path)
+    output.mkdir(parents=True, exist_ok=True)
+    previous = []
+    for folder in sorted(Path(previous_path).iterdir()) if Path(previous_path).is_dir() else []:
+        if folder.is_dir() and ((folder / "images.bin").exists()
+                                or (folder / "images.txt").exists()):
+            model = pycolmap.Reconstruction(str(folder))
+            previous.append((folder, model, {model.images[i].name for i in model.reg_image_ids()}))
+    components = [set(c) for c in find_view_graph_components(database_path,
+                                                             options.min_num_matches)]
+    added = set(new_images)
+    with open_database(database_path) as database:
+        num_images = database.num_images()
+    models: list[pycolmap.Reconstruction] = []
+    used = set()
+    start = time.perf_counter()
+    with _signals.temporary_directory(dir=output, prefix=".components-") as scratch:
+        for k, component in enumerate(components):
+            if not component & added:
+                continue
+            sources = [i for i, (_, _, names) in enumerate(previous) if names & component]
+            source = max(sources, key=lambda i: len(previous[i][2] & component), default=None)
+            component_options = pycolmap.IncrementalPipelineOptions(options.todict())
+            component_options.image_names = sorted(component)
+            folder = Path(scratch) / str(k)
+            folder.mkdir()
+            models.extend(_map(database_path, image_path, folder, component_options, {},
+                               input_path=previous[source][0] if source is not None else "")
+                          .values())
+            if source is not None:
+                used.add(source)
+            logger.info("view-graph component %d (%d images, %d new): mapped %s in %.1f s", k,
+                        len(component), len(component & added),
+                        "on from its model" if source is not None else "from scratch",
+                        time.perf_counter() - start)
+            _signals.rmtree(folder)
+    models += [model for i, (_, model, _) in enumerate(previous) if i not in used]
+    seconds = time.perf_counter() - start
+    models = [m for m in models if m.num_reg_images()]
+    models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
+    registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
+    kept = select_kept_models(registered, num_images, options.min_model_size)
+    reconstructions = {}
+    for index, position in enumerate(kept):
+        folder = output / str(index)
+        folder.mkdir(parents=True, exist_ok=True)
+        models[position].write(str(folder))
+        reconstructions[index] = models[position]
+    summaries = [summarize_model(index, rec, num_images) for index, rec in reconstructions.items()]
+    summaries.sort(key=lambda s: (-s.num_registered_images, -s.num_points3D))
+    return reconstructions, summaries, seconds
 
 
 def find_cameras_without_focal_prior(database_path: str | os.PathLike) -> list[int]:

@@ -10,6 +10,7 @@ import contextlib
 import logging
 import os
 import platform
+import sqlite3
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -135,6 +136,9 @@ def _unreadable_message(image_path: Path, names: list[str], unreadable: list[str
 class ReconstructReport:
     workspace_path: str
     num_images: int
+    #: Images the folder gained since the last run: extracted, matched in add mode and
+    #: registered into the previous model.
+    added: list[str] = field(default_factory=list)
     reused: list[str] = field(default_factory=list)
     #: What was redone, and why (changed images or options).
     redone: dict[str, str] = field(default_factory=dict)
@@ -147,6 +151,9 @@ class ReconstructReport:
 
     def summary(self) -> str:
         lines = [f"workspace: {self.workspace_path}"]
+        if self.added:
+            lines.append(f"added since the last run: {len(self.added)} images (e.g. "
+                         f"{self.added[0]!r})")
         if self.reused:
             lines.append(f"reused from the workspace: {', '.join(self.reused)}")
         for what, why in self.redone.items():
@@ -197,11 +204,52 @@ def ensure_features(lock: db.RunLock, image_path: Path, names: list[str], databa
     return state, why
 
 
+def add_features(lock: db.RunLock, image_path: Path, added: list[str], database_path: Path,
+                 extraction: ExtractionOptions, *, num_threads: int = -1,
+                 progress: bool = True) -> None:
+    """The images ``added`` extracted into the workspace's database beside its images: on a
+    copy (SQLite's backup), renamed into place once complete, so that a failure or a kill
+    leaves the database as it was."""
+    options = pycolmap.FeatureExtractionOptions()
+    options.max_image_size = extraction.max_image_size
+    options.num_threads = num_threads
+    options.use_gpu = False
+    options.sift.max_num_features = extraction.max_num_features
+    options.sift.peak_threshold = extraction.peak_threshold
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = extraction.camera_model
+    staged = lock.staged("extracting")
+    db.checkpoint(database_path)
+    source = db.connect(database_path, timeout=db.DEFAULT_BUSY_TIMEOUT)
+    try:
+        target = sqlite3.connect(str(staged))
+        try:
+            source.backup(target)
+        finally:
+            target.close()
+    finally:
+        source.close()
+    run_with_progress(
+        lambda: pycolmap.extract_features(str(staged), str(image_path), image_names=added,
+                                          camera_mode=extraction.camera_mode,
+                                          reader_options=reader, extraction_options=options,
+                                          device=pycolmap.Device.cpu),
+        total=len(added), desc="feature extraction (added images)", unit="images",
+        progress=progress)
+    unreadable = sorted(set(added) - set(db.read_image_names(staged)))
+    if unreadable:
+        raise ValueError(_unreadable_message(image_path, added, unreadable,
+                                             extraction.camera_mode == pycolmap.CameraMode.SINGLE))
+    db.checkpoint(staged)
+    os.replace(staged, database_path)
+
+
 def record_matcher(options: MultiMatchOptions, verification_options) -> dict:
     """The options that make the matches, as the workspace records them (effective ones:
     presets applied; what does not change the matches left out)."""
     matcher = options.effective().todict()
-    for key in ("overwrite", "progress", "num_threads", "busy_timeout", "compile_ahead"):
+    for key in ("overwrite", "add_images", "progress", "num_threads", "busy_timeout",
+                "compile_ahead"):
         matcher.pop(key, None)
     verification = (verification_options or pycolmap.TwoViewGeometryOptions()).todict()
     return {"matcher": matcher, "verification": verification}
@@ -221,7 +269,10 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
     ``options`` and ``calibrate`` (the command line's --GlobalMapper.* flags).
 
     Features and matches already in the workspace are reused only when what made them still
-    holds (the images' content, the extraction and matcher options; ``state.json``). The
+    holds (the images' content, the extraction and matcher options; ``state.json``). A
+    folder that only gained images keeps them: the new images are extracted into the
+    database, matched in add mode (``MultiMatchOptions.add_images``) and, with the
+    incremental mapper, registered into the previous model (the global mapper maps again). The
     model is mapped into a staging folder and replaces ``sparse/`` only on success: a failed
     mapping raises and keeps the previous model and report.
 
@@ -233,7 +284,7 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
     from . import __version__
     from . import workspace as ws
     from .evaluate import compute_best_model_auc
-    from .mapping import Mapper, map_database
+    from .mapping import Mapper, continue_incremental_mapping, map_database
 
     mapper = Mapper(mapper)
     options = options or MultiMatchOptions()
@@ -260,18 +311,38 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
 
         start = time.perf_counter()
         existed = database_path.exists()
+        if existed and not redo and "matches" in state and not ws.explain_stale_matches(
+                state, record):
+            records = ws.record_images(image_path, names,
+                                       state.get("features", {}).get("images"))
+            report.added = ws.find_added_images(state, records, extraction.todict())
+            if report.added:
+                logger.info("stage: extraction of %d added images", len(report.added))
+                add_features(lock, image_path, report.added, database_path, extraction,
+                             num_threads=options.num_threads, progress=options.progress)
+                state["features"] = {"options": extraction.todict(), "images": records}
+                ws.write_state(workspace, state, lock)
+                report.reused.append(f"features of {len(names) - len(report.added)} images")
         state, why = ensure_features(lock, image_path, names, database_path, extraction, state,
                                      redo=redo, num_threads=options.num_threads,
                                      progress=options.progress)
-        if why is None:
+        if why is None and not report.added:
             report.reused.append("features")
-        elif existed:
+        elif why is not None and existed:
             report.redone["features"] = why
         report.timings["extraction"] = time.perf_counter() - start
 
         start = time.perf_counter()
         why = "--redo" if redo else ws.explain_stale_matches(state, record)
-        if why is None and db.count_existing_matches(database_path)[1] > 0:
+        if why is None and report.added and db.count_existing_matches(database_path)[1] > 0:
+            summary = match_database(database_path, replace(options, add_images=True,
+                                                            overwrite=False),
+                                     verification_options=verification_options)
+            report.reused.append("matches of the old image pairs")
+            report.match = summary.todict()
+            state["matches"] = {"options": record, "summary": report.match}
+            ws.write_state(workspace, state, lock)
+        elif why is None and db.count_existing_matches(database_path)[1] > 0:
             report.reused.append("matches")
             report.match = state["matches"].get("summary", {})
         else:
@@ -281,7 +352,7 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
             state.pop("matches", None)
             ws.write_state(workspace, state, lock)
             summary: MatchSummary = match_database(
-                database_path, replace(options, overwrite=True),
+                database_path, replace(options, overwrite=True, add_images=False),
                 verification_options=verification_options)
             report.match = summary.todict()
             state["matches"] = {"options": record, "summary": report.match}
@@ -296,9 +367,15 @@ def reconstruct(image_path: str | os.PathLike, workspace_path: str | os.PathLike
 
         staging = lock.staged("sparse")
         logger.info("stage: mapping")
-        reconstructions, models, seconds = map_database(
-            database_path, image_path, staging, mapper, **(mapping or {}),
-            progress=options.progress)
+        if report.added and mapper is Mapper.INCREMENTAL and sparse.is_dir():
+            # The previous model continued: its images stay registered, the new join it.
+            reconstructions, models, seconds = continue_incremental_mapping(
+                database_path, image_path, staging, sparse, report.added,
+                (mapping or {}).get("options"), progress=options.progress)
+        else:
+            reconstructions, models, seconds = map_database(
+                database_path, image_path, staging, mapper, **(mapping or {}),
+                progress=options.progress)
         report.timings["mapping"] = seconds
         report.models = [m.todict() for m in models]
         if not models:

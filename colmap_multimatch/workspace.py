@@ -128,6 +128,19 @@ def explain_stale_features(state: dict, records: dict, extraction: dict) -> str 
     return None
 
 
+def find_added_images(state: dict, records: dict, extraction: dict) -> list[str]:
+    """The images the folder gained since its features were extracted, where that is all
+    that changed (same extraction options, no image removed or changed): their features
+    can be added to the database and their matches to its matches. Empty otherwise."""
+    recorded = state.get("features")
+    if not recorded or recorded.get("options") != extraction:
+        return []
+    old = recorded.get("images", {})
+    if not set(old) < set(records) or any(old[n][2] != records[n][2] for n in old):
+        return []
+    return sorted(set(records) - set(old))
+
+
 def explain_stale_matches(state: dict, matcher: dict) -> str | None:
     """Why the workspace's matches cannot be reused (None if they can)."""
     recorded = state.get("matches")

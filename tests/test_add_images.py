@@ -209,3 +209,45 @@ def test_a_kill_during_an_add_run_leaves_the_database_as_before(grown_db):
     summary = match_database(grown_db, options(add_images=True))  # and it runs again
     assert summary.num_images_added == len(NEW)
     assert staged_leftovers(grown_db.parent) == []
+
+
+# --------------------------------------------------------------------------- reconstruct
+
+
+def test_reconstruct_on_a_folder_that_gained_images(box_scene, tmp_path):
+    """Old features reused, the new extracted and matched in add mode, the model continued:
+    every old image stays registered, the new are registered, sparse/ replaced."""
+    import shutil
+
+    import pycolmap
+
+    from colmap_multimatch.reconstruct import reconstruct
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for path in sorted((box_scene / "images").iterdir()):
+        if path.name not in NEW:
+            shutil.copy(path, images / path.name)
+    workspace = tmp_path / "workspace"
+    first = reconstruct(images, workspace, options=options())
+    old_model = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
+    old_registered = {old_model.images[i].name for i in old_model.reg_image_ids()}
+    assert len(old_registered) == 8 and first.added == []
+    old_pairs = _rows(workspace / "database.db", "matches")
+    for name in NEW:
+        shutil.copy(box_scene / "images" / name, images / name)
+
+    report = reconstruct(images, workspace, options=options())
+    assert report.added == NEW
+    assert any(entry.startswith("features of 8 images") for entry in report.reused)
+    assert "matches of the old image pairs" in report.reused
+    assert report.match["num_images_added"] == len(NEW)
+    rows = _rows(workspace / "database.db", "matches")
+    assert {pair: rows[pair] for pair in old_pairs} == old_pairs
+    model = pycolmap.Reconstruction(str(workspace / "sparse" / "0"))
+    registered = {model.images[i].name for i in model.reg_image_ids()}
+    assert old_registered <= registered and set(NEW) <= registered
+    assert staged_leftovers(workspace) == []
+
+    again = reconstruct(images, workspace, options=options())  # nothing new: all reused
+    assert again.added == [] and "matches" in again.reused

@@ -206,11 +206,20 @@ def _cmd_matcher(args) -> int:
 
 
 def _cmd_mapper(args) -> int:
-    from .mapping import map_database
+    from .mapping import Mapper, continue_incremental_mapping, map_database
 
-    _, models, seconds = map_database(args.database_path, args.image_path, args.output_path,
-                                      args.mapper, **mapping_from_args(args),
-                                      progress=not args.no_progress)
+    if args.input_path is not None:
+        if Mapper(args.mapper) is not Mapper.INCREMENTAL:
+            raise ValueError("--input_path continues models with the incremental mapper: "
+                             "pass --mapper incremental (the global mapper maps anew)")
+        _, models, seconds = continue_incremental_mapping(
+            args.database_path, args.image_path, args.output_path, args.input_path, None,
+            mapping_from_args(args).get("options"), progress=not args.no_progress)
+    else:
+        _, models, seconds = map_database(args.database_path, args.image_path,
+                                          args.output_path, args.mapper,
+                                          **mapping_from_args(args),
+                                          progress=not args.no_progress)
     if not models:
         print("no model could be reconstructed", file=sys.stderr)
         return 1
@@ -337,6 +346,10 @@ def build_parser() -> argparse.ArgumentParser:
     mapper.add_argument("--database_path", required=True, type=Path)
     mapper.add_argument("--image_path", required=True, type=Path)
     mapper.add_argument("--output_path", required=True, type=Path)
+    mapper.add_argument("--input_path", type=Path, default=None,
+                        help="a folder of models (sparse/) to continue, as COLMAP's mapper "
+                             "--input_path: the images they do not hold are registered into "
+                             "the model of their view-graph component (incremental mapper)")
     mapper.add_argument("--no_progress", action="store_true", help="no progress bars")
     _add_mapper_flag(mapper)
     mapper.set_defaults(run=_cmd_mapper)

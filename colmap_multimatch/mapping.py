@@ -224,7 +224,8 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
 
 def continue_incremental_mapping(database_path: str | os.PathLike,
                                  image_path: str | os.PathLike, output_path: str | os.PathLike,
-                                 previous_path: str | os.PathLike, new_images: list[str],
+                                 previous_path: str | os.PathLike,
+                                 new_images: list[str] | None = None,
                                  options: pycolmap.IncrementalPipelineOptions | None = None,
                                  *, progress: bool = True
                                  ) -> tuple[dict[int, pycolmap.Reconstruction],
@@ -234,7 +235,8 @@ def continue_incremental_mapping(database_path: str | os.PathLike,
     the previous model of its images (``pycolmap.incremental_mapping``'s ``input_path``:
     its registered images stay, the new ones are registered into it), or from scratch if it
     has none; a previous model whose component gained no image is kept as it is. Written to
-    ``output_path/<index>``, largest first, as :func:`incremental_mapping`'s."""
+    ``output_path/<index>``, largest first, as :func:`incremental_mapping`'s. ``new_images``
+    None: the database's images that no previous model holds."""
     options = options or pycolmap.IncrementalPipelineOptions()
     output = Path(output_path)
     output.mkdir(parents=True, exist_ok=True)
@@ -246,6 +248,10 @@ def continue_incremental_mapping(database_path: str | os.PathLike,
             previous.append((folder, model, {model.images[i].name for i in model.reg_image_ids()}))
     components = [set(c) for c in find_view_graph_components(database_path,
                                                              options.min_num_matches)]
+    if new_images is None:
+        held = set().union(*(names for _, _, names in previous))
+        new_images = [name for _, name in read_image_ids_and_names(database_path)
+                      if name not in held]
     added = set(new_images)
     with open_database(database_path) as database:
         num_images = database.num_images()

@@ -252,11 +252,12 @@ def measure_track_correctness(point_ids: dict[int, np.ndarray],
     return float(correct.mean()), wrong_links, int(starts.size)
 
 
-def measure_pair_recall(point_ids: dict[int, np.ndarray], pairs, min_shared: int = 15
-                        ) -> tuple[float, int]:
+def measure_pair_recall(point_ids: dict[int, np.ndarray], pairs, min_shared: int = 15,
+                        images=None) -> tuple[float, int]:
     """Share of the image pairs that see at least ``min_shared`` common 3D points (COLMAP's
     default minimum of inliers) found among ``pairs`` (``(image_id1, image_id2)``, either
-    order: e.g. the verified pairs); and how many such true pairs there are."""
+    order: e.g. the verified pairs); and how many such true pairs there are. With
+    ``images`` (image ids), only the true pairs with one of them count."""
     from scipy.sparse import csr_matrix
 
     ids = sorted(point_ids)
@@ -271,6 +272,9 @@ def measure_pair_recall(point_ids: dict[int, np.ndarray], pairs, min_shared: int
     shared = (incidence @ incidence.T).tocoo()
     keep = (shared.row < shared.col) & (shared.data >= min_shared)
     true = {(ids[a], ids[b]) for a, b in zip(shared.row[keep], shared.col[keep])}
+    if images is not None:
+        images = set(images)
+        true = {pair for pair in true if pair[0] in images or pair[1] in images}
     found = {(min(a, b), max(a, b)) for a, b in pairs}
     return (len(true & found) / len(true) if true else 0.0), len(true)
 

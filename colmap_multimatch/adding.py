@@ -1,6 +1,7 @@
 """Add mode: new images' features into the tracks a database already holds.
 
     written tracks (components of the old matches) + new images
+      -> retrieve_old_images        the old images that share tracks with the new ones
       -> build_query_graph          k nearest descriptors of every new feature, among all
       -> find_new_putative_matches  Lowe's ratio test from the new side (cross-checked
                                     between two new images)
@@ -21,6 +22,7 @@ over the whole collection and are not played again for the new images.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -51,6 +53,17 @@ logger = logging.getLogger(__name__)
 ALL_AND_ONE = 1.0 - 1e-9
 
 
+#: retrieve_old_images: features sampled from each new image, neighbors listed, Lowe's
+#: ratio, the fewest votes and the share of the best old image's votes that keep an image.
+RETRIEVAL_QUERIES = 2000
+#: ... and of the old tracks, as many at most (a seeded sample: every old image shares
+#: hundreds of tracks with its neighbors, a share of them finds it).
+RETRIEVAL_TRACKS = 200_000
+RETRIEVAL_NEIGHBORS = 10
+RETRIEVAL_RATIO = 0.8
+RETRIEVAL_MIN_VOTES = 5
+RETRIEVAL_SHARE = 0.1
+
 #: A new pair's geometry from putative matches takes part in building the tracks only with
 #: this many times Geometry.min_num_inliers inliers.
 STRONG_PAIR_FACTOR = 2
@@ -62,7 +75,7 @@ class AddedTracks:
     and the matches written for the new pairs."""
 
     labels: np.ndarray
-    gate: EpipolarGate
+    gate: EpipolarGate | None
     pair_matches: PairMatches
     timings: dict
 
@@ -252,6 +265,80 @@ def keep_one_old_component(pairs: PairGeometry, new_images: np.ndarray,
     return PairGeometry(n, pairs.keys[keep], pairs.fundamentals[keep], pairs.num_inliers[keep])
 
 
+def retrieve_old_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndarray,
+                        options: MultiMatchOptions) -> np.ndarray:
+    """(I,) bool: the old images the new ones are searched against, and the new images.
+
+    A sample of every new image's features (RETRIEVAL_QUERIES) looks for its nearest
+    representative of the old tracks (one feature of each, of at most RETRIEVAL_TRACKS
+    tracks) among all of them; a match that
+    passes Lowe's ratio test (RETRIEVAL_RATIO, against the second nearest representative)
+    votes for every image of that track. An old image is kept for a new image with at least
+    RETRIEVAL_MIN_VOTES votes and RETRIEVAL_SHARE of that new image's best old image's: the
+    old images that share tracks with it, without searching the others' features."""
+    from .neighbors import build_query_graph as search
+
+    rng = np.random.default_rng(options.random_seed)
+    new_images = np.asarray(new_images, bool)
+    members = np.flatnonzero(old_labels >= 0)
+    keep = new_images.copy()
+    if not members.size:
+        return keep
+    members = members[np.argsort(old_labels[members], kind="stable")]
+    starts = np.flatnonzero(np.r_[True, np.diff(old_labels[members]) != 0])
+    representatives = members[starts]
+    if representatives.size > RETRIEVAL_TRACKS:  # a seeded sample of the tracks
+        representatives = np.sort(rng.choice(representatives, RETRIEVAL_TRACKS,
+                                             replace=False))
+    queries = []
+    for image in np.flatnonzero(new_images):
+        rows = np.arange(features.offsets[image], features.offsets[image + 1])
+        if rows.size > RETRIEVAL_QUERIES:
+            rows = np.sort(rng.choice(rows, RETRIEVAL_QUERIES, replace=False))
+        queries.append(rows)
+    queries = np.concatenate(queries)
+    # One pseudo-image of the representatives, then the queries image by image.
+    rows = np.concatenate([representatives, queries])
+    image_of = np.r_[np.full(representatives.size, -1), features.image_index[queries]]
+    _, group = np.unique(image_of, return_inverse=True)
+    offsets = np.r_[0, np.cumsum(np.bincount(group))].astype(np.int64)
+    descriptors = features.descriptors[rows]
+    is_query = np.r_[np.zeros(representatives.size, bool), np.ones(queries.size, bool)]
+    graph = search(descriptors, offsets, is_query,
+                   dataclasses.replace(options.neighbors, num_neighbors=RETRIEVAL_NEIGHBORS),
+                   seed=options.random_seed)
+    lists = graph.indices[is_query].astype(np.int64)
+    distances = graph.distances[is_query]
+    on_representative = (lists >= 0) & (lists < representatives.size)
+    # The two nearest representatives of each query (lists are nearest first).
+    position = np.where(on_representative, np.arange(lists.shape[1]), lists.shape[1])
+    position.sort(axis=1)
+    width = lists.shape[1]
+    first, second = position[:, 0], position[:, 1] if width > 1 else np.full(len(lists), width)
+    found = first < width
+    index = np.arange(len(lists))
+    d1 = np.where(found, distances[index, np.minimum(first, width - 1)], np.inf)
+    d2 = np.where(second < width, distances[index, np.minimum(second, width - 1)], np.inf)
+    passed = found & (d1 < RETRIEVAL_RATIO * d2)
+    track = old_labels[representatives[lists[index[passed], first[passed]]]]
+    voter = features.image_index[queries[passed]]
+    # Every image of each voted track.
+    lengths = np.diff(np.r_[starts, members.size])
+    track_start = np.full(int(old_labels.max()) + 1, -1, np.int64)
+    track_start[old_labels[members[starts]]] = starts
+    counts = lengths[np.searchsorted(starts, track_start[track])]
+    expanded = np.repeat(track_start[track], counts) + (
+        np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+    votes = np.zeros((features.num_images, features.num_images), np.int64)
+    np.add.at(votes, (np.repeat(voter, counts), features.image_index[members[expanded]]), 1)
+    best = votes.max(axis=1, keepdims=True)
+    chosen = (votes >= RETRIEVAL_MIN_VOTES) & (votes >= RETRIEVAL_SHARE * best)
+    keep |= chosen[new_images].any(axis=0)
+    logger.info("add mode: %d of %d old images share tracks with the new ones",
+                int((keep & ~new_images).sum()), int((~new_images).sum()))
+    return keep
+
+
 def add_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndarray,
                old_pairs: np.ndarray, options: MultiMatchOptions, *, min_num_inliers: int,
                client=None, stage=None) -> AddedTracks:
@@ -260,7 +347,9 @@ def add_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndar
     ``old_labels``: (N,) the tracks the database holds (-1 for the new images' features);
     ``new_images``: (I,) bool; ``old_pairs``: (P, 2) image indices of the old matched
     pairs. ``stage(name)``, if given, is a context manager each stage
-    runs in (the run's logging, timing and deferred signals).
+    runs in (the run's logging, timing and deferred signals). First the old images that
+    share tracks with the new ones (:func:`retrieve_old_images`); the stages then run on
+    those and the new images alone.
     """
     import contextlib
     import time
@@ -274,6 +363,48 @@ def add_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndar
             yield
         timings[name] = time.perf_counter() - start
 
+    with timed("retrieve_old_images"):
+        kept = retrieve_old_images(features, old_labels, new_images, options)
+    if kept.all():
+        return _add_images(features, old_labels, new_images, old_pairs, options,
+                           min_num_inliers=min_num_inliers, client=client, timed=timed,
+                           timings=timings)
+    images = np.flatnonzero(kept)
+    subset, rows = features.images(images)
+    position = np.full(features.num_images, -1, np.int64)
+    position[images] = np.arange(images.size)
+    inside = kept[old_pairs].all(axis=1) if len(old_pairs) else np.zeros(0, bool)
+    result = _add_images(subset, old_labels[rows], np.asarray(new_images, bool)[images],
+                         position[old_pairs[inside]], options,
+                         min_num_inliers=min_num_inliers, client=client, timed=timed,
+                         timings=timings)
+    pair_matches = PairMatches(images[result.pair_matches.image_pairs],
+                               result.pair_matches.offsets, result.pair_matches.matches)
+    labels = merge_label_sets(old_labels, rows, result.labels)
+    return AddedTracks(labels, None, pair_matches, timings)
+
+
+def merge_label_sets(labels: np.ndarray, rows: np.ndarray, more: np.ndarray) -> np.ndarray:
+    """Tracks of ``labels`` (N,) joined with ``more``, the labels of the rows ``rows``:
+    connected components of both sets of tracks (each chained member to member)."""
+    from .tracks import label_match_components
+
+    full = np.full(labels.size, -1, np.int64)
+    full[rows] = more
+    edges = []
+    for set_of in (labels, full):
+        members = np.flatnonzero(set_of >= 0)
+        members = members[np.argsort(set_of[members], kind="stable")]
+        same = set_of[members[1:]] == set_of[members[:-1]]
+        edges.append((members[:-1][same], members[1:][same]))
+    first = np.concatenate([e[0] for e in edges])
+    second = np.concatenate([e[1] for e in edges])
+    return label_match_components(first, second, labels.size)
+
+
+def _add_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndarray,
+                old_pairs: np.ndarray, options: MultiMatchOptions, *, min_num_inliers: int,
+                client, timed, timings) -> AddedTracks:
     new_rows = np.asarray(new_images, bool)[features.image_index]
     geometry_options = options.geometry
     with timed("build_query_graph"):

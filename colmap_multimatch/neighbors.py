@@ -561,8 +561,9 @@ class JoinRows:
     scale: np.ndarray | None
 
 
-def join_rows(descriptors, client) -> JoinRows:
-    """The :class:`JoinRows` of ``descriptors`` for a join here (``client`` None) or on Dask."""
+def join_rows(descriptors, client, whole_max_bytes: int = _WHOLE_MAX_BYTES) -> JoinRows:
+    """The :class:`JoinRows` of ``descriptors`` for a join here (``client`` None) or on Dask;
+    one float32 copy of all rows where it takes at most ``whole_max_bytes``."""
     num_points, dim = descriptors.shape
     squared = _exact_rows(descriptors)
     exact = squared is not None
@@ -571,7 +572,7 @@ def join_rows(descriptors, client) -> JoinRows:
     whole = None
     if (client is None and isinstance(descriptors, UnitRows)
             and not isinstance(descriptors.raw, np.memmap)
-            and num_points * dim * 4 <= _WHOLE_MAX_BYTES):
+            and num_points * dim * 4 <= whole_max_bytes):
         # Converted once, instead of each group converting its members again (each row is
         # listed in ivf_assignments cells).
         if exact:
@@ -814,6 +815,10 @@ def build_ivf_graph(descriptors: np.ndarray, offsets: np.ndarray, options: Neigh
     return NeighborGraph(indices, distances, distinctiveness)
 
 
+#: Largest float32 copy of all rows :func:`build_query_graph` makes (2 GiB: four million
+#: SIFT rows), converted once instead of once per listing.
+QUERY_WHOLE_MAX_BYTES = 1 << 31
+
 #: Fewest rows per leaf of :func:`build_query_graph`'s two-level quantiser: at 830 000
 #: SIFT rows its recall of the exact nearest neighbor (0.65) is then the flat join's of
 #: the whole collection (0.64).
@@ -821,67 +826,76 @@ LEAF_ROWS = 500
 
 
 def build_two_level_lists(descriptors, queries: np.ndarray, side: int, *, seed: int,
-                          coarse_assignments: int = 3, fine_assignments: int = 2
+                          coarse_assignments: int = 3, fine_assignments: int = 2,
+                          whole: np.ndarray | None = None, scale: np.ndarray | None = None
                           ) -> InvertedLists:
     """:class:`InvertedLists` of side x side cells, the leaves of a two-level k-means tree
-    (faiss): ``side`` coarse cells, each split into up to ``side`` fine ones trained on its
-    rows. Every row is listed in its ``fine_assignments`` nearest leaves of each of its
-    ``coarse_assignments`` nearest coarse cells; each of the rows ``queries`` looks in its
-    nearest leaf of its nearest coarse cell. A row costs about (1 + coarse_assignments) x
-    side distances instead of a flat quantiser's side^2: the cells of a search whose
-    queries are few against many rows (add mode)."""
+    (faiss): ``side`` coarse cells, each split into up to ``side`` fine ones, both trained
+    on one seeded sample (64 rows a leaf). Every row is listed in its ``fine_assignments``
+    nearest leaves of each of its ``coarse_assignments`` nearest coarse cells; each of the
+    rows ``queries`` looks in its nearest leaf of its nearest coarse cell. A row costs
+    about (1 + coarse_assignments) x side distances instead of a flat quantiser's side^2,
+    and is converted once (from ``whole``, all rows as float32, times ``scale`` per row if
+    given, where there is one): the cells of a search whose queries are few against many
+    rows (add mode)."""
     num_points, dim = descriptors.shape
     rng = np.random.default_rng(seed)
 
     def unit(index):
-        return np.ascontiguousarray(descriptors[index], dtype=np.float32)
+        if whole is None:
+            return np.ascontiguousarray(descriptors[index], dtype=np.float32)
+        if scale is None:
+            return np.ascontiguousarray(whole[index])
+        return whole[index] * scale[index, None]
 
     def kmeans(sample, count, offset):
+        if count == 1 or sample.shape[0] <= count:
+            return np.ascontiguousarray(sample[:count] if sample.shape[0] <= count and count > 1
+                                        else sample.mean(axis=0, keepdims=True), np.float32)
         model = faiss.Kmeans(dim, count, niter=10, seed=int(seed) + offset,
                              max_points_per_centroid=64, min_points_per_centroid=1)
         model.train(sample)
         return np.ascontiguousarray(model.centroids, dtype=np.float32)
 
     side = int(max(1, min(side, num_points)))
-    coarse = kmeans(unit(np.sort(rng.choice(num_points, min(num_points, 64 * side),
-                                            replace=False))), side, 1)
+    sample = unit(np.sort(rng.choice(num_points, min(num_points, 64 * side * side),
+                                     replace=False)))
+    coarse = kmeans(sample, side, 1)
     coarse_index = faiss.IndexFlatL2(dim)
     coarse_index.add(coarse)
-    m = min(coarse_assignments, side)
-    near = np.empty((num_points, m), np.int64)
-    for start in range(0, num_points, _SEARCH_ROWS):
-        stop = min(start + _SEARCH_ROWS, num_points)
-        near[start:stop] = coarse_index.search(unit(slice(start, stop)), m)[1]
-    listed_rows, listed_cells = [], []
-    home = np.full(num_points, -1, np.int64)
+    sample_home = coarse_index.search(sample, 1)[1][:, 0]
+    fine_indexes = []
+    for c in range(coarse.shape[0]):
+        own = sample[sample_home == c]
+        index = faiss.IndexFlatL2(dim)
+        if own.shape[0]:
+            index.add(kmeans(own, int(max(1, min(side, own.shape[0] // 8))), 2 + c))
+        else:
+            index.add(coarse[c:c + 1])
+        fine_indexes.append(index)
+    del sample
+    m = min(coarse_assignments, coarse.shape[0])
     is_query = np.zeros(num_points, bool)
     is_query[queries] = True
-    # The rows of each coarse cell, in row order: one sort of (cell, row).
-    pair_cell = near.ravel()
-    pair_row = np.repeat(np.arange(num_points), m)
-    order = np.lexsort((pair_row, pair_cell))
-    pair_cell, pair_row = pair_cell[order], pair_row[order]
-    bounds = np.searchsorted(pair_cell, np.arange(side + 1))
-    for c in range(side):
-        members = pair_row[bounds[c]:bounds[c + 1]]
-        if not members.size:
-            continue
-        own = members[near[members, 0] == c]
-        sample = own if own.size else members
-        count = int(max(1, min(side, sample.size // 8)))
-        if sample.size > 64 * count:
-            sample = np.sort(rng.choice(sample, 64 * count, replace=False))
-        fine_index = faiss.IndexFlatL2(dim)
-        fine_index.add(kmeans(unit(sample), count, 2 + c) if count > 1
-                       else unit(sample).mean(axis=0, keepdims=True))
-        f = min(fine_assignments, count)
-        for start in range(0, members.size, _SEARCH_ROWS):
-            block = members[start:start + _SEARCH_ROWS]
-            fine = fine_index.search(unit(block), f)[1]
-            listed_rows.append(np.repeat(block, f))
-            listed_cells.append((c * side + fine).ravel())
-            homed = is_query[block] & (near[block, 0] == c)
-            home[block[homed]] = c * side + fine[homed, 0]
+    home = np.full(num_points, -1, np.int64)
+    listed_rows, listed_cells = [], []
+    for start in range(0, num_points, _SEARCH_ROWS):
+        stop = min(start + _SEARCH_ROWS, num_points)
+        block = unit(slice(start, stop))
+        near = coarse_index.search(block, m)[1].ravel()
+        # The block's (row, column) entries grouped by coarse cell: one sort.
+        by_cell = np.argsort(near, kind="stable")
+        cells, first = np.unique(near[by_cell], return_index=True)
+        bounds = np.r_[first, by_cell.size]
+        for c, lo, hi in zip(cells, bounds[:-1], bounds[1:]):
+            picked, column = np.divmod(by_cell[lo:hi], m)
+            fine_index = fine_indexes[int(c)]
+            f = min(fine_assignments, fine_index.ntotal)
+            fine = fine_index.search(block[picked], f)[1]
+            listed_rows.append(np.repeat(start + picked, f))
+            listed_cells.append((int(c) * side + fine).ravel())
+            homed = (column == 0) & is_query[start + picked]
+            home[start + picked[homed]] = int(c) * side + fine[homed, 0]
     listed_rows = np.concatenate(listed_rows)
     listed_cells = np.concatenate(listed_cells)
     order = np.argsort(listed_cells, kind="stable")
@@ -940,14 +954,16 @@ def build_query_graph(descriptors, offsets: np.ndarray, queries: np.ndarray,
         same = own & (image_of[np.where(own, indices[query_rows], 0)] == image_of[query_rows, None])
         distinctiveness[query_rows] = np.where(same, distances[query_rows], np.inf).min(axis=1)
     else:
-        rows = join_rows(descriptors, client)
+        rows = join_rows(descriptors, client, QUERY_WHOLE_MAX_BYTES)
         # Assigning every row costs about 4 N s distances (one coarse, three fine searches),
         # the queries' join 6 Q N / s^2 (each row listed in six leaves): least at
         # s^3 = 3 Q; and leaves of at least LEAF_ROWS rows, for the recall of the whole
         # collection's join (its flat cells of 3 sqrt(N)).
         side = int(np.clip(round(min((3.0 * query_rows.size) ** (1.0 / 3.0),
                                      math.sqrt(num_points / LEAF_ROWS))), 2, 256))
-        lists = build_two_level_lists(rows.descriptors, query_rows, side, seed=seed)
+        lists = build_two_level_lists(rows.descriptors, query_rows, side, seed=seed,
+                                      whole=rows.whole,
+                                      scale=rows.scale if rows.exact else None)
         found_i, found_d, found_s = join_cells(rows, lists, image_of, k, len(offsets) - 1,
                                                client=client)
         del lists, rows

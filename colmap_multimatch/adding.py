@@ -266,22 +266,24 @@ def keep_one_old_component(pairs: PairGeometry, new_images: np.ndarray,
 
 
 def retrieve_old_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndarray,
-                        options: MultiMatchOptions) -> np.ndarray:
-    """(I,) bool: the old images the new ones are searched against, and the new images.
+                        old_pairs: np.ndarray, options: MultiMatchOptions) -> np.ndarray:
+    """(K, I) bool, K the new images in order: the images each new one is searched against
+    (itself and every other new image included).
 
     A sample of every new image's features (RETRIEVAL_QUERIES) looks for its nearest
     representative of the old tracks (one feature of each, of at most RETRIEVAL_TRACKS
     tracks) among all of them; a match that
     passes Lowe's ratio test (RETRIEVAL_RATIO, against the second nearest representative)
     votes for every image of that track. An old image is kept for a new image with at least
-    RETRIEVAL_MIN_VOTES votes and RETRIEVAL_SHARE of that new image's best old image's: the
-    old images that share tracks with it, without searching the others' features."""
+    RETRIEVAL_MIN_VOTES votes and RETRIEVAL_SHARE of that new image's best old image's, and
+    so are their neighbors in the old view graph (``old_pairs``): the old images that share
+    tracks with it, without searching the others' features."""
     from .neighbors import build_query_graph as search
 
     rng = np.random.default_rng(options.random_seed)
     new_images = np.asarray(new_images, bool)
     members = np.flatnonzero(old_labels >= 0)
-    keep = new_images.copy()
+    keep = np.repeat(new_images[None, :], int(new_images.sum()), axis=0)
     if not members.size:
         return keep
     members = members[np.argsort(old_labels[members], kind="stable")]
@@ -332,10 +334,21 @@ def retrieve_old_images(features: FeatureSet, old_labels: np.ndarray, new_images
     votes = np.zeros((features.num_images, features.num_images), np.int64)
     np.add.at(votes, (np.repeat(voter, counts), features.image_index[members[expanded]]), 1)
     best = votes.max(axis=1, keepdims=True)
-    chosen = (votes >= RETRIEVAL_MIN_VOTES) & (votes >= RETRIEVAL_SHARE * best)
-    keep |= chosen[new_images].any(axis=0)
-    logger.info("add mode: %d of %d old images share tracks with the new ones",
-                int((keep & ~new_images).sum()), int((~new_images).sum()))
+    chosen = ((votes >= RETRIEVAL_MIN_VOTES) & (votes >= RETRIEVAL_SHARE * best))[new_images]
+    if len(old_pairs):
+        # And their neighbors in the old view graph: the weaker pairs, whose few shared
+        # tracks the samples rarely hit, lie next to the strong ones.
+        from scipy.sparse import coo_matrix
+
+        n = features.num_images
+        adjacency = coo_matrix((np.ones(2 * len(old_pairs)),
+                                (np.r_[old_pairs[:, 0], old_pairs[:, 1]],
+                                 np.r_[old_pairs[:, 1], old_pairs[:, 0]])), shape=(n, n)).tocsr()
+        chosen = chosen | (adjacency.T.dot(chosen.T.astype(np.float64)).T > 0)
+    keep |= chosen
+    logger.info("add mode: %d of %d old images share tracks with the new ones (%.1f a new "
+                "image)", int((keep.any(axis=0) & ~new_images).sum()),
+                int((~new_images).sum()), float((keep & ~new_images).sum(axis=1).mean()))
     return keep
 
 
@@ -361,38 +374,87 @@ def add_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndar
         start = time.perf_counter()
         with (stage(name) if stage is not None else contextlib.nullcontext()):
             yield
-        timings[name] = time.perf_counter() - start
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - start
 
+    new_images = np.asarray(new_images, bool)
     with timed("retrieve_old_images"):
-        kept = retrieve_old_images(features, old_labels, new_images, options)
-    if kept.all():
+        chosen = retrieve_old_images(features, old_labels, new_images, old_pairs, options)
+    if chosen.all():
         return _add_images(features, old_labels, new_images, old_pairs, options,
                            min_num_inliers=min_num_inliers, client=client, timed=timed,
                            timings=timings)
-    images = np.flatnonzero(kept)
-    subset, rows = features.images(images)
-    position = np.full(features.num_images, -1, np.int64)
-    position[images] = np.arange(images.size)
-    inside = kept[old_pairs].all(axis=1) if len(old_pairs) else np.zeros(0, bool)
-    result = _add_images(subset, old_labels[rows], np.asarray(new_images, bool)[images],
-                         position[old_pairs[inside]], options,
-                         min_num_inliers=min_num_inliers, client=client, timed=timed,
-                         timings=timings)
-    pair_matches = PairMatches(images[result.pair_matches.image_pairs],
-                               result.pair_matches.offsets, result.pair_matches.matches)
-    labels = merge_label_sets(old_labels, rows, result.labels)
-    return AddedTracks(labels, None, pair_matches, timings)
+    old_labels = np.asarray(old_labels, np.int64)
+    parts, found = [], []
+    for group in group_new_images(chosen, new_images):
+        kept = chosen[group].any(axis=0)
+        # New images are searched against each other only within a group: new images
+        # of one place share old images, so they fall into one group.
+        kept &= ~new_images | np.isin(np.arange(kept.size),
+                                      np.flatnonzero(new_images)[group])
+        images = np.flatnonzero(kept)
+        subset, rows = features.images(images)
+        position = np.full(features.num_images, -1, np.int64)
+        position[images] = np.arange(images.size)
+        inside = kept[old_pairs].all(axis=1) if len(old_pairs) else np.zeros(0, bool)
+        result = _add_images(subset, old_labels[rows], new_images[images],
+                             position[old_pairs[inside]], options,
+                             min_num_inliers=min_num_inliers, client=client, timed=timed,
+                             timings=timings)
+        parts.append(PairMatches(images[result.pair_matches.image_pairs],
+                                 result.pair_matches.offsets, result.pair_matches.matches))
+        found.append((rows, result.labels))
+    labels = merge_label_sets(old_labels, found)
+    return AddedTracks(labels, None, concatenate_pair_matches(parts), timings)
 
 
-def merge_label_sets(labels: np.ndarray, rows: np.ndarray, more: np.ndarray) -> np.ndarray:
-    """Tracks of ``labels`` (N,) joined with ``more``, the labels of the rows ``rows``:
-    connected components of both sets of tracks (each chained member to member)."""
+def group_new_images(chosen: np.ndarray, new_images: np.ndarray) -> list[np.ndarray]:
+    """The new images (rows of ``chosen``, :func:`retrieve_old_images`'s) in groups that
+    are searched together: connected by a shared old image; those that share no old image
+    with anything (a new place) in one group together."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    old = chosen & ~np.asarray(new_images, bool)
+    shared = csr_matrix(old.astype(np.float64))
+    links = (shared @ shared.T) > 0
+    _, group = connected_components(links, directed=False)
+    alone = ~old.any(axis=1)  # new places: matched among themselves, as one group
+    if alone.any():
+        group[alone] = group[np.flatnonzero(alone)[0]]
+    return [np.flatnonzero(group == g) for g in np.unique(group)]
+
+
+def concatenate_pair_matches(parts: list[PairMatches]) -> PairMatches:
+    """One PairMatches of several (disjoint image pairs), in image-pair order."""
+    parts = [p for p in parts if p.num_pairs]
+    if not parts:
+        return PairMatches(np.zeros((0, 2), np.int64), np.zeros(1, np.int64),
+                           np.zeros((0, 2), np.uint32))
+    pairs = np.concatenate([p.image_pairs for p in parts])
+    counts = np.concatenate([np.diff(p.offsets) for p in parts])
+    starts = np.concatenate([p.offsets[:-1] + base for p, base in zip(
+        parts, np.cumsum([0] + [p.offsets[-1] for p in parts[:-1]]))])
+    matches = np.concatenate([p.matches for p in parts])
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    rows = np.concatenate([np.arange(starts[i], starts[i] + counts[i]) for i in order])
+    return PairMatches(pairs[order], np.r_[0, np.cumsum(counts[order])].astype(np.int64),
+                       matches[rows])
+
+
+def merge_label_sets(labels: np.ndarray, more: list[tuple[np.ndarray, np.ndarray]]
+                     ) -> np.ndarray:
+    """Tracks of ``labels`` (N,) joined with each ``(rows, labels of those rows)`` of
+    ``more``: connected components of all the sets of tracks (each chained member to
+    member)."""
     from .tracks import label_match_components
 
-    full = np.full(labels.size, -1, np.int64)
-    full[rows] = more
+    sets = [labels]
+    for rows, found in more:
+        full = np.full(labels.size, -1, np.int64)
+        full[rows] = found
+        sets.append(full)
     edges = []
-    for set_of in (labels, full):
+    for set_of in sets:
         members = np.flatnonzero(set_of >= 0)
         members = members[np.argsort(set_of[members], kind="stable")]
         same = set_of[members[1:]] == set_of[members[:-1]]

@@ -21,7 +21,8 @@ pairs joining two scenes; then per case:
   verified matches, for the full and the add run.
 
     python scripts/add_images.py --datasets ../shared/datasets --work_dir add_work \
-        [--cases mixed synthetic] [--synthetic_images 1020] --output add.json --markdown add.md
+        [--cases mixed synthetic] [--synthetic_images 1020] [--reuse add.json] \
+        --output add.json --markdown add.md
 """
 
 from __future__ import annotations
@@ -69,9 +70,15 @@ def main(argv=None) -> int:
     parser.add_argument("--num_new", type=int, default=10, help="mixed: images added")
     parser.add_argument("--synthetic_images", type=int, default=1020)
     parser.add_argument("--images_per_scene", type=int, default=51)
+    parser.add_argument("--reuse", type=Path, default=None,
+                        help="a previous run's --output JSON: its full runs (time and "
+                             "database) and grown databases are reused where the work folder "
+                             "still holds them; only the add runs (and mappings) run again")
     parser.add_argument("--output", type=parse_output_file, default=None)
     parser.add_argument("--markdown", type=parse_output_file, default=None)
     args = parser.parse_args(argv)
+    args.previous = ({row["case"]: row for row in json.loads(args.reuse.read_text())["rows"]}
+                     if args.reuse else {})
     pycolmap.logging.minloglevel = 2
     args.work_dir.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -122,10 +129,20 @@ def grow(features: Path, folder: Path, new: list[str]) -> tuple[Path, dict]:
     return grown, read_rows(grown)
 
 
-def compare_runs(features: Path, work: Path, new: list[str]) -> tuple[dict, Path, Path, Path]:
-    """The full and the add run of one case, timed; the checks every case reports."""
-    full, seconds_full, peak_full, _ = match_copy("quickmatch", features, work / "full", {})
-    grown, before = grow(features, work / "add", new)
+def compare_runs(features: Path, work: Path, new: list[str], previous: dict | None = None
+                 ) -> tuple[dict, Path, Path, Path]:
+    """The full and the add run of one case, timed; the checks every case reports. With
+    ``previous`` (the case's row of an earlier run) and its files in ``work``, its full run
+    and grown database are reused."""
+    full, grown = work / "full" / "database.db", work / "add" / "grown.db"
+    if previous and full.exists() and grown.exists() and (work / "add" / "matched.db").exists():
+        seconds_full, peak_full = previous["seconds_full"], previous["peak_mib_full"]
+        before = read_rows(grown)
+        print(f"full run and grown database reused ({seconds_full:.1f} s)", flush=True)
+    else:
+        previous = None
+        full, seconds_full, peak_full, _ = match_copy("quickmatch", features, work / "full", {})
+        grown, before = grow(features, work / "add", new)
     added = work / "add" / "database.db"
     added.write_bytes(grown.read_bytes())
     seconds_add, peak_add, _ = time_process(matcher_command(added, "--add_images"))
@@ -142,7 +159,8 @@ def compare_runs(features: Path, work: Path, new: list[str]) -> tuple[dict, Path
            "new_pairs": len(after["matches"]) - len(before["matches"]),
            "tracks": consistency.num_tracks,
            "conflicted_tracks": consistency.num_conflicted_tracks,
-           "cross_scene_pairs": count_cross_scene_pairs(names, inliers)}
+           "cross_scene_pairs": count_cross_scene_pairs(names, inliers),
+           "full_run_reused": previous is not None}
     print(f"full run {seconds_full:.1f} s, add run {seconds_add:.1f} s "
           f"({row['time_ratio']:.3f}x); old rows identical: {identical}; "
           f"{row['conflicted_tracks']} conflicted of {row['tracks']} tracks", flush=True)
@@ -155,7 +173,8 @@ def run_mixed(args) -> dict:
     new = sorted(name for _, name in cmdb.read_image_ids_and_names(features)
                  if name.startswith(f"{args.scene}/"))[-args.num_new:]
     first = warm_up(features, ["quickmatch"], args.work_dir, {}, "the collection")
-    row, full, added, matched = compare_runs(features, args.work_dir / "mixed", new)
+    row, full, added, matched = compare_runs(features, args.work_dir / "mixed", new,
+                                             args.previous.get("mixed"))
     truths = {scene: pycolmap.Reconstruction(str(args.datasets / scene / "gt_colmap"))
               for scene in SCENES}
     models_full, seconds_map_full, _ = map_copy(full, images, full.parent / "sparse",
@@ -202,7 +221,7 @@ def run_synthetic(args) -> dict:
     for name in names:
         scenes.setdefault(name.split("/", 1)[0], []).append(name)
     new = [members[len(members) // 2] for members in scenes.values()]
-    row, full, added, _ = compare_runs(collection, folder, new)
+    row, full, added, _ = compare_runs(collection, folder, new, args.previous.get("synthetic"))
     point_ids = load_point_ids(collection.parent)
     ids = {name: i for i, name in cmdb.read_image_ids_and_names(collection)}
     new_ids = {ids[name] for name in new}
@@ -236,7 +255,9 @@ def markdown_table(rows: list[dict]) -> str:
                        f"{r['pair_recall_add']:.3f} of {r['true_new_pairs']}, precision "
                        f"{r['precision_full']:.4f} / {r['precision_add']:.4f}")
         count = r.get("num_images", "")
-        lines.append(f"| {r['case']} | {count} ({r['new_images']}) | {r['seconds_full']:.1f} | "
+        reused = " (reused)" if r.get("full_run_reused") else ""
+        lines.append(f"| {r['case']} | {count} ({r['new_images']}) | {r['seconds_full']:.1f}"
+                     f"{reused} | "
                      f"{r['seconds_add']:.1f} | {r['time_ratio']:.3f} | "
                      f"{r['old_rows_identical']} | {r['conflicted_tracks']} | {quality} |")
     return "\n".join(lines) + "\n"

@@ -127,6 +127,24 @@ def select_kept_models(models: list[list[str]], num_images: int, min_model_size:
     return sorted(keep)
 
 
+def write_kept_models(models: list[pycolmap.Reconstruction], output: Path, num_images: int,
+                      min_model_size: int) -> dict[int, pycolmap.Reconstruction]:
+    """The models that register an image, largest first, those :func:`select_kept_models`
+    keeps written to ``output/<index>``: {index: model}."""
+    models = [m for m in models if m.num_reg_images()]
+    models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
+    registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
+    kept = select_kept_models(registered, num_images, min_model_size)
+    logger.info("%d models; kept %d", len(models), len(kept))
+    reconstructions = {}
+    for index, position in enumerate(kept):
+        folder = output / str(index)
+        folder.mkdir(parents=True, exist_ok=True)
+        models[position].write(str(folder))
+        reconstructions[index] = models[position]
+    return reconstructions
+
+
 def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.PathLike,
                         output_path: str | os.PathLike,
                         options: pycolmap.IncrementalPipelineOptions | None = None,
@@ -207,19 +225,8 @@ def _map_components(database_path, image_path, output: Path, options, callbacks,
             logger.info("view-graph component %d (%d images): mapped in %.1f s", k, len(names),
                         time.perf_counter() - start)
             _signals.rmtree(folder)  # written by pycolmap; only the returned models are kept
-    models = [m for m in models if m.num_reg_images()]
-    models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
-    registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
-    kept = select_kept_models(registered, num_images, options.min_model_size)
-    logger.info("mapped %d view-graph components into %d models; kept %d", len(components),
-                len(models), len(kept))
-    reconstructions = {}
-    for index, position in enumerate(kept):
-        folder = output / str(index)
-        folder.mkdir(parents=True, exist_ok=True)
-        models[position].write(str(folder))
-        reconstructions[index] = models[position]
-    return reconstructions
+    logger.info("mapped %d view-graph components", len(components))
+    return write_kept_models(models, output, num_images, options.min_model_size)
 
 
 def continue_incremental_mapping(database_path: str | os.PathLike,
@@ -280,16 +287,7 @@ def continue_incremental_mapping(database_path: str | os.PathLike,
             _signals.rmtree(folder)
     models += [model for i, (_, model, _) in enumerate(previous) if i not in used]
     seconds = time.perf_counter() - start
-    models = [m for m in models if m.num_reg_images()]
-    models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
-    registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
-    kept = select_kept_models(registered, num_images, options.min_model_size)
-    reconstructions = {}
-    for index, position in enumerate(kept):
-        folder = output / str(index)
-        folder.mkdir(parents=True, exist_ok=True)
-        models[position].write(str(folder))
-        reconstructions[index] = models[position]
+    reconstructions = write_kept_models(models, output, num_images, options.min_model_size)
     summaries = [summarize_model(index, rec, num_images) for index, rec in reconstructions.items()]
     summaries.sort(key=lambda s: (-s.num_registered_images, -s.num_points3D))
     return reconstructions, summaries, seconds
@@ -382,16 +380,8 @@ def global_mapping(database_path: str | os.PathLike, image_path: str | os.PathLi
         result: list = []
         run_in_thread(lambda: result.append(pycolmap.global_mapping(
             str(source), str(image_path), scratch, options=options)))
-        models = [m for m in result[0].values() if m.num_reg_images()]
-        models.sort(key=lambda m: (-m.num_reg_images(), -m.num_points3D()))
-        registered = [sorted(m.images[i].name for i in m.reg_image_ids()) for m in models]
-        kept = select_kept_models(registered, num_images, options.min_model_size)
-        reconstructions = {}
-        for index, position in enumerate(kept):
-            folder = output / str(index)
-            folder.mkdir(parents=True, exist_ok=True)
-            models[position].write(str(folder))
-            reconstructions[index] = models[position]
+        reconstructions = write_kept_models(list(result[0].values()), output, num_images,
+                                            options.min_model_size)
     seconds = time.perf_counter() - start
     summaries = [summarize_model(index, rec, num_images) for index, rec in reconstructions.items()]
     summaries.sort(key=lambda s: (-s.num_registered_images, -s.num_points3D))

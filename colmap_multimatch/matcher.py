@@ -233,7 +233,14 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
     timings["total"] = time.perf_counter() - total_start
 
     # The tracks the database holds: components of the written matches.
-    labels = recover_written_tracks(pair_matches, features.offsets)
+    return _summarize(features, recover_written_tracks(pair_matches, features.offsets), result,
+                      options, timings)
+
+
+def _summarize(features: FeatureSet, labels: np.ndarray, result, options: MultiMatchOptions,
+               timings: dict, **added) -> MatchSummary:
+    """The MatchSummary of a run: its tracks ``labels``, its WriteResult (None: nothing
+    written) and timings; ``added`` the add mode's fields."""
     histogram = histogram_track_lengths(labels)
     return MatchSummary(
         num_images=features.num_images + len(features.skipped_images),
@@ -243,13 +250,12 @@ def match_database(database_path: str | os.PathLike, options: MultiMatchOptions 
         num_tracks=sum(histogram.values()),
         num_features_in_tracks=int((labels >= 0).sum()),
         track_length_histogram=histogram,
-        num_pairs_written=result.num_pairs_written,
-        num_matches_written=result.num_matches_written,
-        num_verified_pairs=result.num_verified_pairs,
-        num_inlier_matches=result.num_inlier_matches,
+        num_pairs_written=result.num_pairs_written if result else 0,
+        num_matches_written=result.num_matches_written if result else 0,
+        num_verified_pairs=result.num_verified_pairs if result else 0,
+        num_inlier_matches=result.num_inlier_matches if result else 0,
         geometric_verification=not options.skip_geometric_verification,
-        timings=timings,
-    )
+        timings=timings, **added)
 
 
 def _match_added(path, options: MultiMatchOptions, verification_options, total_start: float,
@@ -292,21 +298,8 @@ def _match_added(path, options: MultiMatchOptions, verification_options, total_s
     timings["write"] = written.seconds_write if written else 0.0
     timings["verification"] = written.seconds_verification if written else 0.0
     timings["total"] = time.perf_counter() - total_start
-    histogram = histogram_track_lengths(labels)
-    return MatchSummary(
-        num_images=features.num_images + len(features.skipped_images),
-        num_images_without_features=len(features.skipped_images),
-        images_without_features=list(features.skipped_images),
-        num_features=features.num_features,
-        num_tracks=sum(histogram.values()),
-        num_features_in_tracks=int((labels >= 0).sum()),
-        track_length_histogram=histogram,
-        num_pairs_written=written.num_pairs_written if written else 0,
-        num_matches_written=written.num_matches_written if written else 0,
-        num_verified_pairs=written.num_verified_pairs if written else 0,
-        num_inlier_matches=written.num_inlier_matches if written else 0,
-        geometric_verification=not options.skip_geometric_verification,
-        num_images_added=len(added), images_added=added, timings=timings)
+    return _summarize(features, labels, written, options, timings,
+                      num_images_added=len(added), images_added=added)
 
 
 def _digest(database_path) -> tuple:

@@ -61,6 +61,20 @@ def load_ground_truth(path: str | os.PathLike, image_names: list[str]) -> pycolm
     return model
 
 
+def make_extraction_options(extraction: ExtractionOptions, num_threads: int = -1) -> tuple:
+    """pycolmap's (ImageReaderOptions, FeatureExtractionOptions) of ``extraction``, on the
+    CPU."""
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = extraction.camera_model
+    options = pycolmap.FeatureExtractionOptions()
+    options.max_image_size = extraction.max_image_size
+    options.num_threads = num_threads
+    options.use_gpu = False
+    options.sift.max_num_features = extraction.max_num_features
+    options.sift.peak_threshold = extraction.peak_threshold
+    return reader, options
+
+
 def extract_features(image_path: Path, database_path: Path,
                      extraction: ExtractionOptions | None = None, *, num_threads: int = -1,
                      progress: bool = True, **legacy) -> None:
@@ -76,14 +90,7 @@ def extract_features(image_path: Path, database_path: Path,
     extraction.check()
     names = list_images(image_path)
     database_path = Path(database_path)
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = extraction.camera_model
-    options = pycolmap.FeatureExtractionOptions()
-    options.max_image_size = extraction.max_image_size
-    options.num_threads = num_threads
-    options.use_gpu = False
-    options.sift.max_num_features = extraction.max_num_features
-    options.sift.peak_threshold = extraction.peak_threshold
+    reader, options = make_extraction_options(extraction, num_threads)
     mode = extraction.camera_mode
     # The database's own run lock: one writer, and a dead run's staged file is removed.
     with db.RunLock(database_path) as lock:
@@ -210,14 +217,7 @@ def add_features(lock: db.RunLock, image_path: Path, added: list[str], database_
     """The images ``added`` extracted into the workspace's database beside its images: on a
     copy (SQLite's backup), renamed into place once complete, so that a failure or a kill
     leaves the database as it was."""
-    options = pycolmap.FeatureExtractionOptions()
-    options.max_image_size = extraction.max_image_size
-    options.num_threads = num_threads
-    options.use_gpu = False
-    options.sift.max_num_features = extraction.max_num_features
-    options.sift.peak_threshold = extraction.peak_threshold
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = extraction.camera_model
+    reader, options = make_extraction_options(extraction, num_threads)
     staged = lock.staged("extracting")
     db.checkpoint(database_path)
     source = db.connect(database_path, timeout=db.DEFAULT_BUSY_TIMEOUT)

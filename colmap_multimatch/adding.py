@@ -35,6 +35,7 @@ from .geometry import (
     estimate_pair_geometry,
     find_nearest_per_image,
     gather_feature_points,
+    is_in_sorted,
 )
 from .neighbors import MAX_DISTINCTIVENESS, NeighborGraph, build_query_graph
 from .options import MultiMatchOptions
@@ -155,8 +156,7 @@ def extend_by_guided_matching(features: FeatureSet, labels: np.ndarray, new_rows
     new_images[features.image_index[new_rows]] = True
     rows = rank_new_pairs(np.stack(np.divmod(geometry.keys, geometry.num_images), axis=1),
                           geometry.num_inliers, new_images, guided.max_num_pairs)
-    geometry = PairGeometry(geometry.num_images, geometry.keys[rows],
-                            geometry.fundamentals[rows], geometry.num_inliers[rows])
+    geometry = geometry.subset(rows)
     a, b, distances = match_guided(
         gate.points, features.descriptors, features.offsets, new_rows & (labels < 0),
         geometry, max_error=gate.max_error, max_ratio=guided.max_ratio,
@@ -262,7 +262,7 @@ def keep_one_old_component(pairs: PairGeometry, new_images: np.ndarray,
     if dropped:
         logger.info("add mode: %d new image pairs dropped that would join a new image to a "
                     "second scene of the old view graph", dropped)
-    return PairGeometry(n, pairs.keys[keep], pairs.fundamentals[keep], pairs.num_inliers[keep])
+    return pairs.subset(keep)
 
 
 def retrieve_old_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndarray,
@@ -323,18 +323,20 @@ def retrieve_old_images(features: FeatureSet, old_labels: np.ndarray, new_images
     d2 = np.where(second < width, distances[index, np.minimum(second, width - 1)], np.inf)
     passed = found & (d1 < RETRIEVAL_RATIO * d2)
     track = old_labels[representatives[lists[index[passed], first[passed]]]]
-    voter = features.image_index[queries[passed]]
+    # Each query's new image, as its position among the new images.
+    voter = (np.cumsum(new_images) - 1)[features.image_index[queries[passed]]]
     # Every image of each voted track.
     lengths = np.diff(np.r_[starts, members.size])
-    track_start = np.full(int(old_labels.max()) + 1, -1, np.int64)
-    track_start[old_labels[members[starts]]] = starts
-    counts = lengths[np.searchsorted(starts, track_start[track])]
-    expanded = np.repeat(track_start[track], counts) + (
+    run_of = np.full(int(old_labels.max()) + 1, -1, np.int64)  # track -> its run
+    run_of[old_labels[members[starts]]] = np.arange(starts.size)
+    run = run_of[track]
+    counts = lengths[run]
+    expanded = np.repeat(starts[run], counts) + (
         np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
-    votes = np.zeros((features.num_images, features.num_images), np.int64)
+    votes = np.zeros((int(new_images.sum()), features.num_images), np.int64)
     np.add.at(votes, (np.repeat(voter, counts), features.image_index[members[expanded]]), 1)
     best = votes.max(axis=1, keepdims=True)
-    chosen = ((votes >= RETRIEVAL_MIN_VOTES) & (votes >= RETRIEVAL_SHARE * best))[new_images]
+    chosen = (votes >= RETRIEVAL_MIN_VOTES) & (votes >= RETRIEVAL_SHARE * best)
     if len(old_pairs):
         # And their neighbors in the old view graph: the weaker pairs, whose few shared
         # tracks the samples rarely hit, lie next to the strong ones.
@@ -492,9 +494,7 @@ def _add_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.nda
         strong = pairs.num_inliers >= STRONG_PAIR_FACTOR * geometry_options.min_num_inliers
         labels = extend_old_tracks(
             features, old_labels, new_rows, graph,
-            EpipolarGate(points, PairGeometry(pairs.num_images, pairs.keys[strong],
-                                              pairs.fundamentals[strong],
-                                              pairs.num_inliers[strong]), gate.max_error),
+            EpipolarGate(points, pairs.subset(strong), gate.max_error),
             options.quickmatch.rho_edge)
         # Every new pair's F again from its track matches (more than its putative ones,
         # across the old tracks' views), kept where it has more inliers; pairs that only
@@ -505,15 +505,12 @@ def _add_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.nda
                                        min_num_inliers=min_num_inliers,
                                        max_iterations=geometry_options.max_iterations,
                                        num_threads=options.num_threads, client=client)
-        better = refit.num_inliers > np.where(
-            pairs.has_pairs(*np.divmod(refit.keys, refit.num_images)),
-            pairs.num_inliers[np.minimum(np.searchsorted(pairs.keys, refit.keys),
-                                         max(pairs.num_pairs - 1, 0))]
-            if pairs.num_pairs else 0, 0)
-        refit = PairGeometry(refit.num_images, refit.keys[better], refit.fundamentals[better],
-                             refit.num_inliers[better])
-        pairs = keep_one_old_component(refit.joined(pairs), np.asarray(new_images, bool),
-                                       old_pairs)
+        before = np.zeros(refit.num_pairs, np.int64)  # the putative F's inliers, if any
+        known = is_in_sorted(pairs.keys, refit.keys)
+        before[known] = pairs.num_inliers[np.searchsorted(pairs.keys, refit.keys[known])]
+        better = refit.num_inliers > before
+        pairs = keep_one_old_component(refit.subset(better).joined(pairs),
+                                       np.asarray(new_images, bool), old_pairs)
         logger.info("add mode: %d new pairs' geometries from the tracks", int(better.sum()))
         gate = EpipolarGate(points, pairs, gate.max_error)
     if options.guided.enabled and pairs.num_pairs:

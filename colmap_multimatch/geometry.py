@@ -74,6 +74,11 @@ class PairGeometry:
             return None
         return self.fundamentals[row] if i < j else self.fundamentals[row].T
 
+    def subset(self, rows: np.ndarray) -> PairGeometry:
+        """The geometries of some pairs: ``rows`` a (P,) bool mask or sorted row indices."""
+        return PairGeometry(self.num_images, self.keys[rows], self.fundamentals[rows],
+                            self.num_inliers[rows])
+
     def has_pairs(self, images_a: np.ndarray, images_b: np.ndarray) -> np.ndarray:
         """(M,) bool: which image pairs (images_a[m], images_b[m]) have a geometry."""
         images_a, images_b = np.asarray(images_a, np.int64), np.asarray(images_b, np.int64)

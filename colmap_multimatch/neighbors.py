@@ -154,6 +154,18 @@ def _search(index, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndar
     return distances, indices.astype(np.int64)
 
 
+def drop_self(indices: np.ndarray, distances: np.ndarray, rows: np.ndarray) -> tuple:
+    """A search's (R, k) results for the rows ``rows`` without each row itself (usually
+    column 0; anywhere among exact duplicates; the last column where it is not found):
+    (R, k - 1) indices and distances."""
+    is_self = indices == np.asarray(rows)[:, None]
+    drop = is_self.copy()
+    drop[~is_self.any(axis=1), -1] = True
+    width = indices.shape[1] - 1
+    return (indices[~drop].reshape(len(rows), width),
+            distances[~drop].reshape(len(rows), width))
+
+
 def build_knn_graph(descriptors: np.ndarray, offsets: np.ndarray,
                     options: NeighborOptions | None = None,
               *, seed: int = 0, progress=None, client=None) -> NeighborGraph:
@@ -224,14 +236,8 @@ def build_knn_graph(descriptors: np.ndarray, offsets: np.ndarray,
         if progress:
             progress(1)
 
-    # Drop the query itself (usually column 0; anywhere among exact duplicates).
-    is_self = indices == np.arange(num_points)[:, None]
-    keep_last = ~is_self.any(axis=1)
-    drop = is_self.copy()
-    drop[keep_last, -1] = True
-    kept_idx = indices[~drop].reshape(num_points,
-                                      k_search - 1).astype(choose_index_dtype(num_points))
-    kept_dist = distances[~drop].reshape(num_points, k_search - 1)
+    kept_idx, kept_dist = drop_self(indices, distances, np.arange(num_points))
+    kept_idx = kept_idx.astype(choose_index_dtype(num_points))
     if kept_idx.shape[1] < k:
         pad = k - kept_idx.shape[1]
         kept_idx = np.pad(kept_idx, ((0, 0), (0, pad)), constant_values=-1)
@@ -929,30 +935,27 @@ def build_query_graph(descriptors, offsets: np.ndarray, queries: np.ndarray,
     k = options.num_neighbors
     image_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets)).astype(np.int64)
     query_rows = np.flatnonzero(queries)
-    indices = np.full((num_points, k), -1, choose_index_dtype(num_points))
-    distances = np.full((num_points, k), np.inf, np.float32)
-    distinctiveness = np.full(num_points, MAX_DISTINCTIVENESS, np.float32)
-    if not query_rows.size:
-        return NeighborGraph(indices, distances, distinctiveness)
     exact = (options.backend == NeighborBackend.EXACT
              or (options.backend == NeighborBackend.AUTO
                  and num_points <= options.exact_max_features))
-    if exact:
+    if exact or not query_rows.size:
+        indices = np.full((num_points, k), -1, choose_index_dtype(num_points))
+        distances = np.full((num_points, k), np.inf, np.float32)
+        distinctiveness = np.full(num_points, MAX_DISTINCTIVENESS, np.float32)
+        if not query_rows.size:
+            return NeighborGraph(indices, distances, distinctiveness)
         rows = np.ascontiguousarray(descriptors, dtype=np.float32)
         index = faiss.IndexFlatL2(dim)
         index.add(rows)
         k_search = min(k + 1, num_points)
         found_d, found_i = _search(index, rows[query_rows], k_search)
-        is_self = found_i == query_rows[:, None]
-        drop = is_self.copy()
-        drop[~is_self.any(axis=1), -1] = True
-        found_i = found_i[~drop].reshape(query_rows.size, k_search - 1)
-        found_d = found_d[~drop].reshape(query_rows.size, k_search - 1)
+        found_i, found_d = drop_self(found_i, found_d, query_rows)
         indices[query_rows, :k_search - 1] = found_i
         distances[query_rows, :k_search - 1] = found_d
         own = indices[query_rows] >= 0
         same = own & (image_of[np.where(own, indices[query_rows], 0)] == image_of[query_rows, None])
         distinctiveness[query_rows] = np.where(same, distances[query_rows], np.inf).min(axis=1)
+        indices[~np.isfinite(distances)] = -1
     else:
         rows = join_rows(descriptors, client, QUERY_WHOLE_MAX_BYTES)
         # Assigning every row costs about 4 N s distances (one coarse, three fine searches),
@@ -964,12 +967,11 @@ def build_query_graph(descriptors, offsets: np.ndarray, queries: np.ndarray,
         lists = build_two_level_lists(rows.descriptors, query_rows, side, seed=seed,
                                       whole=rows.whole,
                                       scale=rows.scale if rows.exact else None)
-        found_i, found_d, found_s = join_cells(rows, lists, image_of, k, len(offsets) - 1,
-                                               client=client)
+        # The join's arrays hold every row: -1 and inf but for the queries.
+        indices, distances, distinctiveness = join_cells(rows, lists, image_of, k,
+                                                         len(offsets) - 1, client=client)
         del lists, rows
-        indices[query_rows], distances[query_rows] = found_i[query_rows], found_d[query_rows]
-        distinctiveness[query_rows] = found_s[query_rows]
-    indices[~np.isfinite(distances)] = -1
+        distinctiveness[~queries] = MAX_DISTINCTIVENESS
     fill_distinctiveness(descriptors, offsets, image_of, distinctiveness)
     return NeighborGraph(indices, distances, distinctiveness)
 

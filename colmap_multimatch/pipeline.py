@@ -293,8 +293,7 @@ def rematch_crowded_components(run: Run) -> None:
     num_images = features.num_images
     old = gate.geometry
     kept = ~np.isin(component[old.keys // num_images], crowded)
-    joined = geometry.PairGeometry(num_images, old.keys[kept], old.fundamentals[kept],
-                                   old.num_inliers[kept])
+    joined = old.subset(kept)
     labels = run.labels.copy()
     next_label = int(labels.max()) + 1
     for c in crowded:

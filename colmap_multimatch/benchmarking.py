@@ -22,7 +22,7 @@ from pathlib import Path
 import pycolmap
 
 from ._deprecation import deprecated_aliases
-from .database import read_image_ids_and_names, sqlite_uri
+from .database import backup_database, read_image_ids_and_names, sqlite_uri
 from .options import ExtractionOptions
 from .reconstruct import IMAGE_EXTENSIONS, extract_features
 from .vocab_tree import build_vocab_tree
@@ -289,12 +289,8 @@ def hold_out_images(source: Path, target: Path, names: list[str]) -> None:
     ``names`` (their rows, frames and features), for add mode's benchmark and tests: match
     the copy, then :func:`restore_images` brings the held-out images back as if extracted
     since."""
-    source_connection = sqlite3.connect(sqlite_uri(Path(source), mode="ro"), uri=True)
+    backup_database(Path(source), Path(target))
     target_connection = sqlite3.connect(str(target))
-    try:
-        source_connection.backup(target_connection)
-    finally:
-        source_connection.close()
     try:
         with target_connection:
             ids = _image_ids(target_connection, names)

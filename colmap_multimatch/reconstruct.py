@@ -10,7 +10,6 @@ import contextlib
 import logging
 import os
 import platform
-import sqlite3
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -220,15 +219,7 @@ def add_features(lock: db.RunLock, image_path: Path, added: list[str], database_
     reader, options = make_extraction_options(extraction, num_threads)
     staged = lock.staged("extracting")
     db.checkpoint(database_path)
-    source = db.connect(database_path, timeout=db.DEFAULT_BUSY_TIMEOUT)
-    try:
-        target = sqlite3.connect(str(staged))
-        try:
-            source.backup(target)
-        finally:
-            target.close()
-    finally:
-        source.close()
+    db.backup_database(database_path, staged)
     run_with_progress(
         lambda: pycolmap.extract_features(str(staged), str(image_path), image_names=added,
                                           camera_mode=extraction.camera_mode,

@@ -57,6 +57,7 @@ from .staging import (  # noqa: F401
     WRITTEN_TABLES,
     StagedDatabase,
     WriteResult,
+    backup_database,
     checkpoint,
     clear_written_rows,
     count_verified_pairs,

@@ -168,6 +168,21 @@ def make_staged_copy(database_path: Path, *, busy_timeout: float = DEFAULT_BUSY_
         yield StagedDatabase(staged, database_path, snapshot, busy_timeout)
 
 
+def backup_database(source: Path, target: Path, *,
+                    busy_timeout: float = DEFAULT_BUSY_TIMEOUT) -> None:
+    """A consistent copy of the database ``source`` at ``target`` by SQLite's backup API,
+    honouring other programs' locks and reading through the write-ahead log."""
+    connection = connect(Path(source), timeout=busy_timeout)
+    try:
+        copy = sqlite3.connect(str(target))
+        try:
+            connection.backup(copy)
+        finally:
+            copy.close()
+    finally:
+        connection.close()
+
+
 def checkpoint(database_path: str | os.PathLike) -> None:
     """Fold the write-ahead log into the database file, so that the file alone (renamed,
     copied) holds every committed row: COLMAP databases are in WAL mode, and a pipeline that

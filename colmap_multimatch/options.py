@@ -299,9 +299,18 @@ class TrackVerificationOptions(_Options):
                            "feature of the track at most rho_edge times the smaller of "
                            "their distinctiveness; < 0 = QuickMatch's rho_edge, 0 = no "
                            "descriptor test (the epipolar lines alone confirm).")
+    transfer_max_error: float = _opt(8.0, "Point transfer through a third view: each track of "
+                                     "3 or more is triangulated from its strongest image pair "
+                                     "(projective frame of its F), every other image's camera "
+                                     "resected from the tracks it shares with that pair, and a "
+                                     "feature farther than this many pixels from its point's "
+                                     "projection leaves the track (a repetition along the "
+                                     "epipolar line of cameras in a row); 0 = off.")
 
     def check(self) -> None:
         _require(0 <= self.min_angle <= 90, "min_angle", self.min_angle, "in [0, 90]")
+        _require(self.transfer_max_error >= 0, "transfer_max_error", self.transfer_max_error,
+                 ">= 0")
         _require(math.isfinite(self.rho_edge), "rho_edge", self.rho_edge, "finite")
 
 

@@ -221,7 +221,9 @@ def verify_tracks(run: Run) -> None:
     """With the epipolar gate and ``TrackVerification.enabled``: every feature of a track
     stays only where two of the track's other features put it on epipolar lines that cross
     at ``min_angle`` or more (a third view), or its descriptor passes EC1 towards one of
-    them (:func:`~.verification.verify_tracks`)."""
+    them (:func:`~.verification.verify_tracks`); then, with ``transfer_max_error``, every
+    feature of a track of 3 or more where its strongest pair's point projects
+    (:func:`~.verification.check_transfer`)."""
     if not run.verifies_tracks or run.gate is None:
         return
     options = run.options.verification
@@ -230,6 +232,11 @@ def verify_tracks(run: Run) -> None:
         run.labels, run.features.image_index, run.gate, run.features.descriptors,
         run.distinctiveness, min_angle=options.min_angle, rho_edge=rho_edge,
         min_track_length=run.options.min_track_length)
+    if options.transfer_max_error > 0:
+        run.labels = verification.check_transfer(
+            run.labels, run.features.image_index, run.gate,
+            max_error=options.transfer_max_error,
+            min_track_length=run.options.min_track_length)
     run.distinctiveness = None
 
 

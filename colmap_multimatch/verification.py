@@ -16,9 +16,11 @@ enter. A feature stays in its track if
   other descriptor of their own images), which a repeated element within the image fails.
 
 A feature that is neither leaves the track; tracks left shorter than ``min_track_length``
-are dropped.
+are dropped. Then :func:`check_transfer` tests what crossing lines cannot, cameras in a row:
+each feature of a track of 3 or more must lie where the point its strongest image pair
+triangulates projects into its image (comment above :func:`check_transfer`).
 
-    tracks + view graph + descriptors -> verify_tracks -> tracks
+    tracks + view graph + descriptors -> verify_tracks -> check_transfer -> tracks
 """
 
 from __future__ import annotations
@@ -93,8 +95,323 @@ def confirmed_features(order, starts, image_index, points, keys, fundamentals, n
     return keep
 
 
+# --- Point transfer through a third view -------------------------------------------------
+#
+# Cameras on one line (a trajectory along a facade) make every epipolar line of a point
+# coincide: the crossing test above cannot confirm or reject a feature there, and a window
+# repeated along the facade lies on the very line of the window it copies. The point a pair
+# of views triangulates still projects to one place on that line in a third view. In the
+# projective frame of a reference pair (its fundamental matrix, P_a = [I | 0],
+# P_b = [[e_b]x F | e_b]) the track's point is triangulated; the third image's camera in that
+# frame is resected (DLT, RANSAC) from every track the three images share; a feature
+# farther than ``transfer_max_error`` pixels from its point's projection leaves the track.
+# No calibration is needed: the frame is projective and the error is measured in pixels.
+
+
+@numba.njit(cache=True)
+def _normalizer(points):
+    """(cx, cy, s): the centroid of an image's keypoints and their RMS distance / sqrt 2."""
+    cx = 0.0
+    cy = 0.0
+    n = points.shape[0]
+    for i in range(n):
+        cx += points[i, 0]
+        cy += points[i, 1]
+    cx /= max(n, 1)
+    cy /= max(n, 1)
+    total = 0.0
+    for i in range(n):
+        total += (points[i, 0] - cx) ** 2 + (points[i, 1] - cy) ** 2
+    s = math.sqrt(total / max(n, 1) / 2.0)
+    return cx, cy, max(s, 1e-9)
+
+
+@numba.njit(cache=True)
+def image_normalizers(points, image_index, num_images):
+    """(I, 3): each image's (cx, cy, s), normalised coordinates being (x - cx) / s."""
+    out = np.zeros((num_images, 3))
+    out[:, 2] = 1.0
+    order = np.argsort(image_index, kind="mergesort")
+    begin = 0
+    while begin < order.shape[0]:
+        image = image_index[order[begin]]
+        end = begin
+        while end < order.shape[0] and image_index[order[end]] == image:
+            end += 1
+        cx, cy, s = _normalizer(points[order[begin:end]])
+        out[image, 0], out[image, 1], out[image, 2] = cx, cy, s
+        begin = end
+    return out
+
+
+@numba.njit(cache=True)
+def _denormalising(norm):
+    """T^-1 of an image's normaliser (normalised -> pixels)."""
+    t = np.eye(3)
+    t[0, 0] = norm[2]
+    t[1, 1] = norm[2]
+    t[0, 2] = norm[0]
+    t[1, 2] = norm[1]
+    return t
+
+
+@numba.njit(cache=True)
+def reference_cameras(fundamental, norm_a, norm_b):
+    """(P_a, P_b), 3 x 4, of the normalised projective frame of an image pair whose F maps
+    image a's pixels to lines in image b."""
+    f = _denormalising(norm_b).T @ fundamental @ _denormalising(norm_a)
+    f = f / max(np.sqrt((f * f).sum()), 1e-300)
+    u, _, _ = np.linalg.svd(f)
+    e = u[:, 2].copy()  # F^T e = 0: the epipole in image b
+    ex = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
+    p_a = np.zeros((3, 4))
+    p_a[0, 0] = p_a[1, 1] = p_a[2, 2] = 1.0
+    p_b = np.zeros((3, 4))
+    p_b[:, :3] = ex @ f
+    p_b[:, 3] = e
+    return p_a, p_b
+
+
+@numba.njit(cache=True)
+def triangulate(p_a, p_b, xa, ya, xb, yb):
+    """The homogeneous point (4,), unit norm, of two normalised observations (DLT)."""
+    a = np.empty((4, 4))
+    for c in range(4):
+        a[0, c] = xa * p_a[2, c] - p_a[0, c]
+        a[1, c] = ya * p_a[2, c] - p_a[1, c]
+        a[2, c] = xb * p_b[2, c] - p_b[0, c]
+        a[3, c] = yb * p_b[2, c] - p_b[1, c]
+    _, _, vt = np.linalg.svd(a)
+    return vt[3].copy()
+
+
+@numba.njit(cache=True)
+def resect(points3d, xy, rows):
+    """The camera (3, 4) of the DLT through the correspondences ``rows``: the least
+    eigenvector of A^T A (12 x 12, summed row by row: no 2n x 2n factor for many rows)."""
+    ata = np.zeros((12, 12))
+    r1 = np.zeros(12)
+    r2 = np.zeros(12)
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        x, y = xy[r, 0], xy[r, 1]
+        for c in range(4):
+            value = points3d[r, c]
+            r1[c] = 0.0
+            r1[4 + c] = -value
+            r1[8 + c] = y * value
+            r2[c] = value
+            r2[4 + c] = 0.0
+            r2[8 + c] = -x * value
+        for i in range(12):
+            for j in range(12):
+                ata[i, j] += r1[i] * r1[j] + r2[i] * r2[j]
+    _, vectors = np.linalg.eigh(ata)
+    return np.ascontiguousarray(vectors[:, 0]).reshape(3, 4)
+
+
+@numba.njit(cache=True)
+def reprojection_errors(camera, points3d, xy):
+    """(n,) distances, in normalised units, of the projections to the observations."""
+    out = np.empty(points3d.shape[0])
+    for r in range(points3d.shape[0]):
+        u = 0.0
+        v = 0.0
+        w = 0.0
+        for c in range(4):
+            u += camera[0, c] * points3d[r, c]
+            v += camera[1, c] * points3d[r, c]
+            w += camera[2, c] * points3d[r, c]
+        if abs(w) < 1e-12:
+            out[r] = np.inf
+        else:
+            out[r] = math.hypot(u / w - xy[r, 0], v / w - xy[r, 1])
+    return out
+
+
+#: Correspondences a third view's camera is resected from at least (6 fix the DLT).
+MIN_RESECTION_POINTS = 12
+#: RANSAC samples per third view at most (adaptive below, confidence 0.999).
+MAX_RESECTION_TRIALS = 200
+
+
+@numba.njit(cache=True)
+def resect_robustly(points3d, xy, threshold, seed):
+    """RANSAC over 6-point DLT resections, refitted on the inliers: per-correspondence
+    errors (normalised units) to the final camera. Seeded: the same errors every run."""
+    n = points3d.shape[0]
+    state = np.uint64(seed) * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
+    best = np.zeros(0, np.int64)
+    best_count = -1
+    trials = MAX_RESECTION_TRIALS
+    t = 0
+    sample = np.empty(6, np.int64)
+    while t < trials:
+        t += 1
+        k = 0
+        while k < 6:
+            state = state * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
+            candidate = np.int64((state >> np.uint64(33)) % np.uint64(n))
+            fresh = True
+            for j in range(k):
+                if sample[j] == candidate:
+                    fresh = False
+            if fresh:
+                sample[k] = candidate
+                k += 1
+        errors = reprojection_errors(resect(points3d, xy, sample), points3d, xy)
+        inliers = np.flatnonzero(errors <= threshold)
+        if inliers.shape[0] > best_count:
+            best_count = inliers.shape[0]
+            best = inliers
+            share = best_count / n
+            miss = 1.0 - share ** 6
+            if miss <= 1e-12:
+                trials = t
+            elif miss < 1.0 - 1e-12:  # else (a share too small to be sampled) run to the cap
+                trials = min(MAX_RESECTION_TRIALS,
+                             int(math.ceil(math.log(0.001) / math.log(miss))))
+    if best_count < 6:
+        return np.full(n, np.inf), np.zeros((3, 4))
+    camera = resect(points3d, xy, best)
+    errors = reprojection_errors(camera, points3d, xy)
+    refit = np.flatnonzero(errors <= threshold)  # once more on the refitted camera's inliers
+    if refit.shape[0] >= 6:
+        camera = resect(points3d, xy, refit)
+        errors = reprojection_errors(camera, points3d, xy)
+    return errors, camera
+
+
+@numba.njit(cache=True)
+def choose_reference_pairs(order, starts, image_index, points, keys, fundamentals,
+                           num_inliers, num_images, max_error):
+    """(T, 3): per track of 3 or more features the reference pair (row, feature in the lower
+    image, feature in the higher): of its features' image pairs with a geometry that admits
+    them, the one with the most RANSAC inliers; row -1 where none (or a shorter track)."""
+    out = np.full((starts.shape[0] - 1, 3), -1, np.int64)
+    for t in range(starts.shape[0] - 1):
+        begin, end = starts[t], starts[t + 1]
+        if end - begin < 3:
+            continue
+        best = -1
+        for i in range(begin, end):
+            f = order[i]
+            for j in range(i + 1, end):
+                g = order[j]
+                image_f, image_g = image_index[f], image_index[g]
+                row = find_pair_row(keys, num_images, image_f, image_g)
+                if row < 0 or (best >= 0 and num_inliers[row] <= best):
+                    continue
+                if measure_pair_epipolar_distance(points, fundamentals, row, f, g, image_f,
+                                                  image_g) > max_error:
+                    continue
+                best = num_inliers[row]
+                out[t, 0] = row
+                if image_f < image_g:
+                    out[t, 1], out[t, 2] = f, g
+                else:
+                    out[t, 1], out[t, 2] = g, f
+    return out
+
+
+@numba.njit(cache=True)
+def _group_errors(begin, end, entry_track, entry_feature, references, image_index, points,
+                  normalizers, fundamentals, threshold_px):
+    """One (reference pair, image) run of :func:`transfer_errors`: its entries' pixel
+    errors and the share within ``threshold_px``."""
+    n = end - begin
+    track0 = entry_track[begin]
+    row = references[track0, 0]
+    image_a = image_index[references[track0, 1]]
+    image_b = image_index[references[track0, 2]]
+    image_c = image_index[entry_feature[begin]]
+    norm_a, norm_b, norm_c = normalizers[image_a], normalizers[image_b], normalizers[image_c]
+    p_a, p_b = reference_cameras(fundamentals[row], norm_a, norm_b)
+    points3d = np.empty((n, 4))
+    xy = np.empty((n, 2))
+    for k in range(n):
+        t = entry_track[begin + k]
+        fa, fb = references[t, 1], references[t, 2]
+        points3d[k] = triangulate(
+            p_a, p_b, (points[fa, 0] - norm_a[0]) / norm_a[2],
+            (points[fa, 1] - norm_a[1]) / norm_a[2], (points[fb, 0] - norm_b[0]) / norm_b[2],
+            (points[fb, 1] - norm_b[1]) / norm_b[2])
+        h = entry_feature[begin + k]
+        xy[k, 0] = (points[h, 0] - norm_c[0]) / norm_c[2]
+        xy[k, 1] = (points[h, 1] - norm_c[1]) / norm_c[2]
+    errors, _ = resect_robustly(points3d, xy, threshold_px / norm_c[2], row * 7919 + image_c)
+    errors *= norm_c[2]
+    return errors, np.mean(errors <= threshold_px)
+
+
+@numba.njit(cache=True, parallel=True)
+def transfer_errors(group_starts, entry_track, entry_feature, references, image_index,
+                    points, normalizers, fundamentals, threshold_px, min_share, shares):
+    """(E,) pixel distance of each entry's feature to where its track's reference pair puts
+    the point in the entry's image; NaN where that image's camera was not resected (fewer
+    than :data:`MIN_RESECTION_POINTS` shared tracks) or fits under ``min_share`` of them
+    within ``threshold_px`` (a frame not trusted). Entries are sorted by (reference row,
+    image); ``group_starts`` bounds the runs; ``shares`` (G,) receives each run's share."""
+    out = np.full(entry_track.shape[0], np.nan)
+    for g in numba.prange(group_starts.shape[0] - 1):
+        begin, end = group_starts[g], group_starts[g + 1]
+        if end - begin >= MIN_RESECTION_POINTS:
+            errors, share = _group_errors(begin, end, entry_track, entry_feature, references,
+                                          image_index, points, normalizers, fundamentals,
+                                          threshold_px)
+            shares[g] = share
+            if share >= min_share:
+                out[begin:end] = errors
+    return out
+
+
 #: The kernels every run with the gate calls, compiled ahead on a first run.
-KERNELS = [confirmed_features]
+KERNELS = [confirmed_features, choose_reference_pairs, transfer_errors, image_normalizers]
+
+
+def check_transfer(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGate, *,
+                   max_error: float, min_share: float = 0.8,
+                   min_track_length: int = 2) -> np.ndarray:
+    """``labels`` with the features of tracks of 3 or more that their reference pair's point
+    does not project onto (farther than ``max_error`` pixels, in an image resected from at
+    least :data:`MIN_RESECTION_POINTS` shared tracks, ``min_share`` of them within
+    ``max_error``) left out, and tracks shorter than ``min_track_length`` dropped (module
+    comment above)."""
+    labels = np.asarray(labels)
+    image_index = np.asarray(image_index, np.int64)
+    member = np.flatnonzero(labels >= 0)
+    if not member.size or gate.geometry.num_pairs == 0:
+        return labels.copy()
+    order = member[np.argsort(labels[member], kind="stable")].astype(np.int64)
+    sorted_labels = labels[order]
+    starts = np.flatnonzero(np.r_[True, sorted_labels[1:] != sorted_labels[:-1],
+                                  True]).astype(np.int64)
+    geometry = gate.geometry
+    points = np.asarray(gate.points, np.float64)
+    references = choose_reference_pairs(order, starts, image_index, points, geometry.keys,
+                                        geometry.fundamentals, geometry.num_inliers,
+                                        np.int64(geometry.num_images), float(gate.max_error))
+    track_of = np.repeat(np.arange(starts.size - 1), np.diff(starts))
+    has_reference = references[track_of, 0] >= 0
+    is_reference = (order == references[track_of, 1]) | (order == references[track_of, 2])
+    entries = np.flatnonzero(has_reference & ~is_reference)
+    entry_track = track_of[entries]
+    entry_feature = order[entries]
+    key = references[entry_track, 0] * geometry.num_images + image_index[entry_feature]
+    sort = np.argsort(key, kind="stable")
+    entry_track, entry_feature, key = entry_track[sort], entry_feature[sort], key[sort]
+    group_starts = (np.flatnonzero(np.r_[True, key[1:] != key[:-1], True]).astype(np.int64)
+                    if key.size else np.zeros(1, np.int64))
+    normalizers = image_normalizers(points, image_index, np.int64(geometry.num_images))
+    shares = np.zeros(group_starts.size - 1)
+    errors = transfer_errors(group_starts, entry_track, entry_feature, references,
+                             image_index, points, normalizers, geometry.fundamentals,
+                             float(max_error), float(min_share), shares)
+    verified = labels.copy()
+    verified[entry_feature[errors > max_error]] = -1
+    verified = drop_short_tracks(verified, min_track_length)
+    check_tracks(verified, image_index)
+    return verified
 
 
 def verify_tracks(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGate,
@@ -134,3 +451,4 @@ def verify_tracks(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGat
     verified = drop_short_tracks(verified, min_track_length)
     check_tracks(verified, image_index)
     return verified
+

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from colmap_multimatch.geometry import EpipolarGate, PairGeometry
-from colmap_multimatch.verification import verify_tracks
+from colmap_multimatch.verification import MIN_RESECTION_POINTS, check_transfer, verify_tracks
 
 
 def _camera(centre, yaw):
@@ -104,3 +104,66 @@ def test_without_descriptors_only_the_lines_confirm():
     two = verify_tracks(np.array([0, 0, -1]), image_index, _gate(points), None, None,
                         min_angle=10.0, rho_edge=0.9)
     assert two.tolist() == [-1, -1, -1]
+
+
+def _row_of_cameras(num_images):
+    """Cameras in a row along x, looking at a wall 10 ahead (every epipolar line is
+    horizontal: the crossing test cannot decide there)."""
+    k = np.array([[800.0, 0, 512], [0, 800.0, 384], [0, 0, 1]])
+    return [k @ np.c_[np.eye(3), -np.array([2.0 * i, 0.0, 0.0])] for i in range(num_images)]
+
+
+def _row_gate(cameras, points):
+    n = len(cameras)
+    keys, fundamentals = [], []
+    for i in range(n):
+        for j in range(i + 1, n):
+            keys.append(i * n + j)
+            fundamentals.append(_fundamental(cameras[i], cameras[j]))
+    geometry = PairGeometry(n, np.array(keys, np.int64), np.array(fundamentals),
+                            np.arange(len(keys), 0, -1).astype(np.int64) + 100)
+    return EpipolarGate(np.asarray(points, np.float64), geometry, 3.0)
+
+
+def test_point_transfer_takes_a_repetition_along_the_line_out_of_its_track():
+    rng = np.random.default_rng(2)
+    cameras = _row_of_cameras(3)
+    # 60 points seen by all three cameras, each a track of three features.
+    world = np.c_[rng.uniform(-2, 6, 60), rng.uniform(-3, 3, 60), rng.uniform(8, 12, 60)]
+    points, image_index, labels = [], [], []
+    for t, x in enumerate(world):
+        for i, p in enumerate(cameras):
+            points.append(_project(p, x) + rng.normal(0, 0.3, 2))
+            image_index.append(i)
+            labels.append(t)
+    # Track 0's feature in image 2 is replaced by its window's copy 1.5 along the wall:
+    # the same epipolar line (y unchanged), 120 px along it.
+    copy = world[0] + np.array([1.5, 0.0, 0.0])
+    points[2] = _project(cameras[2], copy)
+    points, image_index, labels = np.array(points), np.array(image_index), np.array(labels)
+    gate = _row_gate(cameras, points)
+    assert gate.admits(np.array([0, 1]), np.array([2, 2]), image_index).all()  # two views agree
+    checked = check_transfer(labels, image_index, gate, max_error=8.0)
+    assert checked[2] == -1  # the copy is out
+    assert (checked[:2] == 0).all()  # the point's two features stay a track
+    assert (checked[3:] == labels[3:]).all()  # every other track is whole
+    # Off, or with too few shared tracks to resect the third camera, nothing changes.
+    few = labels.copy()
+    few[3 * 9:] = -1  # 9 tracks left: fewer than MIN_RESECTION_POINTS
+    assert MIN_RESECTION_POINTS > 9
+    assert (check_transfer(few, image_index, gate, max_error=8.0) == few).all()
+
+
+def test_point_transfer_keeps_every_right_feature_of_a_noisy_scene():
+    rng = np.random.default_rng(3)
+    cameras = _row_of_cameras(5)
+    world = np.c_[rng.uniform(0, 8, 200), rng.uniform(-3, 3, 200), rng.uniform(8, 12, 200)]
+    points, image_index, labels = [], [], []
+    for t, x in enumerate(world):
+        for i in rng.choice(5, size=rng.integers(3, 6), replace=False):
+            points.append(_project(cameras[i], x) + rng.normal(0, 0.5, 2))
+            image_index.append(i)
+            labels.append(t)
+    points, image_index, labels = np.array(points), np.array(image_index), np.array(labels)
+    checked = check_transfer(labels, image_index, _row_gate(cameras, points), max_error=8.0)
+    assert (checked == labels).mean() > 0.995

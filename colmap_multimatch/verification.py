@@ -238,7 +238,9 @@ MAX_RESECTION_TRIALS = 200
 @numba.njit(cache=True)
 def resect_robustly(points3d, xy, threshold, seed):
     """RANSAC over 6-point DLT resections, refitted on the inliers: per-correspondence
-    errors (normalised units) to the final camera. Seeded: the same errors every run."""
+    errors (normalised units) to the final camera, and that camera (zeros: none). Seeded:
+    the same errors every run. Raises nothing: an exception in a numba prange body was seen
+    to end the loop silently, leaving later runs untested."""
     n = points3d.shape[0]
     state = np.uint64(seed) * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
     best = np.zeros(0, np.int64)

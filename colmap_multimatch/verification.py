@@ -95,6 +95,19 @@ def confirmed_features(order, starts, image_index, points, keys, fundamentals, n
     return keep
 
 
+def sort_track_members(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(order, starts), int64: the features in a track, by label (stable), and the bounds of
+    each track's run, track t being ``order[starts[t]:starts[t + 1]]``."""
+    member = np.flatnonzero(labels >= 0)
+    if not member.size:
+        return member.astype(np.int64), np.zeros(1, np.int64)
+    order = member[np.argsort(labels[member], kind="stable")].astype(np.int64)
+    sorted_labels = labels[order]
+    starts = np.flatnonzero(np.r_[True, sorted_labels[1:] != sorted_labels[:-1],
+                                  True]).astype(np.int64)
+    return order, starts
+
+
 # --- Point transfer through a third view -------------------------------------------------
 #
 # Cameras on one line (a trajectory along a facade) make every epipolar line of a point
@@ -238,9 +251,9 @@ MAX_RESECTION_TRIALS = 200
 @numba.njit(cache=True)
 def resect_robustly(points3d, xy, threshold, seed):
     """RANSAC over 6-point DLT resections, refitted on the inliers: per-correspondence
-    errors (normalised units) to the final camera, and that camera (zeros: none). Seeded:
-    the same errors every run. Raises nothing: an exception in a numba prange body was seen
-    to end the loop silently, leaving later runs untested."""
+    errors (normalised units) to the final camera. Seeded: the same errors every run.
+    Raises nothing: an exception in a numba prange body was seen to end the loop silently,
+    leaving later runs untested."""
     n = points3d.shape[0]
     state = np.uint64(seed) * np.uint64(6364136223846793005) + np.uint64(1442695040888963407)
     best = np.zeros(0, np.int64)
@@ -274,14 +287,13 @@ def resect_robustly(points3d, xy, threshold, seed):
                 trials = min(MAX_RESECTION_TRIALS,
                              int(math.ceil(math.log(0.001) / math.log(miss))))
     if best_count < 6:
-        return np.full(n, np.inf), np.zeros((3, 4))
+        return np.full(n, np.inf)
     camera = resect(points3d, xy, best)
     errors = reprojection_errors(camera, points3d, xy)
     refit = np.flatnonzero(errors <= threshold)  # once more on the refitted camera's inliers
     if refit.shape[0] >= 6:
-        camera = resect(points3d, xy, refit)
-        errors = reprojection_errors(camera, points3d, xy)
-    return errors, camera
+        errors = reprojection_errors(resect(points3d, xy, refit), points3d, xy)
+    return errors
 
 
 @numba.njit(cache=True)
@@ -341,19 +353,19 @@ def _group_errors(begin, end, entry_track, entry_feature, references, image_inde
         h = entry_feature[begin + k]
         xy[k, 0] = (points[h, 0] - norm_c[0]) / norm_c[2]
         xy[k, 1] = (points[h, 1] - norm_c[1]) / norm_c[2]
-    errors, _ = resect_robustly(points3d, xy, threshold_px / norm_c[2], row * 7919 + image_c)
+    errors = resect_robustly(points3d, xy, threshold_px / norm_c[2], row * 7919 + image_c)
     errors *= norm_c[2]
     return errors, np.mean(errors <= threshold_px)
 
 
 @numba.njit(cache=True, parallel=True)
 def transfer_errors(group_starts, entry_track, entry_feature, references, image_index,
-                    points, normalizers, fundamentals, threshold_px, min_share, shares):
+                    points, normalizers, fundamentals, threshold_px, min_share):
     """(E,) pixel distance of each entry's feature to where its track's reference pair puts
     the point in the entry's image; NaN where that image's camera was not resected (fewer
     than :data:`MIN_RESECTION_POINTS` shared tracks) or fits under ``min_share`` of them
     within ``threshold_px`` (a frame not trusted). Entries are sorted by (reference row,
-    image); ``group_starts`` bounds the runs; ``shares`` (G,) receives each run's share."""
+    image); ``group_starts`` bounds the runs."""
     out = np.full(entry_track.shape[0], np.nan)
     for g in numba.prange(group_starts.shape[0] - 1):
         begin, end = group_starts[g], group_starts[g + 1]
@@ -361,7 +373,6 @@ def transfer_errors(group_starts, entry_track, entry_feature, references, image_
             errors, share = _group_errors(begin, end, entry_track, entry_feature, references,
                                           image_index, points, normalizers, fundamentals,
                                           threshold_px)
-            shares[g] = share
             if share >= min_share:
                 out[begin:end] = errors
     return out
@@ -381,13 +392,9 @@ def check_transfer(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGa
     comment above)."""
     labels = np.asarray(labels)
     image_index = np.asarray(image_index, np.int64)
-    member = np.flatnonzero(labels >= 0)
-    if not member.size or gate.geometry.num_pairs == 0:
+    order, starts = sort_track_members(labels)
+    if not order.size or gate.geometry.num_pairs == 0:
         return labels.copy()
-    order = member[np.argsort(labels[member], kind="stable")].astype(np.int64)
-    sorted_labels = labels[order]
-    starts = np.flatnonzero(np.r_[True, sorted_labels[1:] != sorted_labels[:-1],
-                                  True]).astype(np.int64)
     geometry = gate.geometry
     points = np.asarray(gate.points, np.float64)
     references = choose_reference_pairs(order, starts, image_index, points, geometry.keys,
@@ -405,10 +412,9 @@ def check_transfer(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGa
     group_starts = (np.flatnonzero(np.r_[True, key[1:] != key[:-1], True]).astype(np.int64)
                     if key.size else np.zeros(1, np.int64))
     normalizers = image_normalizers(points, image_index, np.int64(geometry.num_images))
-    shares = np.zeros(group_starts.size - 1)
     errors = transfer_errors(group_starts, entry_track, entry_feature, references,
                              image_index, points, normalizers, geometry.fundamentals,
-                             float(max_error), float(min_share), shares)
+                             float(max_error), float(min_share))
     verified = labels.copy()
     verified[entry_feature[errors > max_error]] = -1
     verified = drop_short_tracks(verified, min_track_length)
@@ -427,13 +433,9 @@ def verify_tracks(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGat
     epipolar lines confirm."""
     labels = np.asarray(labels)
     image_index = np.asarray(image_index, np.int64)
-    member = np.flatnonzero(labels >= 0)
-    if not member.size:
+    order, starts = sort_track_members(labels)
+    if not order.size:
         return labels.copy()
-    order = member[np.argsort(labels[member], kind="stable")]
-    sorted_labels = labels[order]
-    starts = np.flatnonzero(np.r_[True, sorted_labels[1:] != sorted_labels[:-1],
-                                  True]).astype(np.int64)
     use_descriptors = (descriptors is not None and distinctiveness is not None
                        and len(descriptors) == labels.size and rho_edge > 0)
     if use_descriptors:
@@ -443,7 +445,7 @@ def verify_tracks(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGat
         raw, norms = np.zeros((1, 1), np.uint8), np.ones(1)
         distinct = np.zeros(1)
     geometry = gate.geometry
-    keep = confirmed_features(order.astype(np.int64), starts, image_index,
+    keep = confirmed_features(order, starts, image_index,
                               np.asarray(gate.points, np.float64), geometry.keys,
                               geometry.fundamentals, np.int64(geometry.num_images),
                               float(gate.max_error), raw, norms, distinct,
@@ -453,4 +455,3 @@ def verify_tracks(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGat
     verified = drop_short_tracks(verified, min_track_length)
     check_tracks(verified, image_index)
     return verified
-

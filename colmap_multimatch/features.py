@@ -6,8 +6,10 @@ The database module fills it from a COLMAP database; the matchers only see its a
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 logger = logging.getLogger(__name__)
@@ -221,15 +223,20 @@ class FeatureSetBuilder:
         keypoints in normalised camera coordinates (the pixels if None)."""
         start, stop = self.offsets[index], self.offsets[index + 1]
         given = np.asarray(descriptors).reshape(-1, self.dim)
-        block = given.astype(np.float32)
-        norms = np.linalg.norm(block, axis=1, keepdims=True)
-        norms = np.where(norms > 0, norms, np.float32(1.0))
-        if self.norms is None:
-            block /= norms
-            self.values[start:stop] = block
-        else:
+        if self.norms is not None and given.dtype == np.uint8:
+            # Stored as given; the norms straight from the bytes (no float copy of the rows).
             self.values[start:stop] = given
-            self.norms[start:stop] = norms
+            _uint8_row_norms(np.ascontiguousarray(given), self.norms[start:stop, 0])
+        else:
+            block = given.astype(np.float32)
+            norms = np.linalg.norm(block, axis=1, keepdims=True)
+            norms = np.where(norms > 0, norms, np.float32(1.0))
+            if self.norms is None:
+                block /= norms
+                self.values[start:stop] = block
+            else:
+                self.values[start:stop] = given
+                self.norms[start:stop] = norms
         if keypoints is not None:
             self.keypoints[start:stop] = keypoints_from_colmap(keypoints)
         if self.normalized is not None:
@@ -261,6 +268,17 @@ class FeatureSetBuilder:
             normalized_coords=self.normalized,
             focal_lengths=None if focal_lengths is None else np.asarray(focal_lengths, np.float64),
         )
+
+
+@numba.njit(cache=True)
+def _uint8_row_norms(rows, out):
+    """``out[i]``: the L2 norm of uint8 row i (1 for an all-zero row), exact in integers."""
+    for i in range(rows.shape[0]):
+        total = 0
+        for j in range(rows.shape[1]):
+            value = np.int64(rows[i, j])
+            total += value * value
+        out[i] = np.float32(math.sqrt(total)) if total > 0 else np.float32(1.0)
 
 
 def keypoints_from_colmap(rows: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ._deprecation import deprecated_aliases
@@ -321,20 +322,46 @@ def select_strongest_pairs(pair_matches: PairMatches, num_images: int, max_pairs
 def label_match_components(first: np.ndarray, second: np.ndarray, num_features: int) -> np.ndarray:
     """Connected components of a match graph over features: (N,) labels 0..T-1 in order of
     each component's smallest feature, -1 for features in no match."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     labels = np.full(num_features, -1, np.int64)
-    if first.size == 0 or num_features == 0:
+    if np.size(first) == 0 or num_features == 0:
         return labels
-    graph = coo_matrix((np.ones(first.size, np.int8), (first, second)),
-                       shape=(num_features, num_features))
-    _, components = connected_components(graph, directed=False)
-    matched = np.zeros(num_features, bool)
-    matched[first] = matched[second] = True
-    _, labels[matched] = np.unique(components[matched], return_inverse=True)
+    _label_components(np.asarray(first, np.int64), np.asarray(second, np.int64), labels)
     return labels
 
+
+@numba.njit(cache=True)
+def _label_components(first, second, labels):
+    """Union-find over the edges (each root the smallest feature of its set), then the
+    features in an edge numbered by their set's smallest feature."""
+    n = labels.size
+    parent = np.arange(n)
+    in_edge = np.zeros(n, np.bool_)
+    for e in range(first.size):
+        a, b = first[e], second[e]
+        in_edge[a] = in_edge[b] = True
+        while parent[a] != a:  # path halving
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a < b:
+            parent[b] = a
+        elif b < a:
+            parent[a] = b
+    label_of_root = np.full(n, -1, np.int64)
+    count = 0
+    for i in range(n):
+        if not in_edge[i]:
+            continue
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        parent[i] = r
+        if label_of_root[r] < 0:
+            label_of_root[r] = count
+            count += 1
+        labels[i] = label_of_root[r]
 
 def recover_written_tracks(pair_matches: PairMatches, offsets: np.ndarray) -> np.ndarray:
     """Track labels as the database will hold them: connected components of the written

@@ -57,11 +57,15 @@ def digest_written_rows(connection: sqlite3.Connection, schema: str = "main") ->
 def clear_written_rows(database_path: Path) -> None:
     """Delete every match and two-view geometry of a staged copy (add mode: then only the
     new pairs are written and verified there)."""
-    connection = sqlite3.connect(str(database_path))
+    connection = sqlite3.connect(str(database_path), isolation_level=None)
     try:
-        with connection:
-            for table in WRITTEN_TABLES:
-                connection.execute(f"DELETE FROM {table}")
+        # The copy is private and discarded on any failure: no rollback journal needed
+        # (a third of the time on a large collection).
+        connection.execute("PRAGMA journal_mode = OFF")
+        connection.execute("BEGIN")
+        for table in WRITTEN_TABLES:
+            connection.execute(f"DELETE FROM {table}")
+        connection.execute("COMMIT")
     finally:
         connection.close()
 

@@ -306,12 +306,18 @@ class TrackVerificationOptions(_Options):
                                      "feature farther than this many pixels from its point's "
                                      "projection leaves the track (a repetition along the "
                                      "epipolar line of cameras in a row); 0 = off.")
+    max_removed_share: float = _opt(0.25, "A track that these checks take more than this "
+                                    "share of its features from is dropped whole: what "
+                                    "remains of a track that joined two points is as often "
+                                    "wrong as right; 1 = keep what remains.")
 
     def check(self) -> None:
         _require(0 <= self.min_angle <= 90, "min_angle", self.min_angle, "in [0, 90]")
         _require(self.transfer_max_error >= 0, "transfer_max_error", self.transfer_max_error,
                  ">= 0")
         _require(math.isfinite(self.rho_edge), "rho_edge", self.rho_edge, "finite")
+        _require(0 <= self.max_removed_share <= 1, "max_removed_share",
+                 self.max_removed_share, "in [0, 1]")
 
 
 @dataclass(kw_only=True)

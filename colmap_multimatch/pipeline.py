@@ -223,11 +223,14 @@ def verify_tracks(run: Run) -> None:
     at ``min_angle`` or more (a third view), or its descriptor passes EC1 towards one of
     them (:func:`~.verification.verify_tracks`); then, with ``transfer_max_error``, every
     feature of a track of 3 or more where its strongest pair's point projects
-    (:func:`~.verification.check_transfer`)."""
+    (:func:`~.verification.check_transfer`); a track they take more than
+    ``max_removed_share`` of its features from is dropped whole
+    (:func:`~.verification.drop_shrunk_tracks`)."""
     if not run.verifies_tracks or run.gate is None:
         return
     options = run.options.verification
     rho_edge = options.rho_edge if options.rho_edge >= 0 else run.options.quickmatch.rho_edge
+    before = run.labels
     run.labels = verification.verify_tracks(
         run.labels, run.features.image_index, run.gate, run.features.descriptors,
         run.distinctiveness, min_angle=options.min_angle, rho_edge=rho_edge,
@@ -237,6 +240,9 @@ def verify_tracks(run: Run) -> None:
             run.labels, run.features.image_index, run.gate,
             max_error=options.transfer_max_error,
             min_track_length=run.options.min_track_length)
+    if options.max_removed_share < 1:
+        run.labels = verification.drop_shrunk_tracks(before, run.labels,
+                                                     options.max_removed_share)
     run.distinctiveness = None
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from .geometry import EpipolarGate, find_pair_row, measure_pair_epipolar_distance
 from .neighbors import compute_unit_distance2, split_stored_rows
-from .tracks import check_tracks, drop_short_tracks
+from .tracks import check_tracks, count_track_lengths, drop_short_tracks
 
 
 @numba.njit(cache=True)
@@ -420,6 +420,33 @@ def check_transfer(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGa
     verified = drop_short_tracks(verified, min_track_length)
     check_tracks(verified, image_index)
     return verified
+
+
+def drop_shrunk_tracks(before: np.ndarray, after: np.ndarray, max_removed_share: float
+                       ) -> np.ndarray:
+    """``after`` (labels whose tracks are parts of ``before``'s: features left out, tracks
+    dropped) without the tracks that lost more than ``max_removed_share`` of their
+    ``before`` features, renumbered 0..T-1 in order.
+
+    A check that takes a quarter of a track's features has found two points in it, and
+    keeps those that agree with its reference: where that reference is itself a mix, the
+    rest is as often wrong as right (docs/experiments.md)."""
+    before, after = np.asarray(before), np.asarray(after)
+    if not (after >= 0).any():
+        return after.copy()
+    lengths_before = count_track_lengths(before)
+    lengths_after = count_track_lengths(after)
+    # Each track of after and the track of before it came from (any of its features').
+    members = np.flatnonzero(after >= 0)
+    source = np.full(lengths_after.size, -1, np.int64)
+    source[after[members]] = before[members]
+    if (source < 0).any() or (before[members] != source[after[members]]).any():
+        raise ValueError("after's tracks must each lie inside one of before's")
+    removed = 1.0 - lengths_after / lengths_before[source]
+    keep = removed <= max_removed_share + 1e-12
+    renumber = np.full(lengths_after.size, -1, np.int64)
+    renumber[keep] = np.arange(int(keep.sum()))
+    return np.where(after >= 0, renumber[np.maximum(after, 0)], -1)
 
 
 def verify_tracks(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGate,

@@ -167,3 +167,21 @@ def test_point_transfer_keeps_every_right_feature_of_a_noisy_scene():
     points, image_index, labels = np.array(points), np.array(image_index), np.array(labels)
     checked = check_transfer(labels, image_index, _row_gate(cameras, points), max_error=8.0)
     assert (checked == labels).mean() > 0.995
+
+
+def test_a_track_that_lost_more_than_the_share_is_dropped_whole():
+    """drop_shrunk_tracks: a track keeps what the checks left it while they took at most the
+    share of its features; past it the whole track goes, and the rest are renumbered."""
+    from colmap_multimatch.verification import drop_shrunk_tracks
+
+    before = np.array([0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, -1, 3, 3])
+    # Track 0 loses 1 of 4, track 1 loses 2 of 4, track 2 none, track 3 is dropped.
+    after = np.array([0, 0, 0, -1, 1, -1, 1, -1, 2, 2, 2, -1, -1, -1])
+    assert drop_shrunk_tracks(before, after, 0.25).tolist() == [
+        0, 0, 0, -1, -1, -1, -1, -1, 1, 1, 1, -1, -1, -1]
+    assert drop_shrunk_tracks(before, after, 0.5).tolist() == after.tolist()
+    assert drop_shrunk_tracks(before, after, 0.0).tolist() == [
+        -1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, -1, -1, -1]
+    # A track of after that is not inside one of before's is refused.
+    with np.testing.assert_raises(ValueError):
+        drop_shrunk_tracks(before, np.array([0] * 5 + [-1] * 9), 0.25)

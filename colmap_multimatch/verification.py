@@ -18,9 +18,13 @@ enter. A feature stays in its track if
 A feature that is neither leaves the track; tracks left shorter than ``min_track_length``
 are dropped. Then :func:`check_transfer` tests what crossing lines cannot, cameras in a row:
 each feature of a track of 3 or more must lie where the point its strongest image pair
-triangulates projects into its image (comment above :func:`check_transfer`).
+triangulates projects into its image (comment above :func:`check_transfer`). Last,
+:func:`drop_shrunk_tracks` drops a track the two took more than a share of its features
+from: what they keep agrees with the track's reference features, and where those are
+themselves a mix of two points, so is the rest.
 
-    tracks + view graph + descriptors -> verify_tracks -> check_transfer -> tracks
+    tracks + view graph + descriptors -> verify_tracks -> check_transfer
+        -> drop_shrunk_tracks -> tracks
 """
 
 from __future__ import annotations
@@ -430,7 +434,7 @@ def drop_shrunk_tracks(before: np.ndarray, after: np.ndarray, max_removed_share:
 
     A check that takes a quarter of a track's features has found two points in it, and
     keeps those that agree with its reference: where that reference is itself a mix, the
-    rest is as often wrong as right (docs/experiments.md)."""
+    rest is as often wrong as right."""
     before, after = np.asarray(before), np.asarray(after)
     if not (after >= 0).any():
         return after.copy()

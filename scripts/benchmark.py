@@ -265,7 +265,8 @@ def criteria(results: list[dict], imports: dict[str, float]) -> list[str]:
 
 
 def markdown_table(results: list[dict], imports: dict[str, float]) -> str:
-    header = ["scene", "method", "whole process s", "ratio to exhaustive", "verification %",
+    header = ["scene", "method", "whole process s", "ratio to the first method",
+              "verification %",
               "peak MiB", "pairs written", "verified pairs", "matches written",
               "raw precision", "inlier matches", "conflicted tracks", "registered", "AUC@5",
               "correct-track ratio (written)", "correct-track ratio (verified)"]

@@ -26,7 +26,6 @@ import dataclasses
 import logging
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from .features import FeatureSet
@@ -448,72 +447,22 @@ def merge_label_sets(labels: np.ndarray, more: list[tuple[np.ndarray, np.ndarray
                      ) -> np.ndarray:
     """Tracks of ``labels`` (N,) joined with each ``(rows, labels of those rows)`` of
     ``more``: connected components of all the sets of tracks (each chained member to
-    member), labels 0..T-1 in order of each component's smallest feature, -1 alone.
-
-    The graph's nodes are the tracks of ``labels`` and the features in none that ``more``
-    puts in a track; its edges are what ``more`` links: the cost is the groups', not the
-    collection's."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    member, :func:`~.tracks.label_match_components`), labels 0..T-1 in order of each
+    component's smallest feature, -1 alone."""
+    from .tracks import label_match_components
 
     labels = np.asarray(labels, np.int64)
-    num_tracks = int(labels.max()) + 1 if labels.size else 0
-    more = [(np.asarray(rows, np.int64)[np.asarray(found) >= 0],
-             np.asarray(found, np.int64)[np.asarray(found) >= 0]) for rows, found in more]
-    # The features in no track of ``labels`` that a set puts in one: nodes after the tracks.
-    extra = _sorted_unique(np.concatenate([np.zeros(0, np.int64)]
-                                          + [rows[labels[rows] < 0] for rows, _ in more]))
-    num_nodes = np.int64(num_tracks + extra.size)
-
-    def node_of(rows):
-        return np.where(labels[rows] >= 0, labels[rows],
-                        num_tracks + np.searchsorted(extra, rows))
-
-    first, second = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
-    for rows, found in more:
-        # Each found track's distinct nodes, chained.
-        track, node = np.divmod(_sorted_unique(found * num_nodes + node_of(rows)), num_nodes)
-        same = track[1:] == track[:-1]
-        first.append(node[:-1][same])
-        second.append(node[1:][same])
-    first, second = np.concatenate(first), np.concatenate(second)
-    size = np.zeros(int(num_nodes), np.int64)  # features a node stands for
-    size[:num_tracks] = np.bincount(labels[labels >= 0], minlength=num_tracks)
-    size[num_tracks:] = 1
-    _, component = connected_components(
-        coo_matrix((np.ones(first.size, np.int8), (first, second)),
-                   shape=(int(num_nodes), int(num_nodes))), directed=False)
-    # A component is a track with two features or more; numbered by its smallest feature.
-    members = np.bincount(component, weights=size, minlength=int(num_nodes))
-    smallest = np.full(int(num_nodes), labels.size, np.int64)
-    _first_rows(labels, smallest)
-    smallest[num_tracks:] = extra
-    lowest = np.full(int(num_nodes), labels.size, np.int64)
-    np.minimum.at(lowest, component, smallest)
-    kept = np.flatnonzero(members >= 2)
-    rank = np.full(int(num_nodes), -1, np.int64)
-    rank[kept[np.argsort(lowest[kept], kind="stable")]] = np.arange(kept.size)
-    out = np.full(labels.size, -1, np.int64)
-    tracked = np.flatnonzero(labels >= 0)
-    out[tracked] = rank[component[labels[tracked]]]
-    out[extra] = rank[component[num_tracks + np.arange(extra.size)]]
-    return out
-
-
-def _sorted_unique(values: np.ndarray) -> np.ndarray:
-    """np.unique of int64 ``values`` by one sort (numpy's hash-based unique is slower on
-    large arrays)."""
-    values = np.sort(values)
-    return values[np.r_[True, values[1:] != values[:-1]]] if values.size else values
-
-
-@numba.njit(cache=True)
-def _first_rows(labels, smallest):
-    """``smallest[t]``: the first row of ``labels`` in track t (left as it is if none)."""
-    for row in range(labels.size):
-        t = labels[row]
-        if t >= 0 and smallest[t] > row:
-            smallest[t] = row
+    firsts, seconds = [], []
+    for rows, found in [(np.flatnonzero(labels >= 0), labels[labels >= 0]), *more]:
+        rows, found = np.asarray(rows, np.int64), np.asarray(found, np.int64)
+        rows, found = rows[found >= 0], found[found >= 0]
+        order = np.argsort(found, kind="stable")
+        rows, found = rows[order], found[order]
+        same = found[1:] == found[:-1]
+        firsts.append(rows[:-1][same])
+        seconds.append(rows[1:][same])
+    return label_match_components(np.concatenate(firsts), np.concatenate(seconds),
+                                  labels.size)
 
 
 def _add_images(features: FeatureSet, old_labels: np.ndarray, new_images: np.ndarray,

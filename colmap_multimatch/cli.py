@@ -271,13 +271,24 @@ def _add_extraction_flags(parser) -> None:
 
 
 def _add_mapper_flag(parser) -> None:
-    """COLMAP's --mapper, which of pycolmap's mappers builds the model, and the global
-    mapper's options (--GlobalMapper.NAME, pycolmap.GlobalPipelineOptions' fields)."""
-    from .mapping import GLOBAL_MAPPER_SKIPPED, GLOBAL_PIPELINE_FIELDS, make_default_global_options
+    """COLMAP's --mapper, which of pycolmap's mappers builds the model, and each mapper's
+    options (--Mapper.NAME, pycolmap.IncrementalPipelineOptions' fields, as COLMAP's mapper
+    command; --GlobalMapper.NAME, pycolmap.GlobalPipelineOptions' fields)."""
+    from .mapping import (
+        GLOBAL_MAPPER_SKIPPED,
+        GLOBAL_PIPELINE_FIELDS,
+        INCREMENTAL_SKIPPED,
+        make_default_global_options,
+        make_default_incremental_options,
+    )
 
     parser.add_argument("--mapper", default="incremental", choices=["incremental", "global"],
                         help="incremental: pycolmap.incremental_mapping (COLMAP's default); "
                              "global: pycolmap.global_mapping (GLOMAP) (default incremental)")
+    group = parser.add_argument_group("Mapper options (--mapper incremental)")
+    for name, value in make_default_incremental_options().todict().items():
+        if name not in INCREMENTAL_SKIPPED and isinstance(value, (bool, int, float, str)):
+            _add_field(group, f"--Mapper.{name}", f"inc:{name}", value)
     group = parser.add_argument_group("GlobalMapper options (--mapper global)")
     group.add_argument("--view_graph_calibration", default="0", choices=["auto", "1", "0"],
                        help="run COLMAP's view-graph calibration (focal lengths from the "
@@ -292,19 +303,25 @@ def _add_mapper_flag(parser) -> None:
         if name in GLOBAL_MAPPER_SKIPPED or isinstance(value, dict):
             continue
         _add_field(group, f"--GlobalMapper.{name}", f"glob:mapper.{name}", value)
+    for name, value in defaults.mapper.retriangulation.todict().items():
+        if name != "random_seed":
+            _add_field(group, f"--GlobalMapper.retriangulation.{name}",
+                       f"glob:mapper.retriangulation.{name}", value)
 
 
 def mapping_from_args(args) -> dict:
-    """map_database's ``options`` and ``calibrate`` from --mapper global's flags (none for
-    the incremental mapper, which runs with COLMAP's defaults)."""
-    if args.mapper != "global":
-        return {}
-    from .mapping import make_default_global_options
+    """map_database's ``options`` (and ``calibrate`` for the global mapper) from the chosen
+    mapper's flags (--Mapper.NAME or --GlobalMapper.NAME) over this package's defaults."""
+    from .mapping import make_default_global_options, make_default_incremental_options
 
-    options = make_default_global_options()
+    incremental = args.mapper != "global"
+    options = make_default_incremental_options() if incremental else make_default_global_options()
+    prefix = "inc:" if incremental else "glob:"
     for dest, value in vars(args).items():
-        if value is not None and dest.startswith("glob:"):
-            _set_path(options, dest[5:], value)
+        if value is not None and dest.startswith(prefix):
+            _set_path(options, dest[len(prefix):], value)
+    if incremental:
+        return {"options": options}
     calibrate = {"auto": None, "1": True, "0": False}[args.view_graph_calibration]
     return {"options": options, "calibrate": calibrate}
 

@@ -150,7 +150,8 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
                         options: pycolmap.IncrementalPipelineOptions | None = None,
                         *, progress: bool = True
                         ) -> tuple[dict[int, pycolmap.Reconstruction], list[ModelSummary], float]:
-    """pycolmap's incremental mapper on a matched database, with a progress bar.
+    """pycolmap's incremental mapper on a matched database, with a progress bar; ``options``
+    default :func:`make_default_incremental_options`.
 
     When the verified view graph falls apart into several connected components (a folder
     of unrelated scenes), each component is mapped on its own, as if it were the whole
@@ -176,7 +177,7 @@ def incremental_mapping(database_path: str | os.PathLike, image_path: str | os.P
                          "first (colmap-multimatch matcher --database_path ...)")
     output = Path(output_path)
     output.mkdir(parents=True, exist_ok=True)
-    options = options or pycolmap.IncrementalPipelineOptions()
+    options = options or make_default_incremental_options()
     components = ([] if options.image_names or not options.multiple_models else
                   [c for c in find_view_graph_components(database_path, options.min_num_matches)
                    if len(c) >= 2])
@@ -244,7 +245,7 @@ def continue_incremental_mapping(database_path: str | os.PathLike,
     has none; a previous model whose component gained no image is kept as it is. Written to
     ``output_path/<index>``, largest first, as :func:`incremental_mapping`'s. ``new_images``
     None: the database's images that no previous model holds."""
-    options = options or pycolmap.IncrementalPipelineOptions()
+    options = options or make_default_incremental_options()
     output = Path(output_path)
     output.mkdir(parents=True, exist_ok=True)
     previous = []
@@ -301,6 +302,33 @@ def find_cameras_without_focal_prior(database_path: str | os.PathLike) -> list[i
                       if not camera.has_prior_focal_length)
 
 
+#: The bound on a camera's extra (distortion) parameters above which COLMAP calls the camera
+#: bogus: its images are no longer registered and the triangulator skips them (COLMAP's
+#: ``max_extra_param``, 1 by default). The bound is on the parameter in normalised
+#: coordinates, where a radial term's pull at the image corner scales with (size / focal)^2:
+#: with a long focal length (a narrow field of view) the term is weakly held by the data and
+#: drifts past 1 while the corner moves by a few pixels, and COLMAP's bound then ends the model
+#: (incremental) or fails it in retriangulation (global). Both mappers take this bound, ten
+#: times COLMAP's; the focal-length ratio bounds stay COLMAP's. Chosen by measurement
+#: (docs/mapping.md).
+MAX_EXTRA_PARAM = 10.0
+
+#: IncrementalPipelineOptions fields the command line takes as --Mapper.NAME (COLMAP's
+#: ``mapper`` flags): the pipeline's numbers and switches.
+INCREMENTAL_SKIPPED = ("image_path", "snapshot_path", "image_names", "constant_rigs",
+                       "constant_cameras", "ba_gpu_index")
+
+
+def make_default_incremental_options() -> pycolmap.IncrementalPipelineOptions:
+    """pycolmap's IncrementalPipelineOptions with this package's defaults: seeded
+    (random_seed 0, as the matcher and the global mapper are) and :data:`MAX_EXTRA_PARAM`
+    (the pipeline passes its bound to its mapper and triangulator)."""
+    options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = 0
+    options.max_extra_param = MAX_EXTRA_PARAM
+    return options
+
+
 #: GlobalPipelineOptions fields the command line takes as --GlobalMapper.NAME (the pipeline's,
 #: then its mapper's scalar fields; the mapper's seed and threads are the pipeline's).
 GLOBAL_PIPELINE_FIELDS = ("min_num_matches", "min_model_size", "multiple_models",
@@ -321,10 +349,12 @@ def make_default_global_options() -> pycolmap.GlobalPipelineOptions:
     """pycolmap's GlobalPipelineOptions with this package's defaults: seeded (random_seed 0,
     as the matcher is), so that one database maps to one model, and
     :data:`GLOBAL_REQUIRED_TRACKS_PER_VIEW` tracks per image selected for positioning and
-    bundle adjustment."""
+    bundle adjustment, and its retriangulation's bound on extra parameters
+    :data:`MAX_EXTRA_PARAM`."""
     options = pycolmap.GlobalPipelineOptions()
     options.random_seed = 0
     options.mapper.track_required_tracks_per_view = GLOBAL_REQUIRED_TRACKS_PER_VIEW
+    options.mapper.retriangulation.max_extra_param = MAX_EXTRA_PARAM
     return options
 
 

@@ -169,4 +169,30 @@ def test_global_mapper_flags_reach_pycolmaps_options():
     default = mapping_from_args(build_parser().parse_args(base + ["--mapper", "global"]))
     assert default["calibrate"] is False and default["options"].mapper.ba_num_iterations == 3
     assert default["options"].mapper.track_required_tracks_per_view == 50
-    assert mapping_from_args(build_parser().parse_args(base)) == {}
+
+
+def test_incremental_mapper_flags_and_the_distortion_bound():
+    """--Mapper.NAME sets the incremental mapper's options over this package's defaults
+    (seeded, mapping.MAX_EXTRA_PARAM); the global mapper's retriangulation takes the same
+    bound (--GlobalMapper.retriangulation.NAME)."""
+    from colmap_multimatch.cli import build_parser, mapping_from_args
+    from colmap_multimatch.mapping import MAX_EXTRA_PARAM
+
+    def parse(*flags):
+        return mapping_from_args(build_parser().parse_args(
+            ["mapper", "--database_path", "d", "--image_path", "i", "--output_path", "o",
+             *flags]))
+
+    incremental = parse()["options"]
+    assert isinstance(incremental, pycolmap.IncrementalPipelineOptions)
+    assert (incremental.random_seed, incremental.max_extra_param) == (0, MAX_EXTRA_PARAM)
+    incremental = parse("--Mapper.max_extra_param", "1", "--Mapper.min_model_size", "3",
+                        "--Mapper.multiple_models", "0")["options"]
+    assert (incremental.max_extra_param, incremental.min_model_size,
+            incremental.multiple_models) == (1.0, 3, False)
+    chosen = parse("--mapper", "global")
+    assert isinstance(chosen["options"], pycolmap.GlobalPipelineOptions)
+    assert chosen["options"].mapper.retriangulation.max_extra_param == MAX_EXTRA_PARAM
+    assert chosen["calibrate"] is False
+    chosen = parse("--mapper", "global", "--GlobalMapper.retriangulation.max_extra_param", "2")
+    assert chosen["options"].mapper.retriangulation.max_extra_param == 2.0

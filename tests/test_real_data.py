@@ -93,3 +93,36 @@ def test_game_tracks_on_temple_are_precise_and_many(temple_features):
     assert gated.num_correct_matches > 2000, gated.num_correct_matches
     ungated = accuracy(epipolar_gate=False)
     assert ungated.correct_track_ratio < gated.correct_track_ratio - 0.05
+
+
+DINO = SHARED_DATASETS / "dinoSparseRing"
+
+needs_dino = pytest.mark.skipif(
+    not (DINO / "images").is_dir() or not (DINO / "gt_colmap").is_dir(),
+    reason=f"shared dataset not available: {DINO}")
+
+
+@needs_dino
+def test_dino_ring_maps_past_colmaps_bogus_distortion_bound(tmp_path):
+    """dinoSparseRing's narrow field of view (focal length about five times the image side)
+    leaves the radial parameter weakly held: it drifts past COLMAP's bogus-camera bound of 1
+    and COLMAP's bound ends the incremental model at a few images. The package's bound
+    (mapping.MAX_EXTRA_PARAM) maps on, under the same seed."""
+    from colmap_multimatch.mapping import (
+        MAX_EXTRA_PARAM,
+        incremental_mapping,
+        make_default_incremental_options,
+    )
+
+    database_path = tmp_path / "database.db"
+    extract_features(DINO / "images", database_path, num_threads=2, progress=False)
+    match_database(database_path, options())
+    registered = {}
+    for bound in (1.0, MAX_EXTRA_PARAM):
+        mapping_options = make_default_incremental_options()
+        mapping_options.max_extra_param = bound
+        _, summaries, _ = incremental_mapping(database_path, DINO / "images",
+                                              tmp_path / f"sparse{bound}", mapping_options,
+                                              progress=False)
+        registered[bound] = summaries[0].num_registered_images if summaries else 0
+    assert registered[MAX_EXTRA_PARAM] > registered[1.0], registered

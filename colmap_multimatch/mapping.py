@@ -313,8 +313,8 @@ def find_cameras_without_focal_prior(database_path: str | os.PathLike) -> list[i
 #: (docs/mapping.md).
 MAX_EXTRA_PARAM = 10.0
 
-#: IncrementalPipelineOptions fields the command line takes as --Mapper.NAME (COLMAP's
-#: ``mapper`` flags): the pipeline's numbers and switches.
+#: IncrementalPipelineOptions fields the command line leaves out (paths, lists, sets, the GPU
+#: index); the pipeline's other numbers and switches are its --Mapper.NAME flags (COLMAP's).
 INCREMENTAL_SKIPPED = ("image_path", "snapshot_path", "image_names", "constant_rigs",
                        "constant_cameras", "ba_gpu_index")
 

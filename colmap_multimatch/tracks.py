@@ -97,17 +97,21 @@ def histogram_track_lengths(labels: np.ndarray) -> dict[int, int]:
     return {int(v): int(c) for v, c in zip(values, counts)}
 
 
-def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
-    """Labels with tracks shorter than ``min_length`` removed and the rest renumbered."""
+def keep_tracks(labels: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Labels with only the tracks t where ``keep[t]`` (bool, one per track), renumbered
+    0..T-1 in order; the others' features -1."""
     labels = np.asarray(labels)
-    lengths = count_track_lengths(labels)
-    keep = lengths >= max(min_length, 2)
-    new_label = np.full(lengths.shape[0], -1, np.int64)
+    new_label = np.full(keep.shape[0], -1, np.int64)
     new_label[keep] = np.arange(int(keep.sum()))
     out = np.full(labels.shape[0], -1, np.int64)
     in_track = labels >= 0
     out[in_track] = new_label[labels[in_track]]
     return out
+
+
+def drop_short_tracks(labels: np.ndarray, min_length: int) -> np.ndarray:
+    """Labels with tracks shorter than ``min_length`` removed and the rest renumbered."""
+    return keep_tracks(labels, count_track_lengths(labels) >= max(min_length, 2))
 
 
 def group_twins(keypoints: np.ndarray, image_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -36,7 +36,7 @@ import numpy as np
 
 from .geometry import EpipolarGate, find_pair_row, measure_pair_epipolar_distance
 from .neighbors import compute_unit_distance2, split_stored_rows
-from .tracks import check_tracks, count_track_lengths, drop_short_tracks
+from .tracks import check_tracks, count_track_lengths, drop_short_tracks, keep_tracks
 
 
 @numba.njit(cache=True)
@@ -447,10 +447,7 @@ def drop_shrunk_tracks(before: np.ndarray, after: np.ndarray, max_removed_share:
     if (source < 0).any() or (before[members] != source[after[members]]).any():
         raise ValueError("after's tracks must each lie inside one of before's")
     removed = 1.0 - lengths_after / lengths_before[source]
-    keep = removed <= max_removed_share + 1e-12
-    renumber = np.full(lengths_after.size, -1, np.int64)
-    renumber[keep] = np.arange(int(keep.sum()))
-    return np.where(after >= 0, renumber[np.maximum(after, 0)], -1)
+    return keep_tracks(after, removed <= max_removed_share + 1e-12)
 
 
 def verify_tracks(labels: np.ndarray, image_index: np.ndarray, gate: EpipolarGate,

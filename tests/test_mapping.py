@@ -152,21 +152,25 @@ def test_a_tree_needs_enough_sift_descriptors(box_features_db, tmp_path):
     assert result.stderr.strip().count("\n") == 0 and "does not exist" in result.stderr
 
 
-def test_global_mapper_flags_reach_pycolmaps_options():
+def _mapping_from_flags(*flags) -> dict:
+    """cli.mapping_from_args of a mapper command line with ``flags``."""
     from colmap_multimatch.cli import build_parser, mapping_from_args
 
-    base = ["mapper", "--database_path", "db", "--image_path", "i", "--output_path", "o"]
-    args = build_parser().parse_args(base + ["--mapper", "global", "--view_graph_calibration",
-                                             "0", "--GlobalMapper.ba_num_iterations", "1",
-                                             "--GlobalMapper.min_num_matches", "30",
-                                             "--GlobalMapper.skip_retriangulation"])
-    mapping = mapping_from_args(args)
+    return mapping_from_args(build_parser().parse_args(
+        ["mapper", "--database_path", "db", "--image_path", "i", "--output_path", "o", *flags]))
+
+
+def test_global_mapper_flags_reach_pycolmaps_options():
+    mapping = _mapping_from_flags("--mapper", "global", "--view_graph_calibration", "0",
+                                  "--GlobalMapper.ba_num_iterations", "1",
+                                  "--GlobalMapper.min_num_matches", "30",
+                                  "--GlobalMapper.skip_retriangulation")
     assert mapping["calibrate"] is False
     options = mapping["options"]
     assert options.mapper.ba_num_iterations == 1 and options.mapper.skip_retriangulation
     assert options.min_num_matches == 30
     assert options.random_seed == 0  # seeded by default, as the matcher is
-    default = mapping_from_args(build_parser().parse_args(base + ["--mapper", "global"]))
+    default = _mapping_from_flags("--mapper", "global")
     assert default["calibrate"] is False and default["options"].mapper.ba_num_iterations == 3
     assert default["options"].mapper.track_required_tracks_per_view == 50
 
@@ -175,24 +179,20 @@ def test_incremental_mapper_flags_and_the_distortion_bound():
     """--Mapper.NAME sets the incremental mapper's options over this package's defaults
     (seeded, mapping.MAX_EXTRA_PARAM); the global mapper's retriangulation takes the same
     bound (--GlobalMapper.retriangulation.NAME)."""
-    from colmap_multimatch.cli import build_parser, mapping_from_args
     from colmap_multimatch.mapping import MAX_EXTRA_PARAM
 
-    def parse(*flags):
-        return mapping_from_args(build_parser().parse_args(
-            ["mapper", "--database_path", "d", "--image_path", "i", "--output_path", "o",
-             *flags]))
-
-    incremental = parse()["options"]
+    incremental = _mapping_from_flags()["options"]
     assert isinstance(incremental, pycolmap.IncrementalPipelineOptions)
     assert (incremental.random_seed, incremental.max_extra_param) == (0, MAX_EXTRA_PARAM)
-    incremental = parse("--Mapper.max_extra_param", "1", "--Mapper.min_model_size", "3",
-                        "--Mapper.multiple_models", "0")["options"]
+    incremental = _mapping_from_flags("--Mapper.max_extra_param", "1",
+                                      "--Mapper.min_model_size", "3",
+                                      "--Mapper.multiple_models", "0")["options"]
     assert (incremental.max_extra_param, incremental.min_model_size,
             incremental.multiple_models) == (1.0, 3, False)
-    chosen = parse("--mapper", "global")
+    chosen = _mapping_from_flags("--mapper", "global")
     assert isinstance(chosen["options"], pycolmap.GlobalPipelineOptions)
     assert chosen["options"].mapper.retriangulation.max_extra_param == MAX_EXTRA_PARAM
     assert chosen["calibrate"] is False
-    chosen = parse("--mapper", "global", "--GlobalMapper.retriangulation.max_extra_param", "2")
+    chosen = _mapping_from_flags("--mapper", "global",
+                                 "--GlobalMapper.retriangulation.max_extra_param", "2")
     assert chosen["options"].mapper.retriangulation.max_extra_param == 2.0
